@@ -1,0 +1,47 @@
+# Sideview: `make serve` and `make test` work on a fresh clone with only python3 installed.
+PYTHON ?= python3
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+PORT   ?= 8000
+VALIDATOR := tools/gltf-validator
+
+.PHONY: serve test openapi openapi-check worker bench examples clean validator
+
+# (Re)create the virtual environment when it is missing or older than pyproject.toml.
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+serve: $(STAMP)
+	$(PY) -m uvicorn service.app:app --host 0.0.0.0 --port $(PORT)
+
+worker: $(STAMP)
+	$(PY) -m service.worker
+
+# The Khronos glTF validator (npm package gltf-validator), installed from its lock file.
+$(VALIDATOR)/node_modules/.installed: $(VALIDATOR)/package.json $(VALIDATOR)/package-lock.json
+	npm ci --silent --no-audit --no-fund --prefix $(VALIDATOR)
+	@touch $@
+
+validator: $(VALIDATOR)/node_modules/.installed
+
+openapi: $(STAMP)
+	$(PY) -m service.openapi --write openapi/openapi.json
+
+openapi-check: $(STAMP)
+	$(PY) -m service.openapi --check openapi/openapi.json
+
+test: $(STAMP) validator openapi-check
+	$(PY) -m pytest -q
+
+bench: $(STAMP)
+	$(PY) -m bench.bench_lines
+
+examples: $(STAMP)
+	$(PY) -m pipeline.simulate --seed 7 --offset 3000,0 --size 1024x1024 --format png --out examples
+
+clean:
+	rm -rf $(VENV) .pytest_cache $(VALIDATOR)/node_modules

@@ -1,0 +1,170 @@
+"""The whole feature extractor of paper sections II.A-C as one call.
+
+tile -> intensity -> edges with phase -> tracked, direction-filtered chains -> local-Hough lines ->
+fused lines -> corners, U-shapes, parallelograms.
+"""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .imageio import ImageParams, Tile, intensity_image
+from .lines import LINE_PARAM_CLASSES, LineSegments, detect_lines
+from .params import effective_params, parse_params
+from .shapes import SHAPE_PARAM_CLASSES, Shapes, organise
+
+__all__ = ["FEATURE_PARAM_CLASSES", "FeatureResult", "parse_feature_params", "extract_features"]
+
+FEATURE_PARAM_CLASSES = (ImageParams, *LINE_PARAM_CLASSES, *SHAPE_PARAM_CLASSES)
+
+Progress = Callable[[str, float], None]
+
+
+@dataclass(frozen=True)
+class FeatureResult:
+    """Lines, corners and parallelograms of one tile, with the parameters and timings used."""
+
+    lines: LineSegments
+    shapes: Shapes
+    params: dict[str, Any]
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def parse_feature_params(data: Mapping[str, Any] | None) -> list[Any]:
+    """Validate a flat ``params`` object against every stage of the extractor."""
+    return parse_params(FEATURE_PARAM_CLASSES, data)
+
+
+def extract_features(
+    tile: Tile,
+    params: Mapping[str, Any] | list[Any] | None = None,
+    *,
+    progress: Progress | None = None,
+) -> FeatureResult:
+    """Run the paper's line and parallelogram extractor on a tile.
+
+    Parameters
+    ----------
+    tile : Tile
+        A decoded tile (:func:`pipeline.imageio.load_image`).
+    params : mapping or list, optional
+        The flat ``params`` object, or the already parsed stage instances.
+    progress : callable, optional
+        ``progress(stage, fraction)``, called as stages complete.
+    """
+    inst = params if isinstance(params, list) else parse_feature_params(params)
+    image_p, *rest = inst
+    line_p = rest[: len(LINE_PARAM_CLASSES)]
+    shape_p = rest[len(LINE_PARAM_CLASSES) :]
+    report = progress or (lambda stage, fraction: None)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    gray = intensity_image(tile, image_p)
+    timings["intensity"] = (time.perf_counter() - t0) * 1e3
+    report("edges", 0.05)
+    lines = detect_lines(gray, *line_p, timings=timings)
+    report("shapes", 0.7)
+    t1 = time.perf_counter()
+    shapes = organise(lines, *shape_p, image_shape=gray.shape)
+    timings["shapes"] = (time.perf_counter() - t1) * 1e3
+    timings["total"] = (time.perf_counter() - t0) * 1e3
+    report("done", 1.0)
+    return FeatureResult(lines, shapes, effective_params(inst), timings)
+
+
+def features_to_json(result: FeatureResult, tile: Tile) -> dict[str, Any]:
+    """The JSON body of ``POST /features`` (CONVENTIONS.md)."""
+    ln = result.lines
+    lines = [
+        {
+            "id": i,
+            "p1": [float(ln.p1[i, 0]), float(ln.p1[i, 1])],
+            "p2": [float(ln.p2[i, 0]), float(ln.p2[i, 1])],
+            "length": float(np.hypot(*(ln.p2[i] - ln.p1[i]))),
+            "support": int(ln.support[i]),
+            "contrast": float(ln.contrast[i]),
+        }
+        for i in range(len(ln))
+    ]
+    c = result.shapes.corners
+    corners = [
+        {
+            "id": i,
+            "vertex": [float(c.vertex[i, 0]), float(c.vertex[i, 1])],
+            "lines": [int(c.lines[i, 0]), int(c.lines[i, 1])],
+            "belief": float(c.belief[i]),
+        }
+        for i in range(len(c.belief))
+    ]
+    p = result.shapes.parallelograms
+    paras = [
+        {
+            "id": i,
+            "vertices": [[float(x), float(y)] for x, y in p.vertices[i]],
+            "belief": float(p.belief[i]),
+            "complemented": bool(p.complemented[i]),
+            "lines": [int(j) for j in p.lines[i]],
+        }
+        for i in range(len(p.belief))
+    ]
+    return {
+        "image": {"width": tile.width, "height": tile.height, "bands": tile.bands, "dtype": tile.dtype},
+        "lines": lines,
+        "corners": corners,
+        "parallelograms": paras,
+        "params": result.params,
+        "timings_ms": {k: round(v, 3) for k, v in result.timings_ms.items()},
+    }
+
+
+def features_to_geojson(result: FeatureResult, tile: Tile) -> dict[str, Any]:
+    """The RFC 7946 FeatureCollection variant of ``POST /features``.
+
+    Coordinates are in the pixel frame unless the tile is georeferenced (GeoTIFF tie point and
+    pixel scale), in which case they are in the tile's map coordinates.
+    """
+    body = features_to_json(result, tile)
+    gt = tile.geotransform
+
+    def xy(p):
+        if gt is None:
+            return [p[0], p[1]]
+        return [gt[0] + p[0] * gt[1], gt[2] + p[1] * gt[3]]
+
+    feats = []
+    for ln in body["lines"]:
+        props = {k: v for k, v in ln.items() if k not in ("p1", "p2")}
+        feats.append(
+            {"type": "Feature", "id": f"line-{ln['id']}",
+             "geometry": {"type": "LineString", "coordinates": [xy(ln["p1"]), xy(ln["p2"])]},
+             "properties": {"kind": "line", **props, "belief": None}}
+        )
+    for c in body["corners"]:
+        feats.append(
+            {"type": "Feature", "id": f"corner-{c['id']}",
+             "geometry": {"type": "Point", "coordinates": xy(c["vertex"])},
+             "properties": {"kind": "corner", "id": c["id"], "belief": c["belief"], "lines": c["lines"]}}
+        )
+    for p in body["parallelograms"]:
+        ring = [xy(v) for v in p["vertices"]]
+        # RFC 7946 right-hand rule: the exterior ring is counter-clockwise in the numbers as written.
+        area2 = sum(
+            ring[i][0] * ring[(i + 1) % 4][1] - ring[(i + 1) % 4][0] * ring[i][1] for i in range(4)
+        )
+        if area2 < 0:
+            ring = ring[::-1]
+        ring.append(ring[0])
+        feats.append(
+            {"type": "Feature", "id": f"parallelogram-{p['id']}",
+             "geometry": {"type": "Polygon", "coordinates": [ring]},
+             "properties": {"kind": "parallelogram", "id": p["id"], "belief": p["belief"],
+                            "complemented": p["complemented"], "lines": p["lines"]}}
+        )
+    out: dict[str, Any] = {"type": "FeatureCollection", "features": feats,
+                           "properties": {"image": body["image"], "timings_ms": body["timings_ms"],
+                                          "georeferenced": gt is not None}}
+    return out

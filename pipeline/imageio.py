@@ -1,0 +1,375 @@
+"""Reading image tiles: PNG, JPEG, TIFF; 8- or 16-bit; 1, 3 or 4 bands.
+
+Untrusted bytes are checked before they are decoded: the format is recognised from its magic
+number, and the pixel count is read from the header (PNG IHDR, JPEG SOF, TIFF IFD) and compared
+with the limit, so a decompression bomb is refused without allocating its pixels.
+
+The intensity the edge detector sees is a float32 image on a 0..255 grey-level scale. It is float
+so that 16-bit data keeps its dynamic range: a naive ``/256`` would quantise a 12-bit ADS40 band
+with values 1000..1040 to ~ 4 grey levels; a robust percentile stretch to float keeps all 40.
+"""
+from __future__ import annotations
+
+import io
+import struct
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ImageDecodeError, LimitExceededError, ParameterError, UnsupportedMediaError
+from .params import param
+
+__all__ = [
+    "Tile",
+    "ImageParams",
+    "sniff_format",
+    "read_header",
+    "load_image",
+    "band_names",
+    "intensity_image",
+    "rgb_image",
+    "DEFAULT_MAX_PIXELS",
+]
+
+DEFAULT_MAX_PIXELS = 100_000_000
+BAND_NAMES = ("nir", "r", "g", "b", "gray", "alpha")
+_DEFAULT_BANDS = {1: ("gray",), 3: ("r", "g", "b"), 4: ("nir", "r", "g", "b")}
+
+
+@dataclass(frozen=True)
+class ImageParams:
+    """How a tile's bands are read and turned into the edge detector's intensity."""
+
+    bands: str | None = param(
+        None,
+        "Comma-separated band names in file order, from nir, r, g, b, gray, alpha "
+        "(default: gray for 1 band, r,g,b for 3, nir,r,g,b for 4: the ADS40 order)",
+    )
+    intensity: str = param(
+        "luminance",
+        "What the edge detector sees: 'luminance' (Rec. 601 luma of R, G, B) or one band name",
+        choices=("luminance",) + BAND_NAMES[:5],
+    )
+    stretch: str = param(
+        "auto",
+        "Intensity scaling to the 0..255 float scale: 'auto' (8-bit as is; 16-bit by percentile), "
+        "'percentile' (always), 'none' (8-bit as is, 16-bit divided by 257)",
+        choices=("auto", "percentile", "none"),
+    )
+    stretch_low_pct: float = param(0.5, "Lower percentile of the stretch (%)", ge=0, lt=50)
+    stretch_high_pct: float = param(99.5, "Upper percentile of the stretch (%)", gt=50, le=100)
+
+    def validate(self) -> None:
+        if self.bands is not None:
+            names = [b.strip().lower() for b in self.bands.split(",")]
+            bad = [b for b in names if b not in BAND_NAMES]
+            if bad or not names:
+                raise ParameterError(
+                    f"params.bands has unknown band name(s) {bad}; use {list(BAND_NAMES)}"
+                )
+            if len(set(names)) != len(names):
+                raise ParameterError("params.bands names a band twice")
+
+
+@dataclass(frozen=True)
+class Tile:
+    """A decoded tile.
+
+    Attributes
+    ----------
+    pixels : (H, W, C) uint8 or uint16
+        Bands in file order (RGB order for PNG/JPEG colour, not OpenCV's BGR).
+    format : str
+        ``"png"``, ``"jpeg"`` or ``"tiff"``.
+    geotransform : tuple or None
+        ``(x0, dx, y0, dy)`` when the TIFF is georeferenced by a tie point and pixel scale:
+        pixel ``(col, row)`` is at world ``(x0 + col * dx, y0 + row * dy)`` (pixel-centre frame).
+    """
+
+    pixels: np.ndarray
+    format: str
+    geotransform: tuple[float, float, float, float] | None = None
+
+    @property
+    def width(self) -> int:
+        return int(self.pixels.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.pixels.shape[0])
+
+    @property
+    def bands(self) -> int:
+        return int(self.pixels.shape[2])
+
+    @property
+    def dtype(self) -> str:
+        return str(self.pixels.dtype)
+
+
+def sniff_format(data: bytes) -> str:
+    """Recognise PNG, JPEG or TIFF from the magic number.
+
+    Raises
+    ------
+    ImageDecodeError
+        For empty data.
+    UnsupportedMediaError
+        For anything that is not PNG, JPEG or TIFF.
+    """
+    if not data:
+        raise ImageDecodeError("the image part is empty")
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:4] in (b"II*\x00", b"MM\x00*", b"II+\x00", b"MM\x00+"):
+        return "tiff"
+    raise UnsupportedMediaError(
+        "the image part is not PNG, JPEG or TIFF (unrecognised magic number "
+        f"{data[:8].hex()!r}); Sideview reads PNG, JPEG and TIFF"
+    )
+
+
+def _png_header(data: bytes) -> tuple[int, int]:
+    if len(data) < 33 or data[12:16] != b"IHDR":
+        raise ImageDecodeError("truncated PNG: no IHDR chunk")
+    w, h = struct.unpack(">II", data[16:24])
+    return w, h
+
+
+def _jpeg_header(data: bytes) -> tuple[int, int]:
+    # Walk the marker segments up to the first start-of-frame (SOF0..SOF15 except DHT, JPG, DAC).
+    i, n = 2, len(data)
+    while i + 4 <= n:
+        if data[i] != 0xFF:
+            raise ImageDecodeError("corrupt JPEG: bad marker sequence")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        seglen = struct.unpack(">H", data[i + 2 : i + 4])[0]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if i + 9 > n:
+                break
+            h, w = struct.unpack(">HH", data[i + 5 : i + 9])
+            return w, h
+        if marker == 0xDA:
+            break
+        i += 2 + seglen
+    raise ImageDecodeError("truncated or corrupt JPEG: no frame header found")
+
+
+def _tiff_pages(data: bytes):
+    import tifffile
+
+    try:
+        tf = tifffile.TiffFile(io.BytesIO(data))
+    except Exception as exc:  # tifffile raises many types for hostile headers
+        raise ImageDecodeError(f"truncated or corrupt TIFF: {exc}") from None
+    if not tf.pages:
+        tf.close()
+        raise ImageDecodeError("the TIFF has no image")
+    return tf
+
+
+def read_header(data: bytes) -> tuple[str, int, int]:
+    """Return ``(format, width, height)`` from the header alone, without decoding pixels."""
+    fmt = sniff_format(data)
+    if fmt == "png":
+        w, h = _png_header(data)
+    elif fmt == "jpeg":
+        w, h = _jpeg_header(data)
+    else:
+        with _tiff_pages(data) as tf:
+            page = tf.pages.first
+            w, h = int(page.imagewidth), int(page.imagelength)
+    return fmt, w, h
+
+
+def _geotransform(tf) -> tuple[float, float, float, float] | None:
+    page = tf.pages.first
+    tags = page.tags
+    scale = tags.get(33550)  # ModelPixelScaleTag
+    tie = tags.get(33922)  # ModelTiepointTag
+    if scale is None or tie is None:
+        return None
+    try:
+        sx, sy = float(scale.value[0]), float(scale.value[1])
+        i, j, _, x, y, _ = (float(v) for v in tie.value[:6])
+    except Exception:
+        return None
+    # GeoTIFF tie points refer to the pixel *corner* (PixelIsArea); shift to pixel centres.
+    x0 = x - i * sx + 0.5 * sx
+    y0 = y + j * sy - 0.5 * sy
+    return (x0, sx, y0, -sy)
+
+
+def load_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Tile:
+    """Decode an untrusted PNG, JPEG or TIFF tile.
+
+    Parameters
+    ----------
+    data : bytes
+        The file as posted.
+    max_pixels : int
+        Refuse images with more pixels than this, before decoding.
+
+    Returns
+    -------
+    Tile
+
+    Raises
+    ------
+    ImageDecodeError
+        Empty, truncated or corrupt data; a layout other than 1, 3 or 4 bands of uint8/uint16.
+    UnsupportedMediaError
+        Not PNG, JPEG or TIFF.
+    LimitExceededError
+        More than ``max_pixels`` pixels.
+    """
+    fmt, w, h = read_header(data)
+    if w <= 0 or h <= 0:
+        raise ImageDecodeError(f"the image declares an empty size {w} x {h}")
+    if w * h > max_pixels:
+        raise LimitExceededError(
+            f"the image declares {w} x {h} = {w * h:,} pixels, over the limit of {max_pixels:,}"
+        )
+    geo = None
+    if fmt == "tiff":
+        pixels, geo = _decode_tiff(data, w, h)
+    else:
+        pixels = _decode_cv(data, fmt)
+    if pixels.ndim == 2:
+        pixels = pixels[:, :, None]
+    if pixels.dtype not in (np.uint8, np.uint16):
+        raise ImageDecodeError(
+            f"unsupported sample type {pixels.dtype}; Sideview reads 8- or 16-bit unsigned integers"
+        )
+    if pixels.shape[2] not in (1, 3, 4):
+        raise ImageDecodeError(
+            f"the image has {pixels.shape[2]} bands; Sideview reads 1 (grey), 3 (R, G, B) or "
+            "4 (NIR, R, G, B, or as params.bands says)"
+        )
+    if pixels.shape[:2] != (h, w):
+        raise ImageDecodeError("the decoded size differs from the declared size")
+    return Tile(np.ascontiguousarray(pixels), fmt, geo)
+
+
+def _decode_cv(data: bytes, fmt: str) -> np.ndarray:
+    import cv2
+
+    buf = np.frombuffer(data, np.uint8)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise ImageDecodeError(f"truncated or corrupt {fmt.upper()} (the decoder gave up)")
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = img[:, :, ::-1]  # BGR -> RGB
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = img[:, :, [2, 1, 0, 3]]  # BGRA -> RGBA
+    elif img.ndim == 3 and img.shape[2] == 2:
+        pass  # grey + alpha: refused by the band check with a clear message
+    return img
+
+
+def _decode_tiff(data: bytes, w: int, h: int) -> tuple[np.ndarray, tuple | None]:
+    with _tiff_pages(data) as tf:
+        page = tf.pages.first
+        geo = _geotransform(tf)
+        dtype = np.dtype(page.dtype) if page.dtype is not None else None
+        if dtype is None or dtype not in (np.uint8, np.uint16):
+            raise ImageDecodeError(
+                f"unsupported TIFF sample type {dtype}; Sideview reads 8- or 16-bit unsigned integers"
+            )
+        spp = int(page.samplesperpixel)
+        if spp not in (1, 3, 4):
+            raise ImageDecodeError(
+                f"the TIFF has {spp} bands; Sideview reads 1, 3 or 4 (NIR, R, G, B)"
+            )
+        try:
+            arr = page.asarray()
+        except Exception as exc:
+            raise ImageDecodeError(f"truncated or corrupt TIFF data: {exc}") from None
+    arr = np.asarray(arr)
+    if arr.ndim == 3 and arr.shape[0] == spp and arr.shape[1:] == (h, w) and spp > 1:
+        arr = np.moveaxis(arr, 0, -1)  # planar configuration (C, H, W) -> (H, W, C)
+    if arr.ndim == 2 and spp == 1:
+        arr = arr[:, :, None]
+    if arr.ndim != 3:
+        raise ImageDecodeError(f"unsupported TIFF layout {arr.shape}")
+    return arr, geo
+
+
+def band_names(tile: Tile, params: ImageParams = ImageParams()) -> tuple[str, ...]:
+    """The name of each band, from ``params.bands`` or the default for the band count."""
+    if params.bands is None:
+        return _DEFAULT_BANDS[tile.bands]
+    names = tuple(b.strip().lower() for b in params.bands.split(","))
+    if len(names) != tile.bands:
+        raise ParameterError(
+            f"params.bands names {len(names)} bands but the image has {tile.bands}"
+        )
+    return names
+
+
+def _stretch(x: np.ndarray, lo_pct: float, hi_pct: float) -> np.ndarray:
+    # Percentiles on a subsample: exact enough for a stretch and O(1) in the tile size.
+    flat = x.reshape(-1)
+    step = max(1, flat.size // 1_000_000)
+    lo, hi = np.percentile(flat[::step], [lo_pct, hi_pct])
+    if hi <= lo:
+        hi = lo + 1.0
+    out = (x - np.float32(lo)) * np.float32(255.0 / (hi - lo))
+    return np.clip(out, 0.0, 255.0, out=out)
+
+
+def _band(tile: Tile, names: tuple[str, ...], name: str) -> np.ndarray:
+    if name not in names:
+        raise ParameterError(f"the image has no band {name!r} (bands: {', '.join(names)})")
+    return tile.pixels[:, :, names.index(name)]
+
+
+def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
+    """The float32 intensity on a 0..255 grey-level scale that the edge detector sees.
+
+    Luminance uses the Rec. 601 weights (as ``cv2.cvtColor`` does); a 1-band image is its own
+    luminance. 16-bit data is stretched between robust percentiles, never quantised.
+    """
+    names = band_names(tile, params)
+    if params.intensity == "luminance":
+        if "r" in names and "g" in names and "b" in names:
+            r, g, b = (_band(tile, names, n).astype(np.float32) for n in ("r", "g", "b"))
+            x = 0.299 * r + 0.587 * g + 0.114 * b
+        else:
+            x = _band(tile, names, "gray" if "gray" in names else names[0]).astype(np.float32)
+    else:
+        x = _band(tile, names, params.intensity).astype(np.float32)
+    is16 = tile.pixels.dtype == np.uint16
+    if params.stretch == "percentile" or (params.stretch == "auto" and is16):
+        x = _stretch(x, params.stretch_low_pct, params.stretch_high_pct)
+    elif is16:
+        x = x / np.float32(257.0)
+    return np.ascontiguousarray(x, dtype=np.float32)
+
+
+def rgb_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
+    """An (H, W, 3) uint8 RGB view for texturing and display (grey replicated when 1 band).
+
+    16-bit bands are stretched per band between the same percentiles as the intensity.
+    """
+    names = band_names(tile, params)
+    if all(n in names for n in ("r", "g", "b")):
+        chans = [_band(tile, names, n) for n in ("r", "g", "b")]
+    else:
+        g = _band(tile, names, "gray" if "gray" in names else names[0])
+        chans = [g, g, g]
+    if tile.pixels.dtype == np.uint8:
+        return np.ascontiguousarray(np.stack(chans, axis=-1))
+    out = [_stretch(c.astype(np.float32), params.stretch_low_pct, params.stretch_high_pct) for c in chans]
+    return np.ascontiguousarray(np.rint(np.stack(out, axis=-1)).astype(np.uint8))

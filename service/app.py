@@ -1,0 +1,153 @@
+"""The Sideview HTTP service: a thin FastAPI layer over the pure ``pipeline`` package.
+
+Handlers only parse, call and serialise. CPU-heavy work runs on worker threads behind a capacity
+limiter (the pipeline's kernels release the GIL), so the event loop keeps answering health checks
+while a tile is processed; each computation has a time budget after which the client gets a 503.
+"""
+from __future__ import annotations
+
+import logging
+import platform
+import sys
+from contextlib import asynccontextmanager
+from typing import Any
+
+import anyio
+import cv2
+import numpy as np
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse, Response
+
+import pipeline
+from pipeline.features import extract_features, features_to_geojson, features_to_json, parse_feature_params
+from pipeline.imageio import load_image
+
+from . import errors, metrics
+from .inputs import read_inputs
+from .middleware import BodyLimitMiddleware, JsonLogFormatter, RequestIdMiddleware
+from .schemas import FeaturesResponse, multipart_body, problem_responses
+from .settings import get_settings
+
+log = logging.getLogger("sideview")
+
+GEOJSON = "application/geo+json"
+
+
+def _configure_logging(level: str) -> None:
+    root = logging.getLogger("sideview")
+    if not any(isinstance(h.formatter, JsonLogFormatter) for h in root.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(JsonLogFormatter())
+        root.addHandler(handler)
+        root.propagate = False
+    root.setLevel(level.upper())
+
+
+_limiter: anyio.CapacityLimiter | None = None
+
+
+def _get_limiter() -> anyio.CapacityLimiter:
+    global _limiter
+    if _limiter is None:
+        _limiter = anyio.CapacityLimiter(get_settings().cpu_threads)
+    return _limiter
+
+
+async def run_cpu(func, *args, **kwargs) -> Any:
+    """Run CPU-heavy pipeline work off the event loop, within the request time budget."""
+    budget = get_settings().request_timeout_s
+    try:
+        with anyio.fail_after(budget):
+            return await anyio.to_thread.run_sync(
+                lambda: func(*args, **kwargs), limiter=_get_limiter(), abandon_on_cancel=True
+            )
+    except TimeoutError:
+        raise errors.ServiceUnavailable(
+            f"the computation exceeded its time budget of {budget:g} s; use the jobs API "
+            "(POST /jobs/...) for large inputs"
+        ) from None
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI):
+    settings = get_settings()
+    _configure_logging(settings.log_level)
+    cv2.setNumThreads(1)  # parallelism comes from concurrent requests, one thread each
+    log.info("sideview starting", extra={"settings": settings.model_dump(exclude={"redis_url"})})
+    yield
+
+
+app = FastAPI(
+    title="Sideview",
+    version=pipeline.__version__,
+    summary="Puts aerial imagery onto 3D city models: features, image-to-model matching, textured glTF.",
+    description=(
+        "Implements *An Automatic Method for Matching 2D ADS40 Images onto a 3D Surface Model*: "
+        "line and parallelogram extraction (II.A-C), matching by Hausdorff distance (II.D) and "
+        "side-view mapping with z-buffer occlusion (II.E). Every error is RFC 9457 problem+json."
+    ),
+    lifespan=lifespan,
+)
+errors.install(app)
+app.add_middleware(BodyLimitMiddleware, max_bytes=lambda: get_settings().max_upload_bytes)
+app.add_middleware(RequestIdMiddleware, on_response=metrics.observe_request)
+
+
+@app.get("/healthz", tags=["operations"], summary="Liveness and library versions")
+async def healthz() -> dict[str, Any]:
+    import ezdxf
+    import numba
+    import trimesh
+
+    return {
+        "status": "ok",
+        "version": pipeline.__version__,
+        "python": platform.python_version(),
+        "libraries": {
+            "numpy": np.__version__,
+            "opencv": cv2.__version__,
+            "numba": numba.__version__,
+            "ezdxf": ezdxf.__version__,
+            "trimesh": trimesh.__version__,
+        },
+    }
+
+
+@app.get("/readyz", tags=["operations"], summary="Readiness: dependencies reachable",
+         responses=problem_responses(503))
+async def readyz() -> dict[str, Any]:
+    return {"status": "ready", "checks": {}}
+
+
+@app.get("/metrics", tags=["operations"], summary="Prometheus metrics",
+         response_class=Response, responses={200: {"content": {"text/plain": {}}}})
+async def metrics_endpoint() -> Response:
+    body, ctype = metrics.render()
+    return Response(body, media_type=ctype)
+
+
+def _features_work(image: bytes, params: dict[str, Any], geojson: bool) -> dict[str, Any]:
+    settings = get_settings()
+    inst = parse_feature_params(params)  # before decoding: a bad key costs nothing
+    tile = load_image(image, max_pixels=settings.max_pixels)
+    result = extract_features(tile, inst)
+    return features_to_geojson(result, tile) if geojson else features_to_json(result, tile)
+
+
+@app.post(
+    "/features",
+    tags=["pipeline"],
+    summary="Lines, corners and parallelograms of a tile (paper II.A-C)",
+    response_model=FeaturesResponse,
+    responses={
+        200: {"content": {GEOJSON: {"schema": {"type": "object",
+                                               "description": "RFC 7946 FeatureCollection"}}}},
+        **problem_responses(400, 413, 415, 422, 503),
+    },
+    openapi_extra=multipart_body(model=False, camera=False),
+)
+async def features(request: Request):
+    inputs = await read_inputs(request, need_model=False, need_camera=False)
+    geojson = GEOJSON in request.headers.get("accept", "")
+    body = await run_cpu(_features_work, inputs.image, inputs.params, geojson)
+    return JSONResponse(body, media_type=GEOJSON if geojson else "application/json")

@@ -1,0 +1,33 @@
+"""Service settings, read from the environment (prefix ``SIDEVIEW_``), with embedded defaults so
+``make serve`` needs nothing else."""
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    """Every knob of the service. ``SIDEVIEW_MAX_UPLOAD_BYTES=1000000`` sets ``max_upload_bytes``."""
+
+    model_config = SettingsConfigDict(env_prefix="SIDEVIEW_", extra="ignore")
+
+    max_upload_bytes: int = Field(256 * 1024 * 1024, gt=0, description="Largest request body (bytes)")
+    max_pixels: int = Field(100_000_000, gt=0, description="Largest tile (pixels), checked before decoding")
+    max_faces: int = Field(200_000, gt=0, description="Largest city model (triangles after loading)")
+    cpu_threads: int = Field(
+        default_factory=lambda: max(1, os.cpu_count() or 1),
+        gt=0,
+        description="Requests computed at once (each on one worker thread)",
+    )
+    request_timeout_s: float = Field(300.0, gt=0, description="Time budget of one synchronous request")
+    redis_url: str | None = Field(None, description="Redis for the job queue; in-process executor when unset")
+    job_ttl_s: int = Field(24 * 3600, gt=0, description="How long job inputs and results are kept")
+    log_level: str = Field("INFO", description="Logging level")
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

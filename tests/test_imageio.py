@@ -1,0 +1,147 @@
+"""Tile decoding: formats, band layouts, 16-bit dynamic range, limits before decoding."""
+from __future__ import annotations
+
+import io
+import struct
+import zlib
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+
+from pipeline.errors import ImageDecodeError, LimitExceededError, ParameterError, UnsupportedMediaError
+from pipeline.imageio import ImageParams, intensity_image, load_image, read_header, rgb_image
+
+from .conftest import png_bytes, shared_path
+
+
+def tiff_bytes(arr: np.ndarray, **kw) -> bytes:
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, arr, **kw)
+    return buf.getvalue()
+
+
+def fake_png_header(w: int, h: int) -> bytes:
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 0, 0, 0, 0)
+    chunk = struct.pack(">I", 13) + b"IHDR" + ihdr + struct.pack(">I", zlib.crc32(b"IHDR" + ihdr))
+    return b"\x89PNG\r\n\x1a\n" + chunk
+
+
+@pytest.fixture
+def rgb():
+    rng = np.random.default_rng(1)
+    return rng.integers(0, 256, (40, 60, 3), dtype=np.uint8)
+
+
+def test_png_rgb_order_and_shape(rgb):
+    tile = load_image(png_bytes(rgb))
+    assert (tile.width, tile.height, tile.bands, tile.dtype, tile.format) == (60, 40, 3, "uint8", "png")
+    np.testing.assert_array_equal(tile.pixels, rgb)  # RGB, not OpenCV's BGR
+
+
+def test_jpeg_decodes(rgb):
+    ok, buf = cv2.imencode(".jpg", rgb[:, :, ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])
+    tile = load_image(buf.tobytes())
+    assert tile.format == "jpeg" and tile.pixels.shape == (40, 60, 3)
+    assert read_header(buf.tobytes()) == ("jpeg", 60, 40)
+
+
+def test_tiff_4band_16bit_both_planar_layouts():
+    rng = np.random.default_rng(2)
+    arr = rng.integers(0, 4096, (30, 50, 4), dtype=np.uint16)
+    for data in (tiff_bytes(arr, photometric="minisblack", planarconfig="contig"),
+                 tiff_bytes(np.moveaxis(arr, -1, 0), photometric="minisblack", planarconfig="separate")):
+        tile = load_image(data)
+        assert tile.pixels.shape == (30, 50, 4) and tile.dtype == "uint16"
+        np.testing.assert_array_equal(tile.pixels, arr)
+
+
+def test_default_bands_are_ads40_order():
+    arr = np.zeros((8, 8, 4), np.uint8)
+    arr[..., 0] = 250  # NIR bright, RGB dark
+    tile = load_image(tiff_bytes(arr, photometric="minisblack", planarconfig="contig"))
+    assert float(intensity_image(tile).max()) == 0.0  # luminance ignores NIR
+    nir = intensity_image(tile, ImageParams(intensity="nir"))
+    assert np.all(nir == 250)
+    # params.bands reorders: now band 0 is "r"
+    p = ImageParams(bands="r,g,b,nir")
+    assert np.allclose(intensity_image(tile, p), 0.299 * 250)
+
+
+def test_16bit_dynamic_range_is_kept():
+    # A 40-level ramp in a 16-bit container: /256 would collapse it to one grey level.
+    ramp = np.tile(np.linspace(1000, 1040, 200).astype(np.uint16), (10, 1))
+    tile = load_image(tiff_bytes(ramp))
+    x = intensity_image(tile)
+    assert x.dtype == np.float32
+    assert len(np.unique(np.round(x, 3))) >= 40
+    assert x.min() >= 0 and x.max() <= 255 and x.max() - x.min() > 200
+
+
+def test_rgb_image_stretches_16bit():
+    arr = np.zeros((4, 4, 4), np.uint16)
+    arr[..., 1] = np.arange(16).reshape(4, 4) * 100 + 2000
+    rgb = rgb_image(load_image(tiff_bytes(arr, photometric="minisblack", planarconfig="contig")))
+    assert rgb.dtype == np.uint8 and rgb.shape == (4, 4, 3)
+    assert rgb[..., 0].max() >= 250 and rgb[..., 0].min() <= 5
+
+
+def test_real_16bit_satellite_chip():
+    path = shared_path("data", "images", "spacenet_atlanta_uint16.tif")
+    tile = load_image(path.read_bytes())
+    assert (tile.width, tile.height, tile.bands, tile.dtype) == (900, 900, 1, "uint16")
+    assert tile.geotransform is not None  # a GeoTIFF
+    x = intensity_image(tile)
+    assert 200 < x.max() <= 255 and x.min() >= 0
+
+
+@pytest.mark.parametrize("data, exc", [
+    (b"", ImageDecodeError),
+    (b"hello, this is not an image", UnsupportedMediaError),
+    (b"GIF89a\x01\x00\x01\x00", UnsupportedMediaError),
+    (b"\x89PNG\r\n\x1a\n", ImageDecodeError),
+    (b"\xff\xd8\xff\xe0\x00\x10JFIF", ImageDecodeError),
+    (b"II*\x00\x08\x00\x00\x00", ImageDecodeError),
+])
+def test_bad_bytes(data, exc):
+    with pytest.raises(exc):
+        load_image(data)
+
+
+def test_truncated_png_and_tiff(rgb):
+    data = png_bytes(rgb)
+    with pytest.raises(ImageDecodeError):
+        load_image(data[: len(data) // 2])
+    t = tiff_bytes(rgb)
+    with pytest.raises(ImageDecodeError):
+        load_image(t[: len(t) // 3])
+
+
+def test_pixel_limit_refused_before_decoding():
+    bomb = fake_png_header(50_000, 50_000)  # header only: decoding would need 2.5 GB
+    with pytest.raises(LimitExceededError, match="50000 x 50000"):
+        load_image(bomb, max_pixels=100_000_000)
+    big = tiff_bytes(np.zeros((100, 100), np.uint8))
+    with pytest.raises(LimitExceededError):
+        load_image(big, max_pixels=5_000)
+
+
+@pytest.mark.parametrize("bands", [2, 5, 16])
+def test_unsupported_band_counts(bands):
+    arr = np.zeros((8, 8, bands), np.uint8)
+    with pytest.raises(ImageDecodeError, match="bands"):
+        load_image(tiff_bytes(arr, photometric="minisblack", planarconfig="contig"))
+
+
+def test_float_tiff_refused():
+    with pytest.raises(ImageDecodeError, match="float"):
+        load_image(tiff_bytes(np.zeros((8, 8), np.float32)))
+
+
+def test_band_param_errors():
+    tile = load_image(tiff_bytes(np.zeros((8, 8, 3), np.uint8), photometric="rgb"))
+    with pytest.raises(ParameterError):
+        intensity_image(tile, ImageParams(intensity="nir"))
+    with pytest.raises(ParameterError):
+        intensity_image(tile, ImageParams(bands="r,g"))
