@@ -1,0 +1,159 @@
+"""POST /features through a live uvicorn, and the problem+json of every class of bad input."""
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+import tifffile
+
+from .conftest import png_bytes, rectangles_image
+from .test_imageio import fake_png_header
+
+
+def post_features(client, image: bytes, params: dict | None = None, headers=None, filename="tile.png"):
+    data = {"params": json.dumps(params)} if params is not None else {}
+    return client.post("/features", files={"image": (filename, image, "application/octet-stream")},
+                       data=data, headers=headers or {})
+
+
+def assert_problem(r, status: int, *words: str):
+    assert r.status_code == status, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+    body = r.json()
+    assert body["status"] == status and body["title"] and body["type"].startswith("/problems/")
+    for w in words:
+        assert w.lower() in body["detail"].lower(), body["detail"]
+    assert r.headers.get("x-request-id")
+    return body
+
+
+def test_healthz_and_request_id(client):
+    r = client.get("/healthz")
+    assert r.status_code == 200 and r.json()["status"] == "ok"
+    assert "opencv" in r.json()["libraries"]
+    r = client.get("/healthz", headers={"X-Request-ID": "abc-123"})
+    assert r.headers["x-request-id"] == "abc-123"
+
+
+def test_features_rectangle(client):
+    img = rectangles_image(size=(240, 320), rects=(((80, 60), (240, 180)),), seed=3)
+    r = post_features(client, png_bytes(img))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["image"] == {"width": 320, "height": 240, "bands": 1, "dtype": "uint8"}
+    assert set(body["timings_ms"]) >= {"edges", "lines", "shapes", "total"}
+    # The four sides of the rectangle are found as lines within 1.5 px of the true outline.
+    sides = [((80, 60), (240, 60)), ((240, 60), (240, 180)), ((240, 180), (80, 180)), ((80, 180), (80, 60))]
+    for (a, b) in sides:
+        a, b = np.array(a, float) - 0.5, np.array(b, float) - 0.5  # pixel-edge rectangle -> centre frame
+        found = False
+        for ln in body["lines"]:
+            p1, p2 = np.array(ln["p1"]), np.array(ln["p2"])
+            d = b - a
+            n = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+            if abs((p1 - a) @ n) < 1.5 and abs((p2 - a) @ n) < 1.5 and ln["length"] > 0.8 * np.linalg.norm(d):
+                found = True
+        assert found, f"side {a}->{b} not found"
+    assert len(body["parallelograms"]) >= 1
+    best = max(body["parallelograms"], key=lambda p: p["belief"])
+    v = np.array(best["vertices"])
+    assert v[:, 0].min() == pytest.approx(79.5, abs=2) and v[:, 0].max() == pytest.approx(239.5, abs=2)
+    assert v[:, 1].min() == pytest.approx(59.5, abs=2) and v[:, 1].max() == pytest.approx(179.5, abs=2)
+    assert 0 < best["belief"] <= 1
+
+
+def test_features_16bit_4band_tiff_and_geojson(client):
+    g = rectangles_image(size=(200, 200), rects=(((50, 40), (150, 160)),), dtype=np.uint16, seed=5)
+    arr = np.stack([g // 2, g, g, g], axis=-1)  # NIR, R, G, B
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, arr, photometric="minisblack", planarconfig="contig")
+    r = post_features(client, buf.getvalue(), headers={"Accept": "application/geo+json"}, filename="t.tif")
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"].startswith("application/geo+json")
+    fc = r.json()
+    assert fc["type"] == "FeatureCollection"
+    kinds = {f["properties"]["kind"] for f in fc["features"]}
+    assert {"line", "parallelogram"} <= kinds
+    for f in fc["features"]:
+        if f["geometry"]["type"] == "Polygon":
+            ring = f["geometry"]["coordinates"][0]
+            assert ring[0] == ring[-1] and len(ring) == 5
+            area2 = sum(ring[i][0] * ring[i + 1][1] - ring[i + 1][0] * ring[i][1] for i in range(4))
+            assert area2 > 0  # RFC 7946 right-hand rule
+
+
+def test_effective_params_echoed_and_override(client):
+    img = png_bytes(rectangles_image())
+    r = post_features(client, img, params={"intensity": "gray"})
+    assert r.status_code == 200, r.text
+    assert r.json()["params"]["intensity"] == "gray"
+    assert "bands" in r.json()["params"]
+
+
+@pytest.mark.parametrize("params, word", [
+    ({"no_such_param": 1}, "unknown"),
+    ({"stretch_low_pct": -1}, "stretch_low_pct"),
+    ({"intensity": "nir"}, "nir"),
+])
+def test_bad_params_422(client, params, word):
+    assert_problem(post_features(client, png_bytes(rectangles_image()), params=params), 422, word)
+
+
+def test_params_not_json_or_not_object(client):
+    img = png_bytes(rectangles_image())
+    r = client.post("/features", files={"image": ("t.png", img)}, data={"params": "{nope"})
+    assert_problem(r, 422, "json")
+    r = client.post("/features", files={"image": ("t.png", img)}, data={"params": "[1, 2]"})
+    assert_problem(r, 422, "object")
+
+
+@pytest.mark.parametrize("data, status, word", [
+    (b"", 400, "empty"),
+    (b"definitely not an image", 415, "png"),
+    (png_bytes(np.zeros((50, 50), np.uint8))[:60], 400, "png"),
+    (fake_png_header(50_000, 50_000), 413, "50000 x 50000"),
+])
+def test_bad_images(client, data, status, word):
+    assert_problem(post_features(client, data), status, word)
+
+
+def test_missing_image_part_and_wrong_content_type(client):
+    r = client.post("/features", data={"params": "{}"})
+    assert_problem(r, 422, "image")
+    r = client.post("/features", content=b"{}", headers={"content-type": "application/json"})
+    assert_problem(r, 415, "multipart")
+    r = client.post("/features", files={"image": ("t.png", png_bytes(rectangles_image()))},
+                    data={"extra": "1"})
+    assert_problem(r, 422, "extra")
+
+
+def test_unknown_route_and_method_are_problems(client):
+    assert_problem(client.get("/nope"), 404)
+    r = client.get("/features")
+    assert r.status_code == 405 and r.headers["content-type"].startswith("application/problem+json")
+
+
+def test_limits(small_server):
+    with small_server.client() as c:
+        big = np.random.default_rng(0).integers(0, 256, (400, 400), dtype=np.uint8)
+        body = assert_problem(post_features(c, png_bytes(big)), 413)
+        assert "limit" in body["detail"]
+        # 600 x 600 = 360,000 px is over the 250,000 px limit but the PNG is small.
+        r = post_features(c, png_bytes(np.zeros((600, 600), np.uint8)))
+        assert_problem(r, 413, "pixels")
+        # Chunked upload without Content-Length is cut off while streaming.
+        def gen():
+            for _ in range(50):
+                yield b"x" * 10_000
+        r = c.post("/features", content=gen(),
+                   headers={"content-type": "multipart/form-data; boundary=xyz"})
+        assert_problem(r, 413)
+        assert c.get("/healthz").status_code == 200
+
+
+def test_1x1_tile_is_fine(client):
+    r = post_features(client, png_bytes(np.zeros((1, 1), np.uint8)))
+    assert r.status_code == 200, r.text
+    assert r.json()["lines"] == []
