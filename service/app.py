@@ -16,13 +16,10 @@ import anyio
 import cv2
 import numpy as np
 from fastapi import FastAPI, Request
-from fastapi.responses import JSONResponse, Response
+from fastapi.responses import Response
 
 import pipeline
-from pipeline.features import extract_features, features_to_geojson, features_to_json, parse_feature_params
-from pipeline.imageio import load_image
-
-from . import errors, metrics
+from . import errors, metrics, work
 from .inputs import read_inputs
 from .middleware import BodyLimitMiddleware, JsonLogFormatter, RequestIdMiddleware
 from .schemas import FeaturesResponse, multipart_body, problem_responses
@@ -126,14 +123,6 @@ async def metrics_endpoint() -> Response:
     return Response(body, media_type=ctype)
 
 
-def _features_work(image: bytes, params: dict[str, Any], geojson: bool) -> dict[str, Any]:
-    settings = get_settings()
-    inst = parse_feature_params(params)  # before decoding: a bad key costs nothing
-    tile = load_image(image, max_pixels=settings.max_pixels)
-    result = extract_features(tile, inst)
-    return features_to_geojson(result, tile) if geojson else features_to_json(result, tile)
-
-
 @app.post(
     "/features",
     tags=["pipeline"],
@@ -147,7 +136,17 @@ def _features_work(image: bytes, params: dict[str, Any], geojson: bool) -> dict[
     openapi_extra=multipart_body(model=False, camera=False),
 )
 async def features(request: Request):
-    inputs = await read_inputs(request, need_model=False, need_camera=False)
-    geojson = GEOJSON in request.headers.get("accept", "")
-    body = await run_cpu(_features_work, inputs.image, inputs.params, geojson)
-    return JSONResponse(body, media_type=GEOJSON if geojson else "application/json")
+    return await _sync(request, "features")
+
+
+async def _sync(request: Request, kind: str) -> Response:
+    """Parse the multipart body, prepare and execute off the event loop, return the body."""
+    inputs = await read_inputs(request, need_model=kind != "features", need_camera=kind != "features")
+    accept = request.headers.get("accept", "")
+
+    def job() -> tuple[bytes, str]:
+        prep = work.prepare(kind, inputs.image, inputs.model, inputs.camera, inputs.params, accept=accept)
+        return work.execute(prep)
+
+    body, media_type = await run_cpu(job)
+    return Response(body, media_type=media_type)
