@@ -1,0 +1,304 @@
+"""Canny edge detection on a float intensity image, keeping gradient and phase (paper II.A).
+
+The paper runs a Canny detector and keeps, besides the edge mask, the gradient phase of every edge
+pixel, labelled 0..7 without any inverse trigonometric function. This module does exactly that:
+
+1. Gaussian smoothing (``cv2.GaussianBlur``) and a 3x3 Sobel derivative (``cv2.Sobel``) on a
+   *float32* image. ``cv2.Canny`` takes 8-bit input only, which would quantise a stretched 16-bit
+   tile back to 256 grey levels; working in float keeps its full dynamic range.
+2. Non-maximum suppression, vectorised over the candidate pixels only (those above the low
+   threshold), along the gradient sector given by the phase label itself (``label % 4``), so the
+   phase is computed once and shared by NMS and the later tracking.
+3. Hysteresis through connected components (``cv2.connectedComponents``) of the thinned mask: a
+   component is kept when it contains at least one pixel above the high threshold.
+
+Gradients are Sobel / 8, i.e. grey levels per pixel; a step of height ``h`` blurred by ``sigma``
+peaks at ``h / (sqrt(2 pi) sigma)``.
+
+Departures from the paper (which gives no thresholds): the thresholds are either absolute
+(grey levels per pixel, the default, tuned on YorkUrban) or, with ``edge_threshold_mode="relative"``,
+multiples of a robust noise estimate of the image itself, which makes the detector invariant to an
+affine intensity change (useful for tiles whose radiometry varies).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .errors import InputError, ParameterError
+from .params import param
+
+__all__ = [
+    "EdgeParams",
+    "EdgeMap",
+    "detect_edges",
+    "label_phase",
+    "label_phase_reference",
+    "subpixel_positions",
+    "validate_intensity",
+    "SECTOR_STEPS",
+]
+
+#: tan(pi/8): the only constant the phase labelling needs.
+TAN_PI_8 = math.tan(math.pi / 8)
+
+#: (dx, dy) unit step along the gradient for each NMS sector ``label % 4``: label 0/4 is a
+#: horizontal gradient, 1/5 the down-right diagonal, 2/6 vertical, 3/7 the down-left diagonal.
+SECTOR_STEPS = np.array([[1, 0], [1, 1], [0, 1], [-1, 1]], dtype=np.int64)
+
+# Lookup for label_phase: key = horiz + 2*vert + 4*(gx<0) + 8*(gy<0); 'horiz' wins when both hold
+# (only at gx = gy = 0).
+_PHASE_LUT = np.zeros(16, dtype=np.uint8)
+for _key in range(16):
+    _h, _v, _sx, _sy = _key & 1, (_key >> 1) & 1, (_key >> 2) & 1, (_key >> 3) & 1
+    if _h:
+        _PHASE_LUT[_key] = 4 if _sx else 0
+    elif _v:
+        _PHASE_LUT[_key] = 6 if _sy else 2
+    else:
+        _PHASE_LUT[_key] = {(0, 0): 1, (1, 0): 3, (1, 1): 5, (0, 1): 7}[(_sx, _sy)]
+del _key, _h, _v, _sx, _sy
+
+
+@dataclass(frozen=True)
+class EdgeParams:
+    """Parameters of the Canny stage."""
+
+    edge_sigma: float = param(1.0, "Gaussian smoothing sigma before the Sobel derivative, px",
+                              ge=0.0, le=10.0)
+    edge_threshold_mode: str = param(
+        "absolute",
+        "'absolute': edge_low/edge_high are gradient magnitudes in grey levels per px; "
+        "'relative': they are multiples of the image's robust gradient-noise estimate "
+        "(affine-invariant in intensity)",
+        choices=("absolute", "relative"),
+    )
+    edge_low: float = param(2.0, "hysteresis low threshold on the gradient magnitude "
+                                 "(grey levels/px, or noise multiples in relative mode)", gt=0.0)
+    edge_high: float = param(5.0, "hysteresis high threshold on the gradient magnitude "
+                                  "(grey levels/px, or noise multiples in relative mode)", gt=0.0)
+    edge_noise_floor: float = param(
+        1e-3,
+        "relative mode only: lower bound of the noise estimate as a fraction of the image's "
+        "1..99 percentile intensity range (keeps noise-free synthetic images usable)",
+        gt=0.0, le=1.0,
+    )
+
+    def validate(self) -> None:
+        """Cross-field rule: the low threshold may not exceed the high one."""
+        if self.edge_low > self.edge_high:
+            raise ParameterError(
+                f"params.edge_low ({self.edge_low}) must be <= params.edge_high ({self.edge_high})"
+            )
+
+
+@dataclass(frozen=True)
+class EdgeMap:
+    """Result of :func:`detect_edges`.
+
+    Attributes
+    ----------
+    mask : (H, W) bool ndarray
+        Thin edge pixels after NMS and hysteresis.
+    gx, gy : (H, W) float32 ndarray
+        Smoothed Sobel derivatives along x (columns) and y (rows), grey levels per px.
+    magnitude : (H, W) float32 ndarray
+        ``hypot(gx, gy)``.
+    labels : (H, W) uint8 ndarray
+        Phase label 0..7 of each edge pixel (see :func:`label_phase`); 0 where ``mask`` is False.
+    low, high : float
+        The absolute thresholds actually applied (grey levels per px).
+    """
+
+    mask: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    magnitude: np.ndarray
+    labels: np.ndarray
+    low: float
+    high: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.mask.shape
+
+
+def validate_intensity(intensity: np.ndarray) -> np.ndarray:
+    """Check a single-band intensity image and return it as C-contiguous float32.
+
+    Raises
+    ------
+    InputError
+        If it is not a non-empty 2-D real array of finite values.
+    """
+    a = np.asarray(intensity)
+    if a.ndim != 2:
+        raise InputError(f"intensity image must be 2-D (one band), got shape {a.shape}")
+    if a.shape[0] < 3 or a.shape[1] < 3:
+        raise InputError(f"intensity image must be at least 3 x 3 pixels, got {a.shape}")
+    if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+        raise InputError(f"intensity image must be of a real numeric dtype, got {a.dtype}")
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    if np.issubdtype(np.asarray(intensity).dtype, np.floating) and not np.isfinite(a).all():
+        raise InputError("intensity image holds NaN or infinite values (or values beyond float32)")
+    return a
+
+
+def label_phase(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Phase label 0..7 of gradients, without any inverse trigonometric function (paper II.A).
+
+    Label ``k`` is the 45-degree sector centred on the direction ``k * 45`` degrees of the
+    gradient (x right, y down, so label 2 points down the image). Only absolute values,
+    multiplications by tan(pi/8) and comparisons are used, as the paper prescribes.
+
+    Parameters
+    ----------
+    gx, gy : array_like
+        Gradient components, any (equal) shape.
+
+    Returns
+    -------
+    uint8 ndarray
+        Labels, same shape.
+    """
+    gx = np.asarray(gx)
+    gy = np.asarray(gy)
+    ax = np.abs(gx)
+    ay = np.abs(gy)
+    key = (ay <= TAN_PI_8 * ax).astype(np.uint8)
+    key |= (ax <= TAN_PI_8 * ay).astype(np.uint8) << 1
+    key |= (gx < 0).astype(np.uint8) << 2
+    key |= (gy < 0).astype(np.uint8) << 3
+    return _PHASE_LUT[key]
+
+
+def label_phase_reference(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Reference phase labelling with ``arctan2`` (for tests): ``round(angle / 45 deg) mod 8``."""
+    ang = np.arctan2(np.asarray(gy, np.float64), np.asarray(gx, np.float64))
+    return (np.floor(ang / (np.pi / 4) + 0.5).astype(np.int64) % 8).astype(np.uint8)
+
+
+def _noise_scale(img: np.ndarray, mag: np.ndarray, floor_frac: float) -> float:
+    """Robust gradient-noise scale: median magnitude on a subsample, floored by the range.
+
+    Both terms scale linearly with an affine intensity change, so thresholds derived from it make
+    the detector affine-invariant. Subsampled (every 4th row and column) because a median over a
+    16-Mpixel tile would cost more than the whole NMS.
+    """
+    sub = mag[::4, ::4]
+    med = float(np.median(sub))
+    lo, hi = np.percentile(img[::4, ::4], [1.0, 99.0])
+    return max(med, floor_frac * float(hi - lo), np.finfo(np.float32).tiny)
+
+
+def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> EdgeMap:
+    """Canny edges of a float intensity image, keeping gradient, magnitude and phase labels.
+
+    Parameters
+    ----------
+    intensity : (H, W) array_like
+        Grey levels, nominally on a 0..255 scale but float (a 16-bit tile stretched to 0..255
+        keeps its sub-grey-level precision).
+    edge : EdgeParams
+        Smoothing and thresholds.
+
+    Returns
+    -------
+    EdgeMap
+
+    Raises
+    ------
+    InputError
+        On a non-2-D, empty or non-finite image.
+    """
+    img = validate_intensity(intensity)
+    h, w = img.shape
+    smooth = cv2.GaussianBlur(img, (0, 0), edge.edge_sigma) if edge.edge_sigma > 0 else img
+    # Sobel / 8 -> grey levels per pixel, so thresholds do not depend on the kernel's gain.
+    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    mag = cv2.magnitude(gx, gy)
+
+    if edge.edge_threshold_mode == "relative":
+        s = _noise_scale(img, mag, edge.edge_noise_floor)
+        low, high = edge.edge_low * s, edge.edge_high * s
+    else:
+        low, high = edge.edge_low, edge.edge_high
+
+    # NMS reads neighbours at +-1 px: a zeroed border keeps every read in bounds. The magnitude
+    # returned keeps the border values (only the candidate selection ignores it).
+    inner = mag.copy()
+    inner[0, :] = inner[-1, :] = 0
+    inner[:, 0] = inner[:, -1] = 0
+    flat = inner.ravel()
+    cand = np.flatnonzero(flat >= np.float32(low))
+
+    labels_c = label_phase(gx.ravel()[cand], gy.ravel()[cand])
+    sector = labels_c & 3
+    step = SECTOR_STEPS[:, 0] + SECTOR_STEPS[:, 1] * w  # flat offset along the gradient
+    off = step[sector]
+    m0 = flat[cand]
+    # Strict on one side, non-strict on the other: a two-pixel plateau keeps exactly one pixel.
+    keep = (m0 > flat[cand - off]) & (m0 >= flat[cand + off])
+    nms = cand[keep]
+    labels_n = labels_c[keep]
+
+    # Hysteresis: 8-connected components of the thinned mask holding at least one strong pixel.
+    thin = np.zeros(h * w, np.uint8)
+    thin[nms] = 1
+    ncomp, comp = cv2.connectedComponents(thin.reshape(h, w), connectivity=8, ltype=cv2.CV_32S)
+    comp_n = comp.ravel()[nms]
+    strong = np.zeros(ncomp, bool)
+    strong[comp_n[flat[nms] >= np.float32(high)]] = True
+    sel = strong[comp_n]
+    final = nms[sel]
+
+    mask = np.zeros(h * w, bool)
+    mask[final] = True
+    labels = np.zeros(h * w, np.uint8)
+    labels[final] = labels_n[sel]
+    return EdgeMap(mask=mask.reshape(h, w), gx=gx, gy=gy, magnitude=mag,
+                   labels=labels.reshape(h, w), low=float(low), high=float(high))
+
+
+def subpixel_positions(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Sub-pixel edge positions of given edge pixels by a parabola fit across the edge.
+
+    The magnitude at the pixel and its two NMS neighbours along the gradient sector is fitted by
+    a parabola; its vertex (clipped to half a step) moves the pixel along that sector step.
+
+    Parameters
+    ----------
+    edges : EdgeMap
+    xs, ys : (N,) int ndarray
+        Column and row of edge pixels (not on the image border).
+
+    Returns
+    -------
+    (N, 2) float64 ndarray
+        x, y positions.
+    """
+    xs = np.asarray(xs, np.int64)
+    ys = np.asarray(ys, np.int64)
+    h, w = edges.shape
+    # flat indexing: several times faster than 2-D fancy indexing
+    idx = ys * w + xs
+    sec = edges.labels.ravel()[idx] & 3
+    off = (SECTOR_STEPS[:, 0] + SECTOR_STEPS[:, 1] * w)[sec]
+    inside = (xs > 0) & (xs < w - 1) & (ys > 0) & (ys < h - 1)
+    if not inside.all():  # border pixels (never produced by detect_edges) keep their centre
+        off = np.where(inside, off, 0)
+    m = edges.magnitude.ravel()
+    mm = m[idx - off].astype(np.float64)
+    m0 = m[idx].astype(np.float64)
+    mp = m[idx + off].astype(np.float64)
+    den = mm - 2.0 * m0 + mp
+    num = 0.5 * (mm - mp)
+    # den < 0 at a strict maximum; elsewhere (flat top) stay on the pixel centre
+    s = np.where(den < 0, num / np.where(den < 0, den, -1.0), 0.0)
+    np.clip(s, -0.5, 0.5, out=s)
+    st = SECTOR_STEPS[sec]
+    return np.column_stack([xs + s * st[:, 0], ys + s * st[:, 1]])
