@@ -1,0 +1,861 @@
+"""Side-view mapping: the image projected onto every planar face of the model (paper II.E).
+
+The paper's picture is "each camera a slide projector": with the camera known (a
+:class:`~pipeline.camera.SimpleCamera` including its offset ``u0, v0``), every point of a face
+has one place in the image, and the face's texture is the image resampled there. Shadowed parts
+("some parts of the model will shadow others with respect to the camera") are found with an
+image-space z-buffer of the whole model in the tile, as the paper suggests.
+
+Per face
+--------
+1. A 2D frame on the face's plane in metres: for walls ``s`` horizontal and ``t`` up (so textures
+   are upright and the axes are the directions in which a nadir view's resolution differs most);
+   for roofs and other faces the axes of the minimum-area rectangle (least atlas waste).
+2. The projective mapping (homography) from that frame to image pixels, composed from the
+   camera matrix and the plane.
+3. A texture resolution chosen from what the image really offers: pixels per metre along ``s``
+   and along ``t`` measured from the projection (the Jacobian of the homography, maximum over the
+   face's vertices), times ``texture_oversample``, capped by ``texture_max_px_per_m`` and
+   ``texture_max_side_px``. A facade seen 40 px wide gets a texture about 40 texels wide.
+   Departure from the suggested isotropic ``sqrt(projected area / true area)``: a facade in a
+   near-nadir view is resolved several times better along its length than along its height, so
+   one isotropic rate either blows up the height or throws away the length; the face's
+   ``pixels_per_metre`` reported in the glTF is still that isotropic average.
+4. Texels rectified with :func:`cv2.warpPerspective` (bilinear, dst-to-src homography, so even a
+   singular homography of a face seen edge-on is fine).
+5. Texel visibility. Each texel's 3D point is projected; the z-buffer's face id and depth at the
+   nearest pixel are read (the same homography, nearest-neighbour). A texel is *seen* when that
+   pixel belongs to the face itself, or nothing there lies in front of the texel by more than a
+   tolerance (``texture_depth_tolerance_m`` plus ``texture_depth_slope_px`` times the face's own
+   depth change per image pixel, at most ``texture_depth_tolerance_max_m``): the second case
+   catches texels whose nearest pixel centre went to the neighbouring face along a shared edge.
+   Depth is ``Cz - Z``, strictly monotonic along every ray of this camera, so a small depth
+   difference at the same pixel means the same 3D point, not a coincidence. A face that wins no
+   z-buffer pixel at all is not seen anywhere: this is what rejects back-facing walls (whose
+   projection lies under their own roof and would otherwise pass the tolerance along the roof
+   edge) without needing reliably oriented normals. Unseen texels are *occluded by another
+   building*, *occluded by the same building* or *outside the tile*; they get the neutral
+   ``texture_fill_grey`` and are never filled from the image (so never with the occluder's
+   colour). Texels outside the face polygon beyond a one-texel ring get the fill too.
+6. Faces smaller than ``texture_min_area_px`` in the image (edge-on or sub-pixel) and faces with
+   nothing seen get no texture (``visible_fraction`` 0); the glTF keeps them untextured.
+
+Colour
+------
+Texture colour is 8-bit sRGB. 8-bit input is taken to be display-encoded already and used as is.
+16-bit input (e.g. the 12-bit ADS40 bands) is taken as linear in radiance: each of the three bands
+is stretched linearly between its ``texture_stretch_low_pct`` and ``texture_stretch_high_pct``
+percentiles (exact, from the band's histogram) to 0..1, then encoded with the sRGB transfer
+function (IEC 61966-2-1) unless ``texture_srgb_transfer`` is false. :func:`texture_colour` is
+that conversion, for tests and clients that compare with the image.
+
+Atlases
+-------
+Textures get a gutter of ``texture_gutter_px`` texels replicated from their edges and are packed
+by a first-fit decreasing-height shelf packer into atlases of at most ``texture_atlas_size``
+square (several when needed), each atlas cropped to what it uses.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from .camera import SimpleCamera
+from .errors import CameraError, ImageDecodeError, InputError, ModelError, ParameterError
+from .model import CityModel, Face
+from .params import param
+
+__all__ = [
+    "TextureParams",
+    "TEXTURE_PARAM_CLASSES",
+    "FaceTexture",
+    "TexturedModel",
+    "map_textures",
+    "texture_colour",
+    "face_frame",
+    "FaceFrame",
+    "plane_homography",
+    "band_lut_u16",
+    "texel_states",
+    "texel_states_reference",
+    "pack_shelves",
+    "pack_shelves_reference",
+    "SEEN",
+    "OCCLUDED_OTHER",
+    "OCCLUDED_SELF",
+    "OUTSIDE",
+]
+
+Progress = Callable[[str, float], None]
+
+#: Texel states returned by :func:`texel_states` (uint8 codes).
+SEEN, OCCLUDED_OTHER, OCCLUDED_SELF, OUTSIDE = 1, 2, 3, 4
+_NOT_FACE = 0
+
+# Face-id value the z-buffer warp returns outside the tile (the z-buffer itself uses -1 for
+# background, so "outside" must be distinct from it).
+_OUTSIDE_ID = -2
+
+
+@dataclass(frozen=True)
+class TextureParams:
+    """Parameters of side-view mapping (paper II.E) and of the glTF textures."""
+
+    texture_max_px_per_m: float = param(
+        20.0, "Upper bound of texture resolution along each face axis (texels per metre)", gt=0
+    )
+    texture_oversample: float = param(
+        1.0,
+        "Texels per image pixel the face really offers (1 keeps the image's resolution; "
+        "more only interpolates)",
+        ge=0.25, le=4.0,
+    )
+    texture_max_side_px: int = param(
+        2048, "Largest side of one face's texture (texels), before the gutter", ge=1, le=16384
+    )
+    texture_atlas_size: int = param(
+        4096, "Largest side of a texture atlas (texels); more atlases are made when needed",
+        ge=16, le=16384,
+    )
+    texture_gutter_px: int = param(
+        2,
+        "Texels replicated from each texture's edge around it in the atlas, so bilinear "
+        "filtering and low mip levels do not bleed between faces",
+        ge=0, le=32,
+    )
+    texture_fill_grey: int = param(
+        128, "Neutral sRGB grey of texels the image does not see (and of untextured faces)",
+        ge=0, le=255,
+    )
+    texture_depth_tolerance_m: float = param(
+        0.25,
+        "A texel counts as seen when nothing in the z-buffer at its pixel is nearer the camera "
+        "than this (metres), plus the slope term",
+        ge=0,
+    )
+    texture_depth_slope_px: float = param(
+        0.75,
+        "Slope term of the depth tolerance: this many image pixels times the face's own depth "
+        "change per pixel (a pixel centre up to 0.71 px away may belong to the next face)",
+        ge=0, le=4.0,
+    )
+    texture_depth_tolerance_max_m: float = param(
+        3.0, "Upper bound of the whole depth tolerance (metres)", ge=0
+    )
+    texture_min_owned_fraction: float = param(
+        0.05,
+        "A face counts as seen only if the z-buffer pixels it wins are at least this share of "
+        "its projected area inside the tile (rejects back faces that win a pixel or two by a "
+        "depth tie along a shared edge)",
+        ge=0, le=1,
+    )
+    texture_min_area_px: float = param(
+        1.0,
+        "Faces whose projection covers less than this many pixels (edge-on, sub-pixel) get "
+        "no texture and visible_fraction 0",
+        ge=0,
+    )
+    texture_stretch_low_pct: float = param(
+        0.5, "16-bit input: lower percentile of the per-band linear stretch (%)", ge=0, lt=50
+    )
+    texture_stretch_high_pct: float = param(
+        99.5, "16-bit input: upper percentile of the per-band linear stretch (%)", gt=50, le=100
+    )
+    texture_srgb_transfer: bool = param(
+        True,
+        "16-bit input: encode the stretched (linear) values with the sRGB transfer function; "
+        "false maps them linearly to 0..255",
+    )
+    texture_image_format: str = param(
+        "png", "Encoding of the atlases embedded in the glb", choices=("png", "jpeg")
+    )
+    texture_jpeg_quality: int = param(90, "JPEG quality when texture_image_format is jpeg",
+                                      ge=1, le=100)
+    texture_unlit: bool = param(
+        True,
+        "Mark textured materials KHR_materials_unlit: the texture is a photograph, already lit",
+    )
+
+    def validate(self) -> None:
+        """Cross-field rules (raise :class:`~pipeline.errors.ParameterError`)."""
+        if self.texture_max_side_px + 2 * self.texture_gutter_px > self.texture_atlas_size:
+            raise ParameterError(
+                f"params.texture_max_side_px ({self.texture_max_side_px}) plus twice "
+                f"texture_gutter_px ({self.texture_gutter_px}) must fit in texture_atlas_size "
+                f"({self.texture_atlas_size})"
+            )
+
+
+TEXTURE_PARAM_CLASSES = (TextureParams,)
+
+
+@dataclass(frozen=True)
+class FaceTexture:
+    """How one face was textured.
+
+    Attributes
+    ----------
+    face_id, building : int
+        The face and its building (indices into the model).
+    visible_fraction : float
+        Share of the face's texels the image sees (0..1).
+    occluded_other_fraction, occluded_self_fraction, outside_fraction : float
+        Shares hidden by another building, by the face's own building, and outside the tile.
+    pixels_per_metre : float
+        ``sqrt(projected area / true area)``: the image's average linear resolution on the face.
+    px_per_m : (float, float)
+        Measured pixels per metre along the face's ``s`` and ``t`` axes (max over vertices).
+    size : (int, int) or None
+        Texture width and height in texels (without gutter); None when untextured.
+    atlas : int
+        Index of the atlas holding the texture, -1 when untextured.
+    rect : (int, int, int, int) or None
+        ``(x, y, w, h)`` of the texture inside its atlas, without the gutter.
+    uv : (k, 2) float64 or None
+        glTF texture coordinates (0..1, origin top-left) of each face vertex.
+    """
+
+    face_id: int
+    building: int
+    visible_fraction: float
+    occluded_other_fraction: float
+    occluded_self_fraction: float
+    outside_fraction: float
+    pixels_per_metre: float
+    px_per_m: tuple[float, float]
+    size: tuple[int, int] | None = None
+    atlas: int = -1
+    rect: tuple[int, int, int, int] | None = None
+    uv: np.ndarray | None = None
+
+    @property
+    def textured(self) -> bool:
+        return self.atlas >= 0
+
+
+@dataclass
+class TexturedModel:
+    """A city model with its faces' textures packed into atlases.
+
+    Attributes
+    ----------
+    model : CityModel
+    camera : SimpleCamera
+    faces : list of FaceTexture
+        One per model face, in face-id order.
+    atlases : list of (h, w, 3) uint8
+        sRGB atlases.
+    params : TextureParams
+    image_shape : (int, int)
+        Height and width of the tile.
+    stats : dict
+        Counts and packing efficiency.
+    timings_ms : dict
+    """
+
+    model: CityModel
+    camera: SimpleCamera
+    faces: list[FaceTexture]
+    atlases: list[np.ndarray]
+    params: TextureParams
+    image_shape: tuple[int, int]
+    stats: dict = field(default_factory=dict)
+    timings_ms: dict = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------------------------
+# Colour
+# --------------------------------------------------------------------------------------------
+
+def _srgb_encode(x: np.ndarray) -> np.ndarray:
+    """The sRGB transfer function (IEC 61966-2-1) of linear values in 0..1."""
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(np.maximum(x, 0.0031308), 1 / 2.4) - 0.055)
+
+
+def _default_bands(n: int) -> tuple[int, int, int]:
+    if n == 1:
+        return (0, 0, 0)
+    if n == 3:
+        return (0, 1, 2)
+    if n == 4:
+        return (1, 2, 3)  # the ADS40 order NIR, R, G, B
+    raise ImageDecodeError(f"an image of {n} bands has no default R, G, B; give rgb_bands")
+
+
+def band_lut_u16(band: np.ndarray, params: TextureParams = TextureParams()) -> np.ndarray:
+    """The 65,536-entry uint8 lookup table that turns one 16-bit band into sRGB texture colour."""
+    counts = np.bincount(band.reshape(-1), minlength=65536)
+    cdf = np.cumsum(counts)
+    n = cdf[-1]
+    lo = int(np.searchsorted(cdf, params.texture_stretch_low_pct / 100.0 * n, side="left"))
+    hi = int(np.searchsorted(cdf, params.texture_stretch_high_pct / 100.0 * n, side="left"))
+    if hi <= lo:  # a constant band: keep it dark rather than divide by zero
+        hi = lo + 1
+    x = np.clip((np.arange(65536, dtype=np.float64) - lo) / (hi - lo), 0.0, 1.0)
+    if params.texture_srgb_transfer:
+        x = _srgb_encode(x)
+    return np.rint(x * 255.0).astype(np.uint8)
+
+
+def texture_colour(
+    image: np.ndarray,
+    rgb_bands: tuple[int, int, int] | None = None,
+    params: TextureParams = TextureParams(),
+) -> np.ndarray:
+    """The (H, W, 3) uint8 sRGB colour that textures are made of (see the module docstring).
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, C) uint8 or uint16
+        The tile as decoded.
+    rgb_bands : (int, int, int), optional
+        Band indices of R, G, B. Default: grey replicated for 1 band, ``(0, 1, 2)`` for 3,
+        ``(1, 2, 3)`` for 4 (NIR, R, G, B).
+    """
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if img.ndim != 3 or img.shape[0] < 1 or img.shape[1] < 1:
+        raise ImageDecodeError(f"expected an (H, W) or (H, W, C) image, got shape {img.shape}")
+    if img.dtype not in (np.uint8, np.uint16):
+        raise ImageDecodeError(f"expected uint8 or uint16 pixels, got {img.dtype}")
+    bands = _default_bands(img.shape[2]) if rgb_bands is None else tuple(int(b) for b in rgb_bands)
+    if len(bands) != 3 or not all(0 <= b < img.shape[2] for b in bands):
+        raise ParameterError(
+            f"rgb_bands must be three band indices in 0..{img.shape[2] - 1}, got {rgb_bands!r}"
+        )
+    out = np.empty(img.shape[:2] + (3,), np.uint8)
+    luts: dict[int, np.ndarray] = {}
+    for c, b in enumerate(bands):
+        if img.dtype == np.uint8:
+            out[:, :, c] = img[:, :, b]
+        else:
+            if b not in luts:
+                luts[b] = band_lut_u16(img[:, :, b], params)
+            out[:, :, c] = luts[b][img[:, :, b]]
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Face geometry
+# --------------------------------------------------------------------------------------------
+
+#: A face is treated as a wall (s horizontal, t up) when its normal's |z| is below this.
+_WALL_NZ = 0.5
+
+
+def _face_normal(face: Face) -> np.ndarray | None:
+    v = face.vertices[face.triangles]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]).sum(axis=0)
+    norm = np.linalg.norm(n)
+    if not np.isfinite(norm) or norm <= 1e-12:
+        n = np.asarray(face.normal, float)
+        norm = np.linalg.norm(n)
+        if not np.isfinite(norm) or norm <= 1e-12:
+            return None
+    return n / norm
+
+
+@dataclass(frozen=True)
+class FaceFrame:
+    """A 2D metric frame on a face's plane: ``P(s, t) = origin + s * e1 + t * e2``.
+
+    ``st`` holds the face vertices in the frame; ``lo`` and ``hi`` their bounding box.
+    """
+
+    origin: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    st: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+
+def face_frame(face: Face) -> FaceFrame | None:
+    """The face's plane frame (see the module docstring), or None for a degenerate face."""
+    n = _face_normal(face)
+    if n is None or len(face.vertices) < 3:
+        return None
+    verts = np.asarray(face.vertices, float)
+    origin = verts.mean(axis=0)
+    if abs(n[2]) < _WALL_NZ:
+        e1 = np.array([-n[1], n[0], 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        if e2[2] < 0:
+            e2 = -e2
+    else:
+        # Any in-plane basis, then rotated to the minimum-area rectangle of the vertices.
+        a = np.eye(3)[int(np.argmin(np.abs(n)))]
+        e1 = np.cross(n, a)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        st = (verts - origin) @ np.stack([e1, e2], axis=1)
+        (_, _), (_, _), ang = cv2.minAreaRect(st.astype(np.float32))
+        c, s = math.cos(math.radians(ang)), math.sin(math.radians(ang))
+        e1, e2 = c * e1 + s * e2, -s * e1 + c * e2
+    st = (verts - origin) @ np.stack([e1, e2], axis=1)
+    return FaceFrame(origin, e1, e2, st, st.min(axis=0), st.max(axis=0))
+
+
+def _camera_matrix(camera: SimpleCamera) -> np.ndarray:
+    """A with ``[u w, v w, w] = A (P - C)`` for the simple camera (``w = Cz - Z``)."""
+    f = camera.focal_px
+    return np.array([[f, 0.0, -camera.u0], [0.0, -f, -camera.v0], [0.0, 0.0, -1.0]])
+
+
+def plane_homography(frame: FaceFrame, camera: SimpleCamera) -> np.ndarray:
+    """3 x 3 homography from plane coordinates ``(s, t, 1)`` (metres) to image ``(u w, v w, w)``.
+
+    Its third row gives the depth ``w = Cz - Z`` of the plane point.
+    """
+    C = np.asarray(camera.center, float)
+    return _camera_matrix(camera) @ np.column_stack([frame.e1, frame.e2, frame.origin - C])
+
+
+def _jacobian_norms(H: np.ndarray, st: np.ndarray) -> tuple[float, float, float]:
+    """Max over ``st`` of pixels per metre along s and t, and the image-space depth gradient.
+
+    Returns ``(ppm_s, ppm_t, depth_per_px)``; the gradient is taken at the mean point.
+    """
+    r = np.column_stack([st, np.ones(len(st))]) @ H.T
+    w = r[:, 2]
+    ok = w > 0
+    if not ok.any():
+        return 0.0, 0.0, math.inf
+    uv = r[ok, :2] / w[ok, None]
+    # d(u/w)/ds = (H[0,0] - u H[2,0]) / w, etc.
+    ju = (H[None, 0, :2] - uv[:, :1] * H[None, 2, :2]) / w[ok, None]
+    jv = (H[None, 1, :2] - uv[:, 1:] * H[None, 2, :2]) / w[ok, None]
+    ppm = np.sqrt(ju**2 + jv**2)  # (k, 2): columns s, t
+    # Depth gradient in the image: J^-T grad_st(w), J at the mean point.
+    m = st[ok].mean(axis=0)
+    rm = H @ np.array([m[0], m[1], 1.0])
+    um = rm[:2] / rm[2]
+    J = (H[:2, :2] - np.outer(um, H[2, :2])) / rm[2]
+    det = J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0]
+    if abs(det) < 1e-12:
+        grad = math.inf
+    else:
+        Jinv_T = np.array([[J[1, 1], -J[1, 0]], [-J[0, 1], J[0, 0]]]) / det
+        grad = float(np.linalg.norm(Jinv_T @ H[2, :2]))
+    return float(ppm[:, 0].max()), float(ppm[:, 1].max()), grad
+
+
+def _projected_area(face: Face, camera: SimpleCamera) -> float:
+    uv, depth = camera.project(face.vertices)
+    if np.any(depth <= 0):
+        return 0.0
+    t = uv[face.triangles]
+    cross = (t[:, 1, 0] - t[:, 0, 0]) * (t[:, 2, 1] - t[:, 0, 1]) - (t[:, 1, 1] - t[:, 0, 1]) * (
+        t[:, 2, 0] - t[:, 0, 0]
+    )
+    return float(0.5 * np.abs(cross).sum())
+
+
+# --------------------------------------------------------------------------------------------
+# Texel visibility
+# --------------------------------------------------------------------------------------------
+
+def texel_states(
+    warp: np.ndarray,
+    size: tuple[int, int],
+    face_id: int,
+    building_of: np.ndarray,
+    zb_face_id: np.ndarray,
+    zb_depth: np.ndarray,
+    tolerance: float,
+    owns_pixels: bool,
+) -> np.ndarray:
+    """Per-texel state (SEEN, OCCLUDED_OTHER, OCCLUDED_SELF, OUTSIDE) of one face's texture.
+
+    Parameters
+    ----------
+    warp : (3, 3)
+        Texel ``(i, j, 1)`` (centre at integers) to image ``(u w, v w, w)``; row 3 is the depth.
+    size : (w, h)
+        Texture size in texels.
+    face_id : int
+    building_of : (F,) int
+        Building of each face id.
+    zb_face_id : (H, W) int32, zb_depth : (H, W) float32
+        The z-buffer (-1 / inf for background).
+    tolerance : float
+        Depth tolerance in metres for this face.
+    owns_pixels : bool
+        Whether the face wins any z-buffer pixel; if not, nothing of it is seen.
+    """
+    w, h = size
+    flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
+    zid = cv2.warpPerspective(zb_face_id, warp, (w, h), flags=flags,
+                              borderMode=cv2.BORDER_CONSTANT, borderValue=_OUTSIDE_ID)
+    zd = cv2.warpPerspective(zb_depth, warp, (w, h), flags=flags,
+                             borderMode=cv2.BORDER_CONSTANT, borderValue=np.inf)
+    # The texel's own depth is affine in (i, j): row 3 of the warp.
+    d = np.add.outer(warp[2, 1] * np.arange(h) + warp[2, 2], warp[2, 0] * np.arange(w))
+    outside = (zid == _OUTSIDE_ID) | (d <= 0)
+    if owns_pixels:
+        seen = (zid == face_id) | (zd >= d - tolerance)
+    else:
+        seen = np.zeros((h, w), bool)
+    seen &= ~outside
+    occ_b = building_of[np.maximum(zid, 0)]
+    other = (zid >= 0) & (occ_b != building_of[face_id])
+    states = np.full((h, w), OCCLUDED_SELF, np.uint8)
+    states[other] = OCCLUDED_OTHER
+    states[outside] = OUTSIDE
+    states[seen] = SEEN
+    return states
+
+
+def texel_states_reference(
+    warp, size, face_id, building_of, zb_face_id, zb_depth, tolerance, owns_pixels
+) -> np.ndarray:
+    """Plain-numpy version of :func:`texel_states` (explicit projection and rounding), for tests."""
+    w, h = size
+    jj, ii = np.mgrid[0:h, 0:w]
+    r = np.stack([ii, jj, np.ones_like(ii)], axis=-1).astype(float) @ warp.T
+    d = r[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = r[..., 0] / d, r[..., 1] / d
+    H, W = zb_face_id.shape
+    x, y = np.floor(u + 0.5), np.floor(v + 0.5)
+    inside = (x >= 0) & (x < W) & (y >= 0) & (y < H) & (d > 0)
+    xi, yi = np.where(inside, x, 0).astype(int), np.where(inside, y, 0).astype(int)
+    zid = np.where(inside, zb_face_id[yi, xi], _OUTSIDE_ID)
+    zd = np.where(inside, zb_depth[yi, xi], np.inf)
+    states = np.full((h, w), OCCLUDED_SELF, np.uint8)
+    for j in range(h):
+        for i in range(w):
+            if not inside[j, i]:
+                states[j, i] = OUTSIDE
+            elif owns_pixels and (zid[j, i] == face_id or zd[j, i] >= d[j, i] - tolerance):
+                states[j, i] = SEEN
+            elif zid[j, i] >= 0 and building_of[zid[j, i]] != building_of[face_id]:
+                states[j, i] = OCCLUDED_OTHER
+    return states
+
+
+# --------------------------------------------------------------------------------------------
+# Atlas packing
+# --------------------------------------------------------------------------------------------
+
+def _atlas_width(sizes: np.ndarray, max_size: int) -> int:
+    # Aim for a roughly square atlas: a 4096-wide shelf for a few small textures would be a
+    # long thin strip; 12 % slack for shelf waste.
+    area = float(np.prod(sizes, axis=1).sum())
+    want = int(math.ceil(math.sqrt(area * 1.12)))
+    return int(min(max_size, max(int(sizes[:, 0].max()), want)))
+
+
+def pack_shelves(sizes: np.ndarray, max_size: int) -> tuple[np.ndarray, np.ndarray, list[tuple[int, int]]]:
+    """Pack rectangles into as few atlases as needed with a first-fit decreasing-height shelf packer.
+
+    Parameters
+    ----------
+    sizes : (N, 2) int
+        Width and height of each rectangle (gutter included).
+    max_size : int
+        Largest atlas side.
+
+    Returns
+    -------
+    atlas : (N,) int
+        Atlas index of each rectangle.
+    xy : (N, 2) int
+        Top-left corner of each rectangle in its atlas.
+    shapes : list of (width, height)
+        Size of each atlas, cropped to the space it uses.
+
+    Raises
+    ------
+    ValueError
+        If a rectangle is larger than ``max_size``.
+    """
+    sizes = np.asarray(sizes, np.int64).reshape(-1, 2)
+    n = len(sizes)
+    atlas = np.full(n, -1, np.int64)
+    xy = np.zeros((n, 2), np.int64)
+    if n == 0:
+        return atlas, xy, []
+    if (sizes <= 0).any() or (sizes > max_size).any():
+        raise ValueError(f"rectangles must be 1..{max_size} on each side")
+    width = _atlas_width(sizes, max_size)
+    order = np.lexsort((-sizes[:, 0], -sizes[:, 1]))  # height descending, then width
+    # Shelves of all atlases: y, height, used width, atlas (growing arrays).
+    shelf_y = np.zeros(n, np.int64)
+    shelf_h = np.zeros(n, np.int64)
+    shelf_used = np.zeros(n, np.int64)
+    shelf_atlas = np.zeros(n, np.int64)
+    n_shelves = 0
+    atlas_top = [0]  # next free y per atlas
+    for k in order:  # sequential by nature; one step per rectangle
+        w, h = sizes[k]
+        fits = np.flatnonzero(shelf_used[:n_shelves] + w <= width)
+        if len(fits):
+            s = fits[0]  # heights are non-increasing, so every open shelf is tall enough
+        else:
+            a = len(atlas_top) - 1
+            if atlas_top[a] + h > max_size:
+                atlas_top.append(0)
+                a += 1
+            s = n_shelves
+            n_shelves += 1
+            shelf_y[s], shelf_h[s], shelf_used[s], shelf_atlas[s] = atlas_top[a], h, 0, a
+            atlas_top[a] += h
+        atlas[k] = shelf_atlas[s]
+        xy[k] = (shelf_used[s], shelf_y[s])
+        shelf_used[s] += w
+    shapes = []
+    for a in range(len(atlas_top)):
+        m = atlas == a
+        shapes.append((int((xy[m, 0] + sizes[m, 0]).max()), int((xy[m, 1] + sizes[m, 1]).max())))
+    return atlas, xy, shapes
+
+
+def pack_shelves_reference(sizes: np.ndarray, max_size: int):
+    """Plain-Python version of :func:`pack_shelves` (lists only), which tests compare against."""
+    sizes = [tuple(int(x) for x in s) for s in np.asarray(sizes).reshape(-1, 2)]
+    if not sizes:
+        return np.zeros(0, np.int64), np.zeros((0, 2), np.int64), []
+    width = _atlas_width(np.asarray(sizes), max_size)
+    order = sorted(range(len(sizes)), key=lambda k: (-sizes[k][1], -sizes[k][0], k))
+    shelves: list[list[int]] = []  # [y, h, used, atlas]
+    tops = [0]
+    out_a, out_xy = [0] * len(sizes), [(0, 0)] * len(sizes)
+    for k in order:
+        w, h = sizes[k]
+        for sh in shelves:
+            if sh[2] + w <= width:
+                break
+        else:
+            if tops[-1] + h > max_size:
+                tops.append(0)
+            sh = [tops[-1], h, 0, len(tops) - 1]
+            tops[-1] += h
+            shelves.append(sh)
+        out_a[k], out_xy[k] = sh[3], (sh[2], sh[0])
+        sh[2] += w
+    shapes = []
+    for a in range(len(tops)):
+        ks = [k for k in range(len(sizes)) if out_a[k] == a]
+        shapes.append((max(out_xy[k][0] + sizes[k][0] for k in ks),
+                       max(out_xy[k][1] + sizes[k][1] for k in ks)))
+    return np.array(out_a), np.array(out_xy), shapes
+
+
+# --------------------------------------------------------------------------------------------
+# The mapping
+# --------------------------------------------------------------------------------------------
+
+def _zbuffer_arrays(zbuffer, shape) -> tuple[np.ndarray, np.ndarray]:
+    fid = np.ascontiguousarray(zbuffer.face_id, np.int32)
+    depth = np.ascontiguousarray(zbuffer.depth, np.float32)
+    if fid.shape != tuple(shape) or depth.shape != tuple(shape):
+        raise InputError(
+            f"z-buffer of shape {fid.shape} does not match the {shape[0]} x {shape[1]} tile"
+        )
+    return fid, depth
+
+
+def map_textures(
+    image: np.ndarray,
+    model: CityModel,
+    camera: SimpleCamera,
+    params: TextureParams = TextureParams(),
+    *,
+    rgb_bands: tuple[int, int, int] | None = None,
+    timings: dict | None = None,
+    progress: Progress | None = None,
+    zbuffer=None,
+) -> TexturedModel:
+    """Project the tile onto every face of the model and pack the textures into atlases.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, C) uint8 or uint16
+        The tile as decoded.
+    model : CityModel
+    camera : SimpleCamera
+        The known camera, ``u0, v0`` included (e.g. from matching).
+    params : TextureParams
+    rgb_bands : (int, int, int), optional
+        Band indices of R, G, B (default by band count, see :func:`texture_colour`).
+    timings : dict, optional
+        Filled with stage durations in milliseconds.
+    progress : callable, optional
+        ``progress(stage, fraction)``.
+    zbuffer : object with ``face_id`` (H, W) int32 and ``depth`` (H, W) float32, optional
+        The model's z-buffer in this tile with this camera; rendered with
+        :func:`pipeline.zbuffer.render_zbuffer` when not given.
+
+    Returns
+    -------
+    TexturedModel
+
+    Raises
+    ------
+    ModelError
+        When the model has no faces.
+    CameraError
+        When a model point is not below the camera.
+    ImageDecodeError, ParameterError
+        For an unusable image or band selection.
+    """
+    t_start = time.perf_counter()
+    tm = {} if timings is None else timings
+    report = progress or (lambda stage, fraction: None)
+    params.validate()
+    if not model.faces:
+        raise ModelError("the model has no faces to texture")
+    depth_all = camera.center[2] - model.bounds()[:, 2]
+    if not np.all(depth_all > 0):
+        raise CameraError("camera.center must be above every model point (Cz > max Z)")
+
+    t0 = time.perf_counter()
+    colour = texture_colour(image, rgb_bands, params)
+    H, W = colour.shape[:2]
+    tm["colour"] = (time.perf_counter() - t0) * 1e3
+    report("texture", 0.05)
+
+    t0 = time.perf_counter()
+    if zbuffer is None:
+        from .zbuffer import render_zbuffer  # noqa: PLC0415 (module of another stage)
+
+        zbuffer = render_zbuffer(model, camera, (H, W))
+    zb_id, zb_depth = _zbuffer_arrays(zbuffer, (H, W))
+    n_faces = len(model.faces)
+    owned = np.bincount(zb_id[zb_id >= 0].ravel(), minlength=n_faces)[:n_faces]
+    building_of = np.array([f.building for f in model.faces], np.int64)
+    tm["zbuffer"] = (time.perf_counter() - t0) * 1e3
+    report("texture", 0.15)
+
+    t0 = time.perf_counter()
+    p = params
+    fill = np.uint8(p.texture_fill_grey)
+    gut = p.texture_gutter_px
+    textures: list[np.ndarray | None] = []
+    infos: list[dict] = []
+    for k, face in enumerate(model.faces):  # a loop over faces; all per-texel work is vectorised
+        info = dict(face_id=face.id, building=face.building, visible_fraction=0.0,
+                    occluded_other_fraction=0.0, occluded_self_fraction=0.0,
+                    outside_fraction=0.0, pixels_per_metre=0.0, px_per_m=(0.0, 0.0))
+        tex = None
+        frame = face_frame(face)
+        area = face.area
+        if frame is not None and area > 0:
+            area_px = _projected_area(face, camera)
+            info["pixels_per_metre"] = math.sqrt(area_px / area)
+            Hp = plane_homography(frame, camera)
+            ppm_s, ppm_t, grad = _jacobian_norms(Hp, frame.st)
+            info["px_per_m"] = (ppm_s, ppm_t)
+            ext = frame.hi - frame.lo
+            if area_px >= p.texture_min_area_px and ext.min() > 0:
+                tex, states = _rectify(colour, frame, Hp, ext, ppm_s, ppm_t, grad, face,
+                                       building_of, zb_id, zb_depth, int(owned[face.id]),
+                                       area_px, p)
+                info.update(_fractions(states[0], states[1]))
+                if info["visible_fraction"] <= 0:
+                    tex = None
+                else:
+                    info["_frame"] = frame
+        textures.append(tex)
+        infos.append(info)
+        if k % 256 == 255:
+            report("texture", 0.15 + 0.7 * k / n_faces)
+    tm["rectify"] = (time.perf_counter() - t0) * 1e3
+
+    t0 = time.perf_counter()
+    idx = [k for k, t in enumerate(textures) if t is not None]
+    sizes = np.array([[textures[k].shape[1] + 2 * gut, textures[k].shape[0] + 2 * gut] for k in idx],
+                     np.int64).reshape(-1, 2)
+    a_of, xy, shapes = pack_shelves(sizes, p.texture_atlas_size)
+    atlases = [np.full((h, w, 3), fill, np.uint8) for (w, h) in shapes]
+    faces_out: list[FaceTexture] = []
+    slot = {k: n for n, k in enumerate(idx)}
+    for k, info in enumerate(infos):
+        frame = info.pop("_frame", None)
+        if k in slot:
+            n = slot[k]
+            tex = textures[k]
+            th, tw = tex.shape[:2]
+            a, (x, y) = int(a_of[n]), (int(xy[n, 0]), int(xy[n, 1]))
+            padded = cv2.copyMakeBorder(tex, gut, gut, gut, gut, cv2.BORDER_REPLICATE) if gut else tex
+            atlases[a][y : y + th + 2 * gut, x : x + tw + 2 * gut] = padded
+            ah, aw = atlases[a].shape[:2]
+            ext = frame.hi - frame.lo
+            # Vertex (s, t) -> texel-edge coordinates of the texture -> atlas -> 0..1.
+            tx = (frame.st[:, 0] - frame.lo[0]) * (tw / ext[0])
+            ty = (frame.hi[1] - frame.st[:, 1]) * (th / ext[1])
+            uv = np.column_stack([(x + gut + tx) / aw, (y + gut + ty) / ah])
+            faces_out.append(FaceTexture(**info, size=(tw, th), atlas=a,
+                                         rect=(x + gut, y + gut, tw, th), uv=uv))
+        else:
+            faces_out.append(FaceTexture(**info))
+    tm["pack"] = (time.perf_counter() - t0) * 1e3
+    used = float(np.prod(sizes, axis=1).sum()) if len(sizes) else 0.0
+    total = float(sum(w * h for w, h in shapes))
+    stats = {
+        "faces": n_faces,
+        "textured_faces": len(idx),
+        "atlases": len(shapes),
+        "atlas_shapes": [[w, h] for w, h in shapes],
+        "texels": int(used),
+        "packing_efficiency": used / total if total else 1.0,
+    }
+    tm["total"] = (time.perf_counter() - t_start) * 1e3
+    report("texture", 1.0)
+    return TexturedModel(model, camera, faces_out, atlases, params, (H, W), stats, dict(tm))
+
+
+def _rectify(colour, frame, Hp, ext, ppm_s, ppm_t, grad, face, building_of, zb_id, zb_depth,
+             owned_px, area_px, p: TextureParams):
+    """One face's texture (h, w, 3) uint8 and its (states, polygon mask)."""
+    rate_s = min(ppm_s * p.texture_oversample, p.texture_max_px_per_m)
+    rate_t = min(ppm_t * p.texture_oversample, p.texture_max_px_per_m)
+    tw = int(np.clip(math.ceil(ext[0] * rate_s), 1, p.texture_max_side_px))
+    th = int(np.clip(math.ceil(ext[1] * rate_t), 1, p.texture_max_side_px))
+    ds, dt = ext[0] / tw, ext[1] / th
+    # Texel (i, j) centre -> plane (s, t): rows run down the texture, i.e. t decreasing.
+    T = np.array([[ds, 0.0, frame.lo[0] + 0.5 * ds], [0.0, -dt, frame.hi[1] - 0.5 * dt],
+                  [0.0, 0.0, 1.0]])
+    warp = Hp @ T
+    tex = cv2.warpPerspective(colour, warp, (tw, th), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                              borderMode=cv2.BORDER_REPLICATE)
+    tol = min(p.texture_depth_tolerance_m + p.texture_depth_slope_px * grad,
+              p.texture_depth_tolerance_max_m)
+    # The polygon in texel coordinates (texel centres at integers), drawn with 4 fractional bits.
+    px = np.column_stack([(frame.st[:, 0] - frame.lo[0]) / ds - 0.5,
+                          (frame.hi[1] - frame.st[:, 1]) / dt - 0.5])
+    tris = np.rint(px[face.triangles] * 16).astype(np.int32)
+    mask = np.zeros((th, tw), np.uint8)
+    cv2.fillPoly(mask, list(tris), 1, lineType=cv2.LINE_8, shift=4)
+    states = texel_states(warp, (tw, th), face.id, building_of, zb_id, zb_depth, tol, owned_px > 0)
+    if owned_px > 0:
+        m = mask > 0 if mask.any() else np.ones(mask.shape, bool)
+        in_tile = float(np.count_nonzero(states[m] != OUTSIDE)) / m.sum()
+        if owned_px < p.texture_min_owned_fraction * area_px * in_tile:
+            states = texel_states(warp, (tw, th), face.id, building_of, zb_id, zb_depth, tol, False)
+    ring = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+    keep = (states == SEEN) & (ring > 0)
+    tex[~keep] = p.texture_fill_grey
+    return tex, (states, mask)
+
+
+def _fractions(states: np.ndarray, mask: np.ndarray) -> dict:
+    m = mask > 0
+    if not m.any():  # thinner than a texel everywhere: count every texel
+        m = np.ones_like(m)
+    s = states[m]
+    n = float(s.size)
+    return {
+        "visible_fraction": float(np.count_nonzero(s == SEEN)) / n,
+        "occluded_other_fraction": float(np.count_nonzero(s == OCCLUDED_OTHER)) / n,
+        "occluded_self_fraction": float(np.count_nonzero(s == OCCLUDED_SELF)) / n,
+        "outside_fraction": float(np.count_nonzero(s == OUTSIDE)) / n,
+    }
