@@ -123,21 +123,30 @@ def newell_normal(ring: np.ndarray) -> np.ndarray:
     p = np.asarray(ring, float)
     p = p - p.mean(axis=0)  # centring keeps precision at RD / UTM magnitudes
     q = np.roll(p, -1, axis=0)
-    return 0.5 * np.cross(p, q).sum(axis=0)
+    return 0.5 * cross3(p, q).sum(axis=0)
 
 
 def _plane_basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors (u, v) with (u, v, n) right-handed, so CCW in (u, v) = positive about n."""
     a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(a, n)
+    u = cross3(a, n)
     u /= np.linalg.norm(u)
-    v = np.cross(n, u)
+    v = cross3(n, u)
     return u, v
+
+
+def cross3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` for (..., 3) arrays without its axis juggling (several times faster here)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
 
 
 def _tri_normals(tri: np.ndarray) -> np.ndarray:
     """Area vectors ``(b - a) x (c - a)`` (twice the area) of ``(T, 3, 3)`` triangles."""
-    return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    return cross3(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -326,14 +335,50 @@ def gable_building(
 # --------------------------------------------------------------------------------------------
 
 
+def unique_rows(keys: np.ndarray, *, return_index: bool = False, return_counts: bool = False):
+    """``np.unique(keys, axis=0, return_inverse=True, ...)`` for small-range int rows, fast.
+
+    Rows are packed into one int64 when their ranges allow (the usual case: metres on a mm grid
+    over a city block), which turns the row sort into a plain 1-D sort.
+
+    Returns ``(inverse,)`` plus ``index`` and / or ``counts`` when asked, like np.unique.
+    """
+    keys = np.asarray(keys, np.int64)
+    if keys.ndim == 1:
+        keys = keys[:, None]
+    if len(keys) == 0:
+        out = [np.zeros(0, np.int64)]
+        if return_index:
+            out.append(np.zeros(0, np.int64))
+        if return_counts:
+            out.append(np.zeros(0, np.int64))
+        return tuple(out)
+    lo = keys.min(axis=0)
+    span = keys.max(axis=0) - lo + 1
+    if np.prod(span.astype(float)) < 2.0**62:
+        packed = np.zeros(len(keys), np.int64)
+        for j in range(keys.shape[1]):
+            packed = packed * int(span[j]) + (keys[:, j] - lo[j])
+        res = np.unique(packed, return_index=return_index, return_inverse=True,
+                        return_counts=return_counts)
+    else:
+        res = np.unique(keys, axis=0, return_index=return_index, return_inverse=True,
+                        return_counts=return_counts)
+    res = list(res[1:])
+    k = 1 if return_index else 0
+    res[k] = res[k].reshape(-1)
+    if return_index:
+        res[0], res[1] = res[1], res[0]  # -> (inverse, index, ...)
+    return tuple(res)
+
+
 def _weld(points: np.ndarray, tol: float) -> np.ndarray:
     """Vertex ids: points in the same ``tol`` grid cell get the same id."""
     if len(points) == 0:
         return np.zeros(0, np.int64)
     origin = points.min(axis=0)
     q = np.floor((points - origin) / tol + 0.5).astype(np.int64)
-    _, inv = np.unique(q, axis=0, return_inverse=True)
-    return inv.reshape(-1)
+    return unique_rows(q)[0]
 
 
 def _edge_pairs(tri_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -379,11 +424,13 @@ def orient_and_classify(
         True where the face's winding (and normal) must be reversed.
     kinds : list of str
         ``"roof"``, ``"wall"`` or ``"ground"`` per face, after flipping.
+    normals : (F, 3) float
+        Unit normals after flipping (area-weighted over the face's triangles).
     """
     p = params or GeometryParams()
     F = len(face_building)
     if F == 0:
-        return np.zeros(0, bool), []
+        return np.zeros(0, bool), [], np.zeros((0, 3))
     tri_face = np.asarray(tri_face, np.int64)
     area_vec = _tri_normals(tri_xyz) * 0.5
     fn = np.zeros((F, 3))
@@ -457,7 +504,7 @@ def orient_and_classify(
     np.add.at(sw, tri_shell, tri_area)
     sc /= np.maximum(sw, 1e-300)[:, None]
     rel = tri_xyz - sc[tri_shell][:, None, :]
-    vol6 = np.einsum("ij,ij->i", rel[:, 0], np.cross(rel[:, 1], rel[:, 2])) * sign[tri_face]
+    vol6 = np.einsum("ij,ij->i", rel[:, 0], cross3(rel[:, 1], rel[:, 2])) * sign[tri_face]
     svol = np.zeros(n_shell)
     np.add.at(svol, tri_shell, vol6 / 6.0)
     smin = np.full((n_shell, 3), np.inf)
@@ -487,7 +534,7 @@ def orient_and_classify(
 
     total_flip = flip ^ shell_flip[shell] ^ hflip
     kinds = np.where(wall, "wall", np.where(n[:, 2] > 0, "roof", "ground")).tolist()
-    return total_flip, kinds
+    return total_flip, kinds, n
 
 
 # --------------------------------------------------------------------------------------------
@@ -510,7 +557,7 @@ def _finish_model(
         )
     else:
         tri_xyz, tri_face = np.zeros((0, 3, 3)), np.zeros(0, np.int64)
-    flip, kinds = orient_and_classify(tri_xyz, tri_face, face_building, params)
+    flip, kinds, normals = orient_and_classify(tri_xyz, tri_face, face_building, params)
     faces: list[Face] = []
     per_b: list[list[int]] = [[] for _ in names]
     for i, (v, t, e) in enumerate(face_parts):
@@ -519,8 +566,7 @@ def _finish_model(
             e = e[:, ::-1]
         t = np.ascontiguousarray(t, np.int32)
         e = np.ascontiguousarray(e, np.int32)
-        nrm = newell_normal_tris(v, t)
-        faces.append(Face(i, int(face_building[i]), v, t, e, nrm, kinds[i]))
+        faces.append(Face(i, int(face_building[i]), v, t, e, normals[i], kinds[i]))
         per_b[int(face_building[i])].append(i)
     buildings = [Building(b, str(nm), tuple(per_b[b])) for b, nm in enumerate(names)]
     return CityModel(buildings, faces, stats)
@@ -700,8 +746,8 @@ def model_from_triangles(
     tstart = np.searchsorted(face_s, np.arange(F + 1))
     # unique (face, vertex) pairs -> local vertex numbers
     fv = np.stack([np.repeat(face_s, 3), ids_s.reshape(-1)], axis=1)
-    uniq, first, inv = np.unique(fv, axis=0, return_index=True, return_inverse=True)
-    inv = inv.reshape(-1)
+    inv, first = unique_rows(fv, return_index=True)
+    uniq = fv[first]  # sorted by (face, vertex): packing keeps the lexicographic order
     vstart = np.searchsorted(uniq[:, 0], np.arange(F + 1))
     local = (np.arange(len(uniq)) - vstart[uniq[:, 0]])[inv].reshape(-1, 3)
     uv_xyz = xyz_s.reshape(-1, 3)[first]
@@ -711,8 +757,8 @@ def model_from_triangles(
     ef = np.repeat(face_s, 3)
     lo, hi = np.minimum(ea, eb), np.maximum(ea, eb)
     ekey = np.stack([ef, lo, hi], axis=1)
-    _, einv, ecount = np.unique(ekey, axis=0, return_inverse=True, return_counts=True)
-    once = ecount[einv.reshape(-1)] == 1
+    einv, ecount = unique_rows(ekey, return_counts=True)
+    once = ecount[einv] == 1
     bf, ba, bb = ef[once], ea[once], eb[once]  # directed as in the (re-wound) triangles
     border = np.argsort(bf, kind="stable")
     bf, ba, bb = bf[border], ba[border], bb[border]
@@ -774,7 +820,6 @@ def _resplit_drifting(face, tri_xyz, unit, dbl_area, a, b, p: GeometryParams) ->
     off = np.einsum("ij,ij->i", canon, tri_xyz[:, 0])
     qd = np.floor(off / max(p.plane_dist_tol_m, 1e-9) + 0.5).astype(np.int64)
     key = np.column_stack([qn, qd])
-    _, kid = np.unique(key, axis=0, return_inverse=True)
-    kid = kid.reshape(-1)
+    kid = unique_rows(key)[0]
     keep = ~(bad[a] | bad[b]) | (kid[a] == kid[b])
     return _components(T, a[keep], b[keep])
