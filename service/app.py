@@ -19,7 +19,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import Response
 
 import pipeline
-from . import errors, metrics, work
+from . import errors, jobs, metrics, work
 from .inputs import read_inputs
 from .middleware import BodyLimitMiddleware, JsonLogFormatter, RequestIdMiddleware
 from .schemas import FeaturesResponse, multipart_body, problem_responses
@@ -71,7 +71,11 @@ async def lifespan(app: FastAPI):
     _configure_logging(settings.log_level)
     cv2.setNumThreads(1)  # parallelism comes from concurrent requests, one thread each
     log.info("sideview starting", extra={"settings": settings.model_dump(exclude={"redis_url"})})
-    yield
+    await jobs.startup()  # the job backend: in-process executor, or the Redis queue
+    try:
+        yield
+    finally:
+        await jobs.shutdown()
 
 
 app = FastAPI(
@@ -88,6 +92,7 @@ app = FastAPI(
 errors.install(app)
 app.add_middleware(BodyLimitMiddleware, max_bytes=lambda: get_settings().max_upload_bytes)
 app.add_middleware(RequestIdMiddleware, on_response=metrics.observe_request)
+app.include_router(jobs.router)
 
 
 @app.get("/healthz", tags=["operations"], summary="Liveness and library versions")
@@ -113,7 +118,7 @@ async def healthz() -> dict[str, Any]:
 @app.get("/readyz", tags=["operations"], summary="Readiness: dependencies reachable",
          responses=problem_responses(503))
 async def readyz() -> dict[str, Any]:
-    return {"status": "ready", "checks": {}}
+    return {"status": "ready", "checks": {**await jobs.readiness()}}  # 503 when Redis is unreachable
 
 
 @app.get("/metrics", tags=["operations"], summary="Prometheus metrics",

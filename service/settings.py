@@ -25,6 +25,28 @@ class Settings(BaseSettings):
     request_timeout_s: float = Field(300.0, gt=0, description="Time budget of one synchronous request")
     redis_url: str | None = Field(None, description="Redis for the job queue; in-process executor when unset")
     job_ttl_s: int = Field(24 * 3600, gt=0, description="How long job inputs and results are kept")
+    # --- jobs (service/jobs.py, service/worker.py) ---
+    job_timeout_s: int = Field(3600, gt=0, description="Longest run of one job before its worker stops it")
+    job_retries: int = Field(
+        2, ge=0, le=10, description="Times a job is re-run after its worker died mid-job (then it fails with a reason)"
+    )
+    job_queue_limit: int = Field(
+        100, gt=0, description="Jobs waiting to start at most; beyond it POST /jobs/... answers 503"
+    )
+    job_threads: int = Field(
+        default_factory=lambda: max(1, (os.cpu_count() or 1) // 2),
+        gt=0,
+        description="In-process executor (no redis_url): jobs computed at once, each on one thread",
+    )
+    worker_heartbeat_s: int = Field(
+        10, gt=0, description="Redis worker: how often a busy worker proves it is alive"
+    )
+    worker_grace_s: int = Field(
+        60, gt=0, description="Redis worker: heartbeat silence after which its job counts as abandoned and is retried"
+    )
+    worker_maintenance_s: int = Field(
+        60, gt=0, description="Redis worker: how often a worker looks for abandoned jobs of dead workers"
+    )
     log_level: str = Field("INFO", description="Logging level")
 
 
