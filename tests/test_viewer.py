@@ -1,0 +1,311 @@
+"""GET /viewer: the page and its assets over HTTP, the committed bundle against its sources, and the
+page itself in headless Chromium drawing a textured glb made here (checked from the screenshot).
+
+The browser tests need Debian's chromium (``apt-get install -y chromium``) and node with the
+viewer's packages (``npm ci --prefix viewer``, which brings playwright-core and esbuild); without
+them they skip and say so.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import os
+import shutil
+import struct
+import subprocess
+from pathlib import Path
+from urllib.parse import quote
+
+import cv2
+import numpy as np
+import pytest
+
+from .conftest import ARTIFACTS, ROOT
+
+VIEWER = ROOT / "viewer"
+BUNDLE = ROOT / "service" / "static" / "viewer"
+SHOT_SCRIPT = ROOT / "tests" / "browser" / "screenshot.mjs"
+CHROMIUM = Path(os.environ.get("SIDEVIEW_CHROMIUM", "/usr/bin/chromium"))
+BACKGROUND_RGB = (0x1E, 0x22, 0x28)  # viewer/src/main.js BACKGROUND
+
+RED = (220, 40, 40)
+BLUE = (40, 70, 230)
+
+
+# --- a small textured glb, written the way CONVENTIONS.md describes /texture's answer ---------------
+
+def checker_png(cells: int = 8, cell_px: int = 8) -> bytes:
+    """A red and blue checkerboard, PNG-encoded."""
+    ij = np.indices((cells * cell_px, cells * cell_px)) // cell_px
+    rgb = np.where(((ij[0] + ij[1]) % 2 == 0)[..., None], RED, BLUE).astype(np.uint8)
+    ok, buf = cv2.imencode(".png", rgb[:, :, ::-1])
+    assert ok
+    return buf.tobytes()
+
+
+def box_arrays(lo, hi):
+    """Positions, normals, uvs and uint16 indices of the axis-aligned box ``lo``..``hi``.
+
+    Each face has its own four corners, so that each carries the whole texture, counter-clockwise
+    seen from outside (glTF's front faces).
+    """
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    quads, normals = [], []
+    for axis in range(3):
+        u, v = (axis + 1) % 3, (axis + 2) % 3  # cyclic, so u x v points along +axis
+        for side in (0, 1):
+            quad = np.zeros((4, 3))
+            quad[:, axis] = side
+            quad[:, u] = [0, 1, 1, 0]
+            quad[:, v] = [0, 0, 1, 1]
+            quads.append(quad if side else quad[::-1])  # the -axis face turns the other way
+            normals.append(np.eye(3)[axis] * (1 if side else -1))
+    positions = (lo + np.concatenate(quads) * (hi - lo)).astype(np.float32)
+    normals = np.repeat(normals, 4, axis=0).astype(np.float32)
+    uvs = np.tile([[0, 1], [1, 1], [1, 0], [0, 0]], (6, 1)).astype(np.float32)
+    indices = (np.arange(6)[:, None] * 4 + [0, 1, 2, 0, 2, 3]).reshape(-1).astype(np.uint16)
+    return positions, normals, uvs, indices
+
+
+def write_glb(path: Path, buildings: list[dict], origin=(1000.0, 2000.0, 0.0)) -> dict:
+    """Write ``buildings`` (dicts: name, lo, hi in model metres, face_ids, visible_fraction) as a glb.
+
+    Model (X, Y, Z) goes to glTF (X - ox, Z - oz, -(Y - oy)) (CONVENTIONS.md). Returns the expected
+    statistics of the page: buildings, faces, triangles, mean visible fraction over faces.
+    """
+    ox, oy, oz = origin
+
+    def to_gltf(p):
+        return (p[0] - ox, p[2] - oz, -(p[1] - oy))
+
+    blob = bytearray()
+    views, accessors, meshes, nodes = [], [], [], []
+
+    def add_view(data: bytes, target: int | None = None) -> int:
+        while len(blob) % 4:
+            blob.append(0)
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(data),
+                      **({"target": target} if target else {})})
+        blob.extend(data)
+        return len(views) - 1
+
+    def add_accessor(arr: np.ndarray, kind: str, ctype: int, target: int, bounds=False) -> int:
+        acc = {"bufferView": add_view(arr.tobytes(), target), "componentType": ctype,
+               "count": len(arr), "type": kind}
+        if bounds:
+            acc["min"], acc["max"] = arr.min(0).tolist(), arr.max(0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    weighted = weight = 0.0
+    for b in buildings:
+        a, c = np.array(to_gltf(b["lo"])), np.array(to_gltf(b["hi"]))
+        pos, nrm, uv, idx = box_arrays(np.minimum(a, c), np.maximum(a, c))
+        vf = b["visible_fraction"]
+        vfs = np.broadcast_to(vf, len(b["face_ids"]))
+        weighted, weight = weighted + vfs.sum(), weight + len(vfs)
+        meshes.append({"name": b["name"], "primitives": [{
+            "attributes": {"POSITION": add_accessor(pos, "VEC3", 5126, 34962, bounds=True),
+                           "NORMAL": add_accessor(nrm, "VEC3", 5126, 34962),
+                           "TEXCOORD_0": add_accessor(uv, "VEC2", 5126, 34962)},
+            "indices": add_accessor(idx, "SCALAR", 5123, 34963),
+            "material": 0,
+            "extras": {"face_ids": b["face_ids"], "visible_fraction": vf, "pixels_per_metre": 5.0},
+        }]})
+        nodes.append({"name": b["name"], "mesh": len(meshes) - 1})
+    image_view = add_view(checker_png())
+    gltf = {
+        "asset": {"version": "2.0", "generator": "sideview tests/test_viewer.py"},
+        "scene": 0,
+        "scenes": [{"nodes": list(range(len(nodes))), "extras": {"origin": list(origin)}}],
+        "nodes": nodes, "meshes": meshes, "accessors": accessors, "bufferViews": views,
+        "buffers": [{"byteLength": len(blob)}],
+        "images": [{"bufferView": image_view, "mimeType": "image/png"}],
+        # Nearest filtering keeps the checker colours pure in the screenshot.
+        "samplers": [{"magFilter": 9728, "minFilter": 9728}],
+        "textures": [{"sampler": 0, "source": 0}],
+        "materials": [{"name": "imagery", "pbrMetallicRoughness": {
+            "baseColorTexture": {"index": 0}, "metallicFactor": 0.0, "roughnessFactor": 1.0}}],
+    }
+    js = json.dumps(gltf).encode()
+    js += b" " * (-len(js) % 4)
+    blob.extend(b"\0" * (-len(blob) % 4))
+    body = (struct.pack("<II", len(js), 0x4E4F534A) + js
+            + struct.pack("<II", len(blob), 0x004E4942) + bytes(blob))
+    path.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body)
+    return {"buildings": len(buildings), "faces": int(sum(len(b["face_ids"]) for b in buildings)),
+            "triangles": 12 * len(buildings), "visibleFraction": float(weighted / weight)}
+
+
+#: Three buildings in a row along X (east), of different heights; visible_fraction given both ways
+#: the contract allows: one number per primitive, or one per face.
+BUILDINGS = [
+    {"name": "block-A", "lo": (1000, 2000, 0), "hi": (1012, 2010, 9),
+     "face_ids": list(range(0, 6)), "visible_fraction": 0.5},
+    {"name": "block-B", "lo": (1016, 2000, 0), "hi": (1026, 2012, 15),
+     "face_ids": list(range(6, 12)), "visible_fraction": [1.0, 1.0, 0.5, 0.5, 0.0, 0.0]},
+    {"name": "block-C", "lo": (1030, 1998, 0), "hi": (1040, 2008, 6),
+     "face_ids": list(range(12, 18)), "visible_fraction": 1.0},
+]
+
+
+@pytest.fixture(scope="module")
+def glb(tmp_path_factory):
+    path = tmp_path_factory.mktemp("viewer") / "boxes.glb"
+    expected = write_glb(path, BUILDINGS)
+    return path, expected
+
+
+# --- HTTP ------------------------------------------------------------------------------------------
+
+def test_page_and_assets_are_served(client):
+    r = client.get("/viewer", params={"src": "/jobs/x/result"})
+    assert r.status_code == 200
+    assert r.headers["content-type"].startswith("text/html")
+    assert "default-src 'none'" in r.headers["content-security-policy"]
+    assert 'src="viewer/main.js"' in r.text and 'href="viewer/style.css"' in r.text
+    js = client.get("/viewer/main.js")
+    assert js.status_code == 200 and "javascript" in js.headers["content-type"]
+    assert len(js.content) > 100_000  # three.js is in the bundle, not fetched from elsewhere
+    assert client.get("/viewer/style.css").headers["content-type"].startswith("text/css")
+    # Revalidation: the ETag gives a 304 without a body.
+    again = client.get("/viewer/main.js", headers={"If-None-Match": js.headers["etag"]})
+    assert again.status_code == 304 and again.content == b""
+    assert client.head("/viewer").status_code == 200
+
+
+def test_slash_redirects_keeping_the_query(client):
+    r = client.get("/viewer/", params={"src": "/jobs/a/result"}, follow_redirects=False)
+    assert r.status_code == 308
+    assert r.headers["location"] == "../viewer?src=%2Fjobs%2Fa%2Fresult"
+
+
+@pytest.mark.parametrize("path", ["/viewer/nope.js", "/viewer/..%2Fviewer.py", "/viewer/%2E%2E/viewer.py",
+                                  "/viewer//etc/passwd"])
+def test_nothing_outside_the_bundle_is_served(client, path):
+    r = client.get(path)
+    assert r.status_code == 404
+    assert r.headers["content-type"] == "application/problem+json"
+
+
+def test_viewer_is_not_in_the_openapi_document(client):
+    assert not [p for p in client.get("/openapi.json").json()["paths"] if p.startswith("/viewer")]
+
+
+# --- the committed bundle is the build of the sources ----------------------------------------------
+
+def _need_node_packages(*packages: str) -> None:
+    if shutil.which("node") is None:
+        pytest.skip("node is not installed (apt-get install -y nodejs npm)")
+    for p in packages:
+        if not (VIEWER / "node_modules" / p).is_dir():
+            pytest.skip(f"viewer/node_modules/{p} is missing: run `npm ci --prefix viewer`")
+
+
+def test_committed_bundle_matches_a_fresh_build(tmp_path):
+    _need_node_packages("esbuild", "three")
+    out = tmp_path / "viewer"
+    subprocess.run(["node", str(VIEWER / "build.mjs"), "--outdir", str(out)], check=True,
+                   capture_output=True, timeout=120)
+    built = sorted(p.name for p in out.iterdir())
+    committed = sorted(p.name for p in BUNDLE.iterdir())
+    assert built == committed
+    stale = [n for n in built if (out / n).read_bytes() != (BUNDLE / n).read_bytes()]
+    assert not stale, f"service/static/viewer is stale ({stale}): run `npm run --prefix viewer build`"
+
+
+# --- the page in headless Chromium -----------------------------------------------------------------
+
+def shoot(url: str, out: Path, file: Path | None = None, drop: Path | None = None,
+          timeout_ms: int = 45000) -> dict:
+    """Open ``url`` in headless Chromium, pick ``file`` or drop ``drop``, screenshot it to ``out``."""
+    _need_node_packages("playwright-core")
+    if not CHROMIUM.exists():
+        pytest.skip(f"{CHROMIUM} is missing (apt-get install -y chromium, or set SIDEVIEW_CHROMIUM)")
+    cmd = ["node", str(SHOT_SCRIPT), "--url", url, "--out", str(out), "--timeout-ms", str(timeout_ms),
+           "--chromium", str(CHROMIUM)]
+    if file is not None:
+        cmd += ["--file", str(file)]
+    if drop is not None:
+        cmd += ["--drop", str(drop)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_ms / 1000 + 60)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def assert_offline(result: dict, base: str) -> None:
+    """The page asked nothing of any other origin (no CDN, no fonts, no telemetry)."""
+    elsewhere = [u for u in result["requests"] if not u.startswith((base + "/", "data:", "blob:"))]
+    assert not elsewhere, elsewhere
+
+
+def colour_fraction(rgb: np.ndarray, colour, tol: float = 0.12) -> float:
+    """Fraction of pixels whose chromaticity is within ``tol`` of ``colour``'s, however lit.
+
+    Lighting scales a texel's RGB; chromaticity (r, g, b) / (r + g + b) stays, so this finds the
+    checker colours on sunlit roofs and on walls in shade alike.
+    """
+    px = rgb.reshape(-1, 3).astype(np.float64)
+    s = px.sum(1, keepdims=True)
+    ok = s[:, 0] > 60  # too dark to tell a hue
+    chroma = px / np.maximum(s, 1)
+    target = np.asarray(colour, float) / sum(colour)
+    return float((ok & (np.abs(chroma - target).max(1) < tol)).mean())
+
+
+def test_page_draws_the_textured_buildings(server, glb):
+    path, expected = glb
+    ARTIFACTS.mkdir(exist_ok=True)
+    out = ARTIFACTS / "viewer-boxes.png"
+    result = shoot(server.url + "/viewer", out, file=path)
+    state = result["state"]
+    assert not result["timedOut"], result
+    assert state["error"] is None, result
+    assert state["ready"] is True
+    assert state["meshes"] == 3
+    for key in ("buildings", "faces", "triangles"):
+        assert state[key] == expected[key], key
+    assert state["visibleFraction"] == pytest.approx(expected["visibleFraction"], abs=1e-9)
+    assert expected["visibleFraction"] == pytest.approx(12 / 18)
+    assert_offline(result, server.url)
+
+    rgb = cv2.imread(str(out))[:, :, ::-1]
+    assert rgb.shape[:2] == (700, 1000)
+    # The overlay covers the top-left corner: judge the rest of the canvas.
+    view = rgb[:, 360:]
+    background = (np.abs(view.astype(int) - BACKGROUND_RGB).max(axis=2) <= 6).mean()
+    assert background < 0.85, f"only {1 - background:.1%} of the view is drawn"
+    assert background > 0.10, "the model should be framed with some background around it"
+    red, blue = colour_fraction(view, RED), colour_fraction(view, BLUE)
+    assert red > 0.03 and blue > 0.03, (red, blue)
+    # A checkerboard: about as much of each colour.
+    assert 0.5 < red / blue < 2.0, (red, blue)
+
+
+def test_page_loads_a_dropped_file(server, glb, tmp_path):
+    path, expected = glb
+    result = shoot(server.url + "/viewer", tmp_path / "drop.png", drop=path)
+    assert result["state"]["error"] is None, result
+    assert result["state"]["ready"] and result["state"]["faces"] == expected["faces"]
+
+
+def test_page_loads_a_data_url(server, glb, tmp_path):
+    path, expected = glb
+    src = "data:model/gltf-binary;base64," + base64.b64encode(path.read_bytes()).decode()
+    result = shoot(f"{server.url}/viewer?src={quote(src, safe='')}", tmp_path / "data.png")
+    assert result["state"]["error"] is None, result
+    assert result["state"]["ready"] and result["state"]["buildings"] == expected["buildings"]
+    assert_offline(result, server.url)
+
+
+@pytest.mark.parametrize("src, message", [
+    ("http://example.invalid/model.glb", "only same-origin"),
+    ("/jobs/0123456789abcdef0123456789abcdef/result", "HTTP 404"),
+])
+def test_page_reports_sources_it_cannot_show(server, tmp_path, src, message):
+    result = shoot(f"{server.url}/viewer?src={quote(src, safe='')}", tmp_path / "err.png")
+    state = result["state"]
+    assert not result["timedOut"], result
+    assert state["ready"] is False
+    assert message in state["error"], state
+    assert_offline(result, server.url)

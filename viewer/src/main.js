@@ -1,0 +1,288 @@
+// The Sideview viewer: shows a textured .glb of POST /texture (or of a job's result) in 3D.
+//
+// Sources: ?src=URL (same origin, or a data: URL), a file dropped on the page, or the file input.
+// Everything, three.js included, is bundled at build time (viewer/build.mjs): the page works offline.
+//
+// window.__sideview is the page's state for tests and scripts:
+//   ready           true once a model is drawn (false again while another one loads)
+//   meshes          three.js meshes drawn (one per glTF primitive)
+//   buildings       glTF meshes (CONVENTIONS.md: one mesh per building)
+//   faces           distinct model faces named by the primitives' extras.face_ids
+//   triangles       triangles drawn
+//   visibleFraction mean over faces of extras.visible_fraction (null when no primitive has one)
+//   error           null, or the message shown to the user
+import * as THREE from 'three';
+import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
+import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
+
+const BACKGROUND = 0x1e2228;
+// The imagery already carries the sun's shading, so lighting is mostly ambient: the directional
+// light only separates walls from roofs. Intensities are in three.js's physical units (pi = albedo).
+const AMBIENT_INTENSITY = 0.7 * Math.PI;
+const SUN_INTENSITY = 0.45 * Math.PI;
+// glTF is +Y up with model north at -Z (CONVENTIONS.md): look from the south-east, 35 deg up.
+const VIEW_DIRECTION = new THREE.Vector3(
+  Math.cos(THREE.MathUtils.degToRad(35)) * Math.SQRT1_2,
+  Math.sin(THREE.MathUtils.degToRad(35)),
+  Math.cos(THREE.MathUtils.degToRad(35)) * Math.SQRT1_2,
+);
+const FIT_MARGIN = 1.05;       // the bounding sphere just fits the smaller field of view, from any side
+const JOB_POLL_MS = 2000;      // a job's result answers 409 while the job runs: ask again this often
+const JOB_WAIT_MS = 30 * 60 * 1000;
+
+const state = {
+  ready: false, meshes: 0, buildings: 0, faces: 0, triangles: 0, visibleFraction: null, error: null,
+};
+window.__sideview = state;
+
+const $ = (id) => document.getElementById(id);
+const statusLine = $('status');
+
+function setStatus(text, isError = false) {
+  statusLine.textContent = text;
+  statusLine.classList.toggle('error', isError);
+}
+
+function fail(message) {
+  state.ready = false;
+  state.error = message;
+  setStatus(message, true);
+  console.error('sideview viewer:', message);
+}
+
+// --- scene -------------------------------------------------------------------------------------
+
+let renderer;
+try {
+  renderer = new THREE.WebGLRenderer({ canvas: $('scene'), antialias: true });
+} catch (err) {
+  fail(`WebGL is not available in this browser: ${err.message}`);
+}
+const scene = new THREE.Scene();
+scene.background = new THREE.Color(BACKGROUND);
+scene.add(new THREE.AmbientLight(0xffffff, AMBIENT_INTENSITY));
+const sun = new THREE.DirectionalLight(0xffffff, SUN_INTENSITY);
+scene.add(sun, sun.target);
+const camera = new THREE.PerspectiveCamera(45, 1, 0.1, 1000);
+const controls = renderer ? new OrbitControls(camera, renderer.domElement) : null;
+let model = null;
+
+// Render on demand (orbiting, resizing, loading), not in a loop: an idle page costs nothing.
+function render() {
+  if (renderer) renderer.render(scene, camera);
+}
+controls?.addEventListener('change', render);
+
+function resize() {
+  if (!renderer) return;
+  renderer.setPixelRatio(window.devicePixelRatio);
+  renderer.setSize(window.innerWidth, window.innerHeight, false);
+  camera.aspect = window.innerWidth / Math.max(1, window.innerHeight);
+  camera.updateProjectionMatrix();
+  render();
+}
+window.addEventListener('resize', resize);
+resize();
+
+/** Put the camera where the whole model's bounding sphere is in view, and orbit about its centre. */
+function frame(object) {
+  const sphere = new THREE.Box3().setFromObject(object).getBoundingSphere(new THREE.Sphere());
+  const radius = Math.max(sphere.radius, 1e-3);
+  const vfov = THREE.MathUtils.degToRad(camera.fov);
+  const hfov = 2 * Math.atan(Math.tan(vfov / 2) * camera.aspect);
+  const distance = (FIT_MARGIN * radius) / Math.sin(Math.min(vfov, hfov) / 2);
+  camera.position.copy(sphere.center).addScaledVector(VIEW_DIRECTION, distance);
+  camera.near = distance / 1000;
+  camera.far = distance + 10 * radius;
+  camera.updateProjectionMatrix();
+  controls.target.copy(sphere.center);
+  controls.maxDistance = 20 * distance;
+  controls.update();
+  // The sun stands high in the south-west of the model, whatever its size.
+  sun.position.copy(sphere.center).add(new THREE.Vector3(-0.5, 1.0, 0.6).multiplyScalar(radius));
+  sun.target.position.copy(sphere.center);
+}
+
+function dispose(object) {
+  object.traverse((node) => {
+    if (!node.isMesh) return;
+    node.geometry.dispose();
+    for (const material of [node.material].flat()) {
+      for (const value of Object.values(material)) if (value?.isTexture) value.dispose();
+      material.dispose();
+    }
+  });
+}
+
+// --- model statistics --------------------------------------------------------------------------
+
+/**
+ * Buildings, faces and the mean visible fraction from the glTF JSON (three.js does not keep
+ * primitive extras). visible_fraction may be one number per primitive or one per face_ids entry;
+ * the mean is over faces, a primitive without face_ids counting as one face.
+ */
+function summarize(json) {
+  const faceIds = new Set();
+  let weighted = 0;
+  let weight = 0;
+  for (const mesh of json.meshes ?? []) {
+    for (const primitive of mesh.primitives ?? []) {
+      const extras = primitive.extras ?? {};
+      const ids = Array.isArray(extras.face_ids) ? extras.face_ids : [];
+      for (const id of ids) faceIds.add(id);
+      const vf = extras.visible_fraction;
+      if (Array.isArray(vf)) {
+        for (const v of vf) if (Number.isFinite(v)) { weighted += v; weight += 1; }
+      } else if (Number.isFinite(vf)) {
+        const n = Math.max(1, ids.length);
+        weighted += vf * n;
+        weight += n;
+      }
+    }
+  }
+  return {
+    buildings: (json.meshes ?? []).length,
+    faces: faceIds.size,
+    visibleFraction: weight > 0 ? weighted / weight : null,
+    origin: json.scenes?.[json.scene ?? 0]?.extras?.origin ?? null,
+  };
+}
+
+function showInfo(source, stats) {
+  $('info-source').textContent = source;
+  $('info-buildings').textContent = String(stats.buildings);
+  $('info-faces').textContent = stats.faces ? String(stats.faces) : 'not given';
+  $('info-triangles').textContent = String(stats.triangles);
+  $('info-visible').textContent =
+    stats.visibleFraction === null ? 'not given' : `${(100 * stats.visibleFraction).toFixed(1)} %`;
+  $('info-origin').textContent = Array.isArray(stats.origin)
+    ? stats.origin.map((v) => Number(v).toFixed(2)).join(', ') : 'not given';
+  $('info').hidden = false;
+}
+
+// --- loading -----------------------------------------------------------------------------------
+
+const loader = new GLTFLoader();
+let generation = 0; // a newer load wins over one still waiting for its data
+
+async function show(buffer, source, basePath, token) {
+  const gltf = await loader.parseAsync(buffer, basePath);
+  if (token !== generation) return;
+  let meshes = 0;
+  let triangles = 0;
+  gltf.scene.traverse((node) => {
+    if (!node.isMesh) return;
+    meshes += 1;
+    const g = node.geometry;
+    triangles += (g.index ? g.index.count : g.attributes.position.count) / 3;
+  });
+  if (meshes === 0) throw new Error('the glb holds no meshes');
+  if (model) {
+    scene.remove(model);
+    dispose(model);
+  }
+  model = gltf.scene;
+  scene.add(model);
+  frame(model);
+  const stats = { ...summarize(gltf.parser.json), triangles };
+  Object.assign(state, {
+    meshes, triangles, buildings: stats.buildings, faces: stats.faces,
+    visibleFraction: stats.visibleFraction, error: null,
+  });
+  showInfo(source, stats);
+  setStatus('Drag to orbit, right-drag to pan, scroll to zoom.');
+  render();
+  // Ready once the drawn frame has reached the screen, so a screenshot then shows the model.
+  requestAnimationFrame(() => requestAnimationFrame(() => {
+    if (token === generation) state.ready = true;
+  }));
+}
+
+async function load(getBuffer, source, basePath = '') {
+  const token = ++generation;
+  Object.assign(state, { ready: false, error: null });
+  setStatus(`Loading ${source} ...`);
+  try {
+    if (!renderer) throw new Error('WebGL is not available in this browser');
+    const buffer = await getBuffer(token);
+    if (token === generation) await show(buffer, source, basePath, token);
+  } catch (err) {
+    if (token === generation) fail(`${source}: ${err.message ?? err}`);
+  }
+}
+
+/** The problem+json detail of an error response, or its status text. */
+async function problemDetail(response) {
+  try {
+    const body = await response.json();
+    return body.detail || body.title || response.statusText;
+  } catch {
+    return response.statusText;
+  }
+}
+
+const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+/** Fetch a glb; a 409 (the job is still running) is asked again until the job is done. */
+async function fetchGlb(url, token) {
+  const deadline = Date.now() + JOB_WAIT_MS;
+  for (;;) {
+    const response = await fetch(url, { headers: { Accept: 'model/gltf-binary' } });
+    if (response.ok) return response.arrayBuffer();
+    const detail = await problemDetail(response);
+    if (response.status !== 409 || Date.now() > deadline || token !== generation) {
+      throw new Error(`HTTP ${response.status}: ${detail}`);
+    }
+    setStatus(`Waiting for the job (${detail}) ...`);
+    await sleep(JOB_POLL_MS);
+  }
+}
+
+/**
+ * Only this origin and data: URLs: the page is served with a CSP that would block anything else
+ * anyway; this check gives the user a clear message instead of a network error.
+ */
+function sourceUrl(src) {
+  const url = new URL(src, window.location.href);
+  if (url.protocol !== 'data:' && url.origin !== window.location.origin) {
+    throw new Error(`only same-origin or data: sources are loaded, not ${url.origin}`);
+  }
+  return url;
+}
+
+function loadUrl(src) {
+  let url;
+  try {
+    url = sourceUrl(src);
+  } catch (err) {
+    fail(`${src.slice(0, 200)}: ${err.message}`);
+    return;
+  }
+  const isData = url.protocol === 'data:';
+  // Relative URIs inside a glTF resolve against the file's own directory.
+  const basePath = isData ? '' : new URL('.', url).href;
+  load((token) => fetchGlb(url.href, token), isData ? 'data: URL' : url.pathname + url.search, basePath);
+}
+
+function loadFile(file) {
+  if (file) load(() => file.arrayBuffer(), file.name);
+}
+
+$('file').addEventListener('change', (event) => loadFile(event.target.files[0]));
+
+const dropZone = $('drop');
+window.addEventListener('dragover', (event) => {
+  event.preventDefault();
+  dropZone.hidden = false;
+});
+window.addEventListener('dragleave', (event) => {
+  if (event.relatedTarget === null) dropZone.hidden = true;
+});
+window.addEventListener('drop', (event) => {
+  event.preventDefault();
+  dropZone.hidden = true;
+  loadFile(event.dataTransfer.files[0]);
+});
+
+const initial = new URLSearchParams(window.location.search).get('src');
+if (initial) loadUrl(initial);
