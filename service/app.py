@@ -19,7 +19,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import Response
 
 import pipeline
-from . import errors, jobs, metrics, work
+from . import errors, jobs, metrics, viewer, work
 from .inputs import read_inputs
 from .middleware import BodyLimitMiddleware, JsonLogFormatter, RequestIdMiddleware
 from .schemas import FeaturesResponse, multipart_body, problem_responses
@@ -92,6 +92,7 @@ app = FastAPI(
 errors.install(app)
 app.add_middleware(BodyLimitMiddleware, max_bytes=lambda: get_settings().max_upload_bytes)
 app.add_middleware(RequestIdMiddleware, on_response=metrics.observe_request)
+app.include_router(viewer.router)
 app.include_router(jobs.router)
 
 
