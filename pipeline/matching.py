@@ -1,0 +1,1432 @@
+"""Image-to-model matching (paper section II.D): find the camera offset ``(u0, v0)``.
+
+With the simplified camera of CONVENTIONS.md section 2 the only unknowns for a tile are ``u0, v0``,
+and changing them only *translates* the projection of the model. Matching therefore slides the
+projected model edges over the image edges and keeps the offset with the smallest Hausdorff
+distance, as the paper does. What this module adds to the paper, and why:
+
+1. **Model edges with hidden lines removed.** The face boundary edges the camera can see
+   (silhouettes, roof outlines, visible facade corners, ground lines), sampled about once per
+   pixel. Visibility is decided once, by a z-buffer of the planar faces rendered in the
+   *projection frame* (the projection at ``u0 = v0 = 0``): since ``(u0, v0)`` only translates the
+   image, the samples and their visibility are computed once and then shifted. An edge between two
+   coplanar faces is not an image edge and is dropped.
+
+2. **Cursory matching** ("partial matching between the extracted parallelogram and the 3D model"):
+   image parallelograms matched to projected visible model quads (facades, roofs) of similar side
+   lengths and directions vote for offsets (centroid differences) in a smoothed 2-D histogram; its
+   peaks seed the fine search with a good incumbent. Departure: the paper narrows the search to
+   the cursory result; here the seeds only tighten the fine search's bound, the search stays exact
+   over the whole window (a wrong cursory match cannot make the answer wrong, only slower).
+
+3. **Fine matching** by the *directed partial* Hausdorff distance from model edges to image edges
+   (the ``k``-th smallest distance instead of the maximum; departure from the paper's plain
+   Hausdorff distance, which one clutter-free gap or one occluded model edge ruins). It is
+   minimised *exactly* on the integer grid of offsets by best-first branch and bound over
+   quad-tree cells of offsets: the bound of a cell is the ``k``-th smallest, over the samples,
+   of the minimum of the distance transform over the cell's box of positions (a box-min pyramid
+   of the DT, so the bound is the tightest per-sample one). The first leaf popped is the global
+   optimum, the following leaves outside the basins already found are the runner-up basins.
+
+4. **Sub-pixel refinement** of the grid optimum by a quadratic fit of a smooth surrogate (the
+   trimmed mean of bilinearly interpolated DT values), and a **confidence** from how much better
+   the optimum is than the best offset outside its basin.
+
+The objective, precisely. Let ``S`` be the visible model-edge samples rounded to integer pixels
+(projection frame, deduplicated), ``D(p)`` the exact Euclidean distance from pixel centre ``p`` to
+the nearest image edge pixel of the tile (``p`` may be outside the tile: the DT is computed on the
+tile padded by the cap, so it stays the true distance and 1-Lipschitz), capped at
+``match_max_distance_px``. Then ``h(o) = k``-th smallest of ``D(s + o)`` over ``s`` in ``S`` with
+a fixed ``k = ceil(rank_fraction * N_view)``, ``N_view`` the largest number of samples that fall
+inside the tile over the search window. A fixed ``k`` over a fixed set keeps ``h`` a proper
+1-Lipschitz function of the offset (so the bounds are valid), and offsets where much of the model
+leaves the tile are penalised instead of rewarded. Ties of ``h`` (frequent: squared distances are
+integers) are broken by the sum of the ``k`` smallest squared distances, then by ``(v0, u0)``;
+both the branch and bound and the exhaustive reference use that same total order, so they return
+the very same offset.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numba
+import numpy as np
+
+from .camera import DEFAULT_SEARCH_RADIUS_PX, MAX_SEARCH_RADIUS_PX, SimpleCamera
+from .errors import CameraError, InputError, ParameterError
+from .model import CityModel
+from .params import param
+from .zbuffer import coverage_counts, rasterize_triangles
+
+__all__ = [
+    "MatchParams",
+    "MATCH_PARAM_CLASSES",
+    "MatchResult",
+    "ModelEdges",
+    "NoMatchError",
+    "SearchWindow",
+    "DistanceField",
+    "model_edge_samples",
+    "distance_field",
+    "search_window",
+    "score_offsets",
+    "score_offsets_reference",
+    "search_bnb",
+    "search_exhaustive",
+    "cursory_offsets",
+    "refine_subpixel",
+    "match_edges",
+    "match_image",
+]
+
+
+class NoMatchError(InputError):
+    """The inputs cannot be matched (no model edges in view, no image edges)."""
+
+    title = "Nothing to match"
+
+
+@dataclass(frozen=True)
+class MatchParams:
+    """Parameters of image-to-model matching (paper II.D)."""
+
+    match_rank_fraction: float = param(
+        0.75, "rank of the partial Hausdorff distance as a fraction of the model-edge samples in "
+        "view (1 = the plain maximum); below 1 it tolerates occluded model edges and clutter",
+        gt=0.0, le=1.0)
+    match_max_distance_px: float = param(
+        20.0, "distances from model to image edges are capped at this many px (bounds the "
+        "influence of a missing edge; the capped DT stays 1-Lipschitz)", ge=2.0, le=100.0)
+    match_sample_spacing_px: float = param(
+        1.0, "spacing of the samples along each projected model edge, px", ge=0.25, le=16.0)
+    match_candidates: int = param(
+        3, "number of basins reported (the optimum first); the search for a runner-up stops at "
+        "match_confidence_margin_px above the optimum", ge=1, le=16)
+    match_use_parallelograms: bool = param(
+        True, "cursory matching: let image parallelograms matched to projected model quads seed "
+        "the fine search (it stays exact; the seeds only tighten its bound)")
+    match_cursory_min_radius_px: float = param(
+        128.0, "match_image runs the (costly) line and parallelogram extraction for the cursory "
+        "step only without a guess or when the search radius exceeds this, px", ge=0.0)
+    match_cursory_bin_px: float = param(
+        4.0, "bin size of the cursory offset-vote histogram, px", ge=1.0, le=64.0)
+    match_cursory_side_tol: float = param(
+        0.2, "cursory: largest relative difference of the side lengths of an image "
+        "parallelogram and a model quad that still vote", gt=0.0, le=1.0)
+    match_cursory_angle_tol_deg: float = param(
+        8.0, "cursory: largest difference of side directions that still votes, degrees",
+        gt=0.0, le=45.0)
+    match_cursory_min_area_px: float = param(
+        64.0, "cursory: model quads projecting smaller than this (px^2) do not vote", ge=0.0)
+    match_cursory_min_visible: float = param(
+        0.6, "cursory: model quads less visible than this fraction (z-buffer) do not vote",
+        ge=0.0, le=1.0)
+    match_cursory_peaks: int = param(
+        5, "cursory: number of histogram peaks used as seeds", ge=1, le=64)
+    match_basin_radius_px: float = param(
+        4.0, "offsets within this distance of a reported candidate belong to its basin; the "
+        "runner-up is the best offset outside it, px", gt=0.0, le=256.0)
+    match_confidence_margin_px: float = param(
+        2.0, "confidence = (runner-up - optimum) / this margin, clipped to 0..1, times the "
+        "match quality 1 - optimum / match_max_distance_px, px", gt=0.0, le=50.0)
+    match_visibility_tol_m: float = param(
+        0.5, "an edge sample is hidden when the z-buffer is nearer than it by more than this "
+        "(and shows none of the faces the edge bounds), metres", ge=0.0)
+    match_coplanar_angle_deg: float = param(
+        1.0, "an edge between two faces whose normals differ by less than this is not an image "
+        "edge and is dropped, degrees", ge=0.0, le=45.0)
+    match_min_samples: int = param(
+        30, "fewer visible model-edge samples in view than this cannot be matched", ge=1)
+    match_max_samples: int = param(
+        400_000, "visible model-edge samples beyond this are thinned out evenly (bounds the "
+        "work per offset)", ge=1000)
+    match_max_evaluations: int = param(
+        2_000_000, "work bound of the branch and bound (cell evaluations); when reached the best "
+        "offset found so far is returned with exact = false", ge=1)
+    match_zbuffer_max_pixels: int = param(
+        16_000_000, "largest hidden-line z-buffer; a larger projection frame is rendered at a "
+        "proportionally lower resolution", ge=10_000)
+    match_subpixel: bool = param(
+        True, "refine the grid optimum to sub-pixel precision")
+
+
+MATCH_PARAM_CLASSES = (MatchParams,)
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """Result of :func:`match_edges`.
+
+    Attributes
+    ----------
+    u0, v0 : float
+        The offset (where the nadir point falls in the tile), sub-pixel.
+    distance_px : float
+        The partial Hausdorff distance there (bilinear DT of the sub-pixel samples).
+    confidence : float
+        0..1, how much better the optimum is than the best offset outside its basin.
+    candidates : list of (u0, v0, distance_px)
+        A few basins, best first (the first one is the optimum above).
+    buildings, faces : int
+        Buildings and faces of the model.
+    edges_used : int
+        Model edges with at least one visible sample that can come into view.
+    exact : bool
+        True when the search proved its optimum is the minimum over the whole window.
+    offsets_evaluated : int
+        Offsets and cells scored by the search (seeds included).
+    """
+
+    u0: float
+    v0: float
+    distance_px: float
+    confidence: float
+    candidates: list[tuple[float, float, float]]
+    buildings: int
+    faces: int
+    edges_used: int
+    exact: bool
+    offsets_evaluated: int
+
+
+# =============================================================================================
+# 1. Model edges with hidden lines removed
+# =============================================================================================
+
+@dataclass(frozen=True)
+class ModelEdges:
+    """Visible model-edge samples in the projection frame (the projection at ``u0 = v0 = 0``).
+
+    Attributes
+    ----------
+    uv : (S, 2) float64
+        Sample positions; at offset ``(u0, v0)`` a sample is at ``uv + (u0, v0)`` in the tile.
+    depth : (S,) float64
+        Camera depth ``Cz - Z`` of each sample.
+    edge : (S,) int64
+        Index of the sample's edge in ``segments``.
+    visible : (S,) bool
+        Hidden-line removal result.
+    segments : (E, 2, 3) float64
+        The model edges kept (deduplicated, coplanar ones dropped), model coordinates.
+    edge_faces : (E, 4) int64
+        Up to four faces each edge bounds (-1 = none).
+    n_dropped_coplanar : int
+        Edges dropped because their faces are coplanar.
+    zbuffer_scale : float
+        Resolution of the hidden-line z-buffer relative to the image (1 = full).
+    quads : (Q, 4, 2) float64
+        Projected vertices of the visible quadrilateral faces (cursory matching).
+    """
+
+    uv: np.ndarray
+    depth: np.ndarray
+    edge: np.ndarray
+    visible: np.ndarray
+    segments: np.ndarray
+    edge_faces: np.ndarray
+    n_dropped_coplanar: int = 0
+    zbuffer_scale: float = 1.0
+    quads: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))
+
+
+def _unique_edges(model: CityModel, coplanar_deg: float):
+    """Deduplicated boundary edges with the (up to 4) faces each bounds; coplanar ones dropped."""
+    segs, fid = model.edges()
+    if len(segs) == 0:
+        return np.zeros((0, 2, 3)), np.zeros((0, 4), np.int64), 0
+    # An edge shared by two faces appears once per face, possibly reversed: key it by its
+    # endpoints quantised to 0.1 mm, smaller endpoint first.
+    q = np.round(segs / 1e-4).astype(np.int64)
+    a, b = q[:, 0], q[:, 1]
+    first = (a[:, 0] < b[:, 0]) | ((a[:, 0] == b[:, 0]) & (
+        (a[:, 1] < b[:, 1]) | ((a[:, 1] == b[:, 1]) & (a[:, 2] <= b[:, 2]))))
+    key = np.where(first[:, None], np.concatenate([a, b], 1), np.concatenate([b, a], 1))
+    _, uidx, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inv = inv.ravel()
+    ng = len(uidx)
+    order = np.argsort(inv, kind="stable")
+    grp = inv[order]
+    start = np.searchsorted(grp, np.arange(ng))
+    rank = np.arange(len(order)) - start[grp]
+    faces = np.full((ng, 4), -1, np.int64)
+    ok = rank < 4  # an edge bounding more than 4 faces is non-manifold junk; keep four
+    faces[grp[ok], rank[ok]] = fid[order][ok]
+    # Coplanar: any two of its faces with (anti)parallel normals. The sign of a normal follows
+    # the source winding, so parallel in either direction counts.
+    normals = np.array([f.normal for f in model.faces], float)
+    cos_tol = math.cos(math.radians(coplanar_deg))
+    drop = np.zeros(ng, bool)
+    for i in range(4):
+        for j in range(i + 1, 4):
+            fi, fj = faces[:, i], faces[:, j]
+            both = (fi >= 0) & (fj >= 0)
+            if not both.any():
+                continue
+            d = np.abs(np.einsum("ij,ij->i", normals[fi[both]], normals[fj[both]]))
+            drop[np.flatnonzero(both)[d >= cos_tol]] = True
+    keep = ~drop
+    return segs[uidx][keep], faces[keep], int(drop.sum())
+
+
+def _quads(model: CityModel):
+    """Faces with a single 4-vertex ring: their ids and ring-ordered vertices (Q, 4, 3)."""
+    ids, rings = [], []
+    for f in model.faces:  # a loop over faces (not pixels): tens to thousands
+        if len(f.boundary) != 4 or len(f.vertices) != 4:
+            continue
+        succ = np.full(4, -1)
+        succ[f.boundary[:, 0]] = f.boundary[:, 1]
+        ring = [0]
+        for _ in range(3):
+            ring.append(int(succ[ring[-1]]))
+        if -1 in ring or len(set(ring)) != 4:
+            continue
+        ids.append(f.id)
+        rings.append(f.vertices[ring])
+    if not ids:
+        return np.zeros(0, np.int64), np.zeros((0, 4, 3))
+    return np.asarray(ids, np.int64), np.stack(rings)
+
+
+def model_edge_samples(
+    model: CityModel,
+    camera: SimpleCamera,
+    params: MatchParams = MatchParams(),
+    *,
+    region: tuple[float, float, float, float] | None = None,
+) -> ModelEdges:
+    """Sample the model edges the camera sees, in the projection frame.
+
+    Parameters
+    ----------
+    model : CityModel
+    camera : SimpleCamera
+        Only ``focal_px`` and ``center`` are used: samples are computed at ``u0 = v0 = 0``.
+    params : MatchParams
+    region : (xmin, ymin, xmax, ymax), optional
+        Part of the projection frame that matters (what can come into view over the search
+        window); edges outside it are not sampled and the z-buffer covers only it.
+
+    Returns
+    -------
+    ModelEdges
+
+    Raises
+    ------
+    CameraError
+        When a model point is not below the camera (``Cz - Z <= 0``).
+    """
+    cam0 = camera.with_offset(0.0, 0.0)
+    segs, efaces, n_cop = _unique_edges(model, params.match_coplanar_angle_deg)
+    empty = ModelEdges(np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool),
+                       segs, efaces, n_cop)
+    if len(segs) == 0:
+        return empty
+    bounds = model.bounds()
+    if not camera.center[2] - bounds[1, 2] > 0:
+        raise CameraError(
+            f"camera.center Cz = {camera.center[2]:g} must be above every model point "
+            f"(the model reaches Z = {bounds[1, 2]:g})")
+    ends, _ = cam0.project(segs.reshape(-1, 3))
+    ends = ends.reshape(-1, 2, 2)
+    if region is not None:
+        x0, y0, x1, y1 = region
+        lo, hi = ends.min(axis=1), ends.max(axis=1)
+        inside = (hi[:, 0] >= x0) & (lo[:, 0] <= x1) & (hi[:, 1] >= y0) & (lo[:, 1] <= y1)
+        segs, efaces, ends = segs[inside], efaces[inside], ends[inside]
+        if len(segs) == 0:
+            return ModelEdges(empty.uv, empty.depth, empty.edge, empty.visible, segs, efaces, n_cop)
+    # Samples: n + 1 per edge at ~spacing px along its projection, endpoints included; points
+    # are interpolated in 3-D and projected, so their depth is exact.
+    length = np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1)
+    n = np.maximum(1, np.ceil(length / params.match_sample_spacing_px)).astype(np.int64)
+    total = int((n + 1).sum())
+    if total > 4 * params.match_max_samples:
+        # Bound memory on absurd inputs: coarsen the spacing uniformly.
+        n = np.maximum(1, np.ceil(n * (4 * params.match_max_samples / total))).astype(np.int64)
+    counts = n + 1
+    edge = np.repeat(np.arange(len(segs)), counts)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    t = (np.arange(len(edge)) - start[edge]) / n[edge]
+    pts = segs[edge, 0] + t[:, None] * (segs[edge, 1] - segs[edge, 0])
+    uv, depth = cam0.project(pts)
+
+    # Hidden-line removal: a z-buffer of all faces over the part of the frame the samples cover.
+    lo, hi = uv.min(axis=0), uv.max(axis=0)
+    if region is not None:
+        lo = np.maximum(lo, [region[0], region[1]])
+        hi = np.minimum(hi, [region[2], region[3]])
+    ox, oy = math.floor(lo[0]) - 2, math.floor(lo[1]) - 2
+    w = int(math.ceil(hi[0]) - ox + 3)
+    h = int(math.ceil(hi[1]) - oy + 3)
+    scale = min(1.0, math.sqrt(params.match_zbuffer_max_pixels / max(1.0, float(w) * h)))
+    zw, zh = max(1, int(math.ceil(w * scale))), max(1, int(math.ceil(h * scale)))
+    tris, tid = model.triangles()
+    tuv, tdep = cam0.project(tris.reshape(-1, 3))
+    tuv = (tuv - [ox, oy]) * scale
+    tuv, tdep = tuv.reshape(-1, 3, 2), tdep.reshape(-1, 3)
+    zb = rasterize_triangles(tuv, tdep, tid, (zh, zw))
+    p = (uv - [ox, oy]) * scale
+    visible = _visible(zb.face_id, zb.depth, p, depth, edge, efaces, params.match_visibility_tol_m)
+
+    # Visible quads for the cursory step.
+    qids, qverts = _quads(model)
+    quads = np.zeros((0, 4, 2))
+    if len(qids):
+        nf = len(model.faces)
+        seen = zb.visible_counts(nf)
+        full = coverage_counts(tuv, tid, (zh, zw), nf, depth=tdep)
+        qa, _ = cam0.project(qverts.reshape(-1, 3))
+        qa = qa.reshape(-1, 4, 2)
+        area = 0.5 * np.abs(np.sum(qa[:, :, 0] * np.roll(qa[:, :, 1], -1, axis=1)
+                                   - np.roll(qa[:, :, 0], -1, axis=1) * qa[:, :, 1], axis=1))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.where(full[qids] > 0, seen[qids] / np.maximum(full[qids], 1), 0.0)
+        ok = (area >= params.match_cursory_min_area_px) & (frac >= params.match_cursory_min_visible)
+        quads = qa[ok]
+    return ModelEdges(uv, depth, edge, visible, segs, efaces, n_cop, scale, quads)
+
+
+def _visible(face_id, zdepth, p, depth, edge, efaces, tol):
+    """Visibility of samples at positions ``p`` (z-buffer frame) with depths ``depth``.
+
+    A sample is visible when any of the four pixels around it is background, shows one of the
+    faces its edge bounds, or is not nearer than the sample by more than ``tol``. The "any of four"
+    keeps silhouettes and creases (where the pixel centres fall on either side) and costs at most a
+    pixel of hidden edge next to an occluder's outline.
+    """
+    zh, zw = face_id.shape
+    x0 = np.floor(p[:, 0]).astype(np.int64)
+    y0 = np.floor(p[:, 1]).astype(np.int64)
+    vis = np.zeros(len(p), bool)
+    bf = efaces[edge]  # (S, 4)
+    for dx in (0, 1):
+        for dy in (0, 1):
+            x, y = x0 + dx, y0 + dy
+            inb = (x >= 0) & (x < zw) & (y >= 0) & (y < zh)
+            xi, yi = np.clip(x, 0, zw - 1), np.clip(y, 0, zh - 1)
+            f = face_id[yi, xi]
+            z = zdepth[yi, xi].astype(np.float64)
+            ok = ~inb | (f < 0) | (z >= depth - tol) | (bf == f[:, None]).any(axis=1)
+            vis |= ok
+    return vis
+
+
+# =============================================================================================
+# Distance transform and search window
+# =============================================================================================
+
+@dataclass(frozen=True)
+class DistanceField:
+    """Capped distance transform of the image edges on the tile padded by ``pad`` px.
+
+    Attributes
+    ----------
+    d2 : (H + 2 pad, W + 2 pad) uint16
+        ``min(round(d^2), cap2)``: the exact squared Euclidean distance from each pixel centre to
+        the nearest edge pixel (integers), capped. Index ``[y + pad, x + pad]`` is tile pixel
+        ``(x, y)``; outside the array the value is ``cap2``.
+    d : same shape, float32
+        ``min(d, cap)``, for bilinear sub-pixel evaluation.
+    pad : int
+    cap : float
+    cap2 : int
+    """
+
+    d2: np.ndarray
+    d: np.ndarray
+    pad: int
+    cap: float
+    cap2: int
+
+    @property
+    def tile_shape(self) -> tuple[int, int]:
+        return self.d2.shape[0] - 2 * self.pad, self.d2.shape[1] - 2 * self.pad
+
+
+def distance_field(edge_mask: np.ndarray, max_distance_px: float) -> DistanceField:
+    """Exact capped Euclidean DT of an edge mask on the padded tile.
+
+    The tile is padded by ``ceil(cap) + 1`` px of non-edge so that the DT there is the true
+    distance to the tile's edges (1-Lipschitz across the tile border); beyond the padding every
+    point is farther than the cap from any edge, so the capped value is constant ``cap2``.
+    """
+    cap = float(max_distance_px)
+    pad = int(math.ceil(cap)) + 1
+    cap2 = int(math.floor(cap * cap))
+    src = np.ones((edge_mask.shape[0] + 2 * pad, edge_mask.shape[1] + 2 * pad), np.uint8)
+    src[pad:-pad, pad:-pad][edge_mask] = 0
+    d = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # exact EDT (Felzenszwalb)
+    d2 = np.empty(d.shape, np.uint16)
+    _square_cap(d, cap2, np.float32(cap), d2)
+    return DistanceField(d2, d, pad, cap, cap2)
+
+
+@numba.njit(cache=True, nogil=True)
+def _square_cap(d, cap2, cap, d2):
+    """d2 = min(round(d^2), cap2) (exact: d is the sqrt of an integer); d = min(d, cap) in place."""
+    hp, wp = d.shape
+    for y in range(hp):
+        for x in range(wp):
+            v = np.float64(d[y, x])
+            q = np.floor(v * v + 0.5)
+            d2[y, x] = cap2 if q > cap2 else np.uint16(q)
+            if d[y, x] > cap:
+                d[y, x] = cap
+
+
+@dataclass(frozen=True)
+class SearchWindow:
+    """The integer offsets searched: a rectangle, optionally intersected with a disc.
+
+    Offsets ``(u, v)`` with ``umin <= u < umin + nu``, ``vmin <= v < vmin + nv`` and, when
+    ``radius`` is not None, ``(u - gu)^2 + (v - gv)^2 <= radius^2``.
+    """
+
+    umin: int
+    vmin: int
+    nu: int
+    nv: int
+    gu: float = 0.0
+    gv: float = 0.0
+    radius: float | None = None
+
+    def offsets(self) -> np.ndarray:
+        """All offsets of the window, (N, 2) int64, in (v, u) raster order."""
+        v, u = np.mgrid[self.vmin:self.vmin + self.nv, self.umin:self.umin + self.nu]
+        o = np.column_stack([u.ravel(), v.ravel()]).astype(np.int64)
+        if self.radius is not None:
+            d2 = (o[:, 0] - self.gu) ** 2 + (o[:, 1] - self.gv) ** 2
+            o = o[d2 <= self.radius ** 2]
+        return o
+
+    def contains(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        u, v = np.asarray(u), np.asarray(v)
+        ok = (u >= self.umin) & (u < self.umin + self.nu) & (v >= self.vmin) & (v < self.vmin + self.nv)
+        if self.radius is not None:
+            ok &= (u - self.gu) ** 2 + (v - self.gv) ** 2 <= self.radius ** 2
+        return ok
+
+
+def search_window(
+    samples: np.ndarray,
+    tile_shape: tuple[int, int],
+    *,
+    guess: tuple[float, float] | None,
+    radius: float | None,
+) -> SearchWindow:
+    """The offsets to search: within ``radius`` of ``guess``, and where the model overlaps the tile.
+
+    Parameters
+    ----------
+    samples : (S, 2) int
+        Integer sample positions in the projection frame.
+    tile_shape : (H, W)
+    guess : (u0, v0) or None
+        Without a guess every offset where the samples' bounding box overlaps the tile.
+    radius : float or None
+        Search radius around the guess (px).
+    """
+    hgt, wid = tile_shape
+    lo, hi = samples.min(axis=0), samples.max(axis=0)
+    # Offsets where the sample bounding box overlaps the tile.
+    umin, umax = -int(hi[0]), wid - 1 - int(lo[0])
+    vmin, vmax = -int(hi[1]), hgt - 1 - int(lo[1])
+    if guess is None:
+        return SearchWindow(umin, vmin, umax - umin + 1, vmax - vmin + 1)
+    gu, gv = float(guess[0]), float(guess[1])
+    r = float(radius)
+    # The rounded guess is always searched, so a radius below 0.5 px still has one offset.
+    r = max(r, math.hypot(gu - round(gu), gv - round(gv)))
+    bu0, bu1 = math.ceil(gu - r), math.floor(gu + r)
+    bv0, bv1 = math.ceil(gv - r), math.floor(gv + r)
+    u0, u1 = max(umin, bu0), min(umax, bu1)
+    v0, v1 = max(vmin, bv0), min(vmax, bv1)
+    if u0 > u1 or v0 > v1:
+        raise NoMatchError(
+            "no model edge can come into the tile within the search radius of the guess "
+            f"(u0, v0) = ({gu:g}, {gv:g}), radius {radius:g} px: check the camera and the model")
+    return SearchWindow(u0, v0, u1 - u0 + 1, v1 - v0 + 1, gu, gv, r)
+
+
+def _view_count(samples: np.ndarray, tile_shape, win: SearchWindow) -> int:
+    """Largest number of samples inside the tile over (a lattice of) the window's offsets."""
+    hgt, wid = tile_shape
+    lo = samples.min(axis=0)
+    span = samples.max(axis=0) - lo + 1
+    b = max(1, int(math.ceil(math.sqrt(float(span[0]) * span[1] / 4e6))))
+    hx, hy = int(span[0] // b + 2), int(span[1] // b + 2)
+    cell = (samples - lo) // b
+    hist = np.bincount(cell[:, 1] * hx + cell[:, 0], minlength=hx * hy).reshape(hy, hx)
+    sat = np.zeros((hy + 1, hx + 1), np.int64)
+    sat[1:, 1:] = hist.cumsum(0).cumsum(1)
+    su = max(1, win.nu // 64)
+    sv = max(1, win.nv // 64)
+    us = np.arange(win.umin, win.umin + win.nu, su)
+    vs = np.arange(win.vmin, win.vmin + win.nv, sv)
+    if win.radius is not None:
+        us = np.append(us, round(win.gu))
+        vs = np.append(vs, round(win.gv))
+    U, V = np.meshgrid(us, vs)
+    U, V = U.ravel(), V.ravel()
+    # samples with 0 <= s + o <= W - 1  <=>  -o - lo <= s - lo <= W - 1 - o - lo (in bins)
+    x0 = np.clip((-U - lo[0]) // b, 0, hx)
+    x1 = np.clip((wid - 1 - U - lo[0]) // b + 1, 0, hx)
+    y0 = np.clip((-V - lo[1]) // b, 0, hy)
+    y1 = np.clip((hgt - 1 - V - lo[1]) // b + 1, 0, hy)
+    cnt = sat[y1, x1] - sat[y0, x1] - sat[y1, x0] + sat[y0, x0]
+    return int(cnt.max()) if len(cnt) else 0
+
+
+# =============================================================================================
+# 3. Scoring and the exact search
+# =============================================================================================
+
+@numba.njit(cache=True, nogil=True)
+def _eval_cell(E, level, sx, sy, cu, cv, pad, cap2, k, t2, hist):
+    """(h2, T) of the cell of side 2**level with corner (cu, cv); (-1, 0) when h2 > t2.
+
+    ``h2`` is the k-th smallest (box-min) squared distance, ``T`` the sum of the k smallest.
+    Stops early once more than ``n - k`` samples exceed ``t2`` (then the k-th smallest does).
+    """
+    n = sx.shape[0]
+    hp = E.shape[1]
+    wp = E.shape[2]
+    side = 1 << level
+    allow = n - k
+    bad = 0
+    for b in range(t2 + 1):
+        hist[b] = 0
+    ox = cu + pad
+    oy = cv + pad
+    for i in range(n):
+        x = sx[i] + ox
+        y = sy[i] + oy
+        if x >= wp or y >= hp or x + side <= 0 or y + side <= 0:
+            val = cap2
+        else:
+            # A box straddling the array's top/left border: the box-min at the clamped corner
+            # covers a superset of the box's in-array part, so it is still a lower bound.
+            if x < 0:
+                x = 0
+            if y < 0:
+                y = 0
+            val = np.int64(E[level, y, x])
+        if val > t2:
+            bad += 1
+            if bad > allow:
+                return -1, 0
+        else:
+            hist[val] += 1
+    c = 0
+    tot = 0
+    for b in range(t2 + 1):
+        cnt = hist[b]
+        if c + cnt >= k:
+            tot += (k - c) * b
+            return b, tot
+        c += cnt
+        tot += cnt * b
+    return -1, 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _box_min_level(prev, h, cap2, out):
+    """out[y, x] = min of prev over [y, y + 2h) x [x, x + 2h) given prev is the h-box min."""
+    hp, wp = prev.shape
+    for y in range(hp):
+        for x in range(wp):
+            m = prev[y, x]
+            if x + h < wp:
+                m = min(m, prev[y, x + h])
+            else:
+                m = min(m, cap2)
+            if y + h < hp:
+                m = min(m, prev[y + h, x])
+                if x + h < wp:
+                    m = min(m, prev[y + h, x + h])
+            else:
+                m = min(m, cap2)
+            out[y, x] = m
+
+
+def _pyramid(d2: np.ndarray, levels: int, cap2: int) -> np.ndarray:
+    """Box-min pyramid: E[l][y, x] = min of d2 over [y, y + 2^l) x [x, x + 2^l), outside = cap2."""
+    E = np.empty((levels + 1,) + d2.shape, np.uint16)
+    E[0] = d2
+    for lev in range(levels):
+        _box_min_level(E[lev], 1 << lev, np.uint16(cap2), E[lev + 1])
+    return E
+
+
+@numba.njit(cache=True, nogil=True)
+def _score_list(E0, sx, sy, us, vs, pad, cap2, k):
+    """Exact (h2, T) at a list of offsets."""
+    E = E0.reshape((1,) + E0.shape)
+    hist = np.zeros(cap2 + 1, np.int64)
+    h2 = np.empty(us.shape[0], np.int64)
+    tt = np.empty(us.shape[0], np.int64)
+    for j in range(us.shape[0]):
+        a, b = _eval_cell(E, 0, sx, sy, us[j], vs[j], pad, cap2, k, cap2, hist)
+        h2[j] = a
+        tt[j] = b
+    return h2, tt
+
+
+def score_offsets(df: DistanceField, samples: np.ndarray, offsets: np.ndarray, k: int):
+    """Exact squared partial Hausdorff distance and tie-break sum at integer offsets (numba).
+
+    Parameters
+    ----------
+    df : DistanceField
+    samples : (S, 2) int
+        Integer sample positions (projection frame).
+    offsets : (N, 2) int
+        Offsets ``(u, v)``.
+    k : int
+        Rank, 1 <= k <= S.
+
+    Returns
+    -------
+    h2 : (N,) int64
+        k-th smallest ``min(d^2, cap2)`` of the shifted samples.
+    T : (N,) int64
+        Sum of the k smallest.
+    """
+    s = np.ascontiguousarray(samples, np.int64)
+    o = np.ascontiguousarray(offsets, np.int64).reshape(-1, 2)
+    return _score_list(df.d2, s[:, 0].copy(), s[:, 1].copy(), o[:, 0].copy(), o[:, 1].copy(),
+                       df.pad, df.cap2, int(k))
+
+
+def _gather(df: DistanceField, samples: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(N, S) capped squared distances at integer positions (numpy)."""
+    hp, wp = df.d2.shape
+    x = samples[None, :, 0] + offsets[:, None, 0] + df.pad
+    y = samples[None, :, 1] + offsets[:, None, 1] + df.pad
+    inb = (x >= 0) & (x < wp) & (y >= 0) & (y < hp)
+    val = np.full(x.shape, df.cap2, np.int64)
+    val[inb] = df.d2[y[inb], x[inb]]
+    return val
+
+
+def score_offsets_reference(df: DistanceField, samples: np.ndarray, offsets: np.ndarray, k: int):
+    """Plain numpy twin of :func:`score_offsets` (np.partition per offset), for tests."""
+    samples = np.asarray(samples, np.int64)
+    offsets = np.asarray(offsets, np.int64).reshape(-1, 2)
+    h2 = np.empty(len(offsets), np.int64)
+    tt = np.empty(len(offsets), np.int64)
+    for i0 in range(0, len(offsets), 256):
+        val = _gather(df, samples, offsets[i0:i0 + 256])
+        part = np.partition(val, k - 1, axis=1)[:, :k]
+        h2[i0:i0 + 256] = part.max(axis=1)
+        tt[i0:i0 + 256] = part.sum(axis=1)
+    return h2, tt
+
+
+def _thr2(h2: int, margin: float, cap2: int) -> int:
+    return min(cap2, int(math.floor((math.sqrt(h2) + margin) ** 2 + 1e-9)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _thr2_nb(h2, margin, cap2):
+    t = int(np.floor((np.sqrt(h2) + margin) ** 2 + 1e-9))
+    return min(cap2, t)
+
+
+@numba.njit(cache=True, nogil=True)
+def _key_less(K, i, j):
+    for c in range(5):
+        if K[i, c] != K[j, c]:
+            return K[i, c] < K[j, c]
+    return False
+
+
+@numba.njit(cache=True, nogil=True)
+def _heap_push(K, size, h2, tt, v, u, negl):
+    i = size
+    K[i, 0] = h2
+    K[i, 1] = tt
+    K[i, 2] = v
+    K[i, 3] = u
+    K[i, 4] = negl
+    while i > 0:
+        p = (i - 1) >> 1
+        if _key_less(K, i, p):
+            for c in range(5):
+                K[i, c], K[p, c] = K[p, c], K[i, c]
+            i = p
+        else:
+            break
+    return size + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _heap_pop(K, size, out):
+    for c in range(5):
+        out[c] = K[0, c]
+    size -= 1
+    if size > 0:
+        for c in range(5):
+            K[0, c] = K[size, c]
+        i = 0
+        while True:
+            a = 2 * i + 1
+            if a >= size:
+                break
+            m = a
+            if a + 1 < size and _key_less(K, a + 1, a):
+                m = a + 1
+            if _key_less(K, m, i):
+                for c in range(5):
+                    K[i, c], K[m, c] = K[m, c], K[i, c]
+                i = m
+            else:
+                break
+    return size
+
+
+@numba.njit(cache=True, nogil=True)
+def _bnb_kernel(E, levels, sx, sy, pad, cap2, k, umin, vmin, nu, nv, use_disc, gu, gv, r2,
+                seeds_u, seeds_v, margin, rho2, max_cands, max_evals):
+    hist = np.zeros(cap2 + 1, np.int64)
+    # Cells above the pyramid's top level are not scored: their box-min bound is ~0 anyway (a
+    # box much wider than the cap contains an edge for nearly every sample), so they inherit the
+    # parent's (valid) bound and are split straight away.
+    top_eval = E.shape[0] - 1
+    u_end = umin + nu
+    v_end = vmin + nv
+    evals = 0
+    # Incumbent from the seeds (exact scores): it fixes the pruning threshold from the start.
+    inc = cap2
+    inc_t = np.int64(1) << 62
+    inc_u = seeds_u[0]
+    inc_v = seeds_v[0]
+    for j in range(seeds_u.shape[0]):
+        a, b = _eval_cell(E, 0, sx, sy, seeds_u[j], seeds_v[j], pad, cap2, k, cap2, hist)
+        evals += 1
+        if a < inc or (a == inc and b < inc_t):
+            inc, inc_t, inc_u, inc_v = a, b, seeds_u[j], seeds_v[j]
+    t2 = _thr2_nb(inc, margin, cap2)
+
+    cap = 1024
+    K = np.empty((cap, 5), np.int64)
+    size = 0
+    if levels > top_eval:
+        a, b = 0, 0
+    else:
+        a, b = _eval_cell(E, levels, sx, sy, umin, vmin, pad, cap2, k, t2, hist)
+        evals += 1
+    if a >= 0:
+        size = _heap_push(K, size, a, b, vmin, umin, -levels)
+    cands = np.zeros((max_cands, 4), np.int64)
+    nc = 0
+    exact = True
+    top = np.empty(5, np.int64)
+    while size > 0:
+        size = _heap_pop(K, size, top)
+        h2 = top[0]
+        if h2 > t2:
+            break
+        v = top[2]
+        u = top[3]
+        lev = -top[4]
+        if lev == 0:
+            near = False
+            for c in range(nc):
+                du = u - cands[c, 0]
+                dv = v - cands[c, 1]
+                if du * du + dv * dv <= rho2:
+                    near = True
+                    break
+            if near:
+                continue
+            cands[nc, 0] = u
+            cands[nc, 1] = v
+            cands[nc, 2] = h2
+            cands[nc, 3] = top[1]
+            nc += 1
+            if nc == 1:
+                t2 = _thr2_nb(h2, margin, cap2)
+            if nc >= max_cands:
+                break
+            continue
+        side = 1 << lev
+        u1 = min(u + side, u_end) - 1
+        v1 = min(v + side, v_end) - 1
+        inside_basin = False
+        for c in range(nc):
+            du = max(abs(u - cands[c, 0]), abs(u1 - cands[c, 0]))
+            dv = max(abs(v - cands[c, 1]), abs(v1 - cands[c, 1]))
+            if du * du + dv * dv <= rho2:
+                inside_basin = True
+                break
+        if inside_basin:
+            continue
+        if size + 4 > cap:
+            K2 = np.empty((cap * 2, 5), np.int64)
+            K2[:size] = K[:size]
+            K = K2
+            cap *= 2
+        half = side >> 1
+        clev = lev - 1
+        for q in range(4):
+            cu = u + (q & 1) * half
+            cv = v + (q >> 1) * half
+            if cu >= u_end or cv >= v_end:
+                continue
+            if use_disc:
+                cu1 = min(cu + half, u_end) - 1
+                cv1 = min(cv + half, v_end) - 1
+                dx = max(cu - gu, 0.0, gu - cu1)
+                dy = max(cv - gv, 0.0, gv - cv1)
+                if dx * dx + dy * dy > r2:
+                    continue
+            if clev > top_eval:
+                size = _heap_push(K, size, h2, top[1], cv, cu, -clev)
+                continue
+            if evals >= max_evals:
+                exact = False
+                break
+            a, b = _eval_cell(E, clev, sx, sy, cu, cv, pad, cap2, k, t2, hist)
+            evals += 1
+            if a < 0:
+                continue
+            if clev == 0:
+                if a < inc or (a == inc and b < inc_t):
+                    inc, inc_t, inc_u, inc_v = a, b, cu, cv
+                t2 = min(t2, _thr2_nb(a, margin, cap2))
+                if a > t2:
+                    continue
+            size = _heap_push(K, size, a, b, cv, cu, -clev)
+        if not exact:
+            break
+    if nc == 0:
+        cands[0, 0] = inc_u
+        cands[0, 1] = inc_v
+        cands[0, 2] = inc
+        cands[0, 3] = inc_t
+        nc = 1
+    return cands[:nc].copy(), evals, exact
+
+
+def _top_level(cap: float) -> int:
+    """Highest pyramid level worth scoring: boxes up to ~2 caps wide."""
+    return int(math.ceil(math.log2(max(2.0, cap)))) + 1
+
+
+def _levels_for(win: SearchWindow) -> int:
+    side = max(win.nu, win.nv)
+    return max(0, int(math.ceil(math.log2(side)))) if side > 1 else 0
+
+
+def search_bnb(
+    df: DistanceField,
+    samples: np.ndarray,
+    win: SearchWindow,
+    k: int,
+    *,
+    seeds: np.ndarray | None = None,
+    margin: float = 2.0,
+    basin_radius: float = 4.0,
+    max_candidates: int = 3,
+    max_evaluations: int = 2_000_000,
+    pyramid: np.ndarray | None = None,
+):
+    """Exact best-first branch and bound over the window's integer offsets (numba kernel).
+
+    Parameters
+    ----------
+    df : DistanceField
+    samples : (S, 2) int
+        Integer sample positions (projection frame).
+    win : SearchWindow
+    k : int
+        Rank of the partial Hausdorff distance.
+    seeds : (M, 2) int, optional
+        Offsets scored first; the best sets the initial pruning threshold.
+    margin : float
+        Runner-up basins are searched up to this many px above the optimum.
+    basin_radius : float
+        Offsets within this distance of a found candidate are its basin.
+    max_candidates : int
+    max_evaluations : int
+        Work bound; when reached the search stops with ``exact = False``.
+    pyramid : ndarray, optional
+        A precomputed box-min pyramid of ``df.d2`` with enough levels.
+
+    Returns
+    -------
+    cands : (C, 4) int64
+        ``(u, v, h2, T)`` of each basin's best offset, in the total order of the objective.
+    evaluations : int
+    exact : bool
+    """
+    s = np.ascontiguousarray(samples, np.int64)
+    if not 1 <= k <= len(s):
+        raise ParameterError(f"k must be in 1..{len(s)}, got {k}")
+    levels = _levels_for(win)
+    top = min(levels, _top_level(df.cap))
+    if pyramid is not None and pyramid.shape[0] > top:
+        E = pyramid[: top + 1]
+    else:
+        E = _pyramid(df.d2, top, df.cap2)
+    if seeds is None or len(seeds) == 0:
+        seeds = np.array([[win.umin + win.nu // 2, win.vmin + win.nv // 2]])
+    seeds = np.asarray(seeds, np.int64).reshape(-1, 2)
+    ok = win.contains(seeds[:, 0], seeds[:, 1])
+    if not ok.any():
+        seeds = win.offsets()[:1] if win.radius is not None else np.array(
+            [[win.umin + win.nu // 2, win.vmin + win.nv // 2]])
+    else:
+        seeds = seeds[ok]
+    use_disc = win.radius is not None
+    r2 = float(win.radius) ** 2 if use_disc else 0.0
+    cands, evals, exact = _bnb_kernel(
+        E, levels, s[:, 0].copy(), s[:, 1].copy(), df.pad, df.cap2, int(k), win.umin, win.vmin, win.nu,
+        win.nv, use_disc, float(win.gu), float(win.gv), r2, seeds[:, 0].copy(),
+        seeds[:, 1].copy(), float(margin), float(basin_radius) ** 2, int(max_candidates),
+        int(max_evaluations))
+    return cands, int(evals), bool(exact)
+
+
+def search_exhaustive(
+    df: DistanceField,
+    samples: np.ndarray,
+    win: SearchWindow,
+    k: int,
+    *,
+    margin: float = 2.0,
+    basin_radius: float = 4.0,
+    max_candidates: int = 3,
+):
+    """Plain reference of :func:`search_bnb`: score every offset (numpy), same total order.
+
+    Returns ``(cands (C, 4), scores)`` where ``scores`` is ``(offsets (N, 2), h2 (N,), T (N,))``.
+    """
+    offs = win.offsets()
+    h2, tt = score_offsets_reference(df, samples, offs, k)
+    order = np.lexsort((offs[:, 0], offs[:, 1], tt, h2))
+    rho2 = basin_radius ** 2
+    cands: list[tuple[int, int, int, int]] = []
+    t2 = None
+    for i in order:  # greedy basin selection in the objective's order (stops after a few)
+        if t2 is not None and h2[i] > t2:
+            break
+        u, v = int(offs[i, 0]), int(offs[i, 1])
+        if any((u - c[0]) ** 2 + (v - c[1]) ** 2 <= rho2 for c in cands):
+            continue
+        cands.append((u, v, int(h2[i]), int(tt[i])))
+        if len(cands) == 1:
+            t2 = _thr2(int(h2[i]), margin, df.cap2)
+        if len(cands) >= max_candidates:
+            break
+    return np.array(cands, np.int64).reshape(-1, 4), (offs, h2, tt)
+
+
+# =============================================================================================
+# 2. Cursory matching with parallelograms
+# =============================================================================================
+
+def _quad_descriptors(q: np.ndarray):
+    """Side lengths (a, b), side directions mod pi (ta, tb) and centroids of quads (N, 4, 2)."""
+    e = np.roll(q, -1, axis=1) - q  # e0..e3
+    da = 0.5 * (e[:, 0] - e[:, 2])
+    db = 0.5 * (e[:, 1] - e[:, 3])
+    a = 0.5 * (np.linalg.norm(e[:, 0], axis=1) + np.linalg.norm(e[:, 2], axis=1))
+    b = 0.5 * (np.linalg.norm(e[:, 1], axis=1) + np.linalg.norm(e[:, 3], axis=1))
+    ta = np.mod(np.arctan2(da[:, 1], da[:, 0]), np.pi)
+    tb = np.mod(np.arctan2(db[:, 1], db[:, 0]), np.pi)
+    return a, b, ta, tb, q.mean(axis=1)
+
+
+def _dtheta(t1, t2):
+    d = np.abs(t1 - t2) % np.pi
+    return np.minimum(d, np.pi - d)
+
+
+def cursory_offsets(
+    parallelograms: np.ndarray,
+    quads: np.ndarray,
+    win: SearchWindow,
+    params: MatchParams = MatchParams(),
+    *,
+    max_pairs: int = 2_000_000,
+) -> np.ndarray:
+    """Offset seeds from image parallelograms matched to projected model quads.
+
+    Every pair (image parallelogram, model quad) whose side lengths agree within
+    ``match_cursory_side_tol`` and side directions within ``match_cursory_angle_tol_deg`` (in
+    either side correspondence) votes for the offset ``centroid(image) - centroid(model)``,
+    weighted by the smaller of its two agreements (the paper's min rule for "and"). Votes are
+    binned at ``match_cursory_bin_px`` over the window, smoothed, and the strongest local maxima
+    are returned.
+
+    Parameters
+    ----------
+    parallelograms : (P, 4, 2)
+        Image parallelograms (tile frame).
+    quads : (Q, 4, 2)
+        Visible model quads in the projection frame (:attr:`ModelEdges.quads`).
+    win : SearchWindow
+    params : MatchParams
+
+    Returns
+    -------
+    (M, 2) int64
+        Seed offsets, strongest first (possibly empty).
+    """
+    par = np.asarray(parallelograms, float).reshape(-1, 4, 2)
+    if len(par) == 0 or len(quads) == 0:
+        return np.zeros((0, 2), np.int64)
+    # Bound the pair count: keep the largest shapes (they carry the most evidence).
+    if len(par) * len(quads) > max_pairs:
+        keep = max(1, int(max_pairs // max(1, len(quads))))
+        ar = np.abs(np.cross(par[:, 1] - par[:, 0], par[:, 3] - par[:, 0]))
+        par = par[np.argsort(-ar)[:keep]]
+    ia, ib, ita, itb, ic = _quad_descriptors(par)
+    ma, mb, mta, mtb, mc = _quad_descriptors(np.asarray(quads, float))
+    tol, atol = params.match_cursory_side_tol, math.radians(params.match_cursory_angle_tol_deg)
+
+    def agreement(a1, b1, t1, s1, a2, b2, t2, s2):
+        side = np.maximum(np.abs(a1 - a2) / np.maximum(np.maximum(a1, a2), 1e-9),
+                          np.abs(b1 - b2) / np.maximum(np.maximum(b1, b2), 1e-9))
+        ang = np.maximum(_dtheta(t1, t2), _dtheta(s1, s2))
+        return np.minimum(1 - side / tol, 1 - ang / atol)
+
+    w1 = agreement(ia[:, None], ib[:, None], ita[:, None], itb[:, None], ma[None], mb[None],
+                   mta[None], mtb[None])
+    w2 = agreement(ia[:, None], ib[:, None], ita[:, None], itb[:, None], mb[None], ma[None],
+                   mtb[None], mta[None])
+    w = np.maximum(w1, w2)
+    pi, qi = np.nonzero(w > 0)
+    if len(pi) == 0:
+        return np.zeros((0, 2), np.int64)
+    off = ic[pi] - mc[qi]
+    wt = w[pi, qi]
+    ok = win.contains(np.rint(off[:, 0]), np.rint(off[:, 1]))
+    off, wt = off[ok], wt[ok]
+    if len(off) == 0:
+        return np.zeros((0, 2), np.int64)
+    bs = params.match_cursory_bin_px
+    nbx = int(math.ceil(win.nu / bs)) + 1
+    nby = int(math.ceil(win.nv / bs)) + 1
+    bx = np.clip(((off[:, 0] - win.umin) / bs).astype(np.int64), 0, nbx - 1)
+    by = np.clip(((off[:, 1] - win.vmin) / bs).astype(np.int64), 0, nby - 1)
+    hist = np.bincount(by * nbx + bx, weights=wt, minlength=nbx * nby).reshape(nby, nbx)
+    hist = cv2.GaussianBlur(hist.astype(np.float32), (0, 0), 1.0)
+    peak = (hist >= cv2.dilate(hist, np.ones((3, 3), np.uint8))) & (hist > 1e-6)
+    py, px = np.nonzero(peak)
+    order = np.argsort(-hist[py, px], kind="stable")[: params.match_cursory_peaks]
+    su = win.umin + (px[order] + 0.5) * bs
+    sv = win.vmin + (py[order] + 0.5) * bs
+    return np.column_stack([np.rint(su), np.rint(sv)]).astype(np.int64)
+
+
+# =============================================================================================
+# 4. Sub-pixel refinement
+# =============================================================================================
+
+def _bilinear_values(df: DistanceField, pts: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+    """(M, N) capped bilinear DT at ``pts + offset`` for each offset (float32)."""
+    mx = (pts[None, :, 0] + offsets[:, None, 0] + df.pad).astype(np.float32)
+    my = (pts[None, :, 1] + offsets[:, None, 1] + df.pad).astype(np.float32)
+    return cv2.remap(df.d, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                     borderValue=float(df.cap))
+
+
+def _surrogate(df, pts, offsets, kk):
+    vals = _bilinear_values(df, pts, offsets)
+    part = np.partition(vals, kk - 1, axis=1)[:, :kk]
+    return part.mean(axis=1), part.max(axis=1)
+
+
+def refine_subpixel(
+    df: DistanceField, pts: np.ndarray, center: tuple[float, float], kk: int
+) -> tuple[float, float, float]:
+    """Sub-pixel offset near an integer optimum: quadratic fit of a smooth surrogate.
+
+    The surrogate is the trimmed mean (the ``kk`` smallest) of bilinearly interpolated DT values
+    of the sub-pixel samples ``pts``; it is evaluated on a 5 x 5 grid at 0.5 px around ``center``,
+    fitted by a quadratic whose minimum (clamped to the grid) is the first estimate, then once more
+    on a 0.25 px grid around it.
+
+    Returns
+    -------
+    (u0, v0, distance_px)
+        ``distance_px`` is the kk-th smallest bilinear DT value at the refined offset.
+    """
+    cu, cv = float(center[0]), float(center[1])
+    g = np.arange(-2, 3, dtype=float)
+    gx, gy = np.meshgrid(g, g)
+    gx, gy = gx.ravel(), gy.ravel()
+    A = np.column_stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy])
+    for step in (0.5, 0.25):
+        offs = np.column_stack([cu + step * gx, cv + step * gy])
+        f, _ = _surrogate(df, pts, offs, kk)
+        coef, *_ = np.linalg.lstsq(A, f.astype(np.float64), rcond=None)
+        _, b, c, d, e, ff = coef
+        H = np.array([[2 * d, e], [e, 2 * ff]])
+        best = int(np.argmin(f))
+        dx, dy = gx[best], gy[best]
+        if np.linalg.det(H) > 1e-12 and H[0, 0] > 0:
+            sol = -np.linalg.solve(H, [b, c])
+            if np.all(np.abs(sol) <= 2.0):
+                dx, dy = sol
+        cu, cv = cu + step * dx, cv + step * dy
+    _, kth = _surrogate(df, pts, np.array([[cu, cv]]), kk)
+    return cu, cv, float(kth[0])
+
+
+# =============================================================================================
+# The whole match
+# =============================================================================================
+
+def _ms(t0: float) -> float:
+    return (time.perf_counter() - t0) * 1e3
+
+
+def match_edges(
+    edge_mask: np.ndarray,
+    model: CityModel,
+    camera: SimpleCamera,
+    *,
+    has_guess: bool,
+    search_radius_px: float | None,
+    params: MatchParams = MatchParams(),
+    parallelograms: np.ndarray | None = None,
+    timings: dict | None = None,
+) -> MatchResult:
+    """Find ``(u0, v0)`` matching the projected model edges to an image edge map.
+
+    Parameters
+    ----------
+    edge_mask : (H, W) bool
+        Image edges (e.g. :attr:`pipeline.edges.EdgeMap.mask`).
+    model : CityModel
+    camera : SimpleCamera
+        Focal length and projection centre; with ``has_guess`` its ``u0, v0`` are the guess.
+    has_guess : bool
+        Search within ``search_radius_px`` of ``(camera.u0, camera.v0)``; otherwise every offset
+        where the model projection overlaps the tile.
+    search_radius_px : float or None
+        Default 64 px (with a guess).
+    params : MatchParams
+    parallelograms : (P, 4, 2), optional
+        Image parallelograms for the cursory step (used when ``match_use_parallelograms``).
+    timings : dict, optional
+        Receives stage times in ms (``model_edges``, ``distance``, ``cursory``, ``search``,
+        ``refine``, ``match``).
+
+    Returns
+    -------
+    MatchResult
+
+    Raises
+    ------
+    NoMatchError
+        (an :class:`~pipeline.errors.InputError`) when the edge map is empty or no model edge
+        can come into view.
+    ParameterError, CameraError
+        On malformed inputs.
+    """
+    t_all = time.perf_counter()
+    tm = timings if timings is not None else {}
+    mask = np.asarray(edge_mask)
+    if mask.ndim != 2 or mask.shape[0] < 1 or mask.shape[1] < 1:
+        raise ParameterError(f"edge_mask must be a non-empty 2-D array, got shape {mask.shape}")
+    mask = mask.astype(bool, copy=False)
+    if not mask.any():
+        raise NoMatchError("the image has no edges to match against (empty edge map)")
+    if not isinstance(model, CityModel) or not model.faces:
+        raise NoMatchError("the model has no faces to match")
+    for name, val in (("u0", camera.u0), ("v0", camera.v0)):
+        if not math.isfinite(val):
+            raise CameraError(f"camera.{name} must be finite")
+    if has_guess:
+        radius = DEFAULT_SEARCH_RADIUS_PX if search_radius_px is None else float(search_radius_px)
+        if not (0 <= radius <= MAX_SEARCH_RADIUS_PX) or not math.isfinite(radius):
+            raise CameraError(f"search_radius_px must be in [0, {MAX_SEARCH_RADIUS_PX:g}], "
+                              f"got {search_radius_px!r}")
+    else:
+        radius = None
+    hgt, wid = mask.shape
+    cap = params.match_max_distance_px
+    pad = int(math.ceil(cap)) + 1
+
+    # 1. model edges (projection frame), only the part that can come into view.
+    t0 = time.perf_counter()
+    region = None
+    if has_guess:
+        gu, gv = camera.u0, camera.v0
+        region = (-pad - (gu + radius) - 1, -pad - (gv + radius) - 1,
+                  wid - 1 + pad - (gu - radius) + 1, hgt - 1 + pad - (gv - radius) + 1)
+    me = model_edge_samples(model, camera, params, region=region)
+    vis = me.visible
+    uv = me.uv[vis]
+    if len(uv) < params.match_min_samples:
+        raise NoMatchError(
+            f"only {len(uv)} visible model-edge samples could come into view "
+            f"(at least {params.match_min_samples} needed): the model does not project onto the "
+            "tile within the search window")
+    si = np.rint(uv).astype(np.int64)
+    win = search_window(si, (hgt, wid), guess=(camera.u0, camera.v0) if has_guess else None,
+                        radius=radius)
+    # Keep only samples that can enter the padded tile for some offset of the window; the others
+    # are at the cap for every offset.
+    reach = ((si[:, 0] + win.umin + win.nu - 1 >= -pad) & (si[:, 0] + win.umin <= wid - 1 + pad)
+             & (si[:, 1] + win.vmin + win.nv - 1 >= -pad) & (si[:, 1] + win.vmin <= hgt - 1 + pad))
+    uv, si, sedge = uv[reach], si[reach], me.edge[vis][reach]
+    # Deduplicate integer positions (overlapping edges, shared endpoints); raster order keeps
+    # the DT lookups cache-friendly.
+    lo = si.min(axis=0)
+    span = si.max(axis=0) - lo + 1
+    keys = np.unique((si[:, 1] - lo[1]) * span[0] + (si[:, 0] - lo[0]))
+    samples = np.column_stack([keys % span[0] + lo[0], keys // span[0] + lo[1]]).astype(np.int64)
+    if len(samples) > params.match_max_samples:
+        samples = samples[np.linspace(0, len(samples) - 1, params.match_max_samples).astype(np.int64)]
+    n_view = _view_count(samples, (hgt, wid), win)
+    if n_view < params.match_min_samples:
+        raise NoMatchError(
+            f"at most {n_view} visible model-edge samples fall inside the tile over the search "
+            f"window (at least {params.match_min_samples} needed)")
+    k = max(1, min(len(samples), int(math.ceil(params.match_rank_fraction * n_view))))
+    edges_used = int(len(np.unique(sedge)))
+    tm["model_edges"] = _ms(t0)
+
+    # 3a. distance transform
+    t0 = time.perf_counter()
+    df = distance_field(mask, cap)
+    tm["distance"] = _ms(t0)
+
+    # 2. cursory seeds
+    t0 = time.perf_counter()
+    seeds = []
+    if has_guess:
+        seeds.append([round(camera.u0), round(camera.v0)])
+    if (params.match_use_parallelograms and parallelograms is not None
+            and len(np.asarray(parallelograms)) > 0):
+        cs = cursory_offsets(np.asarray(parallelograms, float), me.quads, win, params)
+        if len(cs):
+            # Best exact score in each peak's bin neighbourhood: a tighter incumbent.
+            r = int(math.ceil(params.match_cursory_bin_px))
+            d = np.arange(-r, r + 1)
+            du, dv = np.meshgrid(d, d)
+            cand = (cs[:, None, :] + np.column_stack([du.ravel(), dv.ravel()])[None]).reshape(-1, 2)
+            cand = cand[win.contains(cand[:, 0], cand[:, 1])]
+            if len(cand):
+                h2, tt = score_offsets(df, samples, cand, k)
+                seeds.extend(cand[np.lexsort((tt, h2))[:4]].tolist())
+    tm["cursory"] = _ms(t0)
+
+    # 3b. exact search
+    t0 = time.perf_counter()
+    cands, evals, exact = search_bnb(
+        df, samples, win, k, seeds=np.array(seeds, np.int64).reshape(-1, 2),
+        margin=params.match_confidence_margin_px, basin_radius=params.match_basin_radius_px,
+        max_candidates=max(2, params.match_candidates),
+        max_evaluations=params.match_max_evaluations)
+    tm["search"] = _ms(t0)
+
+    # 4. sub-pixel refinement and confidence
+    t0 = time.perf_counter()
+    h = np.sqrt(cands[:, 2].astype(float))
+    h1 = float(h[0])
+    h2nd = float(h[1]) if len(h) > 1 else h1 + params.match_confidence_margin_px
+    sep = np.clip((h2nd - h1) / params.match_confidence_margin_px, 0.0, 1.0)
+    quality = np.clip(1.0 - h1 / cap, 0.0, 1.0)
+    confidence = float(sep * quality) if exact or len(h) > 1 else float(0.5 * sep * quality)
+    # sub-pixel samples (not deduplicated) and the matching rank
+    kk = max(1, min(len(uv), int(round(k * len(uv) / len(samples)))))
+    out = []
+    for u, v, hh2, _ in cands[: params.match_candidates]:
+        if params.match_subpixel:
+            ru, rv, dist = refine_subpixel(df, uv, (float(u), float(v)), kk)
+        else:
+            ru, rv, dist = float(u), float(v), math.sqrt(float(hh2))
+        out.append((float(ru), float(rv), float(dist)))
+    tm["refine"] = _ms(t0)
+    tm["match"] = _ms(t_all)
+    return MatchResult(
+        u0=out[0][0], v0=out[0][1], distance_px=out[0][2], confidence=confidence,
+        candidates=out, buildings=len(model.buildings), faces=len(model.faces),
+        edges_used=edges_used, exact=bool(exact), offsets_evaluated=int(evals))
+
+
+def match_image(
+    intensity: np.ndarray,
+    model: CityModel,
+    camera: SimpleCamera,
+    *,
+    has_guess: bool,
+    search_radius_px: float | None,
+    params: MatchParams = MatchParams(),
+    edge_params=None,
+    timings: dict | None = None,
+    progress: Callable[[str, float], None] | None = None,
+    feature_params: Sequence | None = None,
+) -> MatchResult:
+    """Detect edges (and, for the cursory step, parallelograms) in an image, then match.
+
+    Parameters
+    ----------
+    intensity : (H, W) float
+        Grey levels on a 0..255 scale.
+    model, camera, has_guess, search_radius_px, params
+        As in :func:`match_edges`.
+    edge_params : pipeline.edges.EdgeParams, optional
+    timings : dict, optional
+        Receives ``edges`` (and ``lines``, ``shapes`` when the cursory step runs) plus the
+        stages of :func:`match_edges`, in ms.
+    progress : callable, optional
+        ``progress(stage, fraction)`` for the job queue.
+    feature_params : sequence, optional
+        Instances of the line and shape stage parameter classes (tracking, line, shape ...)
+        for the cursory step; defaults otherwise.
+    """
+    from .edges import EdgeParams, detect_edges  # local: keeps the matcher importable alone
+
+    report = progress or (lambda stage, fraction: None)
+    tm = timings if timings is not None else {}
+    t_all = time.perf_counter()
+    ep = edge_params if edge_params is not None else EdgeParams()
+    report("edges", 0.0)
+    t0 = time.perf_counter()
+    em = detect_edges(intensity, ep)
+    tm["edges"] = _ms(t0)
+    radius = search_radius_px if search_radius_px is not None else DEFAULT_SEARCH_RADIUS_PX
+    para = None
+    if params.match_use_parallelograms and (
+            not has_guess or radius > params.match_cursory_min_radius_px):
+        para = _parallelograms(intensity, ep, feature_params, tm, report)
+    report("match", 0.6)
+    res = match_edges(em.mask, model, camera, has_guess=has_guess,
+                      search_radius_px=search_radius_px, params=params, parallelograms=para,
+                      timings=tm)
+    tm["total"] = _ms(t_all)
+    report("done", 1.0)
+    return res
+
+
+def _parallelograms(intensity, edge_params, feature_params, tm, report):
+    """Image parallelograms (P, 4, 2) from the line and shape extractor."""
+    from .lines import detect_lines
+    from .shapes import organise
+
+    fp = list(feature_params or [])
+    line_p = [p for p in fp if type(p).__name__ in ("TrackingParams", "LineParams")]
+    shape_p = [p for p in fp if p not in line_p]
+    report("lines", 0.2)
+    lt: dict = {}
+    lines = detect_lines(intensity, edge_params, *line_p, timings=lt)
+    tm["lines"] = lt.get("edges", 0.0) + lt.get("lines", 0.0)
+    report("shapes", 0.4)
+    t0 = time.perf_counter()
+    shapes = organise(lines, *shape_p, image_shape=np.asarray(intensity).shape)
+    tm["shapes"] = _ms(t0)
+    return np.asarray(shapes.parallelograms.vertices, float).reshape(-1, 4, 2)

@@ -1,0 +1,375 @@
+"""Tests of pipeline.matching: exact branch and bound, hidden lines, partial HD, sub-pixel, errors."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from pipeline import matching as M
+from pipeline.camera import SimpleCamera
+from pipeline.errors import CameraError, InputError, ParameterError
+from pipeline.model_build import box_building, model_from_buildings
+
+F = 9657.0  # ADS40 focal length in px
+ALT = 2000.0  # flying height, m
+
+
+# ---------------------------------------------------------------------------------------------
+# helpers
+# ---------------------------------------------------------------------------------------------
+
+def random_boxes(rng, n, tile=512, margin=40.0):
+    """``n`` random boxes whose projection fits in a ``tile`` px square with ``margin``."""
+    extent = (tile - 2 * margin) * ALT / F - 20.0  # metres, leaving room for size and lean
+    blds = []
+    for i in range(n):
+        x, y = rng.uniform(0, extent, 2)
+        size = (rng.uniform(5, 14), rng.uniform(5, 14), rng.uniform(4, 30))
+        blds.append(box_building((x, y, 0.0), size, f"b{i}", yaw_deg=rng.uniform(0, 90)))
+    return model_from_buildings(blds)
+
+
+def placed_camera(model, tile=(512, 512), margin=30.0, nadir=(-250.0, 60.0), frac=(0.37, 0.61)):
+    """A camera whose projection puts the model's projected bbox at ``margin`` px in the tile."""
+    cam = SimpleCamera(F, (nadir[0], nadir[1], ALT))
+    tris, _ = model.triangles()
+    uv, _ = cam.project(tris.reshape(-1, 3))
+    u0 = margin - uv[:, 0].min() + frac[0]
+    v0 = margin - uv[:, 1].min() + frac[1]
+    return cam.with_offset(u0, v0)
+
+
+def edge_image(model, cam, shape, params=M.MatchParams(), keep=None):
+    """Edge mask: the visible model-edge samples at the camera's offset, rounded to pixels."""
+    me = M.model_edge_samples(model, cam, params)
+    uv = me.uv[me.visible]
+    if keep is not None:
+        uv = uv[keep(me.edge[me.visible])]
+    p = np.rint(uv + [cam.u0, cam.v0]).astype(int)
+    ok = (p[:, 0] >= 0) & (p[:, 0] < shape[1]) & (p[:, 1] >= 0) & (p[:, 1] < shape[0])
+    mask = np.zeros(shape, bool)
+    mask[p[ok, 1], p[ok, 0]] = True
+    return mask
+
+
+def add_clutter(rng, mask, n_lines, length=25, n_dots=0):
+    import cv2
+
+    m = mask.astype(np.uint8)
+    h, w = mask.shape
+    for _ in range(n_lines):
+        x, y = rng.uniform(0, w), rng.uniform(0, h)
+        a = rng.uniform(0, np.pi)
+        L = rng.uniform(0.3, 1) * length
+        cv2.line(m, (int(x), int(y)), (int(x + L * np.cos(a)), int(y + L * np.sin(a))), 1, 1)
+    if n_dots:
+        m[rng.integers(0, h, n_dots), rng.integers(0, w, n_dots)] = 1
+    return m.astype(bool)
+
+
+# ---------------------------------------------------------------------------------------------
+# distance field, pyramid, scoring kernel
+# ---------------------------------------------------------------------------------------------
+
+def test_distance_field_is_exact_squared_edt_on_the_padded_tile():
+    rng = np.random.default_rng(11)
+    mask = rng.random((37, 53)) < 0.01
+    mask[5, 7] = True
+    df = M.distance_field(mask, 6.5)
+    assert df.pad == 8 and df.cap2 == 42
+    big = np.zeros(df.d2.shape, bool)
+    big[df.pad:-df.pad, df.pad:-df.pad] = mask
+    ref = ndimage.distance_transform_edt(~big) ** 2
+    np.testing.assert_array_equal(df.d2, np.minimum(np.rint(ref), 42))
+    np.testing.assert_allclose(df.d, np.minimum(np.sqrt(ref), 6.5), atol=1e-5)
+    # beyond the padding everything is farther than the cap
+    assert (df.d2[0] == 42).all() and (df.d2[:, -1] == 42).all()
+
+
+def test_box_min_pyramid_matches_brute_force():
+    rng = np.random.default_rng(12)
+    d2 = rng.integers(0, 50, (23, 31)).astype(np.uint16)
+    E = M._pyramid(d2, 4, 49)
+    big = np.full((23 + 16, 31 + 16), 49, np.uint16)
+    big[:23, :31] = d2
+    for lev in range(5):
+        s = 1 << lev
+        ref = np.array([[big[y:y + s, x:x + s].min() for x in range(31)] for y in range(23)])
+        np.testing.assert_array_equal(E[lev], ref)
+
+
+def test_score_kernel_equals_numpy_reference():
+    rng = np.random.default_rng(13)
+    mask = rng.random((60, 80)) < 0.02
+    df = M.distance_field(mask, 9.0)
+    samples = rng.integers(-30, 110, (400, 2))
+    offsets = rng.integers(-60, 60, (300, 2))
+    for k in (1, 57, 300, 400):
+        h2, tt = M.score_offsets(df, samples, offsets, k)
+        r2, rt = M.score_offsets_reference(df, samples, offsets, k)
+        np.testing.assert_array_equal(h2, r2)
+        np.testing.assert_array_equal(tt, rt)
+
+
+# ---------------------------------------------------------------------------------------------
+# branch and bound == exhaustive
+# ---------------------------------------------------------------------------------------------
+
+def _random_case(rng):
+    import cv2
+
+    h, w = int(rng.integers(60, 110)), int(rng.integers(60, 110))
+    m = np.zeros((h, w), np.uint8)
+    segs = rng.uniform(0, 1, (int(rng.integers(4, 12)), 4)) * [w, h, w, h]
+    for x0, y0, x1, y1 in segs:
+        cv2.line(m, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
+    m[rng.integers(0, h, 20), rng.integers(0, w, 20)] = 1
+    # samples: the same segments (a subset), shifted by an unknown offset, plus junk
+    true = rng.integers(-15, 16, 2)
+    pts = []
+    for x0, y0, x1, y1 in segs[: max(2, len(segs) - 3)]:
+        n = int(max(2, math.hypot(x1 - x0, y1 - y0)))
+        t = np.linspace(0, 1, n)
+        pts.append(np.column_stack([x0 + t * (x1 - x0), y0 + t * (y1 - y0)]))
+    pts = np.concatenate(pts + [rng.uniform(0, 1, (30, 2)) * [w, h]])
+    samples = np.unique(np.rint(pts - true).astype(np.int64), axis=0)
+    return m.astype(bool), samples, true
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_branch_and_bound_equals_exhaustive(seed):
+    rng = np.random.default_rng(100 + seed)
+    mask, samples, true = _random_case(rng)
+    df = M.distance_field(mask, float(rng.choice([5.0, 8.0, 12.5])))
+    frac = float(rng.choice([0.5, 0.75, 0.9, 1.0]))
+    k = max(1, int(math.ceil(frac * len(samples))))
+    margin = float(rng.choice([1.0, 2.0, 4.0]))
+    rho = float(rng.choice([2.0, 4.0]))
+    if seed % 2:
+        win = M.search_window(samples, mask.shape, guess=None, radius=None)  # whole tile
+    else:
+        g = true + rng.uniform(-6, 6, 2)
+        win = M.search_window(samples, mask.shape, guess=tuple(g), radius=float(rng.uniform(8, 30)))
+    ref, _ = M.search_exhaustive(df, samples, win, k, margin=margin, basin_radius=rho,
+                                 max_candidates=4)
+    got, evals, exact = M.search_bnb(df, samples, win, k, margin=margin, basin_radius=rho,
+                                     max_candidates=4)
+    assert exact
+    np.testing.assert_array_equal(got, ref)
+    assert evals < len(win.offsets())  # it did prune
+
+
+def test_branch_and_bound_work_bound_reports_inexact():
+    rng = np.random.default_rng(7)
+    mask, samples, _ = _random_case(rng)
+    df = M.distance_field(mask, 10.0)
+    win = M.search_window(samples, mask.shape, guess=None, radius=None)
+    k = int(0.75 * len(samples))
+    got, evals, exact = M.search_bnb(df, samples, win, k, max_evaluations=5)
+    assert not exact and evals <= 5 + 1 and len(got) >= 1
+
+
+# ---------------------------------------------------------------------------------------------
+# hidden lines
+# ---------------------------------------------------------------------------------------------
+
+def test_hidden_line_removal_removes_far_side_edges_of_a_box():
+    # A 20 x 20 x 40 m box ~300 m north-east of the nadir leans away from it: its north and east
+    # ground lines and its north-east corner are behind it; the south and west ones are seen.
+    model = model_from_buildings([box_building((300.0, 290.0, 0.0), (20.0, 20.0, 40.0), "A")])
+    cam = SimpleCamera(F, (0.0, 0.0, ALT))
+    me = M.model_edge_samples(model, cam, M.MatchParams())
+    seg = me.segments
+    assert len(seg) == 12  # roof 4 + ground 4 + vertical 4, each once
+
+    def frac_visible(sel):
+        assert sel.any()
+        return me.visible[np.isin(me.edge, np.flatnonzero(sel))].mean()
+
+    z0 = (seg[:, :, 2] == 0).all(axis=1)
+    z1 = (seg[:, :, 2] == 40).all(axis=1)
+    vertical = seg[:, 0, 2] != seg[:, 1, 2]
+    x, y = seg[:, :, 0], seg[:, :, 1]
+    far = (x == 320).all(axis=1) | (y == 310).all(axis=1)
+    near = (x == 300).all(axis=1) | (y == 290).all(axis=1)
+    ne = vertical & (x == 320).all(axis=1) & (y == 310).all(axis=1)
+    sw = vertical & (x == 300).all(axis=1) & (y == 290).all(axis=1)
+    assert frac_visible(z0 & far) < 0.05  # far ground lines hidden
+    assert frac_visible(ne) < 0.1  # the far corner hidden (but for its top end)
+    assert frac_visible(z0 & near) > 0.95  # near ground lines seen
+    assert frac_visible(sw) > 0.95
+    assert frac_visible(z1) > 0.95  # the roof outline is seen all round
+
+
+def test_hidden_line_removal_behind_a_taller_building():
+    # B (low) is directly behind tall A as seen from a camera to the west: B's west edges hide.
+    a = box_building((300.0, -10.0, 0.0), (10.0, 20.0, 60.0), "A")
+    b = box_building((312.0, -5.0, 0.0), (4.0, 10.0, 5.0), "B")
+    model = model_from_buildings([a, b])
+    cam = SimpleCamera(F, (0.0, 0.0, ALT))
+    me = M.model_edge_samples(model, cam, M.MatchParams())
+    fb = np.array([f.building for f in model.faces])
+    on_b = (me.edge_faces[me.edge] >= 0) & (fb[np.maximum(me.edge_faces[me.edge], 0)] == 1)
+    assert me.visible[on_b.any(axis=1)].mean() < 0.2
+    assert me.visible[~on_b.any(axis=1)].mean() > 0.6
+
+
+def test_coplanar_edges_are_dropped():
+    # Two boxes side by side with a common wall plane on the south and flush roofs: the shared
+    # vertical edge between the coplanar south walls and the roof seam are not image edges.
+    a = box_building((0.0, 0.0, 0.0), (10.0, 10.0, 10.0), "A")
+    b = box_building((10.0, 0.0, 0.0), (10.0, 10.0, 10.0), "B")
+    model = model_from_buildings([a, b])
+    cam = SimpleCamera(F, (-100.0, -100.0, ALT))
+    me = M.model_edge_samples(model, cam, M.MatchParams())
+    seam = (me.segments[:, :, 0] == 10.0).all(axis=1)
+    assert me.n_dropped_coplanar >= 3  # south seam, north seam, roof seam (and ground seam)
+    assert not (seam & (me.segments[:, 0, 2] != me.segments[:, 1, 2])).any()
+
+
+# ---------------------------------------------------------------------------------------------
+# whole match: sub-pixel, robustness, confidence
+# ---------------------------------------------------------------------------------------------
+
+def test_known_subpixel_shift_is_recovered():
+    rng = np.random.default_rng(21)
+    model = random_boxes(rng, 25)
+    for frac in ((0.37, 0.61), (0.85, 0.1), (0.5, 0.5)):
+        cam = placed_camera(model, (512, 512), frac=frac)
+        mask = edge_image(model, cam, (512, 512))
+        guess = cam.with_offset(cam.u0 + 23.4, cam.v0 - 31.7)
+        r = M.match_edges(mask, model, guess, has_guess=True, search_radius_px=64)
+        assert r.exact
+        assert abs(r.u0 - cam.u0) < 0.25 and abs(r.v0 - cam.v0) < 0.25, (r, cam)
+        assert r.distance_px < 1.0
+
+
+def test_partial_hausdorff_survives_clutter_and_occlusion_where_the_max_fails():
+    rng = np.random.default_rng(22)
+    model = random_boxes(rng, 25)
+    cam = placed_camera(model, (512, 512))
+    # 30 % of the model edges missing from the image (occluded by trees, low contrast ...)
+    me = M.model_edge_samples(model, cam, M.MatchParams())
+    lost = rng.random(len(me.segments)) < 0.3
+    mask = edge_image(model, cam, (512, 512), keep=lambda e: ~lost[e])
+    mask = add_clutter(rng, mask, 150, n_dots=400)
+    guess = cam.with_offset(cam.u0 - 35.0, cam.v0 + 28.0)
+    r = M.match_edges(mask, model, guess, has_guess=True, search_radius_px=64)
+    assert abs(r.u0 - cam.u0) < 1.0 and abs(r.v0 - cam.v0) < 1.0
+    # the plain (directed) Hausdorff distance: one missing edge dominates
+    r_max = M.match_edges(mask, model, guess, has_guess=True, search_radius_px=64,
+                          params=M.MatchParams(match_rank_fraction=1.0, match_subpixel=False))
+    assert math.hypot(r_max.u0 - cam.u0, r_max.v0 - cam.v0) > 1.5 or r_max.confidence < 0.1
+
+
+def test_confidence_high_when_clean_low_when_periodic():
+    rng = np.random.default_rng(23)
+    model = random_boxes(rng, 20)
+    cam = placed_camera(model, (512, 512))
+    mask = edge_image(model, cam, (512, 512))
+    r = M.match_edges(mask, model, cam.with_offset(cam.u0 + 10, cam.v0 + 5), has_guess=True,
+                      search_radius_px=40)
+    assert r.confidence > 0.8
+    # a regular grid of identical flat buildings larger than the tile: every period matches
+    blds = [box_building((x * 12.0, y * 12.0, 0.0), (6.0, 6.0, 0.5), f"g{x}_{y}")
+            for x in range(16) for y in range(16)]
+    grid = model_from_buildings(blds)
+    cam = SimpleCamera(F, (0.0, 0.0, 20000.0))  # near-orthographic: all cells look the same
+    tris, _ = grid.triangles()
+    uv, _ = cam.project(tris.reshape(-1, 3))
+    cam = cam.with_offset(-uv[:, 0].min() - 20.3, -uv[:, 1].min() - 20.7)
+    mask = edge_image(grid, cam, (40, 40))
+    period = 12.0 * F / 20000.0  # ~5.8 px
+    r = M.match_edges(mask, grid, cam.with_offset(cam.u0 + 1, cam.v0 - 1), has_guess=True,
+                      search_radius_px=3 * period,
+                      params=M.MatchParams(match_basin_radius_px=period / 2))
+    assert r.confidence < 0.3
+    assert len(r.candidates) >= 2
+
+
+def test_whole_tile_search_without_guess_is_exact_and_uses_parallelograms():
+    rng = np.random.default_rng(24)
+    model = random_boxes(rng, 20, 400)
+    cam = placed_camera(model, (400, 400))
+    mask = add_clutter(rng, edge_image(model, cam, (400, 400)), 60)
+    me = M.model_edge_samples(model, cam, M.MatchParams())
+    para = me.quads[: 20] + [cam.u0, cam.v0]  # the extractor would find some of the quads
+    blind = cam.with_offset(0.0, 0.0)
+    r = M.match_edges(mask, model, blind, has_guess=False, search_radius_px=None,
+                      parallelograms=para)
+    assert r.exact
+    assert abs(r.u0 - cam.u0) < 1.0 and abs(r.v0 - cam.v0) < 1.0
+    win = M.search_window(np.rint(me.uv[me.visible]), (400, 400), guess=None, radius=None)
+    assert r.offsets_evaluated < win.nu * win.nv / 20
+    # the cursory seeds alone point at the answer
+    seeds = M.cursory_offsets(para, me.quads, win)
+    assert np.hypot(*(seeds[0] - [cam.u0, cam.v0])) < 6
+
+
+def test_cursory_offsets_vote_for_the_shift():
+    rng = np.random.default_rng(25)
+    quads = rng.uniform(0, 300, (30, 1, 2)) + np.array([[0, 0], [20, 2], [22, 30], [2, 28]])
+    shift = np.array([-123.0, 47.0])
+    para = quads[rng.permutation(30)[:12]] + shift + rng.normal(0, 0.7, (12, 4, 2))
+    win = M.SearchWindow(-400, -400, 800, 800)
+    seeds = M.cursory_offsets(para, quads, win)
+    assert len(seeds) and np.hypot(*(seeds[0] - shift)) < 6
+
+
+def test_match_image_runs_edges_then_matches():
+    from pipeline.zbuffer import render_zbuffer
+
+    rng = np.random.default_rng(26)
+    model = random_boxes(rng, 15, 384)
+    cam = placed_camera(model, (384, 384))
+    zb = render_zbuffer(model, cam, (384, 384))
+    shade = rng.uniform(90, 240, len(model.faces)).astype(np.float32)
+    img = np.where(zb.face_id >= 0, shade[np.maximum(zb.face_id, 0)], 60.0).astype(np.float32)
+    img += rng.normal(0, 2.0, img.shape).astype(np.float32)
+    stages = []
+    tm: dict = {}
+    r = M.match_image(img, model, cam.with_offset(cam.u0 + 20, cam.v0 - 15), has_guess=True,
+                      search_radius_px=48, timings=tm, progress=lambda s, f: stages.append(s))
+    assert abs(r.u0 - cam.u0) < 1.0 and abs(r.v0 - cam.v0) < 1.0
+    assert {"edges", "model_edges", "search"} <= set(tm) and stages[0] == "edges"
+
+
+# ---------------------------------------------------------------------------------------------
+# bad inputs
+# ---------------------------------------------------------------------------------------------
+
+def test_bad_inputs_raise_clear_errors():
+    rng = np.random.default_rng(27)
+    model = random_boxes(rng, 5, 256)
+    cam = placed_camera(model, (256, 256))
+    mask = edge_image(model, cam, (256, 256))
+    with pytest.raises(InputError, match="no edges"):
+        M.match_edges(np.zeros((256, 256), bool), model, cam, has_guess=True, search_radius_px=10)
+    with pytest.raises(InputError, match="search radius|come into view"):
+        M.match_edges(mask, model, cam.with_offset(cam.u0 + 5000, cam.v0), has_guess=True,
+                      search_radius_px=64)
+    with pytest.raises(ParameterError):
+        M.match_edges(np.zeros(10, bool), model, cam, has_guess=True, search_radius_px=10)
+    with pytest.raises(CameraError):
+        M.match_edges(mask, model, cam, has_guess=True, search_radius_px=-1.0)
+    with pytest.raises(CameraError, match="above"):
+        M.match_edges(mask, model, SimpleCamera(F, (0.0, 0.0, 10.0)), has_guess=False,
+                      search_radius_px=None)
+    empty = model_from_buildings([])
+    with pytest.raises(InputError):
+        M.match_edges(mask, empty, cam, has_guess=False, search_radius_px=None)
+    assert issubclass(M.NoMatchError, InputError)
+
+
+def test_params_are_declared_and_prefixed():
+    from pipeline.params import describe_params, parse_params
+
+    desc = describe_params(M.MATCH_PARAM_CLASSES)
+    assert all(name.startswith("match_") for name in desc)
+    assert all(d["doc"] for d in desc.values())
+    (p,) = parse_params(M.MATCH_PARAM_CLASSES, {"match_rank_fraction": 0.8})
+    assert p.match_rank_fraction == 0.8
+    with pytest.raises(ParameterError):
+        parse_params(M.MATCH_PARAM_CLASSES, {"match_rank_fraction": 1.5})
