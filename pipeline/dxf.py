@@ -773,11 +773,15 @@ def _insert_tris(ins, lim: _Limits, depth: int, chain: tuple[str, ...]) -> list[
     if len(local) == 0:
         return []
     try:
+        cells = max(1, int(ins.dxf.get("row_count", 1))) * max(1, int(ins.dxf.get("column_count", 1)))
+    except (TypeError, ValueError):
+        cells = 1
+    lim.charge(len(local) * cells)  # before building a (possibly huge) MINSERT grid
+    try:
         mats = _insert_matrices(ins)
     except Exception:
         lim.skipped["INSERT (malformed)"] += 1
         return []
-    lim.charge(len(local) * len(mats))
     h = np.concatenate([local.reshape(-1, 3), np.ones((local.size // 3, 1))], axis=1)
     return [(h @ M)[:, :3].reshape(-1, 3, 3) for M in mats]
 
@@ -895,21 +899,33 @@ def load_dxf(
     names: list[str] = []
     tri_parts: list[np.ndarray] = []
     tri_b: list[np.ndarray] = []
+    n_raw = n_bad = 0
+
+    def good(t: np.ndarray) -> np.ndarray:
+        """Scale to metres and drop triangles with NaN / inf / absurd coordinates (counted)."""
+        nonlocal n_raw, n_bad
+        t = t * scale
+        with np.errstate(invalid="ignore"):
+            ok = (np.abs(t) <= p.max_abs_coord_m).all(axis=(1, 2))  # False for NaN too
+        n_raw += len(t)
+        n_bad += int((~ok).sum())
+        return t[ok]
+
     for name, ents in groups:
-        t = _container_tris(ents, lim, 0, ())
+        t = good(_container_tris(ents, lim, 0, ()))
         if len(t):
             tri_parts.append(t)
             tri_b.append(np.full(len(t), len(names), np.int64))
             names.append(name)
     if pooled:
-        t = _container_tris(pooled, lim, 0, ())
+        t = good(_container_tris(pooled, lim, 0, ()))
         if len(t):
-            comp = _triangle_components(t * scale, g.weld_tol_m)
+            comp = _triangle_components(t, g.weld_tol_m)
             label = pooled_layers[0] if len(pooled_layers) == 1 else "+".join(pooled_layers)
-            for k in range(int(comp.max()) + 1):
-                names.append(f"{label}#{k + 1}")
+            base = len(names)
+            names.extend(f"{label}#{k + 1}" for k in range(int(comp.max()) + 1))
             tri_parts.append(t)
-            tri_b.append(comp + (len(names) - int(comp.max()) - 1))
+            tri_b.append(comp + base)
 
     stats: dict = {
         "dxf_version": doc.dxfversion,
@@ -919,11 +935,19 @@ def load_dxf(
         "scale_to_m": scale,
         "recover_fixes": n_fixes,
         "recover_errors": n_errors,
+        "skipped": dict(lim.skipped),
+        "bad_index_faces": lim.bad_faces,
+        "dropped_bad_coords": n_bad,
     }
     if unit_note:
         stats["units_note"] = unit_note
-    all_types = counts + lim.block_entities
+    if n_raw and n_bad == n_raw:
+        raise ModelError(
+            f"every one of the {n_raw} faces has NaN, infinite or absurd coordinates "
+            f"(|x| > {p.max_abs_coord_m:g} m after units)"
+        )
     if not tri_parts:
+        all_types = counts + lim.block_entities
         found = ", ".join(f"{k} x{v}" for k, v in sorted(all_types.items())) or "no entities"
         acis = [k for k in all_types if k in ACIS_TYPES]
         why = (f"; {'/'.join(acis)} are ACIS solids, not meshable without an ACIS kernel"
@@ -932,23 +956,11 @@ def load_dxf(
             f"the DXF holds no 3D geometry Sideview can use: found {found}{why}. "
             f"Supported: {SUPPORTED}"
         )
-    tris = np.concatenate(tri_parts) * scale
-    tri_building = np.concatenate(tri_b)
-    finite = np.isfinite(tris).all(axis=(1, 2))
-    ok = finite & (np.abs(np.where(finite[:, None, None], tris, 0)) <= p.max_abs_coord_m).all(axis=(1, 2))
-    stats["dropped_bad_coords"] = int((~ok).sum())
-    if not ok.any():
-        raise ModelError(
-            f"every one of the {len(tris)} faces has NaN, infinite or absurd coordinates "
-            f"(|x| > {p.max_abs_coord_m:g} m after units)"
-        )
-    stats["skipped"] = dict(lim.skipped)
-    stats["bad_index_faces"] = lim.bad_faces
-    model = model_from_triangles(tris[ok], tri_building[ok], names, params=g, stats=stats)
+    model = model_from_triangles(
+        np.concatenate(tri_parts), np.concatenate(tri_b), names, params=g, stats=stats
+    )
     if not model.faces:
-        raise ModelError(
-            f"the DXF's {len(tris)} faces are all degenerate (zero area or collinear)"
-        )
+        raise ModelError(f"the DXF's {n_raw} faces are all degenerate (zero area or collinear)")
     return model
 
 

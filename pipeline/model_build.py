@@ -93,6 +93,12 @@ class GeometryParams:
         "point is at ground level (m)",
         ge=0,
     )
+    max_open_edge_frac: float = param(
+        0.05,
+        "a shell counts as closed (oriented by its signed volume) only if at most this fraction "
+        "of its edge length is open (used by one triangle); other shells use the heuristics",
+        ge=0, le=1,
+    )
     min_shell_volume_frac: float = param(
         1e-3,
         "a shell whose |signed volume| is below this fraction of its bounding-box volume encloses "
@@ -167,7 +173,7 @@ def _as_rings(polygon) -> list[np.ndarray]:
     for r in rings:
         if r.ndim != 2 or r.shape[1] != 3:
             raise ModelError(f"a polygon ring must be (k, 3) coordinates, got shape {r.shape}")
-        if len(r) > 1 and np.allclose(r[0], r[-1]):
+        if len(r) > 1 and np.abs(r[0] - r[-1]).max() <= 1e-9:  # absolute: rtol fails at 1e5 m
             r = r[:-1]  # a closed ring repeats its first vertex
         if not np.isfinite(r).all():
             raise ModelError("a polygon has NaN or infinite coordinates")
@@ -268,7 +274,7 @@ def prism_building(
     fp = np.asarray(footprint, float)
     if fp.ndim != 2 or fp.shape[1] != 2 or len(fp) < 3:
         raise ModelError(f"footprint must be (k>=3, 2), got shape {fp.shape}")
-    if len(fp) > 3 and np.allclose(fp[0], fp[-1]):
+    if len(fp) > 3 and np.abs(fp[0] - fp[-1]).max() <= 1e-9:
         fp = fp[:-1]
     if not (height > 0 and math.isfinite(height) and math.isfinite(z0)):
         raise ModelError(f"height must be finite and > 0, got {height}")
@@ -515,6 +521,17 @@ def orient_and_classify(
     box_vol = np.prod(np.maximum(smax - smin, 0.0), axis=1)
     closed = np.abs(svol) > p.min_shell_volume_frac * np.maximum(box_vol, 1e-300)
     closed &= box_vol > 0
+    # watertightness: open (once-used) edge length per shell; a couple of faces that happen to
+    # share an edge enclose a "volume" too, but their sign says nothing about outside
+    ea = ids.reshape(-1)
+    eb = ids[:, [1, 2, 0]].reshape(-1)
+    es = np.repeat(tri_shell, 3)
+    einv, ecnt = unique_rows(np.stack([es, np.minimum(ea, eb), np.maximum(ea, eb)], axis=1),
+                             return_counts=True)
+    elen = np.linalg.norm(tri_xyz[:, [1, 2, 0]] - tri_xyz, axis=2).reshape(-1)
+    open_len = np.bincount(es, weights=elen * (ecnt[einv] == 1), minlength=n_shell)
+    all_len = np.bincount(es, weights=elen, minlength=n_shell)
+    closed &= open_len <= p.max_open_edge_frac * np.maximum(all_len, 1e-300)
     shell_flip = closed & (svol < 0)
     n = n * np.where(shell_flip[shell], -1.0, 1.0)[:, None]
 
