@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import platform
 import sys
+import time
 from contextlib import asynccontextmanager
 from typing import Any
 
@@ -48,6 +49,26 @@ def _get_limiter() -> anyio.CapacityLimiter:
     if _limiter is None:
         _limiter = anyio.CapacityLimiter(get_settings().cpu_threads)
     return _limiter
+
+
+class Deadline:
+    """A progress callback that stops the pipeline at its next checkpoint once the budget is spent.
+
+    A Python thread cannot be killed, so the time budget is enforced twice: the client gets its 503
+    at once (the awaiting coroutine is cancelled), and the worker thread gives up at the pipeline's
+    next progress report instead of computing on for nobody.
+    """
+
+    def __init__(self, seconds: float):
+        self.seconds = seconds
+        self.expires = time.monotonic() + seconds
+
+    def __call__(self, stage: str, fraction: float) -> None:
+        if time.monotonic() > self.expires:
+            raise errors.ServiceUnavailable(
+                f"the computation exceeded its time budget of {self.seconds:g} s (at stage {stage!r}); "
+                "use the jobs API (POST /jobs/...) for large inputs"
+            )
 
 
 async def run_cpu(func, *args, **kwargs) -> Any:
@@ -150,9 +171,12 @@ async def _sync(request: Request, kind: str) -> Response:
     inputs = await read_inputs(request, need_model=kind != "features", need_camera=kind != "features")
     accept = request.headers.get("accept", "")
 
+    deadline = Deadline(get_settings().request_timeout_s)
+
     def job() -> tuple[bytes, str]:
         prep = work.prepare(kind, inputs.image, inputs.model, inputs.camera, inputs.params, accept=accept)
-        return work.execute(prep)
+        deadline("decode", 0.0)
+        return work.execute(prep, progress=deadline)
 
     body, media_type = await run_cpu(job)
     return Response(body, media_type=media_type)
