@@ -67,7 +67,7 @@ del _key, _h, _v, _sx, _sy
 class EdgeParams:
     """Parameters of the Canny stage."""
 
-    edge_sigma: float = param(1.0, "Gaussian smoothing sigma before the Sobel derivative, px",
+    edge_sigma: float = param(0.65, "Gaussian smoothing sigma before the Sobel derivative, px",
                               ge=0.0, le=10.0)
     edge_threshold_mode: str = param(
         "absolute",
@@ -76,9 +76,9 @@ class EdgeParams:
         "(affine-invariant in intensity)",
         choices=("absolute", "relative"),
     )
-    edge_low: float = param(2.0, "hysteresis low threshold on the gradient magnitude "
+    edge_low: float = param(3.0, "hysteresis low threshold on the gradient magnitude "
                                  "(grey levels/px, or noise multiples in relative mode)", gt=0.0)
-    edge_high: float = param(5.0, "hysteresis high threshold on the gradient magnitude "
+    edge_high: float = param(6.0, "hysteresis high threshold on the gradient magnitude "
                                   "(grey levels/px, or noise multiples in relative mode)", gt=0.0)
     edge_noise_floor: float = param(
         1e-3,

@@ -69,10 +69,10 @@ class LineParams:
     subpixel: bool = param(True, "refit on sub-pixel edge positions (parabola fit across the "
                                  "edge) instead of pixel centres")
     fuse: bool = param(True, "fuse neighbouring collinear segments (paper Figure 2)")
-    fuse_gap: float = param(6.0, "largest end-point gap bridged by fusion, px", ge=0.0)
+    fuse_gap: float = param(10.0, "largest end-point gap bridged by fusion, px", ge=0.0)
     fuse_angle_deg: float = param(4.0, "largest direction difference of fused segments, degrees",
                                   ge=0.0, le=45.0)
-    fuse_offset: float = param(1.5, "largest perpendicular offset between fused segments, px",
+    fuse_offset: float = param(2.0, "largest perpendicular offset between fused segments, px",
                                ge=0.0)
     fuse_max_rms: float = param(1.0, "a fused line set is kept only if its voters' RMS "
                                      "distance from the refit line is at most this, px", gt=0.0)

@@ -26,7 +26,8 @@ gentle arc. A step is therefore also a fault when its pixel lies more than ``max
 the total-least-squares line of the piece accepted so far (kept as running moments, O(1) a step).
 Faults are tolerated exactly as the paper says: buffered, and flushed into the piece as soon as an
 accepted step follows; after more than ``max_faults`` consecutive faults the buffer is abandoned,
-the piece ends at its last accepted pixel and a new piece starts there.
+the piece ends at its last accepted pixel and a new piece starts right after it (starting *at* it
+would tie the corner pixel of the old direction to the new piece and tilt its first fit).
 """
 from __future__ import annotations
 
@@ -72,7 +73,7 @@ class TrackingParams:
     min_chain_pixels: int = param(10, "tracked chains with fewer pixels are noise", ge=2)
     max_faults: int = param(2, "direction fault counter threshold C: more consecutive faulty "
                                "steps than this split the chain", ge=0)
-    max_deviation: float = param(1.0, "a step whose pixel lies farther than this (px) from the "
+    max_deviation: float = param(1.2, "a step whose pixel lies farther than this (px) from the "
                                       "least-squares line of the piece so far is a fault",
                                  gt=0.0)
     min_line_pixels: int = param(10, "straight pieces with fewer pixels do not support a line",
@@ -194,10 +195,58 @@ def _track_kernel(mask, labels, phase_tol, min_pixels, dirs, turn_order, start_o
             for i in range(nf):
                 xs[pos + nb + 1 + i] = fx[i]
                 ys[pos + nb + 1 + i] = fy[i]
+            _rotate_closed(xs, ys, pos, n, bx, by)
             pos += n
             n_chain += 1
             offsets[n_chain] = pos
     return xs[:pos].copy(), ys[:pos].copy(), offsets[: n_chain + 1].copy()
+
+
+#: Half-width (pixels) of the turning-angle estimate used to find a closed chain's sharpest corner.
+_CORNER_SPAN = 4
+
+
+@numba.njit(cache=True, nogil=True)
+def _rotate_closed(xs, ys, s, n, tmp_x, tmp_y):
+    """Rotate a closed chain xs[s:s+n] in place to start at its sharpest turn.
+
+    A closed contour (a roof outline) is tracked from its raster-first pixel, usually in the middle
+    of a side; left there, the direction filter would cut that side in two, and the shorter part
+    may fall under ``min_line_pixels``. Starting at the sharpest turn keeps every side whole.
+    """
+    k = _CORNER_SPAN
+    if n < 4 * k or max(abs(xs[s] - xs[s + n - 1]), abs(ys[s] - ys[s + n - 1])) > 1:
+        return
+    best = 0
+    best_cos = 2.0
+    for i in range(n):
+        a = i - k
+        if a < 0:
+            a += n
+        b = i + k
+        if b >= n:
+            b -= n
+        ax = float(xs[s + i] - xs[s + a])
+        ay = float(ys[s + i] - ys[s + a])
+        bx = float(xs[s + b] - xs[s + i])
+        by = float(ys[s + b] - ys[s + i])
+        den = math.sqrt((ax * ax + ay * ay) * (bx * bx + by * by))
+        if den > 0:
+            c = (ax * bx + ay * by) / den
+            if c < best_cos:
+                best_cos = c
+                best = i
+    if best == 0:
+        return
+    for i in range(n):
+        j = best + i
+        if j >= n:
+            j -= n
+        tmp_x[i] = xs[s + j]
+        tmp_y[i] = ys[s + j]
+    for i in range(n):
+        xs[s + i] = tmp_x[i]
+        ys[s + i] = tmp_y[i]
 
 
 def track_edges(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams = TrackingParams()
@@ -273,8 +322,22 @@ def track_reference(mask: np.ndarray, labels: np.ndarray, tracking: TrackingPara
             if back:
                 chain += [p for p, _ in grow(seed, (back[0][1] + 4) % 8)]
             if len(chain) >= tracking.min_chain_pixels:
-                chains.append(chain)
+                chains.append(_rotate_closed_reference(chain))
     return _chains_from_lists(chains, [0] * len(chains))
+
+
+def _rotate_closed_reference(chain):
+    n, k = len(chain), _CORNER_SPAN
+    if n < 4 * k or max(abs(chain[0][0] - chain[-1][0]), abs(chain[0][1] - chain[-1][1])) > 1:
+        return chain
+    p = np.array(chain, float)
+    a = p - np.roll(p, k, axis=0)
+    b = np.roll(p, -k, axis=0) - p
+    den = np.sqrt((a * a).sum(1) * (b * b).sum(1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = np.where(den > 0, (a * b).sum(1) / den, 2.0)
+    best = int(np.argmin(cos)) if cos.min() < 2.0 else 0
+    return chain[best:] + chain[:best]
 
 
 def _chains_from_lists(chains, codes) -> Chains:
@@ -286,6 +349,11 @@ def _chains_from_lists(chains, codes) -> Chains:
 
 
 # ------------------------------------------------------------------------- direction filter
+
+
+#: The deviation test starts once a piece has this many pixels: a line fitted to fewer pixels of a
+#: noisy edge (or of a corner's last pixels) is too unstable to judge the next one.
+_MIN_FIT_PIXELS = 5
 
 
 @numba.njit(cache=True, inline="always")
@@ -336,7 +404,7 @@ def _direction_kernel(xs, ys, offsets, max_faults, max_dev, min_pixels, code_of)
                 code = code_of[k]
                 new_codes = codes | (1 << code)
                 ok = _codes_ok(new_codes)
-                if ok and sw >= 3.0:
+                if ok and sw >= _MIN_FIT_PIXELS:
                     # distance of pixel i from the TLS line of the accepted pixels (moments
                     # about pixel `start` keep the sums small and exact)
                     mx = sx / sw
@@ -389,7 +457,7 @@ def _direction_kernel(xs, ys, offsets, max_faults, max_dev, min_pixels, code_of)
                 n_out += 1
             if not split:
                 break
-            start = last  # the direction really changed: a new piece starts at the last accepted
+            start = last + 1  # the direction really changed: a new piece starts after the last accepted
     return out_s[:n_out].copy(), out_e[:n_out].copy(), out_c[:n_out].copy()
 
 
@@ -418,7 +486,7 @@ def direction_filter(chains: Chains, tracking: TrackingParams = TrackingParams()
     Returns
     -------
     Chains
-        The straight pieces (consecutive pieces of one chain share their joint pixel), with the
+        The straight pieces (contiguous, non-overlapping runs of the chains), with the
         retained Table 1 codes of each as a bit mask.
     """
     s, e, c = _direction_kernel(chains.xs, chains.ys, chains.offsets, int(tracking.max_faults),
@@ -443,7 +511,7 @@ def direction_filter_reference(chains: Chains, tracking: TrackingParams = Tracki
                 code = int(_CODE_OF_STEP[(step[1] + 1) * 3 + step[0] + 1])
                 new = codes | {code}
                 ok = len(new) == 1 or (len(new) == 2 and sum(new) % 2 == 1)
-                if ok and len(accepted) >= 3:
+                if ok and len(accepted) >= _MIN_FIT_PIXELS:
                     a = np.array(accepted, float)
                     mu = a.mean(axis=0)
                     _, vec = np.linalg.eigh(np.cov((a - mu).T, bias=True))
@@ -465,7 +533,7 @@ def direction_filter_reference(chains: Chains, tracking: TrackingParams = Tracki
                 codes_out.append(sum(1 << c for c in codes))
             if not split:
                 break
-            start = last
+            start = last + 1
     return _chains_from_lists(pieces, codes_out)
 
 

@@ -1,0 +1,111 @@
+"""Tests of pipeline.edges: phase labelling, Canny geometry, validation."""
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.edges import (EdgeParams, detect_edges, label_phase, label_phase_reference,
+                            subpixel_positions)
+from pipeline.errors import InputError, ParameterError
+from pipeline.params import parse_params
+
+
+def test_label_phase_equals_arctan_reference():
+    rng = np.random.default_rng(0)
+    gx = rng.normal(size=200_000).astype(np.float32) * rng.choice([1e-3, 1.0, 1e3], 200_000)
+    gy = rng.normal(size=200_000).astype(np.float32) * rng.choice([1e-3, 1.0, 1e3], 200_000)
+    assert np.array_equal(label_phase(gx, gy), label_phase_reference(gx, gy))
+
+
+def test_label_phase_axes_and_diagonals():
+    # x right, y down: label k is the direction k * 45 degrees
+    ang = np.deg2rad(np.arange(8) * 45.0 + 10.0)
+    assert label_phase(np.cos(ang), np.sin(ang)).tolist() == list(range(8))
+    assert label_phase(np.float32(0), np.float32(0)) == 0
+
+
+def _rotated_rectangle(shape=(200, 240), centre=(121.3, 97.6), size=(120, 70), angle=23.0,
+                       lo=60.0, hi=180.0, ss=8):
+    """Supersampled anti-aliased rectangle, Gaussian-blurred: the true outline is known."""
+    h, w = shape
+    big = np.full((h * ss, w * ss), lo, np.float32)
+    box = cv2.boxPoints(((centre[0] * ss + (ss - 1) / 2, centre[1] * ss + (ss - 1) / 2),
+                         (size[0] * ss, size[1] * ss), angle))
+    cv2.fillPoly(big, [np.round(box).astype(np.int32)], hi)
+    img = cv2.resize(big, (w, h), interpolation=cv2.INTER_AREA)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    corners = cv2.boxPoints((centre, size, angle))
+    return img, corners
+
+
+def _dist_to_polygon(pts, corners):
+    d = np.full(len(pts), np.inf)
+    for a, b in zip(corners, np.roll(corners, -1, axis=0)):
+        ab = b - a
+        t = np.clip(((pts - a) @ ab) / (ab @ ab), 0, 1)
+        d = np.minimum(d, np.hypot(*(pts - a - t[:, None] * ab).T))
+    return d
+
+
+def test_edges_of_blurred_rotated_rectangle_on_outline():
+    img, corners = _rotated_rectangle()
+    em = detect_edges(img)
+    ys, xs = np.nonzero(em.mask)
+    d = _dist_to_polygon(np.column_stack([xs, ys]).astype(float), corners)
+    assert len(xs) > 0.9 * 2 * (120 + 70)  # the outline is found (nearly) completely
+    assert d.max() <= 1.0
+    sub = subpixel_positions(em, xs, ys)
+    ds = _dist_to_polygon(sub, corners)
+    assert np.median(ds) < 0.5 * np.median(d)  # sub-pixel positions are closer
+    assert np.median(ds) < 0.15
+    # thin: no 2x2 block of edge pixels
+    m = em.mask
+    blocks = m[:-1, :-1] & m[1:, :-1] & m[:-1, 1:] & m[1:, 1:]
+    assert blocks.sum() == 0
+    # labels: the gradient points from dark outside to the bright inside
+    g = np.column_stack([em.gx[ys, xs], em.gy[ys, xs]])
+    to_centre = np.array([121.3, 97.6]) - np.column_stack([xs, ys])
+    assert np.mean(np.einsum("ij,ij->i", g, to_centre) > 0) > 0.99
+
+
+def test_step_gradient_in_grey_levels_per_pixel():
+    img = np.zeros((40, 40), np.float32)
+    img[:, 20:] = 100.0
+    em = detect_edges(img, EdgeParams(edge_sigma=0.0))
+    # unsmoothed Sobel/8 of a step of 100 is 50 on the two columns beside it
+    assert em.magnitude[20, 19] == pytest.approx(50.0)
+    assert em.mask[5:35, 19:21].sum(axis=1).tolist() == [1] * 30
+    assert set(em.labels[em.mask].tolist()) == {0}
+
+
+def test_relative_thresholds_affine_invariant():
+    img, _ = _rotated_rectangle()
+    rng = np.random.default_rng(1)
+    img = img + rng.normal(0, 2.0, img.shape).astype(np.float32)
+    p = EdgeParams(edge_threshold_mode="relative", edge_low=3.0, edge_high=8.0)
+    a = detect_edges(img, p)
+    b = detect_edges(img * 0.05 + 1000.0, p)
+    assert abs(int(a.mask.sum()) - int(b.mask.sum())) <= 0.01 * a.mask.sum()
+    assert (a.mask & b.mask).sum() >= 0.99 * a.mask.sum()
+    assert b.high == pytest.approx(a.high * 0.05, rel=1e-3)
+
+
+@pytest.mark.parametrize("bad", [
+    np.zeros((10,), np.float32), np.zeros((0, 5), np.float32), np.zeros((5, 5, 3)),
+    np.array([[1.0, np.nan, 2.0]] * 3), np.array([["a"] * 4] * 4),
+])
+def test_bad_input_raises(bad):
+    with pytest.raises(InputError):
+        detect_edges(bad)
+
+
+def test_params_validation():
+    with pytest.raises(ParameterError):
+        parse_params([EdgeParams], {"edge_low": 9.0, "edge_high": 3.0})
+    with pytest.raises(ParameterError):
+        parse_params([EdgeParams], {"edge_threshold_mode": "quantile"})
+    (p,) = parse_params([EdgeParams], {"edge_sigma": 1})
+    assert p.edge_sigma == 1.0 and math.isclose(p.edge_low, 3.0)

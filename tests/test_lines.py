@@ -1,0 +1,167 @@
+"""Tests of pipeline.lines: Hough + refit accuracy, fusion, 16-bit contrast, invariance, input."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.edges import EdgeParams, detect_edges
+from pipeline.errors import InputError
+from pipeline.lines import (LINE_PARAM_CLASSES, LineParams, LineSegments, _Fitted, detect_lines,
+                            fuse_segments, hough_segments)
+from pipeline.params import parse_params
+from pipeline.tracking import TrackingParams, extract_chains
+
+
+def _step_edge(shape, p, q, lo=60.0, hi=160.0, blur=1.0, noise=0.0, seed=0, ss=8):
+    """Anti-aliased step edge along the line through p and q, bright on the side that
+    (-d_y, d_x) points to, d the unit vector from p to q."""
+    h, w = shape
+    yy, xx = (np.mgrid[0:h * ss, 0:w * ss] - (ss - 1) / 2) / ss
+    d = np.subtract(q, p) / np.hypot(*np.subtract(q, p))
+    side = (xx - p[0]) * d[1] - (yy - p[1]) * d[0]
+    img = np.where(side < 0, hi, lo).astype(np.float32)
+    img = img.reshape(h, ss, w, ss).mean(axis=(1, 3))
+    import cv2
+    img = cv2.GaussianBlur(img, (0, 0), blur)
+    rng = np.random.default_rng(seed)
+    return img + rng.normal(0, noise, img.shape).astype(np.float32)
+
+
+def _angle_deg(p1, p2):
+    return math.degrees(math.atan2(p2[1] - p1[1], p2[0] - p1[0])) % 180.0
+
+
+@pytest.mark.parametrize("angle", [0.0, 11.3, 27.0, 45.0, 61.7, 90.0, 118.0, 163.0])
+def test_hough_refit_recovers_known_segment(angle):
+    # a noisy step edge crossing the image: the segment runs between the first and last pixel
+    # columns (or rows) where an edge pixel can be (detect_edges keeps off the 1-px border)
+    h = w = 121
+    c = np.array([60.3, 59.8])
+    u = np.array([math.cos(math.radians(angle)), math.sin(math.radians(angle))])
+    img = _step_edge((h, w), c - 200 * u, c + 200 * u, noise=2.0, seed=int(angle))
+    segs = detect_lines(img)
+    assert len(segs) >= 1
+    i = int(np.argmax(segs.length))
+    p1, p2 = segs.p1[i], segs.p2[i]
+    da = abs(_angle_deg(p1, p2) - angle)
+    assert min(da, 180 - da) < 0.5
+    # perpendicular distance of both end points from the true line
+    for p in (p1, p2):
+        assert abs((p[0] - c[0]) * u[1] - (p[1] - c[1]) * u[0]) < 0.3
+    # end points: where the true line leaves the box [1, w-2] x [1, h-2]
+    t_lo, t_hi = -np.inf, np.inf
+    for k, lim in ((0, w - 2), (1, h - 2)):
+        if abs(u[k]) > 1e-9:
+            ta, tb = sorted([(1 - c[k]) / u[k], (lim - c[k]) / u[k]])
+            t_lo, t_hi = max(t_lo, ta), min(t_hi, tb)
+    got = sorted([p1, p2], key=lambda p: (p - c) @ u)
+    for t, g in zip((t_lo, t_hi), got):
+        assert np.hypot(*(c + t * u - g)) < 0.5, (c + t * u, g)
+    assert segs.support[i] > 0.9 * np.abs(p2 - p1).max()
+    # Sobel/8 is a central difference: a step of 100 blurred to sigma s peaks at 50 erf(1/(s sqrt 2))
+    s = math.sqrt(1.0 + 0.65**2 + 1 / 12)  # image blur, edge_sigma, anti-aliasing box
+    assert segs.contrast[i] == pytest.approx(50 * math.erf(1 / (s * math.sqrt(2))), rel=0.1)
+    # normal points from dark to bright
+    n_true = np.array([-u[1], u[0]])
+    assert segs.normal[i] @ n_true > 0.99
+
+
+def _fitted_from(segs: list[tuple]) -> _Fitted:
+    """Fitted segments with uniform voter moments along each (for fusion unit tests)."""
+    p1 = np.array([s[0] for s in segs], float)
+    p2 = np.array([s[1] for s in segs], float)
+    nrm = np.array([s[2] for s in segs], np.float32)
+    ln = np.hypot(*(p2 - p1).T)
+    d = (p2 - p1) / ln[:, None]
+    var = ln**2 / 12.0  # uniform along the segment, no spread across it
+    cov = np.column_stack([var * d[:, 0] ** 2, var * d[:, 0] * d[:, 1], var * d[:, 1] ** 2])
+    out = LineSegments(p1, p2, np.round(ln).astype(np.int32), np.full(len(p1), 20, np.float32), nrm)
+    return _Fitted(out, ln.copy(), (p1 + p2) / 2, cov)
+
+
+def test_fusion_merges_collinear_broken_pieces():
+    n = (0.0, 1.0)
+    f = _fitted_from([((10.0, 50.0), (60.0, 50.4), n), ((64.0, 50.5), (120.0, 51.0), n)])
+    out = fuse_segments(f).segs
+    assert len(out) == 1
+    assert np.allclose(sorted([out.p1[0][0], out.p2[0][0]]), [10.0, 120.0], atol=0.1)
+    assert out.support[0] == f.segs.support.sum()
+
+
+def test_fusion_keeps_parallel_lines_apart():
+    n = (0.0, 1.0)
+    f = _fitted_from([((10.0, 50.0), (60.0, 50.0), n), ((62.0, 55.0), (120.0, 55.0), n),
+                      ((10.0, 55.0), (60.0, 55.0), n)])
+    out = fuse_segments(f).segs
+    # the two at y = 55 fuse; the one at y = 50 (5 px away) stays alone
+    assert len(out) == 2
+    ys = sorted(np.round((out.p1[:, 1] + out.p2[:, 1]) / 2, 3).tolist())
+    assert ys == [50.0, 55.0]
+
+
+def test_fusion_respects_polarity_and_angle():
+    f = _fitted_from([((10.0, 50.0), (60.0, 50.0), (0.0, 1.0)), ((63.0, 50.0), (120.0, 50.0), (0.0, -1.0)),
+                      ((10.0, 90.0), (60.0, 90.0), (0.0, 1.0)), ((62.0, 90.0), (110.0, 100.0), (0.0, 1.0))])
+    assert len(fuse_segments(f).segs) == 4
+
+
+def test_detect_lines_fuses_a_broken_edge():
+    img = _step_edge((100, 200), (-50.0, 50.3), (250.0, 53.0), noise=1.0)
+    img[:, 100:102] = 20.0  # a thin dark pole occludes the edge
+    def horizontal(s):
+        d = s.p2 - s.p1
+        return s.length[np.abs(d[:, 1]) < 0.2 * np.abs(d[:, 0])]
+    with_fuse = horizontal(detect_lines(img))
+    without = horizontal(detect_lines(img, line=LineParams(fuse=False)))
+    assert len(without) == 2 and len(with_fuse) == 1
+    assert with_fuse[0] > 190
+
+
+def test_sixteen_bit_tiny_contrast_after_stretch():
+    # a 16-bit tile whose buildings differ by only 40 counts: the caller stretches to 0..255
+    raw = _step_edge((120, 160), (-30.0, 20.0), (200.0, 95.0), lo=1000.0, hi=1040.0, noise=0.8)
+    raw = np.round(raw).astype(np.uint16)
+    lo, hi = np.percentile(raw, [0.5, 99.5])
+    stretched = (raw.astype(np.float32) - lo) * (255.0 / (hi - lo))
+    segs = detect_lines(stretched)
+    assert len(segs) >= 1
+    i = int(np.argmax(segs.length))
+    assert segs.length[i] > 140
+    assert abs(_angle_deg(segs.p1[i], segs.p2[i]) - math.degrees(math.atan2(75, 230))) < 0.5
+    # without the stretch, 40 grey levels is still well above the absolute thresholds
+    assert len(detect_lines(raw.astype(np.float32) - 1000.0)) >= 1
+
+
+def test_relative_thresholds_make_detect_lines_affine_invariant():
+    img = _step_edge((120, 160), (-30.0, 20.0), (200.0, 95.0), noise=2.0)
+    img = np.maximum(img, _step_edge((120, 160), (50.0, -40.0), (90.0, 200.0), noise=0.0) - 40)
+    p = EdgeParams(edge_threshold_mode="relative", edge_low=3.0, edge_high=8.0)
+    a = detect_lines(img, p)
+    b = detect_lines(img * 0.01 + 1000.0, p)
+    assert len(a) == len(b) >= 2
+    assert np.allclose(a.as_array(), b.as_array(), atol=0.05)
+    assert np.allclose(b.contrast, a.contrast * 0.01, rtol=1e-3)
+
+
+def test_timings_and_param_classes():
+    img = _step_edge((60, 80), (-10.0, 20.0), (100.0, 40.0), noise=1.0)
+    t: dict = {}
+    detect_lines(img, timings=t)
+    assert set(t) == {"edges", "lines"} and all(v >= 0 for v in t.values())
+    e, tr, ln = parse_params(LINE_PARAM_CLASSES, {"edge_sigma": 1.0, "max_faults": 3, "fuse_gap": 2})
+    assert (e.edge_sigma, tr.max_faults, ln.fuse_gap) == (1.0, 3, 2.0)
+
+
+def test_empty_and_flat_images():
+    assert len(detect_lines(np.zeros((50, 50), np.float32))) == 0
+    segs = detect_lines(np.full((5, 5), 7, np.uint8))
+    assert segs.p1.shape == (0, 2) and segs.as_array().shape == (0, 4)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((4, 4, 2)), np.zeros((0, 10)), [[np.inf] * 5] * 5,
+                                 np.ones(12), [[1, 2], [3, 4]]])
+def test_bad_input_raises(bad):
+    with pytest.raises(InputError):
+        detect_lines(bad)
