@@ -67,11 +67,19 @@ def box_arrays(lo, hi):
     return positions, normals, uvs, indices
 
 
-def write_glb(path: Path, buildings: list[dict], origin=(1000.0, 2000.0, 0.0)) -> dict:
-    """Write ``buildings`` (dicts: name, lo, hi in model metres, face_ids, visible_fraction) as a glb.
+#: The faces of :func:`box_arrays`, in glTF axes (+X east, +Y up, +Z south).
+WEST, EAST, BOTTOM, ROOF, NORTH, SOUTH = range(6)
 
-    Model (X, Y, Z) goes to glTF (X - ox, Z - oz, -(Y - oy)) (CONVENTIONS.md). Returns the expected
-    statistics of the page: buildings, faces, triangles, mean visible fraction over faces.
+
+def write_glb(path: Path, buildings: list[dict], origin=(1000.0, 2000.0, 0.0)) -> dict:
+    """Write ``buildings`` as a glb the way /texture does (one mesh per building, extras).
+
+    A building is a dict: ``name``, ``lo`` and ``hi`` corners in model metres, ``face_ids`` and
+    ``visible_fraction`` (one number, or one per face), and optionally ``textured``, the box faces
+    that carry the checker image (default all); the others go into a second, untextured grey
+    primitive, like the faces /texture's image did not see. Model (X, Y, Z) goes to glTF
+    (X - ox, Z - oz, -(Y - oy)) (CONVENTIONS.md). Returns the expected statistics of the page:
+    buildings, faces, triangles, mean visible fraction over faces.
     """
     ox, oy, oz = origin
 
@@ -102,16 +110,28 @@ def write_glb(path: Path, buildings: list[dict], origin=(1000.0, 2000.0, 0.0)) -
         a, c = np.array(to_gltf(b["lo"])), np.array(to_gltf(b["hi"]))
         pos, nrm, uv, idx = box_arrays(np.minimum(a, c), np.maximum(a, c))
         vf = b["visible_fraction"]
-        vfs = np.broadcast_to(vf, len(b["face_ids"]))
-        weighted, weight = weighted + vfs.sum(), weight + len(vfs)
-        meshes.append({"name": b["name"], "primitives": [{
-            "attributes": {"POSITION": add_accessor(pos, "VEC3", 5126, 34962, bounds=True),
-                           "NORMAL": add_accessor(nrm, "VEC3", 5126, 34962),
-                           "TEXCOORD_0": add_accessor(uv, "VEC2", 5126, 34962)},
-            "indices": add_accessor(idx, "SCALAR", 5123, 34963),
-            "material": 0,
-            "extras": {"face_ids": b["face_ids"], "visible_fraction": vf, "pixels_per_metre": 5.0},
-        }]})
+        vfs = np.broadcast_to(vf, 6)
+        weighted, weight = weighted + vfs.sum(), weight + 6
+        textured = set(b.get("textured", range(6)))
+        primitives = []
+        for faces, material in (sorted(textured), 0), (sorted(set(range(6)) - textured), 1):
+            if not faces:
+                continue
+            verts = (np.asarray(faces)[:, None] * 4 + np.arange(4)).reshape(-1)
+            attributes = {"POSITION": add_accessor(pos[verts], "VEC3", 5126, 34962, bounds=True),
+                          "NORMAL": add_accessor(nrm[verts], "VEC3", 5126, 34962)}
+            if material == 0:
+                attributes["TEXCOORD_0"] = add_accessor(uv[verts], "VEC2", 5126, 34962)
+            local = (np.arange(len(faces))[:, None] * 4 + [0, 1, 2, 0, 2, 3]).reshape(-1)
+            primitives.append({
+                "attributes": attributes,
+                "indices": add_accessor(local.astype(np.uint16), "SCALAR", 5123, 34963),
+                "material": material,
+                "extras": {"face_ids": [b["face_ids"][f] for f in faces],
+                           "visible_fraction": vf if np.isscalar(vf) else [vf[f] for f in faces],
+                           "pixels_per_metre": 5.0},
+            })
+        meshes.append({"name": b["name"], "primitives": primitives})
         nodes.append({"name": b["name"], "mesh": len(meshes) - 1})
     image_view = add_view(checker_png())
     gltf = {
@@ -124,8 +144,12 @@ def write_glb(path: Path, buildings: list[dict], origin=(1000.0, 2000.0, 0.0)) -
         # Nearest filtering keeps the checker colours pure in the screenshot.
         "samplers": [{"magFilter": 9728, "minFilter": 9728}],
         "textures": [{"sampler": 0, "source": 0}],
-        "materials": [{"name": "imagery", "pbrMetallicRoughness": {
-            "baseColorTexture": {"index": 0}, "metallicFactor": 0.0, "roughnessFactor": 1.0}}],
+        "materials": [
+            {"name": "imagery", "pbrMetallicRoughness": {
+                "baseColorTexture": {"index": 0}, "metallicFactor": 0.0, "roughnessFactor": 1.0}},
+            {"name": "unseen", "pbrMetallicRoughness": {
+                "baseColorFactor": [0.2, 0.2, 0.2, 1.0], "metallicFactor": 0.0, "roughnessFactor": 1.0}},
+        ],
     }
     js = json.dumps(gltf).encode()
     js += b" " * (-len(js) % 4)
@@ -133,8 +157,9 @@ def write_glb(path: Path, buildings: list[dict], origin=(1000.0, 2000.0, 0.0)) -
     body = (struct.pack("<II", len(js), 0x4E4F534A) + js
             + struct.pack("<II", len(blob), 0x004E4942) + bytes(blob))
     path.write_bytes(struct.pack("<III", 0x46546C67, 2, 12 + len(body)) + body)
-    return {"buildings": len(buildings), "faces": int(sum(len(b["face_ids"]) for b in buildings)),
-            "triangles": 12 * len(buildings), "visibleFraction": float(weighted / weight)}
+    return {"buildings": len(buildings), "faces": 6 * len(buildings), "triangles": 12 * len(buildings),
+            "meshes": sum(len(m["primitives"]) for m in meshes),
+            "visibleFraction": float(weighted / weight)}
 
 
 #: Three buildings in a row along X (east), of different heights; visible_fraction given both ways
@@ -149,11 +174,28 @@ BUILDINGS = [
 ]
 
 
+#: The same, but the image saw only roofs and west walls, as a tile east of its nadir does.
+WEST_SEEN = [{**b, "textured": [WEST, ROOF]} for b in BUILDINGS]
+
+
 @pytest.fixture(scope="module")
 def glb(tmp_path_factory):
     path = tmp_path_factory.mktemp("viewer") / "boxes.glb"
     expected = write_glb(path, BUILDINGS)
     return path, expected
+
+
+@pytest.fixture(scope="module")
+def west_glb(tmp_path_factory):
+    path = tmp_path_factory.mktemp("viewer") / "west.glb"
+    expected = write_glb(path, WEST_SEEN)
+    return path, expected
+
+
+def view_direction(azimuth_deg_from_east_towards_south: float, elevation_deg: float = 35.0):
+    """The unit vector in glTF axes from the model towards a camera at this azimuth and elevation."""
+    az, el = np.radians(azimuth_deg_from_east_towards_south), np.radians(elevation_deg)
+    return np.array([np.cos(el) * np.cos(az), np.sin(el), np.cos(el) * np.sin(az)])
 
 
 # --- HTTP ------------------------------------------------------------------------------------------
@@ -253,33 +295,39 @@ def colour_fraction(rgb: np.ndarray, colour, tol: float = 0.12) -> float:
     return float((ok & (np.abs(chroma - target).max(1) < tol)).mean())
 
 
-def test_page_draws_the_textured_buildings(server, glb):
-    path, expected = glb
+@pytest.mark.parametrize("model, azimuth", [
+    ("glb", 45.0),        # every face textured: no side is favoured, the fallback view from the SE
+    ("west_glb", 180.0),  # the image saw roofs and west walls: the first view comes from the west
+])
+def test_page_draws_the_textured_buildings(server, request, model, azimuth):
+    path, expected = request.getfixturevalue(model)
     ARTIFACTS.mkdir(exist_ok=True)
-    out = ARTIFACTS / "viewer-boxes.png"
+    out = ARTIFACTS / f"viewer-{path.stem}.png"
     result = shoot(server.url + "/viewer", out, file=path)
     state = result["state"]
     assert not result["timedOut"], result
     assert state["error"] is None, result
     assert state["ready"] is True
-    assert state["meshes"] == 3
-    for key in ("buildings", "faces", "triangles"):
+    for key in ("meshes", "buildings", "faces", "triangles"):
         assert state[key] == expected[key], key
     assert state["visibleFraction"] == pytest.approx(expected["visibleFraction"], abs=1e-9)
     assert expected["visibleFraction"] == pytest.approx(12 / 18)
+    np.testing.assert_allclose(state["viewDirection"], view_direction(azimuth), atol=1e-6)
     assert_offline(result, server.url)
 
     rgb = cv2.imread(str(out))[:, :, ::-1]
     assert rgb.shape[:2] == (700, 1000)
     # The overlay covers the top-left corner: judge the rest of the canvas.
     view = rgb[:, 360:]
-    background = (np.abs(view.astype(int) - BACKGROUND_RGB).max(axis=2) <= 6).mean()
-    assert background < 0.85, f"only {1 - background:.1%} of the view is drawn"
-    assert background > 0.10, "the model should be framed with some background around it"
+    drawn = (np.abs(view.astype(int) - BACKGROUND_RGB).max(axis=2) > 6).mean()
+    assert 0.15 < drawn < 0.9, f"{drawn:.1%} of the view is drawn"
     red, blue = colour_fraction(view, RED), colour_fraction(view, BLUE)
     assert red > 0.03 and blue > 0.03, (red, blue)
     # A checkerboard: about as much of each colour.
     assert 0.5 < red / blue < 2.0, (red, blue)
+    # The first view shows what the image saw, not the grey of the faces it did not see (from
+    # the south-east, the west_glb would show its roofs only: about a third of what is drawn).
+    assert (red + blue) / drawn > 0.75, (red, blue, drawn)
 
 
 def test_page_loads_a_dropped_file(server, glb, tmp_path):

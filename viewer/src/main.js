@@ -10,6 +10,7 @@
 //   faces           distinct model faces named by the primitives' extras.face_ids
 //   triangles       triangles drawn
 //   visibleFraction mean over faces of extras.visible_fraction (null when no primitive has one)
+//   viewDirection   unit vector from the model's centre to the first camera position (glTF axes)
 //   error           null, or the message shown to the user
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
@@ -20,18 +21,19 @@ const BACKGROUND = 0x1e2228;
 // light only separates walls from roofs. Intensities are in three.js's physical units (pi = albedo).
 const AMBIENT_INTENSITY = 0.7 * Math.PI;
 const SUN_INTENSITY = 0.45 * Math.PI;
-// glTF is +Y up with model north at -Z (CONVENTIONS.md): look from the south-east, 35 deg up.
-const VIEW_DIRECTION = new THREE.Vector3(
-  Math.cos(THREE.MathUtils.degToRad(35)) * Math.SQRT1_2,
-  Math.sin(THREE.MathUtils.degToRad(35)),
-  Math.cos(THREE.MathUtils.degToRad(35)) * Math.SQRT1_2,
-);
-const FIT_MARGIN = 1.05;       // the bounding sphere just fits the smaller field of view, from any side
+// The first view looks down at 35 deg from where the image saw the walls (see viewAzimuth); glTF is
+// +Y up with model north at -Z (CONVENTIONS.md), so the fallback, south-east, is (+X, +Z).
+const VIEW_ELEVATION = THREE.MathUtils.degToRad(35);
+const FALLBACK_AZIMUTH = new THREE.Vector3(1, 0, 1).normalize();
+// The textured surfaces' horizontal normals must agree this much (|sum| / sum of |n|) to set the view.
+const MIN_FACING_AGREEMENT = 0.2;
+const FIT_MARGIN = 1.1;        // the first view leaves 10 % of the field of view around the model
 const JOB_POLL_MS = 2000;      // a job's result answers 409 while the job runs: ask again this often
 const JOB_WAIT_MS = 30 * 60 * 1000;
 
 const state = {
-  ready: false, meshes: 0, buildings: 0, faces: 0, triangles: 0, visibleFraction: null, error: null,
+  ready: false, meshes: 0, buildings: 0, faces: 0, triangles: 0, visibleFraction: null,
+  viewDirection: null, error: null,
 };
 window.__sideview = state;
 
@@ -84,23 +86,79 @@ function resize() {
 window.addEventListener('resize', resize);
 resize();
 
-/** Put the camera where the whole model's bounding sphere is in view, and orbit about its centre. */
+const isTextured = (mesh) => [mesh.material].flat().some((m) => m.map);
+
+/**
+ * The horizontal direction the textured surfaces face, area-weighted: the image saw those (an
+ * aerial tile sees the walls that face its nadir), the others carry only the neutral fill, so that
+ * is where the first view should come from. Null when they do not agree on one (a closed textured
+ * mesh, roofs only): then the fallback.
+ */
+function viewAzimuth(object) {
+  const [a, b, c] = [new THREE.Vector3(), new THREE.Vector3(), new THREE.Vector3()];
+  const sum = new THREE.Vector3();
+  let total = 0;
+  object.updateMatrixWorld(true);
+  object.traverse((node) => {
+    if (!node.isMesh || !isTextured(node)) return;
+    const position = node.geometry.attributes.position;
+    const index = node.geometry.index;
+    const count = index ? index.count : position.count;
+    const vertex = (i) => (index ? index.getX(i) : i);
+    for (let i = 0; i + 2 < count; i += 3) {
+      a.fromBufferAttribute(position, vertex(i)).applyMatrix4(node.matrixWorld);
+      b.fromBufferAttribute(position, vertex(i + 1)).applyMatrix4(node.matrixWorld);
+      c.fromBufferAttribute(position, vertex(i + 2)).applyMatrix4(node.matrixWorld);
+      c.sub(a).cross(b.sub(a)).negate(); // (b - a) x (c - a): twice the area times the normal
+      c.y = 0;
+      sum.add(c);
+      total += c.length();
+    }
+  });
+  return total > 0 && sum.length() >= MIN_FACING_AGREEMENT * total ? sum.normalize() : null;
+}
+
+/**
+ * Look at the model from ``viewAzimuth`` (35 deg up), from just far enough for all of it to be in
+ * view, and orbit about its bounding box's centre. Returns the view direction.
+ */
 function frame(object) {
-  const sphere = new THREE.Box3().setFromObject(object).getBoundingSphere(new THREE.Sphere());
-  const radius = Math.max(sphere.radius, 1e-3);
-  const vfov = THREE.MathUtils.degToRad(camera.fov);
-  const hfov = 2 * Math.atan(Math.tan(vfov / 2) * camera.aspect);
-  const distance = (FIT_MARGIN * radius) / Math.sin(Math.min(vfov, hfov) / 2);
-  camera.position.copy(sphere.center).addScaledVector(VIEW_DIRECTION, distance);
+  const box = new THREE.Box3().setFromObject(object);
+  const center = box.getCenter(new THREE.Vector3());
+  const radius = Math.max(box.getBoundingSphere(new THREE.Sphere()).radius, 1e-3);
+  const azimuth = viewAzimuth(object) ?? FALLBACK_AZIMUTH;
+  const direction = azimuth.clone().multiplyScalar(Math.cos(VIEW_ELEVATION));
+  direction.y = Math.sin(VIEW_ELEVATION);
+  // A point at (x, y) across and z towards the camera is in view from distance d when
+  // |x| <= (d - z) tan(hfov / 2) and |y| <= (d - z) tan(vfov / 2).
+  const right = new THREE.Vector3().crossVectors(camera.up, direction).normalize();
+  const up = new THREE.Vector3().crossVectors(direction, right);
+  const tanV = Math.tan(THREE.MathUtils.degToRad(camera.fov) / 2) / FIT_MARGIN;
+  const tanH = tanV * camera.aspect;
+  // Every vertex, not the box's corners: a city block's box is mostly air (one tower sets its top).
+  let distance = 0;
+  const p = new THREE.Vector3();
+  object.traverse((node) => {
+    if (!node.isMesh) return;
+    const position = node.geometry.attributes.position;
+    for (let i = 0; i < position.count; i += 1) {
+      p.fromBufferAttribute(position, i).applyMatrix4(node.matrixWorld).sub(center);
+      const z = p.dot(direction);
+      distance = Math.max(distance, z + Math.abs(p.dot(right)) / tanH, z + Math.abs(p.dot(up)) / tanV);
+    }
+  });
+  distance = Math.max(distance, 2 * radius * 1e-3);
+  camera.position.copy(center).addScaledVector(direction, distance);
+  controls.target.copy(center);
+  controls.maxDistance = 20 * (distance + radius);
   camera.near = distance / 1000;
-  camera.far = distance + 10 * radius;
+  camera.far = controls.maxDistance + 2 * radius; // nothing is cut off however far one zooms out
   camera.updateProjectionMatrix();
-  controls.target.copy(sphere.center);
-  controls.maxDistance = 20 * distance;
   controls.update();
   // The sun stands high in the south-west of the model, whatever its size.
-  sun.position.copy(sphere.center).add(new THREE.Vector3(-0.5, 1.0, 0.6).multiplyScalar(radius));
-  sun.target.position.copy(sphere.center);
+  sun.position.copy(center).add(new THREE.Vector3(-0.5, 1.0, 0.6).multiplyScalar(radius));
+  sun.target.position.copy(center);
+  return direction;
 }
 
 function dispose(object) {
@@ -183,11 +241,11 @@ async function show(buffer, source, basePath, token) {
   }
   model = gltf.scene;
   scene.add(model);
-  frame(model);
+  const direction = frame(model);
   const stats = { ...summarize(gltf.parser.json), triangles };
   Object.assign(state, {
     meshes, triangles, buildings: stats.buildings, faces: stats.faces,
-    visibleFraction: stats.visibleFraction, error: null,
+    visibleFraction: stats.visibleFraction, viewDirection: direction.toArray(), error: null,
   });
   showInfo(source, stats);
   setStatus('Drag to orbit, right-drag to pan, scroll to zoom.');
