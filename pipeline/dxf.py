@@ -35,7 +35,7 @@ from ezdxf.math import OCS, Vec3
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .errors import LimitExceededError, ModelError
+from .errors import LimitExceededError, ModelError, ParameterError, SideviewError
 from .model import CityModel, Face
 from .model_build import (
     GeometryParams,
@@ -376,6 +376,10 @@ SUPPORTED = (
 )
 
 _BINARY_SIGNATURE = b"AutoCAD Binary DXF\r\n\x1a\x00"
+
+#: Hard cap of ``max_insert_depth``: the INSERT expansion recurses once per level, and Python's
+#: stack must stay far from its limit (~1000 frames).
+MAX_INSERT_DEPTH = 200
 
 
 @dataclass(frozen=True)
@@ -842,12 +846,24 @@ def load_dxf(
     -----
     Faces with a non-finite coordinate or one beyond ``max_abs_coord_m`` are dropped and counted
     in ``stats["dropped_bad_coords"]`` (a file where all are bad is a ModelError). Block units
-    (BLOCK_RECORD ``units``) are ignored: INSERT scales are applied as written.
+    (BLOCK_RECORD ``units``) are ignored: INSERT scales are applied as written. 3DFACE invisible
+    edge flags only say which edges a CAD program draws; the geometry is the same, and the
+    merging of coplanar triangles recovers the polygon they were cut from. Malformed entities
+    (missing or invalid attributes) are skipped and counted as ``"TYPE (malformed)"``.
+
+    ``stats`` keys: ``dxf_version``, ``entities`` (model space types), ``block_entities`` (types
+    inside the blocks used), ``insunits``, ``scale_to_m``, ``recover_fixes`` / ``recover_errors``
+    (ezdxf's repairs), ``skipped`` (type -> count of entities with no 3-D geometry),
+    ``bad_index_faces``, ``dropped_bad_coords``, ``triangles_in`` (after expansion, before
+    cleaning), ``dropped_degenerate``, ``dropped_duplicate``, ``triangles``, ``faces`` (after
+    merging), ``buildings``.
     """
     p = params or DxfLoadParams()
     g = geometry or GeometryParams()
-    if max_faces < 1 or max_insert_depth < 0:
-        raise ValueError("max_faces must be >= 1 and max_insert_depth >= 0")
+    if max_faces < 1 or not 0 <= max_insert_depth <= MAX_INSERT_DEPTH:
+        raise ParameterError(
+            f"max_faces must be >= 1 and 0 <= max_insert_depth <= {MAX_INSERT_DEPTH}"
+        )
     if isinstance(data, (bytearray, memoryview)):
         data = bytes(data)
     if not isinstance(data, bytes):
@@ -862,7 +878,30 @@ def load_dxf(
         reason = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
         raise ModelError(f"not a readable DXF file ({reason})") from None
 
-    units = int(doc.header.get("$INSUNITS", 0) or 0)
+    try:
+        return _model_from_doc(doc, n_fixes, n_errors, p, g, max_faces, max_insert_depth)
+    except SideviewError:
+        raise
+    except RecursionError:
+        raise ModelError("the DXF's blocks are nested too deeply") from None
+    except Exception as exc:  # a structure ezdxf accepted but that makes no sense as a model
+        reason = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        raise ModelError(f"the DXF could not be interpreted ({type(exc).__name__}: {reason})") from None
+
+
+def _entity_layer(e) -> str:
+    try:
+        return str(e.dxf.get("layer", "0"))
+    except Exception:  # unknown entity types have no common attributes
+        return "0"
+
+
+def _model_from_doc(doc, n_fixes, n_errors, p, g, max_faces, max_insert_depth) -> CityModel:
+    """The part of :func:`load_dxf` after parsing."""
+    try:
+        units = int(doc.header.get("$INSUNITS", 0) or 0)
+    except (TypeError, ValueError):
+        units = -1
     scale = INSUNITS_TO_METRES.get(units)
     unit_note = None
     if scale is None:
@@ -882,11 +921,14 @@ def load_dxf(
     block_uses: Counter = Counter()
     for e in entities:
         if e.dxftype() == "INSERT":
-            nm = str(e.dxf.get("name", "INSERT"))
+            try:
+                nm = str(e.dxf.get("name", "INSERT"))
+            except Exception:
+                nm = "INSERT"
             block_uses[nm] += 1
             groups.append((nm if block_uses[nm] == 1 else f"{nm}#{block_uses[nm]}", [e]))
         else:
-            by_layer.setdefault(str(e.dxf.get("layer", "0")), []).append(e)
+            by_layer.setdefault(_entity_layer(e), []).append(e)
     pooled: list = []
     pooled_layers: list[str] = []
     for layer, ents in by_layer.items():
@@ -912,7 +954,7 @@ def load_dxf(
         return t[ok]
 
     for name, ents in groups:
-        t = good(_container_tris(ents, lim, 0, ()))
+        t = good(_container_tris(ents, lim, 0, ()))  # recursion bounded by MAX_INSERT_DEPTH
         if len(t):
             tri_parts.append(t)
             tri_b.append(np.full(len(t), len(names), np.int64))

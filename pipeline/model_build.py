@@ -665,7 +665,8 @@ def model_from_triangles(
     face-level orientation walk loop in Python):
 
     1. weld vertices on a ``weld_tol_m`` grid; drop degenerate triangles (repeated welded vertex,
-       area below ``min_triangle_area_m2`` or height below ``min_triangle_height_m``);
+       area below ``min_triangle_area_m2`` or height below ``min_triangle_height_m``) and
+       duplicates (same welded vertices in the same building, either winding);
     2. pair triangles of the same building that share an edge and are coplanar (normals within
        ``plane_angle_tol_deg`` of each other, either sign, and each one's far vertex within
        ``plane_dist_tol_m`` of the other's plane); connected components are the faces. A face that
@@ -685,7 +686,8 @@ def model_from_triangles(
         Building names; buildings left without triangles are dropped.
     params : GeometryParams, optional
     stats : dict, optional
-        Updated in place with ``triangles_in``, ``dropped_degenerate``, ``triangles``, ``faces``.
+        Updated in place with ``triangles_in``, ``dropped_degenerate``, ``dropped_duplicate``,
+        ``triangles``, ``faces``, ``buildings``.
 
     Returns
     -------
@@ -711,6 +713,19 @@ def model_from_triangles(
     stats["dropped_degenerate"] = int((~ok).sum())
     tri_xyz, ids, cross, dbl_area, tri_building = (
         tri_xyz[ok], ids[ok], cross[ok], dbl_area[ok], tri_building[ok]
+    )
+    # duplicates (the same three welded vertices in one building, either winding: a face written
+    # twice, or a zero-thickness membrane) would make every edge look interior: keep one
+    if len(ids):
+        _, first = unique_rows(np.column_stack([tri_building, np.sort(ids, axis=1)]),
+                               return_index=True)
+        keep = np.zeros(len(ids), bool)
+        keep[first] = True
+    else:
+        keep = np.zeros(0, bool)
+    stats["dropped_duplicate"] = int((~keep).sum())
+    tri_xyz, ids, cross, dbl_area, tri_building = (
+        tri_xyz[keep], ids[keep], cross[keep], dbl_area[keep], tri_building[keep]
     )
     T = len(tri_xyz)
     unit = cross / np.maximum(dbl_area, 1e-300)[:, None]

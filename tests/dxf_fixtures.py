@@ -280,3 +280,55 @@ def only_3dsolid_block() -> bytes:
                  "Mon Jan 01 00:00:00 2024", "End-of-ACIS-data"]
     doc.modelspace().add_blockref("S", (0, 0, 0))
     return to_bytes(doc)
+
+
+def scaled_insert(xscale=-1.0, yscale=2.0, zscale=0.5, rotation=0.0) -> bytes:
+    """A 10 x 20 x 30 box block inserted at (100, 200, 10) with (non-uniform, negative) scale."""
+    doc = new_doc()
+    blk = doc.blocks.new("BOX")
+    for t in box_triangles():
+        blk.add_3dface(t.tolist())
+    doc.modelspace().add_blockref("BOX", (100, 200, 10), dxfattribs={
+        "xscale": xscale, "yscale": yscale, "zscale": zscale, "rotation": rotation})
+    return to_bytes(doc)
+
+
+def degenerate_and_duplicate_faces() -> bytes:
+    """A box (12 triangles) plus a collinear 3DFACE, a point-like 3DFACE and two duplicates of a
+    box triangle (one reversed)."""
+    doc = new_doc()
+    msp = doc.modelspace()
+    tris = box_triangles()
+    for t in tris:
+        msp.add_3dface(t.tolist(), dxfattribs={"layer": "BOX"})
+    msp.add_3dface([(0, 0, 0), (5, 0, 0), (10, 0, 0)], dxfattribs={"layer": "BOX"})
+    msp.add_3dface([(1, 1, 1), (1, 1, 1), (1, 1, 1)], dxfattribs={"layer": "BOX"})
+    msp.add_3dface(tris[0].tolist(), dxfattribs={"layer": "BOX"})
+    msp.add_3dface(tris[0][::-1].tolist(), dxfattribs={"layer": "BOX"})
+    return to_bytes(doc)
+
+
+def mesh_with_bad_indices() -> bytes:
+    """A MESH of a unit square (2 triangles) plus faces indexing missing vertices."""
+    doc = new_doc()
+    mesh = doc.modelspace().add_mesh(dxfattribs={"layer": "M"})
+    with mesh.edit_data() as data:
+        data.vertices = [(0, 0, 0), (1, 0, 0), (1, 1, 0), (0, 1, 0)]
+        data.faces = [[0, 1, 2], [0, 2, 3], [0, 1, 99], [2, 3, 7, 8]]
+    return to_bytes(doc)
+
+
+def two_layers_and_repeated_block() -> bytes:
+    """Two named layers of 3DFACE boxes and one block inserted three times."""
+    doc = new_doc()
+    msp = doc.modelspace()
+    for t in box_triangles((5, 5, 5), (0, 0, 0)):
+        msp.add_3dface(t.tolist(), dxfattribs={"layer": "HOUSE_1"})
+    for t in box_triangles((5, 5, 5), (20, 0, 0)):
+        msp.add_3dface(t.tolist(), dxfattribs={"layer": "HOUSE_2"})
+    blk = doc.blocks.new("B12")
+    for t in box_triangles((3, 3, 3)):
+        blk.add_3dface(t.tolist())
+    for k in range(3):
+        msp.add_blockref("B12", (0, 50 + 10 * k, 0))
+    return to_bytes(doc)

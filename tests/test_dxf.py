@@ -140,7 +140,7 @@ def test_quads_to_tris_handles_concave_and_triangle_quads():
     assert len(tris) == 1
 
 
-def test_merging_matches_quantised_plane_reference():
+def test_merging_matches_union_find_reference():
     """The vectorised merge equals a plain per-triangle reference (union-find over shared edges
     between coplanar triangles) on a random set of boxes."""
     rng = np.random.default_rng(7)
@@ -346,6 +346,66 @@ def test_nested_inserts_match_ezdxf_explode():
     np.testing.assert_allclose(m.bounds(), [pts.min(axis=0), pts.max(axis=0)], atol=1e-9)
 
 
+@pytest.mark.parametrize("scale, rotation", [((-1.0, 2.0, 0.5), 0.0), ((2.0, -1.0, -1.0), 30.0)])
+def test_insert_non_uniform_and_negative_scale(scale, rotation):
+    m = load_dxf(fx.scaled_insert(*scale, rotation=rotation))
+    check_model_invariants(m)
+    # expected corners: the 8 box corners through scale, rotation about Z, translation
+    c = np.array([[x, y, z] for x in (0, 10) for y in (0, 20) for z in (0, 30)], float)
+    c = c * np.array(scale)
+    t = math.radians(rotation)
+    R = np.array([[math.cos(t), -math.sin(t), 0], [math.sin(t), math.cos(t), 0], [0, 0, 1]])
+    c = c @ R.T + [100, 200, 10]
+    np.testing.assert_allclose(m.bounds(), [c.min(axis=0), c.max(axis=0)], atol=1e-9)
+    sx, sy, sz = np.abs(scale)
+    assert total_area(m) == pytest.approx(2 * (10 * 20 * sx * sy + 10 * 30 * sx * sz
+                                               + 20 * 30 * sy * sz))
+    centre = c.mean(axis=0)
+    for f in m.faces:  # a mirroring transform reverses windings; normals still point out
+        assert (f.vertices.mean(axis=0) - centre) @ f.normal > 0
+
+
+def test_degenerate_and_duplicate_triangles_are_dropped_and_counted():
+    m = load_dxf(fx.degenerate_and_duplicate_faces())
+    assert m.stats["dropped_degenerate"] == 2
+    assert m.stats["dropped_duplicate"] == 2
+    assert len(m.faces) == 6 and m.triangle_count == 12
+    assert all(len(f.boundary) == 4 for f in m.faces)
+
+
+def test_mesh_faces_with_bad_indices_are_skipped():
+    m = load_dxf(fx.mesh_with_bad_indices())
+    assert m.stats["bad_index_faces"] == 2
+    assert len(m.faces) == 1 and m.faces[0].area == pytest.approx(1.0)
+
+
+def test_building_naming_layers_and_repeated_blocks():
+    m = load_dxf(fx.two_layers_and_repeated_block())
+    assert [b.name for b in m.buildings] == ["B12", "B12#2", "B12#3", "HOUSE_1", "HOUSE_2"]
+    assert all(len(b.face_ids) == 6 for b in m.buildings)
+
+
+def test_generic_layer_split_into_connected_buildings():
+    # two separate boxes on layer "0" -> two buildings "0#1", "0#2"; unsplit -> one
+    doc = fx.new_doc()
+    for o in ((0, 0, 0), (50, 0, 0)):
+        for t in fx.box_triangles((5, 5, 5), o):
+            doc.modelspace().add_3dface(t.tolist())
+    data = fx.to_bytes(doc)
+    assert [b.name for b in load_dxf(data).buildings] == ["0#1", "0#2"]
+    one = load_dxf(data, params=DxfLoadParams(split_generic_layers=False))
+    assert [b.name for b in one.buildings] == ["0"]
+
+
+def test_limits_are_validated():
+    from pipeline.errors import ParameterError
+
+    with pytest.raises(ParameterError):
+        load_dxf(fx.box_3dfaces(), max_faces=0)
+    with pytest.raises(ParameterError):
+        load_dxf(fx.box_3dfaces(), max_insert_depth=10_000)
+
+
 def test_minsert_grid():
     m = load_dxf(fx.minsert_grid(2, 3, (30.0, 20.0)))
     assert len(m.buildings) == 1
@@ -427,6 +487,42 @@ def test_truncated_binary_is_model_error():
         load_dxf(data[: len(data) // 2])
 
 
+def test_mutated_files_never_crash_or_hang():
+    """Seeded mutations of valid files (values, deleted / duplicated / swapped lines, byte flips,
+    binary corruption): each loads or raises ModelError / LimitExceededError, quickly."""
+    rng = np.random.default_rng(11)
+    bases = [fx.box_3dfaces(), fx.polyface_box(), fx.mesh_l_prism(), fx.nested_inserts(ocs=True)[0],
+             fx.lwpolyline_extruded(fx.L_FOOT, 1, 2), fx.minsert_grid(), fx.box_3dfaces(binary=True)]
+    worst = 0.0
+    for it in range(70):
+        b = bases[it % len(bases)]
+        op = int(rng.integers(0, 4))
+        if b.startswith(b"AutoCAD Binary") or op == 3:
+            arr = bytearray(b)
+            for _ in range(int(rng.integers(1, 20))):
+                arr[int(rng.integers(0, len(arr)))] = int(rng.integers(0, 256))
+            data = bytes(arr)
+        else:
+            lines = b.split(b"\n")
+            for _ in range(int(rng.integers(1, 10))):
+                i = int(rng.integers(0, len(lines)))
+                if op == 0:
+                    lines[i] = [b"nan", b"1e308", b"-1", b"99999999", b"abc", b""][int(rng.integers(0, 6))]
+                elif op == 1:
+                    del lines[i]
+                else:
+                    j = int(rng.integers(0, len(lines)))
+                    lines[i], lines[j] = lines[j], lines[i]
+            data = b"\n".join(lines)
+        t = time.perf_counter()
+        try:
+            load_dxf(data)
+        except (ModelError, LimitExceededError):
+            pass
+        worst = max(worst, time.perf_counter() - t)
+    assert worst < 3.0
+
+
 def test_only_2d_geometry_is_a_model_error_listing_what_was_found():
     with pytest.raises(ModelError, match="LINE x2") as exc:
         load_dxf(fx.lines_and_text())
@@ -475,8 +571,6 @@ def test_round_trip_every_style(style, binary):
     check_model_invariants(back)
     assert back.stats["insunits"] == 6
     assert len(back.buildings) == len(src.buildings)
-    if style != "extrusion":  # extrusion buildings come back named by layer too
-        pass
     assert [b.name for b in back.buildings] == ["A", "B_yaw", "L", "G"][: len(src.buildings)]
     for (amin, amax, af), (bmin, bmax, bf) in zip(_signature(src), _signature(back)):
         np.testing.assert_allclose(amin, bmin, atol=1e-6)
