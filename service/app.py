@@ -23,7 +23,7 @@ import pipeline
 from . import errors, jobs, metrics, viewer, work
 from .inputs import read_inputs
 from .middleware import BodyLimitMiddleware, JsonLogFormatter, RequestIdMiddleware
-from .schemas import FeaturesResponse, multipart_body, problem_responses
+from .schemas import FeaturesResponse, MatchResponse, multipart_body, problem_responses
 from .settings import get_settings
 
 log = logging.getLogger("sideview")
@@ -164,6 +164,33 @@ async def metrics_endpoint() -> Response:
 )
 async def features(request: Request):
     return await _sync(request, "features")
+
+
+@app.post(
+    "/match",
+    tags=["pipeline"],
+    summary="The offset (u0, v0) matching the tile to the model (paper II.D)",
+    response_model=MatchResponse,
+    responses=problem_responses(400, 413, 415, 422, 503),
+    openapi_extra=multipart_body(model=True, camera=True),
+)
+async def match(request: Request):
+    return await _sync(request, "match")
+
+
+@app.post(
+    "/texture",
+    tags=["pipeline"],
+    summary="The model as a binary glTF with the tile projected onto roofs and facades (paper II.E)",
+    response_class=Response,
+    responses={
+        200: {"description": "Binary glTF 2.0", "content": {work.GLB: {"schema": {"type": "string", "format": "binary"}}}},
+        **problem_responses(400, 413, 415, 422, 503),
+    },
+    openapi_extra=multipart_body(model=True, camera=True),
+)
+async def texture(request: Request):
+    return await _sync(request, "texture")
 
 
 async def _sync(request: Request, kind: str) -> Response:

@@ -16,9 +16,24 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from pipeline.errors import ParameterError
-from pipeline.features import extract_features, features_to_geojson, features_to_json, parse_feature_params
-from pipeline.imageio import Tile, load_image
+import time
+
+from pipeline.camera import SimpleCamera, parse_camera
+from pipeline.dxf import DxfLoadParams, load_dxf
+from pipeline.errors import CameraError, ParameterError
+from pipeline.features import (
+    FEATURE_PARAM_CLASSES,
+    extract_features,
+    features_to_geojson,
+    features_to_json,
+)
+from pipeline.imageio import ImageParams, Tile, band_names, intensity_image, load_image
+from pipeline.matching import MATCH_PARAM_CLASSES, MatchResult, match_image
+from pipeline.model import CityModel
+from pipeline.model_build import GeometryParams
+from pipeline.params import effective_params, parse_params
+from pipeline.texture import TEXTURE_PARAM_CLASSES, map_textures
+from pipeline.gltf import export_glb
 
 from .settings import Settings, get_settings
 
@@ -29,13 +44,30 @@ JSON = "application/json"
 GLB = "model/gltf-binary"
 
 
+#: The parameter stages each endpoint accepts in its flat ``params`` object. /match runs the
+#: extractor for its cursory step and /texture may match first, so each includes the previous.
+MODEL_PARAM_CLASSES = (DxfLoadParams, GeometryParams)
+PARAM_CLASSES: dict[str, tuple[type, ...]] = {
+    "features": FEATURE_PARAM_CLASSES,
+    "match": FEATURE_PARAM_CLASSES + MATCH_PARAM_CLASSES + MODEL_PARAM_CLASSES,
+    "texture": FEATURE_PARAM_CLASSES + MATCH_PARAM_CLASSES + MODEL_PARAM_CLASSES + TEXTURE_PARAM_CLASSES,
+}
+
+
 @dataclass
 class Prepared:
     kind: str
     tile: Tile
-    params: list[Any]
+    params: dict[type, Any]
     accept: str = JSON
-    extra: dict[str, Any] = field(default_factory=dict)
+    model: CityModel | None = None
+    camera: SimpleCamera | None = None
+    has_offset: bool = False
+    search_radius_px: float | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def stage(self, cls: type) -> Any:
+        return self.params[cls]
 
 
 def _no_progress(stage: str, fraction: float) -> None:
@@ -56,22 +88,92 @@ def prepare(
     settings = settings or get_settings()
     if kind not in KINDS:
         raise ParameterError(f"unknown kind {kind!r}; kinds are {list(KINDS)}")
-    if kind == "features":
-        inst = parse_feature_params(params)  # cheap checks before the expensive decode
-        tile = load_image(image, max_pixels=settings.max_pixels)
-        return Prepared(kind, tile, inst, GEOJSON if GEOJSON in (accept or "") else JSON)
-    raise ParameterError(f"{kind} is not available yet")
+    t0 = time.perf_counter()
+    classes = PARAM_CLASSES[kind]
+    # Cheap checks first: a bad key or camera costs nothing, not a decode.
+    inst = dict(zip(classes, parse_params(classes, params)))
+    cam = has_offset = radius = None
+    if kind != "features":
+        cam, has_offset, radius = parse_camera(camera)
+    tile = load_image(image, max_pixels=settings.max_pixels)
+    band_names(tile, inst[ImageParams])  # params.bands must fit the image
+    prep = Prepared(kind, tile, inst, GEOJSON if GEOJSON in (accept or "") else JSON)
+    prep.timings_ms["decode"] = (time.perf_counter() - t0) * 1e3
+    if kind != "features":
+        if model is None:
+            raise ParameterError("the multipart part 'model' (a DXF file) is required")
+        t1 = time.perf_counter()
+        city = load_dxf(model, max_faces=settings.max_faces, params=inst[DxfLoadParams],
+                        geometry=inst[GeometryParams])
+        prep.timings_ms["model"] = (time.perf_counter() - t1) * 1e3
+        top = float(city.bounds()[1, 2])
+        if cam.center[2] <= top:
+            raise CameraError(
+                f"camera.center Cz = {cam.center[2]:g} m is not above the model, whose highest point "
+                f"is at Z = {top:g} m (the camera looks down from above every model point)"
+            )
+        prep.model, prep.camera, prep.has_offset, prep.search_radius_px = city, cam, has_offset, radius
+    return prep
 
 
 def execute(prep: Prepared, progress: Progress | None = None) -> tuple[bytes, str]:
     """Run the pipeline on prepared inputs; returns the response body and its media type."""
     progress = progress or _no_progress
     if prep.kind == "features":
-        result = extract_features(prep.tile, prep.params, progress=progress)
+        params = [prep.params[c] for c in FEATURE_PARAM_CLASSES]
+        result = extract_features(prep.tile, params, progress=progress)
+        result.timings_ms["decode"] = prep.timings_ms["decode"]
         if prep.accept == GEOJSON:
             return _dump(features_to_geojson(result, prep.tile)), GEOJSON
         return _dump(features_to_json(result, prep.tile)), JSON
-    raise ParameterError(f"{prep.kind} is not available yet")
+    if prep.kind == "match":
+        timings = dict(prep.timings_ms)
+        res = _match(prep, timings, progress)
+        return _dump(match_to_json(res, prep, timings)), JSON
+    # texture
+    timings = dict(prep.timings_ms)
+    camera = prep.camera
+    if not prep.has_offset:
+        res = _match(prep, timings, lambda s, f: progress(s, 0.5 * f))
+        camera = camera.with_offset(res.u0, res.v0)
+    tp = prep.params[TEXTURE_PARAM_CLASSES[0]]
+    names = band_names(prep.tile, prep.params[ImageParams])
+    rgb = tuple(names.index(n) for n in ("r", "g", "b")) if all(n in names for n in "rgb") else None
+    textured = map_textures(prep.tile.pixels, prep.model, camera, tp, rgb_bands=rgb,
+                            timings=timings, progress=lambda s, f: progress(s, 0.5 + 0.5 * f))
+    progress("glb", 0.95)
+    return export_glb(textured), GLB
+
+
+def _match(prep: Prepared, timings: dict, progress: Progress) -> MatchResult:
+    from pipeline.edges import EdgeParams
+
+    gray = intensity_image(prep.tile, prep.params[ImageParams])
+    feature_params = [p for c, p in prep.params.items()
+                      if c in FEATURE_PARAM_CLASSES and c not in (ImageParams, EdgeParams)]
+    return match_image(
+        gray, prep.model, prep.camera, has_guess=prep.has_offset,
+        search_radius_px=prep.search_radius_px, params=prep.params[MATCH_PARAM_CLASSES[0]],
+        edge_params=prep.params[EdgeParams], timings=timings, progress=progress,
+        feature_params=feature_params,
+    )
+
+
+def match_to_json(res: MatchResult, prep: Prepared, timings: dict[str, float]) -> dict[str, Any]:
+    """The JSON body of ``POST /match`` (CONVENTIONS.md)."""
+    return {
+        "u0": res.u0,
+        "v0": res.v0,
+        "distance_px": res.distance_px,
+        "confidence": res.confidence,
+        "candidates": [{"u0": u, "v0": v, "distance_px": d} for u, v, d in res.candidates],
+        "model": {"buildings": res.buildings, "faces": res.faces, "edges_used": res.edges_used},
+        "exact": res.exact,
+        "offsets_evaluated": res.offsets_evaluated,
+        "guess": ({"u0": prep.camera.u0, "v0": prep.camera.v0} if prep.has_offset else None),
+        "params": effective_params(prep.params.values()),
+        "timings_ms": {k: round(float(v), 3) for k, v in timings.items()},
+    }
 
 
 def _dump(obj: Any) -> bytes:

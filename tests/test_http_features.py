@@ -120,8 +120,10 @@ def test_bad_images(client, data, status, word):
 
 
 def test_missing_image_part_and_wrong_content_type(client):
-    r = client.post("/features", data={"params": "{}"})
+    r = client.post("/features", files={"params": (None, "{}")})  # multipart without the image
     assert_problem(r, 422, "image")
+    r = client.post("/features", data={"params": "{}"})  # urlencoded form
+    assert_problem(r, 415, "multipart")
     r = client.post("/features", content=b"{}", headers={"content-type": "application/json"})
     assert_problem(r, 415, "multipart")
     r = client.post("/features", files={"image": ("t.png", png_bytes(rectangles_image()))},
@@ -137,7 +139,7 @@ def test_unknown_route_and_method_are_problems(client):
 
 def test_limits(small_server):
     with small_server.client() as c:
-        big = np.random.default_rng(0).integers(0, 256, (400, 400), dtype=np.uint8)
+        big = np.random.default_rng(0).integers(0, 256, (480, 480), dtype=np.uint8)  # ~230 kB
         body = assert_problem(post_features(c, png_bytes(big)), 413)
         assert "limit" in body["detail"]
         # 600 x 600 = 360,000 px is over the 250,000 px limit but the PNG is small.
@@ -145,6 +147,8 @@ def test_limits(small_server):
         assert_problem(r, 413, "pixels")
         # Chunked upload without Content-Length is cut off while streaming.
         def gen():
+            yield (b'--xyz\r\nContent-Disposition: form-data; name="image"; filename="a.png"\r\n'
+                   b"Content-Type: application/octet-stream\r\n\r\n")
             for _ in range(50):
                 yield b"x" * 10_000
         r = c.post("/features", content=gen(),
@@ -153,7 +157,7 @@ def test_limits(small_server):
         assert c.get("/healthz").status_code == 200
 
 
-def test_1x1_tile_is_fine(client):
+def test_1x1_tile_is_a_clear_400(client):
     r = post_features(client, png_bytes(np.zeros((1, 1), np.uint8)))
-    assert r.status_code == 200, r.text
-    assert r.json()["lines"] == []
+    assert_problem(r, 400, "3 x 3")
+    assert client.get("/healthz").status_code == 200
