@@ -1360,8 +1360,12 @@ class _Renderer:
 
 
 def _centre_model_origin(model: CityModel) -> tuple[np.ndarray, float]:
-    b = model.bounds()
-    return np.array([(b[0, 0] + b[1, 0]) / 2, (b[0, 1] + b[1, 1]) / 2]), float(b[0, 2])
+    """Where to centre a given model: the median of its buildings' centroids (robust to a stray
+    building far from the rest, which a bounding-box centre is not) and its lowest point."""
+    cents = [np.concatenate([model.faces[i].vertices for i in b.face_ids]).mean(axis=0)
+             for b in model.buildings if b.face_ids]
+    xy = np.median(np.array(cents)[:, :2], axis=0) if cents else model.bounds().mean(axis=0)[:2]
+    return xy, float(model.bounds()[0, 2])
 
 
 def _outlines(model, camera, zb, shape, tp: TruthParams):
@@ -1423,8 +1427,8 @@ def simulate_scene(
     n_buildings : int
         Buildings of the procedural city (ignored when ``model`` is given).
     model : CityModel, optional
-        A city model to render instead; it is centred under the tile (its XY bounding-box centre
-        is seen at the tile's centre, its lowest point is the ground level). The street grid is
+        A city model to render instead; it is centred under the tile (the median of its
+        buildings' centroids is seen at the tile's centre; its lowest point is the ground level). The street grid is
         still painted on the ground.
     **appearance
         Any field of :class:`CityParams`, :class:`SensorParams`, :class:`LightParams`,
