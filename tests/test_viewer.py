@@ -346,6 +346,14 @@ def test_page_loads_a_data_url(server, glb, tmp_path):
     assert_offline(result, server.url)
 
 
+def test_page_reports_a_file_that_is_not_gltf(server, tmp_path):
+    bad = tmp_path / "notes.glb"
+    bad.write_bytes(b"PK\x03\x04 a zip, not a glb")
+    result = shoot(server.url + "/viewer", tmp_path / "bad.png", file=bad)
+    assert result["state"]["ready"] is False
+    assert "not a glTF file" in result["state"]["error"], result
+
+
 @pytest.mark.parametrize("src, message", [
     ("http://example.invalid/model.glb", "only same-origin"),
     ("/jobs/0123456789abcdef0123456789abcdef/result", "HTTP 404"),

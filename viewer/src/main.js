@@ -223,7 +223,16 @@ function showInfo(source, stats) {
 const loader = new GLTFLoader();
 let generation = 0; // a newer load wins over one still waiting for its data
 
+/** A .glb starts with the magic "glTF", a .gltf with a JSON object; say so plainly otherwise. */
+function checkGltf(buffer) {
+  const head = new TextDecoder().decode(new Uint8Array(buffer, 0, Math.min(64, buffer.byteLength)));
+  if (!head.startsWith('glTF') && !head.trimStart().startsWith('{')) {
+    throw new Error('this is not a glTF file (.glb)');
+  }
+}
+
 async function show(buffer, source, basePath, token) {
+  checkGltf(buffer);
   const gltf = await loader.parseAsync(buffer, basePath);
   if (token !== generation) return;
   let meshes = 0;
