@@ -17,8 +17,9 @@ import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 
 const BACKGROUND = 0x1e2228;
-// The imagery already carries the sun's shading, so lighting is mostly ambient: the directional
-// light only separates walls from roofs. Intensities are in three.js's physical units (pi = albedo).
+// /texture's textured faces are unlit (KHR_materials_unlit: the imagery carries the sun's shading
+// already); the lights are for the rest (the neutral fill of unseen faces, other glbs): mostly
+// ambient, with a sun that tells walls from roofs. Units are three.js's physical ones (pi = albedo).
 const AMBIENT_INTENSITY = 0.7 * Math.PI;
 const SUN_INTENSITY = 0.45 * Math.PI;
 // The first view looks down at 35 deg from where the image saw the walls (see viewAzimuth); glTF is
