@@ -312,6 +312,7 @@ class RedisBackend:
         inputs_ttl = s.job_ttl_s + s.job_timeout_s * (s.job_retries + 1)
         try:
             with self.conn.pipeline() as pipe:
+                pipe.multi()  # inputs and queue entry in one transaction: both or neither
                 store_inputs(pipe, job_id, kind, inputs.image, inputs.model, inputs.camera, inputs.params,
                              accept, inputs_ttl)
                 # The queue entry itself has no TTL: an accepted job waits for a worker however long

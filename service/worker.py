@@ -40,8 +40,8 @@ import redis
 from rq import Queue, Worker
 from rq.job import Job, get_current_job
 
-from . import work
-from .errors import status_for
+# ``work`` (the pipeline, numba, OpenCV) and ``errors`` (FastAPI) are imported where used, so that
+# ``--check`` -- the container health check, run every 30 s -- starts in a fraction of a second.
 from .settings import Settings, get_settings
 
 log = logging.getLogger("sideview.worker")
@@ -91,6 +91,8 @@ class JobCancelled(Exception):
 
 def problem_of(exc: BaseException) -> dict[str, Any]:
     """The RFC 9457 problem a failed job reports: the same table as the synchronous endpoints."""
+    from .errors import status_for
+
     status, slug = status_for(exc)
     if status >= 500 and slug == "internal":
         # Like the synchronous endpoints: no internals to the client, the traceback to the log.
@@ -160,6 +162,21 @@ def load_inputs(conn: redis.Redis, job_id: str) -> dict[str, Any] | None:
     }
 
 
+#: In a work horse: the pid of the worker process that forked it (set by SideviewWorker).
+_horse_parent: int | None = None
+
+
+def _exit_if_orphaned() -> None:
+    """A horse whose worker died stops at its next progress report, leaving the job as it is.
+
+    The job then looks abandoned (no heartbeat) and is retried elsewhere; computing on would only
+    race the retry. ``os._exit`` so that no RQ handler marks the job finished or failed.
+    """
+    if _horse_parent is not None and os.getppid() != _horse_parent:
+        log.warning("worker %d is gone; abandoning the job to its retry", _horse_parent)
+        os._exit(70)
+
+
 class _ProgressWriter:
     """The progress callback of a job in a work horse: job meta in Redis, and the cancel flag."""
 
@@ -170,6 +187,7 @@ class _ProgressWriter:
 
     def __call__(self, stage: str, fraction: float) -> None:
         test_slowdown()
+        _exit_if_orphaned()
         if self.job.connection.exists(cancel_key(self.job.id)):
             raise JobCancelled(f"cancelled at stage {stage!r}")
         now = time.monotonic()
@@ -201,6 +219,8 @@ def perform(job_id: str) -> str:
     The result itself is stored under ``result_key(job_id)`` (bytes, with the TTL), not as RQ's
     pickled return value, so that an API replica reads it without unpickling anything.
     """
+    from . import work
+
     job = get_current_job()
     if job is None or job.id != job_id:
         raise RuntimeError("perform() runs only inside an RQ work horse")
@@ -252,6 +272,11 @@ class SideviewWorker(Worker):
 
     grace_s: int = 60
 
+    def main_work_horse(self, job: Job, queue: Queue):
+        global _horse_parent
+        _horse_parent = os.getppid()
+        super().main_work_horse(job, queue)
+
     def get_heartbeat_ttl(self, job: Job, working_time: float = 0.0) -> int:
         interval = self.job_monitoring_interval
         if job.timeout and job.timeout > 0:
@@ -294,6 +319,8 @@ def warm_up() -> None:
     import cv2
     import numpy as np
 
+    from . import work
+
     img = np.full((64, 64), 40, np.uint8)
     img[16:48, 12:52] = 200
     ok, buf = cv2.imencode(".png", img)
@@ -328,6 +355,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if ok else 1
     logging.basicConfig(level=settings.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    from . import work  # noqa: F401  -- imported once here, inherited by every forked horse
+
     if not args.no_warmup:
         warm_up()
     conn = connect(settings.redis_url, timeout_s=60.0)
@@ -337,4 +366,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # Run the imported module's main, not this __main__ copy: RQ imports ``service.worker`` by name
+    # for ``perform``, and the horse's state (_horse_parent) must live in that one module.
+    from service.worker import main as _main
+
+    sys.exit(_main())
