@@ -444,26 +444,27 @@ def _quads_to_tris(q: np.ndarray) -> np.ndarray:
     """
     if len(q) == 0:
         return np.zeros((0, 3, 3))
-    eq = np.all(q == np.roll(q, -1, axis=1), axis=2)  # eq[:, i]: vertex i == vertex i+1
+    eq = (q == q[:, [1, 2, 3, 0]]).all(axis=2)  # eq[:, i]: vertex i == vertex i+1
     is_tri = eq.any(axis=1)
-    out = []
-    if is_tri.any():
-        qt = q[is_tri]
-        drop = np.argmax(eq[is_tri], axis=1)  # vertex drop+1 repeats vertex drop: remove it
-        keep = np.ones((len(qt), 4), bool)
-        keep[np.arange(len(qt)), (drop + 1) % 4] = False
-        out.append(qt[keep].reshape(-1, 3, 3))
-    qq = q[~is_tri]
-    if len(qq):
-        a, b, c, d = qq[:, 0], qq[:, 1], qq[:, 2], qq[:, 3]
+    drop = (np.argmax(eq, axis=1) + 1) % 4  # the repeating vertex
+    a, b, c, d = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN / inf quads are dropped later
         n = cross3(c - a, d - b)  # quad normal (diagonals' cross product)
         ok_ac = (np.einsum("ij,ij->i", cross3(b - a, c - a), n) > 0) & (
             np.einsum("ij,ij->i", cross3(c - a, d - a), n) > 0
         )
-        t1 = np.where(ok_ac[:, None, None], np.stack([a, b, c], 1), np.stack([a, b, d], 1))
-        t2 = np.where(ok_ac[:, None, None], np.stack([a, c, d], 1), np.stack([b, c, d], 1))
-        out.append(np.concatenate([t1, t2]))
-    return np.concatenate(out) if out else np.zeros((0, 3, 3))
+    first = np.where(ok_ac[:, None], _SPLIT_AC[0], _SPLIT_BD[0])
+    first = np.where(is_tri[:, None], _TRI_KEEP[drop], first)
+    rows = np.arange(len(q))[:, None]
+    quad = ~is_tri
+    second = np.where(ok_ac[quad, None], _SPLIT_AC[1], _SPLIT_BD[1])
+    return np.concatenate([q[rows, first], q[rows[quad], second]])
+
+
+#: vertex triples: a quad split along a-c or b-d, and a triangle-quad without its repeat
+_SPLIT_AC = np.array([[0, 1, 2], [0, 2, 3]])
+_SPLIT_BD = np.array([[0, 1, 3], [1, 2, 3]])
+_TRI_KEEP = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])
 
 
 def _faces_to_tris(verts: np.ndarray, faces: Sequence[Sequence[int]], lim: _Limits) -> np.ndarray:

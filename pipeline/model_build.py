@@ -28,6 +28,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import mapbox_earcut
+import numba
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
@@ -406,6 +407,71 @@ def _edge_pairs(tri_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray
     return t[i], t[i + 1], fwd[i] == fwd[i + 1]
 
 
+def _face_graph(F: int, f1: np.ndarray, f2: np.ndarray, same: np.ndarray):
+    """CSR adjacency of faces (both directions) with the 'same direction' relation per edge."""
+    a = np.concatenate([f1, f2]).astype(np.int64)
+    b = np.concatenate([f2, f1]).astype(np.int64)
+    r = np.concatenate([same, same]).astype(np.bool_)
+    order = np.argsort(a, kind="stable")
+    indptr = np.searchsorted(a[order], np.arange(F + 1)).astype(np.int64)
+    return indptr, b[order], r[order]
+
+
+@numba.njit(cache=True, nogil=True)
+def _bfs_parity(indptr, nbr, rel):  # pragma: no cover - compiled; see _bfs_parity_py
+    """Breadth-first walk over the face graph: shell id per face, and whether each face must be
+    flipped to agree with its shell's first face (``rel`` True = the two faces traverse their
+    shared edge in the same direction, i.e. opposite windings). Sequential by nature (each flip
+    depends on the parent's), hence a compiled kernel."""
+    F = len(indptr) - 1
+    shell = np.full(F, -1, np.int64)
+    flip = np.zeros(F, np.bool_)
+    queue = np.empty(F, np.int64)
+    n_shell = 0
+    for start in range(F):
+        if shell[start] >= 0:
+            continue
+        shell[start] = n_shell
+        head = 0
+        tail = 1
+        queue[0] = start
+        while head < tail:
+            f = queue[head]
+            head += 1
+            for k in range(indptr[f], indptr[f + 1]):
+                g = nbr[k]
+                if shell[g] < 0:
+                    shell[g] = n_shell
+                    flip[g] = flip[f] ^ rel[k]
+                    queue[tail] = g
+                    tail += 1
+        n_shell += 1
+    return shell, flip
+
+
+def _bfs_parity_py(indptr, nbr, rel):
+    """Plain-Python reference of :func:`_bfs_parity` (for tests)."""
+    F = len(indptr) - 1
+    shell = np.full(F, -1, np.int64)
+    flip = np.zeros(F, bool)
+    n_shell = 0
+    for start in range(F):
+        if shell[start] >= 0:
+            continue
+        shell[start] = n_shell
+        queue = deque([start])
+        while queue:
+            f = queue.popleft()
+            for k in range(indptr[f], indptr[f + 1]):
+                g = int(nbr[k])
+                if shell[g] < 0:
+                    shell[g] = n_shell
+                    flip[g] = flip[f] ^ bool(rel[k])
+                    queue.append(g)
+        n_shell += 1
+    return shell, flip
+
+
 def orient_and_classify(
     tri_xyz: np.ndarray,
     tri_face: np.ndarray,
@@ -451,29 +517,13 @@ def orient_and_classify(
     keep = (f1 != f2) & (face_building[f1] == face_building[f2])
     f1, f2, same = f1[keep], f2[keep], same[keep]
     # one relation per face pair (the first seen); conflicting ones (non-orientable) are ignored
-    adj: list[list[tuple[int, bool]]] = [[] for _ in range(F)]
     if len(f1):
         key = np.minimum(f1, f2) * F + np.maximum(f1, f2)
         _, first = np.unique(key, return_index=True)
-        for a, b, s in zip(f1[first].tolist(), f2[first].tolist(), same[first].tolist()):
-            adj[a].append((b, s))
-            adj[b].append((a, s))
-    flip = np.zeros(F, bool)
-    shell = np.full(F, -1, np.int64)
-    n_shell = 0
-    for start in range(F):  # a walk over faces (hundreds), not triangles
-        if shell[start] >= 0:
-            continue
-        shell[start] = n_shell
-        queue = deque([start])
-        while queue:
-            f = queue.popleft()
-            for g, s in adj[f]:
-                if shell[g] < 0:
-                    shell[g] = n_shell
-                    flip[g] = flip[f] ^ s  # same direction on a shared edge: opposite winding
-                    queue.append(g)
-        n_shell += 1
+        f1, f2, same = f1[first], f2[first], same[first]
+    indptr, nbr, rel = _face_graph(F, f1, f2, same)
+    shell, flip = _bfs_parity(indptr, nbr, rel)
+    n_shell = int(shell.max()) + 1
 
     sign = np.where(flip, -1.0, 1.0)
     n = fn * sign[:, None]
@@ -575,16 +625,23 @@ def _finish_model(
     else:
         tri_xyz, tri_face = np.zeros((0, 3, 3)), np.zeros(0, np.int64)
     flip, kinds, normals = orient_and_classify(tri_xyz, tri_face, face_building, params)
-    faces: list[Face] = []
-    per_b: list[list[int]] = [[] for _ in names]
+    parts = []
     for i, (v, t, e) in enumerate(face_parts):
         if flip[i]:
-            t = t[:, ::-1]
-            e = e[:, ::-1]
-        t = np.ascontiguousarray(t, np.int32)
-        e = np.ascontiguousarray(e, np.int32)
-        faces.append(Face(i, int(face_building[i]), v, t, e, normals[i], kinds[i]))
-        per_b[int(face_building[i])].append(i)
+            t, e = t[:, ::-1], e[:, ::-1]
+        parts.append((v, np.ascontiguousarray(t, np.int32), np.ascontiguousarray(e, np.int32)))
+    return _assemble(names, face_building, parts, normals, kinds, stats)
+
+
+def _assemble(names, face_building, parts, normals, kinds, stats) -> CityModel:
+    """Face and Building objects from per-face ``(vertices, triangles, boundary)``."""
+    fb = face_building.tolist()
+    faces = [
+        Face(i, fb[i], v, t, e, normals[i], kinds[i]) for i, (v, t, e) in enumerate(parts)
+    ]
+    per_b: list[list[int]] = [[] for _ in names]
+    for i, b in enumerate(fb):
+        per_b[b].append(i)
     buildings = [Building(b, str(nm), tuple(per_b[b])) for b, nm in enumerate(names)]
     return CityModel(buildings, faces, stats)
 
@@ -796,22 +853,28 @@ def model_from_triangles(
     bf, ba, bb = bf[border], ba[border], bb[border]
     bstart = np.searchsorted(bf, np.arange(F + 1))
 
-    parts = []
-    for f in range(F):
-        v = uv_xyz[vstart[f]:vstart[f + 1]]
-        t = local[tstart[f]:tstart[f + 1]].astype(np.int32)
-        e = np.stack([ba[bstart[f]:bstart[f + 1]], bb[bstart[f]:bstart[f + 1]]], axis=1)
-        parts.append((v, t, e.astype(np.int32)))
-
     # keep only buildings with faces, renumbered in their original order
     used = np.unique(face_b)
     remap = np.full(len(names), -1, np.int64)
     remap[used] = np.arange(len(used))
     kept_names = [names[i] for i in used.tolist()]
+    face_b = remap[face_b]
     stats["triangles"] = int(T)
     stats["faces"] = int(F)
     stats["buildings"] = len(kept_names)
-    return _finish_model(kept_names, remap[face_b], parts, p, stats)
+
+    # 4. orient and classify, then apply the flips to all faces at once and split per face
+    flip, kinds, normals = orient_and_classify(xyz_s, face_s, face_b, p)
+    tflip = flip[face_s]
+    local = local.astype(np.int32)
+    local[tflip] = local[tflip][:, ::-1]
+    edges = np.stack([ba, bb], axis=1).astype(np.int32)
+    eflip = flip[bf]
+    edges[eflip] = edges[eflip][:, ::-1]
+    vs = np.split(uv_xyz, vstart[1:-1])
+    ts = np.split(local, tstart[1:-1])
+    es = np.split(edges, bstart[1:-1])
+    return _assemble(kept_names, face_b, list(zip(vs, ts, es)), normals, kinds, stats)
 
 
 def _resplit_drifting(face, tri_xyz, unit, dbl_area, a, b, p: GeometryParams) -> np.ndarray:

@@ -140,6 +140,26 @@ def test_quads_to_tris_handles_concave_and_triangle_quads():
     assert len(tris) == 1
 
 
+def test_bfs_parity_kernel_matches_python_reference():
+    from pipeline.model_build import _bfs_parity, _bfs_parity_py, _face_graph
+
+    rng = np.random.default_rng(5)
+    F = 300
+    f1 = rng.integers(0, F, 400)
+    f2 = rng.integers(0, F, 400)
+    keep = f1 != f2
+    f1, f2 = f1[keep], f2[keep]
+    same = rng.random(len(f1)) < 0.5
+    g = _face_graph(F, f1, f2, same)
+    s1, p1 = _bfs_parity(*g)
+    s2, p2 = _bfs_parity_py(*g)
+    np.testing.assert_array_equal(s1, s2)
+    np.testing.assert_array_equal(p1, p2)
+    # a consistent relation: every tree edge agrees with the parities found
+    for a, b, s in zip(f1, f2, same):
+        assert s1[a] == s1[b]
+
+
 def test_merging_matches_union_find_reference():
     """The vectorised merge equals a plain per-triangle reference (union-find over shared edges
     between coplanar triangles) on a random set of boxes."""
