@@ -1228,7 +1228,9 @@ class Scene:
         The same with a fourth column, NIR.
     shading_at : callable
         ``shading_at(face_id, xyz) -> (N,)``: the shading factor used at model points (sun,
-        sky, cast shadows by the model, and on the ground the clutter's shadows).
+        sky, cast shadows by the model, and on the ground the clutter's shadows). A face is lit
+        on the side that faces the camera (the side the image shows), whatever the winding of
+        the source model; for a face the camera sees from behind that is its inner side.
     face_local : callable
         ``face_local(face_id, xyz) -> (N, 2)``: the face-local (s, t) metres the albedo uses.
     sun : (3,) float
