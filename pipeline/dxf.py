@@ -391,10 +391,11 @@ class DxfLoadParams:
     )
     arc_max_step_deg: float = param(
         10.0, "largest angle one segment of a flattened polyline arc (bulge) may span (deg)",
-        gt=0, le=90,
+        ge=0.5, le=90,
     )
     max_abs_coord_m: float = param(
-        1e7, "triangles with a coordinate beyond this (after units; NaN, inf) are dropped (m)", gt=0
+        1e7, "triangles with a coordinate beyond this (after units; NaN, inf) are dropped (m)",
+        gt=0, le=1e9,
     )
     generic_layers: str = param(
         "0,WALL,WALLS,ROOF,ROOFS,GROUND,FLOOR,CLOSURE,OTHER,DEFPOINTS",
@@ -501,9 +502,20 @@ def _faces_to_tris(verts: np.ndarray, faces: Sequence[Sequence[int]], lim: _Limi
     return np.concatenate(out) if out else np.zeros((0, 3, 3))
 
 
-def _bulge_flatten(xy: np.ndarray, bulge: np.ndarray, closed: bool, max_step: float) -> np.ndarray:
-    """Replace bulged polyline segments (arcs) by chords of at most ``max_step`` radians."""
+def _bulge_flatten(
+    xy: np.ndarray, bulge: np.ndarray, closed: bool, max_step: float, max_points: int
+) -> np.ndarray:
+    """Replace bulged polyline segments (arcs) by chords of at most ``max_step`` radians.
+
+    Raises LimitExceededError before generating more than ``max_points`` points.
+    """
     k = len(xy)
+    with np.errstate(invalid="ignore"):
+        theta = 4.0 * np.arctan(np.where(np.isfinite(bulge), bulge, 0.0))
+    if k + np.ceil(np.abs(theta) / max_step).sum() > max_points:
+        raise LimitExceededError(
+            f"a polyline's arcs flatten to more than {max_points} points (max_faces)"
+        )
     pts = []
     nseg = k if closed else k - 1
     for i in range(k):
@@ -609,7 +621,8 @@ def _entity_geometry(e, lim: _Limits, quads: list, tris: list, extr: list, inser
         closed = bool(e.closed)
         xy = pts[:, :2]
         if np.any(pts[:, 2] != 0):
-            xy = _bulge_flatten(xy, pts[:, 2], closed, math.radians(p.arc_max_step_deg))
+            xy = _bulge_flatten(xy, pts[:, 2], closed, math.radians(p.arc_max_step_deg),
+                                lim.max_faces)
         _add_ocs_ring(xy, float(dxf.get("elevation", 0.0)), closed, th,
                       dxf.get("extrusion", (0, 0, 1)), extr, lim, t)
     elif t == "CIRCLE":
@@ -691,7 +704,8 @@ def _polyline(e, lim: _Limits, tris: list, extr: list) -> None:
         closed = bool(e.is_closed)
         xy = xyb[:, :2]
         if np.any(xyb[:, 2] != 0):
-            xy = _bulge_flatten(xy, xyb[:, 2], closed, math.radians(lim.p.arc_max_step_deg))
+            xy = _bulge_flatten(xy, xyb[:, 2], closed, math.radians(lim.p.arc_max_step_deg),
+                                lim.max_faces)
         elev = float(Vec3(dxf.get("elevation", (0, 0, 0))).z)
         _add_ocs_ring(xy, elev, closed, th, dxf.get("extrusion", (0, 0, 1)), extr, lim,
                       "POLYLINE 2D")
@@ -699,30 +713,28 @@ def _polyline(e, lim: _Limits, tris: list, extr: list) -> None:
         lim.skipped["POLYLINE 3D (lines only)"] += 1
 
 
-def _insert_matrices(e) -> list[np.ndarray]:
-    """4x4 row-vector matrices (``[p, 1] @ M``) of an INSERT, one per MINSERT grid cell."""
+def _insert_transform(e) -> tuple[np.ndarray, np.ndarray]:
+    """An INSERT's 4x4 row-vector matrix (``[p, 1] @ M``) and its MINSERT grid offsets.
+
+    Returns ``(M, offsets)`` with ``offsets`` ``(cells, 3)`` WCS translations of the grid cells
+    (``[[0, 0, 0]]`` for a plain INSERT); cells with equal offsets (zero spacing) appear once.
+    """
     M = np.array(list(e.matrix44()), float).reshape(4, 4)
     rows = max(1, int(e.dxf.get("row_count", 1)))
     cols = max(1, int(e.dxf.get("column_count", 1)))
     if rows * cols == 1:
-        return [M]
+        return M, np.zeros((1, 3))
     rs, cs = float(e.dxf.get("row_spacing", 0.0)), float(e.dxf.get("column_spacing", 0.0))
     rot = math.radians(float(e.dxf.get("rotation", 0.0)))
     ocs = _ocs_matrix(e.dxf.get("extrusion", (0, 0, 1)))
-    out, seen = [], set()
-    for r in range(rows):
-        for c in range(cols):
-            off = (c * cs, r * rs)
-            if off in seen:  # zero spacing stacks copies at one place: keep one
-                continue
-            seen.add(off)
-            x, y = off
-            o = np.array([x * math.cos(rot) - y * math.sin(rot),
-                          x * math.sin(rot) + y * math.cos(rot), 0.0]) @ ocs
-            Mk = M.copy()
-            Mk[3, :3] += o
-            out.append(Mk)
-    return out
+    # the grid lies in the insert's OCS, rotated with it, not scaled (as ezdxf's multi_insert)
+    x = (np.arange(cols) * cs)[None, :].repeat(rows, 0).reshape(-1)
+    y = (np.arange(rows) * rs)[:, None].repeat(cols, 1).reshape(-1)
+    xy = np.unique(np.stack([x, y], axis=1), axis=0)
+    c, s_ = math.cos(rot), math.sin(rot)
+    off = np.stack([xy[:, 0] * c - xy[:, 1] * s_, xy[:, 0] * s_ + xy[:, 1] * c,
+                    np.zeros(len(xy))], axis=1) @ ocs
+    return M, off
 
 
 def _container_tris(entities, lim: _Limits, depth: int, chain: tuple[str, ...]) -> np.ndarray:
@@ -783,12 +795,12 @@ def _insert_tris(ins, lim: _Limits, depth: int, chain: tuple[str, ...]) -> list[
         cells = 1
     lim.charge(len(local) * cells)  # before building a (possibly huge) MINSERT grid
     try:
-        mats = _insert_matrices(ins)
+        M, off = _insert_transform(ins)
     except Exception:
         lim.skipped["INSERT (malformed)"] += 1
         return []
-    h = np.concatenate([local.reshape(-1, 3), np.ones((local.size // 3, 1))], axis=1)
-    return [(h @ M)[:, :3].reshape(-1, 3, 3) for M in mats]
+    moved = local.reshape(-1, 3) @ M[:3, :3] + M[3, :3]
+    return [(moved[None, :, :] + off[:, None, :]).reshape(-1, 3, 3)]
 
 
 def _read_doc(data: bytes):

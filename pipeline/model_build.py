@@ -60,7 +60,7 @@ class GeometryParams:
     """Tolerances for welding, degeneracy, coplanar merging and face classification."""
 
     weld_tol_m: float = param(
-        1e-3, "vertices on the same grid cell of this size are one vertex (m)", gt=0, le=1.0
+        1e-3, "vertices on the same grid cell of this size are one vertex (m)", ge=1e-6, le=1.0
     )
     min_triangle_area_m2: float = param(
         1e-6, "triangles with a smaller area are degenerate and dropped (m^2)", ge=0
@@ -76,7 +76,8 @@ class GeometryParams:
         gt=0, lt=45,
     )
     plane_dist_tol_m: float = param(
-        0.01, "... and whose vertices lie within this distance of each other's plane (m)", gt=0
+        0.01, "... and whose vertices lie within this distance of each other's plane (m)",
+        ge=1e-5, le=1.0,
     )
     max_face_deviation_m: float = param(
         0.05,
