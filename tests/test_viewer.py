@@ -258,27 +258,51 @@ def test_committed_bundle_matches_a_fresh_build(tmp_path):
 
 # --- the page in headless Chromium -----------------------------------------------------------------
 
-def shoot(url: str, out: Path, file: Path | None = None, drop: Path | None = None,
-          timeout_ms: int = 45000) -> dict:
-    """Open ``url`` in headless Chromium, pick ``file`` or drop ``drop``, screenshot it to ``out``."""
+@pytest.fixture(scope="session")
+def browser():
+    """Skip unless node, playwright-core and chromium are here (asked for before ``server``, so
+    that a machine without them does not start a server for nothing)."""
     _need_node_packages("playwright-core")
     if not CHROMIUM.exists():
         pytest.skip(f"{CHROMIUM} is missing (apt-get install -y chromium, or set SIDEVIEW_CHROMIUM)")
-    cmd = ["node", str(SHOT_SCRIPT), "--url", url, "--out", str(out), "--timeout-ms", str(timeout_ms),
-           "--chromium", str(CHROMIUM)]
-    if file is not None:
-        cmd += ["--file", str(file)]
-    if drop is not None:
-        cmd += ["--drop", str(drop)]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_ms / 1000 + 60)
+
+
+def run_browser(actions: list[str], timeout_ms: int = 45000) -> dict:
+    """Run tests/browser/screenshot.mjs with ``actions`` (--goto/--file/--drop/--shot ...)."""
+    cmd = ["node", str(SHOT_SCRIPT), "--timeout-ms", str(timeout_ms), "--chromium", str(CHROMIUM),
+           *actions]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120 + timeout_ms / 1000)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def assert_offline(result: dict, base: str) -> None:
-    """The page asked nothing of any other origin (no CDN, no fonts, no telemetry)."""
-    elsewhere = [u for u in result["requests"] if not u.startswith((base + "/", "data:", "blob:"))]
-    assert not elsewhere, elsewhere
+@pytest.fixture(scope="module")
+def page(browser, server, glb, west_glb, tmp_path_factory):
+    """One browser session through everything the page takes, a screenshot after each step.
+
+    One page load serves three models in turn (picked, dropped, a bad file): that also shows that a
+    model replaces the one before. Returns {step name: {path, state, timedOut}} and the requests.
+    """
+    ARTIFACTS.mkdir(exist_ok=True)
+    tmp = tmp_path_factory.mktemp("viewer-shots")
+    bad = tmp / "notes.glb"
+    bad.write_bytes(b"PK\x03\x04 a zip, not a glb")
+    data_url = "data:model/gltf-binary;base64," + base64.b64encode(glb[0].read_bytes()).decode()
+    viewer = server.url + "/viewer"
+    steps = {
+        "boxes": ["--goto", viewer, "--file", str(glb[0])],
+        "west": ["--drop", str(west_glb[0])],
+        "bad": ["--file", str(bad)],
+        "data": ["--goto", f"{viewer}?src={quote(data_url, safe='')}"],
+        "cross-origin": ["--goto", f"{viewer}?src={quote('http://example.invalid/model.glb', safe='')}"],
+        "missing": ["--goto", f"{viewer}?src=/jobs/0123456789abcdef0123456789abcdef/result"],
+    }
+    shots = {name: (ARTIFACTS if name in ("boxes", "west") else tmp) / f"viewer-{name}.png"
+             for name in steps}
+    result = run_browser([a for name, acts in steps.items() for a in (*acts, "--shot", str(shots[name]))])
+    by_name = dict(zip(steps, result["shots"]))
+    assert len(by_name) == len(steps), result
+    return by_name, result
 
 
 def colour_fraction(rgb: np.ndarray, colour, tol: float = 0.12) -> float:
@@ -295,27 +319,25 @@ def colour_fraction(rgb: np.ndarray, colour, tol: float = 0.12) -> float:
     return float((ok & (np.abs(chroma - target).max(1) < tol)).mean())
 
 
-@pytest.mark.parametrize("model, azimuth", [
-    ("glb", 45.0),        # every face textured: no side is favoured, the fallback view from the SE
-    ("west_glb", 180.0),  # the image saw roofs and west walls: the first view comes from the west
+@pytest.mark.parametrize("step, model, azimuth", [
+    ("boxes", "glb", 45.0),        # picked; every face textured: the fallback view from the SE
+    ("west", "west_glb", 180.0),   # dropped; roofs and west walls seen: the view from the west
 ])
-def test_page_draws_the_textured_buildings(server, request, model, azimuth):
-    path, expected = request.getfixturevalue(model)
-    ARTIFACTS.mkdir(exist_ok=True)
-    out = ARTIFACTS / f"viewer-{path.stem}.png"
-    result = shoot(server.url + "/viewer", out, file=path)
-    state = result["state"]
-    assert not result["timedOut"], result
-    assert state["error"] is None, result
+def test_page_draws_the_textured_buildings(page, request, step, model, azimuth):
+    shot = page[0][step]
+    expected = request.getfixturevalue(model)[1]
+    state = shot["state"]
+    assert not shot["timedOut"], page[1]
+    assert state["error"] is None, page[1]
     assert state["ready"] is True
+    # "meshes" counts what is drawn: the second model replaced the first, nothing is left over.
     for key in ("meshes", "buildings", "faces", "triangles"):
         assert state[key] == expected[key], key
     assert state["visibleFraction"] == pytest.approx(expected["visibleFraction"], abs=1e-9)
     assert expected["visibleFraction"] == pytest.approx(12 / 18)
     np.testing.assert_allclose(state["viewDirection"], view_direction(azimuth), atol=1e-6)
-    assert_offline(result, server.url)
 
-    rgb = cv2.imread(str(out))[:, :, ::-1]
+    rgb = cv2.imread(shot["path"])[:, :, ::-1]
     assert rgb.shape[:2] == (700, 1000)
     # The overlay covers the top-left corner: judge the rest of the canvas.
     view = rgb[:, 360:]
@@ -330,38 +352,30 @@ def test_page_draws_the_textured_buildings(server, request, model, azimuth):
     assert (red + blue) / drawn > 0.75, (red, blue, drawn)
 
 
-def test_page_loads_a_dropped_file(server, glb, tmp_path):
-    path, expected = glb
-    result = shoot(server.url + "/viewer", tmp_path / "drop.png", drop=path)
-    assert result["state"]["error"] is None, result
-    assert result["state"]["ready"] and result["state"]["faces"] == expected["faces"]
+def test_page_loads_a_data_url(page, glb):
+    state = page[0]["data"]["state"]
+    assert state["error"] is None, page[1]
+    assert state["ready"] and state["buildings"] == glb[1]["buildings"]
 
 
-def test_page_loads_a_data_url(server, glb, tmp_path):
-    path, expected = glb
-    src = "data:model/gltf-binary;base64," + base64.b64encode(path.read_bytes()).decode()
-    result = shoot(f"{server.url}/viewer?src={quote(src, safe='')}", tmp_path / "data.png")
-    assert result["state"]["error"] is None, result
-    assert result["state"]["ready"] and result["state"]["buildings"] == expected["buildings"]
-    assert_offline(result, server.url)
-
-
-def test_page_reports_a_file_that_is_not_gltf(server, tmp_path):
-    bad = tmp_path / "notes.glb"
-    bad.write_bytes(b"PK\x03\x04 a zip, not a glb")
-    result = shoot(server.url + "/viewer", tmp_path / "bad.png", file=bad)
-    assert result["state"]["ready"] is False
-    assert "not a glTF file" in result["state"]["error"], result
-
-
-@pytest.mark.parametrize("src, message", [
-    ("http://example.invalid/model.glb", "only same-origin"),
-    ("/jobs/0123456789abcdef0123456789abcdef/result", "HTTP 404"),
-])
-def test_page_reports_sources_it_cannot_show(server, tmp_path, src, message):
-    result = shoot(f"{server.url}/viewer?src={quote(src, safe='')}", tmp_path / "err.png")
-    state = result["state"]
-    assert not result["timedOut"], result
+def test_page_reports_a_file_that_is_not_gltf(page):
+    state = page[0]["bad"]["state"]
     assert state["ready"] is False
-    assert message in state["error"], state
-    assert_offline(result, server.url)
+    assert "not a glTF file" in state["error"], state
+
+
+@pytest.mark.parametrize("step, message", [("cross-origin", "only same-origin"), ("missing", "HTTP 404")])
+def test_page_reports_sources_it_cannot_show(page, step, message):
+    shot = page[0][step]
+    assert not shot["timedOut"], page[1]
+    assert shot["state"]["ready"] is False
+    assert message in shot["state"]["error"], shot["state"]
+
+
+def test_page_asks_nothing_of_other_origins(page, server):
+    """No CDN, no fonts, no telemetry: the page works offline (and the cross-origin src was not
+    even asked for)."""
+    requests = page[1]["requests"]
+    assert any(u.endswith("/viewer/main.js") for u in requests)
+    elsewhere = [u for u in requests if not u.startswith((server.url + "/", "data:", "blob:"))]
+    assert not elsewhere, elsewhere

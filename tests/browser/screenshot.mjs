@@ -1,14 +1,20 @@
-// Opens a page in headless Chromium, optionally gives a file to its file input (--file) or drops
-// one on the page (--drop), waits until the Sideview viewer has drawn its model
-// (window.__sideview.ready) or reported an error, saves a screenshot and prints one JSON line:
-// {state, requests, console, timedOut}.
+// Drives the Sideview viewer in headless Chromium and takes screenshots; prints one JSON line:
+// {shots: [{path, state, timedOut}], requests, console}.
 //
-//   node tests/browser/screenshot.mjs --url URL --out shot.png [--file model.glb | --drop model.glb]
-//        [--timeout-ms 30000] [--size 1000x700] [--chromium /usr/bin/chromium]
+//   node tests/browser/screenshot.mjs [--size 1000x700] [--timeout-ms 30000]
+//        [--chromium /usr/bin/chromium] ACTION...
+//
+// The actions run in order on one page:
+//   --goto URL    open URL
+//   --file PATH   give PATH to the page's file input (#file)
+//   --drop PATH   drop PATH on the page, as a drag from the file manager does
+//   --shot PNG    wait until the viewer has drawn its model (window.__sideview.ready) or shows an
+//                 error, then save a screenshot to PNG and record the page's state
+// e.g. --goto http://127.0.0.1:8000/viewer --file a.glb --shot a.png --drop b.glb --shot b.png
 //
 // playwright-core (no browser download of its own) comes from viewer/node_modules
 // (`npm ci --prefix viewer`); the browser is Debian's chromium (`apt-get install chromium`).
-// Exits 0 whenever a screenshot was taken, whatever the page did: the caller judges the page.
+// Exits 0 when every action ran, whatever the page did: the caller judges the page.
 import { mkdtempSync, readFileSync, rmSync } from 'node:fs';
 import { createRequire } from 'node:module';
 import { tmpdir } from 'node:os';
@@ -17,21 +23,52 @@ import { basename, join } from 'node:path';
 const require = createRequire(new URL('../../viewer/package.json', import.meta.url));
 const { chromium } = require('playwright-core');
 
-function options(argv) {
+const ACTIONS = ['goto', 'file', 'drop', 'shot'];
+
+function parse(argv) {
   const opts = { timeoutMs: 30000, size: '1000x700', chromium: '/usr/bin/chromium' };
+  const actions = [];
   for (let i = 0; i < argv.length; i += 2) {
     const key = argv[i].replace(/^--/, '').replace(/-([a-z])/g, (_, c) => c.toUpperCase());
-    if (!(key in opts) && !['url', 'out', 'file', 'drop'].includes(key)) {
-      throw new Error(`unknown option ${argv[i]}`);
-    }
-    opts[key] = argv[i + 1];
+    if (argv[i + 1] === undefined) throw new Error(`${argv[i]} needs a value`);
+    if (ACTIONS.includes(key)) actions.push([key, argv[i + 1]]);
+    else if (key in opts) opts[key] = argv[i + 1];
+    else throw new Error(`unknown option ${argv[i]}`);
   }
-  if (!opts.url || !opts.out) throw new Error('--url and --out are required');
-  return opts;
+  if (actions[0]?.[0] !== 'goto') throw new Error('the first action must be --goto URL');
+  return { opts, actions };
 }
 
-const opts = options(process.argv.slice(2));
+async function drop(page, path) {
+  const dataTransfer = await page.evaluateHandle(({ name, b64 }) => {
+    const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
+    const transfer = new DataTransfer();
+    transfer.items.add(new File([bytes], name, { type: 'model/gltf-binary' }));
+    return transfer;
+  }, { name: basename(path), b64: readFileSync(path).toString('base64') });
+  await page.dispatchEvent('body', 'dragover', { dataTransfer });
+  await page.dispatchEvent('body', 'drop', { dataTransfer });
+}
+
+async function shot(page, path, timeoutMs) {
+  let timedOut = false;
+  try {
+    // A load resets ready and error at once, so this waits for the latest action's outcome.
+    await page.waitForFunction(
+      () => window.__sideview && (window.__sideview.ready || window.__sideview.error),
+      null, { timeout: timeoutMs },
+    );
+  } catch {
+    timedOut = true;
+  }
+  const state = await page.evaluate(() => (window.__sideview ? { ...window.__sideview } : null));
+  await page.screenshot({ path });
+  return { path, state, timedOut };
+}
+
+const { opts, actions } = parse(process.argv.slice(2));
 const [width, height] = opts.size.split('x').map(Number);
+// A new empty profile each run: nothing cached or remembered from an earlier run.
 const profile = mkdtempSync(join(tmpdir(), 'sideview-chromium-'));
 const context = await chromium.launchPersistentContext(profile, {
   executablePath: opts.chromium,
@@ -44,35 +81,18 @@ const context = await chromium.launchPersistentContext(profile, {
     '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
   ],
 });
-const result = { state: null, requests: [], console: [], timedOut: false };
+const result = { shots: [], requests: [], console: [] };
 try {
   const page = context.pages()[0] ?? await context.newPage();
   page.on('request', (request) => result.requests.push(request.url().slice(0, 200)));
   page.on('console', (message) => result.console.push(`${message.type()}: ${message.text()}`));
   page.on('pageerror', (error) => result.console.push(`pageerror: ${error.message}`));
-  await page.goto(opts.url, { waitUntil: 'load' });
-  if (opts.file) await page.setInputFiles('#file', opts.file);
-  if (opts.drop) {
-    // What a drag from the file manager delivers: a drop event whose DataTransfer holds the file.
-    const dataTransfer = await page.evaluateHandle(({ name, b64 }) => {
-      const bytes = Uint8Array.from(atob(b64), (c) => c.charCodeAt(0));
-      const transfer = new DataTransfer();
-      transfer.items.add(new File([bytes], name, { type: 'model/gltf-binary' }));
-      return transfer;
-    }, { name: basename(opts.drop), b64: readFileSync(opts.drop).toString('base64') });
-    await page.dispatchEvent('body', 'dragover', { dataTransfer });
-    await page.dispatchEvent('body', 'drop', { dataTransfer });
+  for (const [action, value] of actions) {
+    if (action === 'goto') await page.goto(value, { waitUntil: 'load' });
+    else if (action === 'file') await page.setInputFiles('#file', value);
+    else if (action === 'drop') await drop(page, value);
+    else result.shots.push(await shot(page, value, Number(opts.timeoutMs)));
   }
-  try {
-    await page.waitForFunction(
-      () => window.__sideview && (window.__sideview.ready || window.__sideview.error),
-      null, { timeout: Number(opts.timeoutMs) },
-    );
-  } catch {
-    result.timedOut = true;
-  }
-  result.state = await page.evaluate(() => (window.__sideview ? { ...window.__sideview } : null));
-  await page.screenshot({ path: opts.out });
 } finally {
   await context.close();
   rmSync(profile, { recursive: true, force: true });

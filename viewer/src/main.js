@@ -349,6 +349,7 @@ window.addEventListener('dragleave', (event) => {
 window.addEventListener('drop', (event) => {
   event.preventDefault();
   dropZone.hidden = true;
+  $('file').value = ''; // the input no longer names what is shown
   loadFile(event.dataTransfer.files[0]);
 });
 
