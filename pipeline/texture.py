@@ -63,6 +63,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
+import numba
 import numpy as np
 
 from .camera import SimpleCamera
@@ -342,23 +343,11 @@ def texture_colour(
 
 
 # --------------------------------------------------------------------------------------------
-# Face geometry
+# Face geometry (batched over all faces: per-face numpy calls cost more than their arithmetic)
 # --------------------------------------------------------------------------------------------
 
 #: A face is treated as a wall (s horizontal, t up) when its normal's |z| is below this.
 _WALL_NZ = 0.5
-
-
-def _face_normal(face: Face) -> np.ndarray | None:
-    v = face.vertices[face.triangles]
-    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]).sum(axis=0)
-    norm = np.linalg.norm(n)
-    if not np.isfinite(norm) or norm <= 1e-12:
-        n = np.asarray(face.normal, float)
-        norm = np.linalg.norm(n)
-        if not np.isfinite(norm) or norm <= 1e-12:
-            return None
-    return n / norm
 
 
 @dataclass(frozen=True)
@@ -376,37 +365,146 @@ class FaceFrame:
     hi: np.ndarray
 
 
-def face_frame(face: Face) -> FaceFrame | None:
-    """The face's plane frame (see the module docstring), or None for a degenerate face."""
-    n = _face_normal(face)
-    if n is None or len(face.vertices) < 3:
-        return None
-    verts = np.asarray(face.vertices, float)
-    origin = verts.mean(axis=0)
-    if abs(n[2]) < _WALL_NZ:
-        e1 = np.array([-n[1], n[0], 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(n, e1)
-        if e2[2] < 0:
-            e2 = -e2
-    else:
-        # Any in-plane basis, then rotated to the minimum-area rectangle of the vertices.
-        a = np.eye(3)[int(np.argmin(np.abs(n)))]
-        e1 = np.cross(n, a)
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(n, e1)
-        st = (verts - origin) @ np.stack([e1, e2], axis=1)
-        (_, _), (_, _), ang = cv2.minAreaRect(st.astype(np.float32))
-        c, s = math.cos(math.radians(ang)), math.sin(math.radians(ang))
-        e1, e2 = c * e1 + s * e2, -s * e1 + c * e2
-    st = (verts - origin) @ np.stack([e1, e2], axis=1)
-    return FaceFrame(origin, e1, e2, st, st.min(axis=0), st.max(axis=0))
+@dataclass(frozen=True)
+class _Geometry:
+    """Per-face frames and projection measures of a list of faces (arrays indexed by position)."""
+
+    valid: np.ndarray  # (F,) bool: a plane and a non-empty extent
+    origin: np.ndarray  # (F, 3)
+    e1: np.ndarray  # (F, 3)
+    e2: np.ndarray  # (F, 3)
+    start: np.ndarray  # (F,) first vertex of each face in st
+    st: np.ndarray  # (V, 2) vertices in their face's frame
+    lo: np.ndarray  # (F, 2)
+    hi: np.ndarray  # (F, 2)
+    area: np.ndarray  # (F,) m^2
+    area_px: np.ndarray  # (F,) projected area in px^2 (0 when a vertex is not below the camera)
+    H: np.ndarray  # (F, 3, 3) plane (s, t, 1) -> image (u w, v w, w)
+    ppm: np.ndarray  # (F, 2) max over vertices of px per metre along s and t
+    grad: np.ndarray  # (F,) image-space depth change (m per px) at the face's mean point
+    uv_lo: np.ndarray  # (F, 2) bounding box of the projected vertices
+    uv_hi: np.ndarray  # (F, 2)
+
+    def frame(self, k: int) -> FaceFrame:
+        n = self.st_count(k)
+        st = self.st[self.start[k] : self.start[k] + n]
+        return FaceFrame(self.origin[k], self.e1[k], self.e2[k], st, self.lo[k], self.hi[k])
+
+    def st_count(self, k: int) -> int:
+        end = self.start[k + 1] if k + 1 < len(self.start) else len(self.st)
+        return int(end - self.start[k])
 
 
 def _camera_matrix(camera: SimpleCamera) -> np.ndarray:
     """A with ``[u w, v w, w] = A (P - C)`` for the simple camera (``w = Cz - Z``)."""
     f = camera.focal_px
     return np.array([[f, 0.0, -camera.u0], [0.0, -f, -camera.v0], [0.0, 0.0, -1.0]])
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return v / n
+
+
+def _geometry(faces: list[Face], camera: SimpleCamera) -> _Geometry:
+    """Frames (see the module docstring), homographies and resolution of every face, batched."""
+    F = len(faces)
+    counts = np.array([len(f.vertices) for f in faces], np.int64)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    verts = np.concatenate([np.asarray(f.vertices, float).reshape(-1, 3) for f in faces])
+    vface = np.repeat(np.arange(F), counts)
+    tri_counts = np.array([len(f.triangles) for f in faces], np.int64)
+    tris = np.concatenate([np.asarray(f.triangles, np.int64).reshape(-1, 3) + s
+                           for f, s in zip(faces, start)])
+    tface = np.repeat(np.arange(F), tri_counts)
+    t = verts[tris]
+    cross = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    # Plane normal from the triangles (the face's own normal when they are degenerate).
+    nsum = np.zeros((F, 3))
+    np.add.at(nsum, tface, cross)
+    area = np.bincount(tface, np.linalg.norm(cross, axis=1), minlength=F) * 0.5
+    given = np.array([np.asarray(f.normal, float).reshape(3) for f in faces])
+    weak = ~(np.linalg.norm(nsum, axis=1) > 1e-12)
+    nsum[weak] = given[weak]
+    n = _unit(nsum)
+    valid = np.isfinite(n).all(axis=1) & (counts >= 3) & (area > 0)
+    n[~valid] = (0.0, 0.0, 1.0)
+
+    origin = np.zeros((F, 3))
+    np.add.at(origin, vface, verts)
+    origin /= np.maximum(counts, 1)[:, None]
+    # Walls: s horizontal along the wall, t up the wall.
+    wall = np.abs(n[:, 2]) < _WALL_NZ
+    e1 = _unit(np.column_stack([-n[:, 1], n[:, 0], np.zeros(F)]))
+    # Others: an in-plane basis, then the minimum-area rectangle's axes (below).
+    ax = np.eye(3)[np.argmin(np.abs(n), axis=1)]
+    e1 = np.where(wall[:, None], e1, _unit(np.cross(n, ax)))
+    e2 = np.cross(n, e1)
+    e2 = np.where((wall & (e2[:, 2] < 0))[:, None], -e2, e2)
+    rel = verts - origin[vface]
+    st = np.column_stack([np.einsum("ij,ij->i", rel, e1[vface]), np.einsum("ij,ij->i", rel, e2[vface])])
+    for k in np.flatnonzero(~wall & valid):  # one small C call per roof
+        seg = st[start[k] : start[k] + counts[k]].astype(np.float32)
+        ang = math.radians(cv2.minAreaRect(seg)[2])
+        c, s = math.cos(ang), math.sin(ang)
+        e1[k], e2[k] = c * e1[k] + s * e2[k], -s * e1[k] + c * e2[k]
+    st = np.column_stack([np.einsum("ij,ij->i", rel, e1[vface]), np.einsum("ij,ij->i", rel, e2[vface])])
+    idx = np.minimum(start, max(len(st) - 1, 0))
+    lo = np.minimum.reduceat(st, idx, axis=0) if len(st) else np.zeros((F, 2))
+    hi = np.maximum.reduceat(st, idx, axis=0) if len(st) else np.zeros((F, 2))
+    valid &= (hi - lo).min(axis=1) > 0
+
+    # Homography per face: A [e1, e2, O - C].
+    C = np.asarray(camera.center, float)
+    A = _camera_matrix(camera)
+    H = np.einsum("ij,fjk->fik", A, np.stack([e1, e2, origin - C], axis=2))
+
+    # Projected area (shoelace of every triangle's projection).
+    uvd = np.einsum("vij,vj->vi", H[vface], np.column_stack([st, np.ones(len(st))]))
+    w = uvd[:, 2]
+    ok_v = w > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = uvd[:, :2] / w[:, None]
+    pt = uv[tris]
+    c2 = (pt[:, 1, 0] - pt[:, 0, 0]) * (pt[:, 2, 1] - pt[:, 0, 1]) - \
+         (pt[:, 1, 1] - pt[:, 0, 1]) * (pt[:, 2, 0] - pt[:, 0, 0])
+    area_px = np.bincount(tface, 0.5 * np.abs(np.nan_to_num(c2)), minlength=F)
+    all_ok = np.bincount(vface, ~ok_v, minlength=F) == 0
+    area_px[~all_ok] = 0.0
+    uv_lo = np.minimum.reduceat(np.where(ok_v[:, None], uv, np.inf), idx, axis=0) if len(st) else np.zeros((F, 2))
+    uv_hi = np.maximum.reduceat(np.where(ok_v[:, None], uv, -np.inf), idx, axis=0) if len(st) else np.zeros((F, 2))
+
+    # Pixels per metre along s and t at every vertex: columns of the homography's Jacobian,
+    # d(u/w)/ds = (H00 - u H20) / w, etc. Max over the face's vertices.
+    Hv = H[vface]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ju = (Hv[:, 0, :2] - uv[:, :1] * Hv[:, 2, :2]) / w[:, None]
+        jv = (Hv[:, 1, :2] - uv[:, 1:] * Hv[:, 2, :2]) / w[:, None]
+    ppm_v = np.where(ok_v[:, None], np.sqrt(ju**2 + jv**2), 0.0)
+    ppm = np.maximum.reduceat(ppm_v, idx, axis=0) if len(st) else np.zeros((F, 2))
+
+    # Depth gradient in the image, J^-T grad_st(w), with J at the face's mean vertex.
+    m = np.zeros((F, 2))
+    np.add.at(m, vface, st)
+    m /= np.maximum(counts, 1)[:, None]
+    rm = np.einsum("fij,fj->fi", H, np.column_stack([m, np.ones(F)]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        um = rm[:, :2] / rm[:, 2:]
+        J = (H[:, :2, :2] - um[:, :, None] * H[:, 2:3, :2]) / rm[:, 2, None, None]
+        det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+        gx = (J[:, 1, 1] * H[:, 2, 0] - J[:, 1, 0] * H[:, 2, 1]) / det
+        gy = (-J[:, 0, 1] * H[:, 2, 0] + J[:, 0, 0] * H[:, 2, 1]) / det
+    grad = np.hypot(gx, gy)
+    grad[~np.isfinite(grad) | (np.abs(det) < 1e-12)] = np.inf
+    return _Geometry(valid, origin, e1, e2, start, st, lo, hi, area, area_px, H, ppm, grad,
+                     uv_lo, uv_hi)
+
+
+def face_frame(face: Face) -> FaceFrame | None:
+    """The face's plane frame (see the module docstring), or None for a degenerate face."""
+    g = _geometry([face], SimpleCamera(1.0, (0.0, 0.0, 1e9)))
+    return g.frame(0) if g.valid[0] else None
 
 
 def plane_homography(frame: FaceFrame, camera: SimpleCamera) -> np.ndarray:
@@ -418,49 +516,51 @@ def plane_homography(frame: FaceFrame, camera: SimpleCamera) -> np.ndarray:
     return _camera_matrix(camera) @ np.column_stack([frame.e1, frame.e2, frame.origin - C])
 
 
-def _jacobian_norms(H: np.ndarray, st: np.ndarray) -> tuple[float, float, float]:
-    """Max over ``st`` of pixels per metre along s and t, and the image-space depth gradient.
-
-    Returns ``(ppm_s, ppm_t, depth_per_px)``; the gradient is taken at the mean point.
-    """
-    r = np.column_stack([st, np.ones(len(st))]) @ H.T
-    w = r[:, 2]
-    ok = w > 0
-    if not ok.any():
-        return 0.0, 0.0, math.inf
-    uv = r[ok, :2] / w[ok, None]
-    # d(u/w)/ds = (H[0,0] - u H[2,0]) / w, etc.
-    ju = (H[None, 0, :2] - uv[:, :1] * H[None, 2, :2]) / w[ok, None]
-    jv = (H[None, 1, :2] - uv[:, 1:] * H[None, 2, :2]) / w[ok, None]
-    ppm = np.sqrt(ju**2 + jv**2)  # (k, 2): columns s, t
-    # Depth gradient in the image: J^-T grad_st(w), J at the mean point.
-    m = st[ok].mean(axis=0)
-    rm = H @ np.array([m[0], m[1], 1.0])
-    um = rm[:2] / rm[2]
-    J = (H[:2, :2] - np.outer(um, H[2, :2])) / rm[2]
-    det = J[0, 0] * J[1, 1] - J[0, 1] * J[1, 0]
-    if abs(det) < 1e-12:
-        grad = math.inf
-    else:
-        Jinv_T = np.array([[J[1, 1], -J[1, 0]], [-J[0, 1], J[0, 0]]]) / det
-        grad = float(np.linalg.norm(Jinv_T @ H[2, :2]))
-    return float(ppm[:, 0].max()), float(ppm[:, 1].max()), grad
-
-
-def _projected_area(face: Face, camera: SimpleCamera) -> float:
-    uv, depth = camera.project(face.vertices)
-    if np.any(depth <= 0):
-        return 0.0
-    t = uv[face.triangles]
-    cross = (t[:, 1, 0] - t[:, 0, 0]) * (t[:, 2, 1] - t[:, 0, 1]) - (t[:, 1, 1] - t[:, 0, 1]) * (
-        t[:, 2, 0] - t[:, 0, 0]
-    )
-    return float(0.5 * np.abs(cross).sum())
-
-
 # --------------------------------------------------------------------------------------------
 # Texel visibility
 # --------------------------------------------------------------------------------------------
+
+@numba.njit(cache=True, nogil=True)
+def _texel_kernel(warp, w, h, face_id, building_of, zb_id, zb_depth, tol, owns, ring, fill,
+                  tex, states):
+    """States of the texels of one face and, in the same pass, the fill of the unseen ones.
+
+    Per texel: project its centre (row 3 of ``warp`` is its depth), take the z-buffer's face id
+    and depth at the nearest pixel (``floor(x + 0.5)``), classify. ``tex`` (h, w, 3) is
+    overwritten with ``fill`` wherever the texel is not seen or lies outside ``ring``.
+    """
+    H, W = zb_id.shape
+    own_b = building_of[face_id]
+    for j in range(h):
+        fj = float(j)
+        for i in range(w):
+            fi = float(i)
+            uh = warp[0, 0] * fi + warp[0, 1] * fj + warp[0, 2]
+            vh = warp[1, 0] * fi + warp[1, 1] * fj + warp[1, 2]
+            d = warp[2, 0] * fi + warp[2, 1] * fj + warp[2, 2]
+            state = 3  # OCCLUDED_SELF
+            inside = False
+            zid = -2
+            zd = np.inf
+            if d > 0.0:
+                x = np.floor(uh / d + 0.5)
+                y = np.floor(vh / d + 0.5)
+                if x >= 0.0 and x < W and y >= 0.0 and y < H:
+                    inside = True
+                    zid = zb_id[int(y), int(x)]
+                    zd = zb_depth[int(y), int(x)]
+            if not inside:
+                state = 4  # OUTSIDE
+            elif owns and (zid == face_id or zd >= d - tol):
+                state = 1  # SEEN
+            elif zid >= 0 and building_of[zid] != own_b:
+                state = 2  # OCCLUDED_OTHER
+            states[j, i] = state
+            if state != 1 or ring[j, i] == 0:
+                tex[j, i, 0] = fill
+                tex[j, i, 1] = fill
+                tex[j, i, 2] = fill
+
 
 def texel_states(
     warp: np.ndarray,
@@ -488,55 +588,41 @@ def texel_states(
     tolerance : float
         Depth tolerance in metres for this face.
     owns_pixels : bool
-        Whether the face wins any z-buffer pixel; if not, nothing of it is seen.
+        Whether the face wins enough z-buffer pixels; if not, nothing of it is seen.
     """
     w, h = size
-    flags = cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP
-    zid = cv2.warpPerspective(zb_face_id, warp, (w, h), flags=flags,
-                              borderMode=cv2.BORDER_CONSTANT, borderValue=_OUTSIDE_ID)
-    zd = cv2.warpPerspective(zb_depth, warp, (w, h), flags=flags,
-                             borderMode=cv2.BORDER_CONSTANT, borderValue=np.inf)
-    # The texel's own depth is affine in (i, j): row 3 of the warp.
-    d = np.add.outer(warp[2, 1] * np.arange(h) + warp[2, 2], warp[2, 0] * np.arange(w))
-    outside = (zid == _OUTSIDE_ID) | (d <= 0)
-    if owns_pixels:
-        seen = (zid == face_id) | (zd >= d - tolerance)
-    else:
-        seen = np.zeros((h, w), bool)
-    seen &= ~outside
-    occ_b = building_of[np.maximum(zid, 0)]
-    other = (zid >= 0) & (occ_b != building_of[face_id])
-    states = np.full((h, w), OCCLUDED_SELF, np.uint8)
-    states[other] = OCCLUDED_OTHER
-    states[outside] = OUTSIDE
-    states[seen] = SEEN
+    states = np.empty((h, w), np.uint8)
+    scratch = np.empty((h, w, 3), np.uint8)
+    ring = np.ones((h, w), np.uint8)
+    _texel_kernel(np.ascontiguousarray(warp, np.float64), w, h, int(face_id),
+                  np.ascontiguousarray(building_of, np.int64), zb_face_id, zb_depth,
+                  float(tolerance), bool(owns_pixels), ring, np.uint8(0), scratch, states)
     return states
 
 
 def texel_states_reference(
     warp, size, face_id, building_of, zb_face_id, zb_depth, tolerance, owns_pixels
 ) -> np.ndarray:
-    """Plain-numpy version of :func:`texel_states` (explicit projection and rounding), for tests."""
+    """Plain numpy/Python version of :func:`texel_states` (same arithmetic), for tests."""
     w, h = size
-    jj, ii = np.mgrid[0:h, 0:w]
-    r = np.stack([ii, jj, np.ones_like(ii)], axis=-1).astype(float) @ warp.T
-    d = r[..., 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u, v = r[..., 0] / d, r[..., 1] / d
+    jj, ii = np.mgrid[0:h, 0:w].astype(float)
+    uh = warp[0, 0] * ii + warp[0, 1] * jj + warp[0, 2]
+    vh = warp[1, 0] * ii + warp[1, 1] * jj + warp[1, 2]
+    d = warp[2, 0] * ii + warp[2, 1] * jj + warp[2, 2]
     H, W = zb_face_id.shape
-    x, y = np.floor(u + 0.5), np.floor(v + 0.5)
-    inside = (x >= 0) & (x < W) & (y >= 0) & (y < H) & (d > 0)
-    xi, yi = np.where(inside, x, 0).astype(int), np.where(inside, y, 0).astype(int)
-    zid = np.where(inside, zb_face_id[yi, xi], _OUTSIDE_ID)
-    zd = np.where(inside, zb_depth[yi, xi], np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x, y = np.floor(uh / d + 0.5), np.floor(vh / d + 0.5)
     states = np.full((h, w), OCCLUDED_SELF, np.uint8)
     for j in range(h):
         for i in range(w):
-            if not inside[j, i]:
+            if not (d[j, i] > 0 and 0 <= x[j, i] < W and 0 <= y[j, i] < H):
                 states[j, i] = OUTSIDE
-            elif owns_pixels and (zid[j, i] == face_id or zd[j, i] >= d[j, i] - tolerance):
+                continue
+            zid = zb_face_id[int(y[j, i]), int(x[j, i])]
+            zd = zb_depth[int(y[j, i]), int(x[j, i])]
+            if owns_pixels and (zid == face_id or zd >= d[j, i] - tolerance):
                 states[j, i] = SEEN
-            elif zid[j, i] >= 0 and building_of[zid[j, i]] != building_of[face_id]:
+            elif zid >= 0 and building_of[zid] != building_of[face_id]:
                 states[j, i] = OCCLUDED_OTHER
     return states
 
@@ -653,6 +739,11 @@ def pack_shelves_reference(sizes: np.ndarray, max_size: int):
 # The mapping
 # --------------------------------------------------------------------------------------------
 
+#: Largest side of the coarse texel grid on which faces that are not seen are classified (their
+#: fractions are all that is reported, so their full-resolution texture is never made).
+_COARSE_SIDE = 32
+
+
 def _zbuffer_arrays(zbuffer, shape) -> tuple[np.ndarray, np.ndarray]:
     fid = np.ascontiguousarray(zbuffer.face_id, np.int32)
     depth = np.ascontiguousarray(zbuffer.depth, np.float32)
@@ -661,6 +752,40 @@ def _zbuffer_arrays(zbuffer, shape) -> tuple[np.ndarray, np.ndarray]:
             f"z-buffer of shape {fid.shape} does not match the {shape[0]} x {shape[1]} tile"
         )
     return fid, depth
+
+
+def _texel_warp(g: _Geometry, k: int, tw: int, th: int) -> np.ndarray:
+    """Texel ``(i, j)`` centre -> image, for a ``tw x th`` texture of face ``k``.
+
+    Rows run down the texture, i.e. ``t`` decreasing (walls come out upright).
+    """
+    ds, dt = (g.hi[k, 0] - g.lo[k, 0]) / tw, (g.hi[k, 1] - g.lo[k, 1]) / th
+    T = np.array([[ds, 0.0, g.lo[k, 0] + 0.5 * ds], [0.0, -dt, g.hi[k, 1] - 0.5 * dt],
+                  [0.0, 0.0, 1.0]])
+    return g.H[k] @ T
+
+
+def _polygon_mask(g: _Geometry, k: int, face: Face, tw: int, th: int) -> np.ndarray:
+    """uint8 mask of the texels the face polygon covers (texel centres at integers)."""
+    ds, dt = (g.hi[k, 0] - g.lo[k, 0]) / tw, (g.hi[k, 1] - g.lo[k, 1]) / th
+    fr = g.frame(k)
+    px = np.column_stack([(fr.st[:, 0] - fr.lo[0]) / ds - 0.5, (fr.hi[1] - fr.st[:, 1]) / dt - 0.5])
+    tris = np.rint(px[face.triangles] * 16).astype(np.int32)  # 4 fractional bits
+    mask = np.zeros((th, tw), np.uint8)
+    cv2.fillPoly(mask, list(tris), 1, lineType=cv2.LINE_8, shift=4)
+    return mask
+
+
+def _fractions(states: np.ndarray, mask: np.ndarray | None) -> dict:
+    s = states[mask > 0] if mask is not None and mask.any() else states.reshape(-1)
+    counts = np.bincount(s, minlength=5)
+    n = float(max(s.size, 1))
+    return {
+        "visible_fraction": counts[SEEN] / n,
+        "occluded_other_fraction": counts[OCCLUDED_OTHER] / n,
+        "occluded_self_fraction": counts[OCCLUDED_SELF] / n,
+        "outside_fraction": counts[OUTSIDE] / n,
+    }
 
 
 def map_textures(
@@ -710,22 +835,24 @@ def map_textures(
     t_start = time.perf_counter()
     tm = {} if timings is None else timings
     report = progress or (lambda stage, fraction: None)
-    params.validate()
+    p = params
+    p.validate()
     if not model.faces:
         raise ModelError("the model has no faces to texture")
-    depth_all = camera.center[2] - model.bounds()[:, 2]
-    if not np.all(depth_all > 0):
+    if not np.all(camera.center[2] - model.bounds()[:, 2] > 0):
         raise CameraError("camera.center must be above every model point (Cz > max Z)")
+    if any(f.id != k for k, f in enumerate(model.faces)):
+        raise ModelError("model faces must be numbered 0..n-1 in order (Face.id == index)")
 
     t0 = time.perf_counter()
-    colour = texture_colour(image, rgb_bands, params)
+    colour = texture_colour(image, rgb_bands, p)
     H, W = colour.shape[:2]
     tm["colour"] = (time.perf_counter() - t0) * 1e3
     report("texture", 0.05)
 
     t0 = time.perf_counter()
     if zbuffer is None:
-        from .zbuffer import render_zbuffer  # noqa: PLC0415 (module of another stage)
+        from .zbuffer import render_zbuffer  # noqa: PLC0415 (another stage's module)
 
         zbuffer = render_zbuffer(model, camera, (H, W))
     zb_id, zb_depth = _zbuffer_arrays(zbuffer, (H, W))
@@ -736,67 +863,97 @@ def map_textures(
     report("texture", 0.15)
 
     t0 = time.perf_counter()
-    p = params
+    g = _geometry(model.faces, camera)
+    ext = g.hi - g.lo
+    rate = np.minimum(g.ppm * p.texture_oversample, p.texture_max_px_per_m)
+    with np.errstate(invalid="ignore"):
+        size = np.clip(np.ceil(np.nan_to_num(ext * rate)), 1, p.texture_max_side_px).astype(np.int64)
+    tol = np.minimum(p.texture_depth_tolerance_m + p.texture_depth_slope_px * g.grad,
+                     p.texture_depth_tolerance_max_m)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ppm_iso = np.sqrt(np.where(g.area > 0, g.area_px / g.area, 0.0))
+    big_enough = g.valid & (g.area_px >= p.texture_min_area_px)
+    # Faces whose projection misses the tile entirely are outside without looking at texels.
+    off_tile = ((g.uv_hi < -0.5) | (g.uv_lo >= np.array([W, H]) - 0.5)).any(axis=1) & big_enough
+    big_enough &= ~off_tile
+    tm["geometry"] = (time.perf_counter() - t0) * 1e3
+
+    t0 = time.perf_counter()
     fill = np.uint8(p.texture_fill_grey)
-    gut = p.texture_gutter_px
-    textures: list[np.ndarray | None] = []
-    infos: list[dict] = []
-    for k, face in enumerate(model.faces):  # a loop over faces; all per-texel work is vectorised
-        info = dict(face_id=face.id, building=face.building, visible_fraction=0.0,
-                    occluded_other_fraction=0.0, occluded_self_fraction=0.0,
-                    outside_fraction=0.0, pixels_per_metre=0.0, px_per_m=(0.0, 0.0))
-        tex = None
-        frame = face_frame(face)
-        area = face.area
-        if frame is not None and area > 0:
-            area_px = _projected_area(face, camera)
-            info["pixels_per_metre"] = math.sqrt(area_px / area)
-            Hp = plane_homography(frame, camera)
-            ppm_s, ppm_t, grad = _jacobian_norms(Hp, frame.st)
-            info["px_per_m"] = (ppm_s, ppm_t)
-            ext = frame.hi - frame.lo
-            if area_px >= p.texture_min_area_px and ext.min() > 0:
-                tex, states = _rectify(colour, frame, Hp, ext, ppm_s, ppm_t, grad, face,
-                                       building_of, zb_id, zb_depth, int(owned[face.id]),
-                                       area_px, p)
-                info.update(_fractions(states[0], states[1]))
-                if info["visible_fraction"] <= 0:
-                    tex = None
-                else:
-                    info["_frame"] = frame
-        textures.append(tex)
-        infos.append(info)
+    textures: dict[int, np.ndarray] = {}
+    fractions: dict[int, dict] = {}
+    one = np.ones((1, 1), np.uint8)
+    for k in np.flatnonzero(big_enough):  # a loop over faces; the texel work is one kernel call
+        face = model.faces[k]
+        tw, th = int(size[k, 0]), int(size[k, 1])
+        seen_enough = owned[k] > 0
+        if seen_enough:
+            # Classify on a coarse grid first: it gives the share inside the tile for the
+            # ownership rule, and is all a face that is not seen needs.
+            cw, ch = min(tw, _COARSE_SIDE), min(th, _COARSE_SIDE)
+            cst = texel_states(_texel_warp(g, k, cw, ch), (cw, ch), k, building_of, zb_id,
+                               zb_depth, tol[k], True)
+            in_tile = float(np.count_nonzero(cst != OUTSIDE)) / cst.size
+            seen_enough = owned[k] >= p.texture_min_owned_fraction * g.area_px[k] * in_tile
+        if not seen_enough:
+            cw, ch = min(tw, _COARSE_SIDE), min(th, _COARSE_SIDE)
+            cst = texel_states(_texel_warp(g, k, cw, ch), (cw, ch), k, building_of, zb_id,
+                               zb_depth, tol[k], False)
+            fractions[k] = _fractions(cst, _polygon_mask(g, k, face, cw, ch))
+            continue
+        warp = _texel_warp(g, k, tw, th)
+        tex = cv2.warpPerspective(colour, warp, (tw, th),
+                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_REPLICATE)
+        mask = _polygon_mask(g, k, face, tw, th)
+        # Texels within one texel of the polygon keep their colour (bilinear lookups at the
+        # outline read them); farther ones are never looked up and get the fill.
+        ring = cv2.dilate(mask, np.ones((3, 3), np.uint8)) if tw * th > 1 else one
+        states = np.empty((th, tw), np.uint8)
+        _texel_kernel(warp, tw, th, int(k), building_of, zb_id, zb_depth, float(tol[k]), True,
+                      ring, fill, tex, states)
+        fr = _fractions(states, mask)
+        fractions[k] = fr
+        if fr["visible_fraction"] > 0:
+            textures[k] = tex
         if k % 256 == 255:
             report("texture", 0.15 + 0.7 * k / n_faces)
     tm["rectify"] = (time.perf_counter() - t0) * 1e3
 
     t0 = time.perf_counter()
-    idx = [k for k, t in enumerate(textures) if t is not None]
-    sizes = np.array([[textures[k].shape[1] + 2 * gut, textures[k].shape[0] + 2 * gut] for k in idx],
-                     np.int64).reshape(-1, 2)
+    gut = p.texture_gutter_px
+    idx = sorted(textures)
+    sizes = np.array([[textures[k].shape[1] + 2 * gut, textures[k].shape[0] + 2 * gut]
+                      for k in idx], np.int64).reshape(-1, 2)
     a_of, xy, shapes = pack_shelves(sizes, p.texture_atlas_size)
     atlases = [np.full((h, w, 3), fill, np.uint8) for (w, h) in shapes]
-    faces_out: list[FaceTexture] = []
     slot = {k: n for n, k in enumerate(idx)}
-    for k, info in enumerate(infos):
-        frame = info.pop("_frame", None)
-        if k in slot:
-            n = slot[k]
-            tex = textures[k]
-            th, tw = tex.shape[:2]
-            a, (x, y) = int(a_of[n]), (int(xy[n, 0]), int(xy[n, 1]))
-            padded = cv2.copyMakeBorder(tex, gut, gut, gut, gut, cv2.BORDER_REPLICATE) if gut else tex
-            atlases[a][y : y + th + 2 * gut, x : x + tw + 2 * gut] = padded
-            ah, aw = atlases[a].shape[:2]
-            ext = frame.hi - frame.lo
-            # Vertex (s, t) -> texel-edge coordinates of the texture -> atlas -> 0..1.
-            tx = (frame.st[:, 0] - frame.lo[0]) * (tw / ext[0])
-            ty = (frame.hi[1] - frame.st[:, 1]) * (th / ext[1])
-            uv = np.column_stack([(x + gut + tx) / aw, (y + gut + ty) / ah])
-            faces_out.append(FaceTexture(**info, size=(tw, th), atlas=a,
-                                         rect=(x + gut, y + gut, tw, th), uv=uv))
-        else:
+    faces_out: list[FaceTexture] = []
+    zero = {"visible_fraction": 0.0, "occluded_other_fraction": 0.0,
+            "occluded_self_fraction": 0.0, "outside_fraction": 0.0}
+    for k in np.flatnonzero(off_tile):
+        fractions[k] = dict(zero, outside_fraction=1.0)
+    for k, face in enumerate(model.faces):
+        info = dict(face_id=face.id, building=face.building, **fractions.get(k, zero),
+                    pixels_per_metre=float(ppm_iso[k]),
+                    px_per_m=(float(g.ppm[k, 0]), float(g.ppm[k, 1])))
+        if k not in slot:
             faces_out.append(FaceTexture(**info))
+            continue
+        n = slot[k]
+        tex = textures[k]
+        th, tw = tex.shape[:2]
+        a, x, y = int(a_of[n]), int(xy[n, 0]), int(xy[n, 1])
+        padded = cv2.copyMakeBorder(tex, gut, gut, gut, gut, cv2.BORDER_REPLICATE) if gut else tex
+        atlases[a][y : y + th + 2 * gut, x : x + tw + 2 * gut] = padded
+        ah, aw = atlases[a].shape[:2]
+        fr = g.frame(k)
+        # Vertex (s, t) -> texel-edge coordinates of the texture -> atlas -> 0..1.
+        tx = (fr.st[:, 0] - fr.lo[0]) * (tw / ext[k, 0])
+        ty = (fr.hi[1] - fr.st[:, 1]) * (th / ext[k, 1])
+        uv = np.column_stack([(x + gut + tx) / aw, (y + gut + ty) / ah])
+        faces_out.append(FaceTexture(**info, size=(tw, th), atlas=a,
+                                     rect=(x + gut, y + gut, tw, th), uv=uv))
     tm["pack"] = (time.perf_counter() - t0) * 1e3
     used = float(np.prod(sizes, axis=1).sum()) if len(sizes) else 0.0
     total = float(sum(w * h for w, h in shapes))
@@ -811,51 +968,3 @@ def map_textures(
     tm["total"] = (time.perf_counter() - t_start) * 1e3
     report("texture", 1.0)
     return TexturedModel(model, camera, faces_out, atlases, params, (H, W), stats, dict(tm))
-
-
-def _rectify(colour, frame, Hp, ext, ppm_s, ppm_t, grad, face, building_of, zb_id, zb_depth,
-             owned_px, area_px, p: TextureParams):
-    """One face's texture (h, w, 3) uint8 and its (states, polygon mask)."""
-    rate_s = min(ppm_s * p.texture_oversample, p.texture_max_px_per_m)
-    rate_t = min(ppm_t * p.texture_oversample, p.texture_max_px_per_m)
-    tw = int(np.clip(math.ceil(ext[0] * rate_s), 1, p.texture_max_side_px))
-    th = int(np.clip(math.ceil(ext[1] * rate_t), 1, p.texture_max_side_px))
-    ds, dt = ext[0] / tw, ext[1] / th
-    # Texel (i, j) centre -> plane (s, t): rows run down the texture, i.e. t decreasing.
-    T = np.array([[ds, 0.0, frame.lo[0] + 0.5 * ds], [0.0, -dt, frame.hi[1] - 0.5 * dt],
-                  [0.0, 0.0, 1.0]])
-    warp = Hp @ T
-    tex = cv2.warpPerspective(colour, warp, (tw, th), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                              borderMode=cv2.BORDER_REPLICATE)
-    tol = min(p.texture_depth_tolerance_m + p.texture_depth_slope_px * grad,
-              p.texture_depth_tolerance_max_m)
-    # The polygon in texel coordinates (texel centres at integers), drawn with 4 fractional bits.
-    px = np.column_stack([(frame.st[:, 0] - frame.lo[0]) / ds - 0.5,
-                          (frame.hi[1] - frame.st[:, 1]) / dt - 0.5])
-    tris = np.rint(px[face.triangles] * 16).astype(np.int32)
-    mask = np.zeros((th, tw), np.uint8)
-    cv2.fillPoly(mask, list(tris), 1, lineType=cv2.LINE_8, shift=4)
-    states = texel_states(warp, (tw, th), face.id, building_of, zb_id, zb_depth, tol, owned_px > 0)
-    if owned_px > 0:
-        m = mask > 0 if mask.any() else np.ones(mask.shape, bool)
-        in_tile = float(np.count_nonzero(states[m] != OUTSIDE)) / m.sum()
-        if owned_px < p.texture_min_owned_fraction * area_px * in_tile:
-            states = texel_states(warp, (tw, th), face.id, building_of, zb_id, zb_depth, tol, False)
-    ring = cv2.dilate(mask, np.ones((3, 3), np.uint8))
-    keep = (states == SEEN) & (ring > 0)
-    tex[~keep] = p.texture_fill_grey
-    return tex, (states, mask)
-
-
-def _fractions(states: np.ndarray, mask: np.ndarray) -> dict:
-    m = mask > 0
-    if not m.any():  # thinner than a texel everywhere: count every texel
-        m = np.ones_like(m)
-    s = states[m]
-    n = float(s.size)
-    return {
-        "visible_fraction": float(np.count_nonzero(s == SEEN)) / n,
-        "occluded_other_fraction": float(np.count_nonzero(s == OCCLUDED_OTHER)) / n,
-        "occluded_self_fraction": float(np.count_nonzero(s == OCCLUDED_SELF)) / n,
-        "outside_fraction": float(np.count_nonzero(s == OUTSIDE)) / n,
-    }

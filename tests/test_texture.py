@@ -345,7 +345,7 @@ def test_texel_states_match_reference():
         warp = Hp @ T
         args = (warp, (tw, th), wall.id, building_of, rc.face_id, rc.depth, 0.3, True)
         a, b = texel_states(*args), texel_states_reference(*args)
-        assert (a == b).mean() >= 0.995  # ties at exact half-pixel positions may round apart
+        assert (a == b).all()
         assert (a == SEEN).any() and (a == OCCLUDED_OTHER).any()
     # Out of the tile entirely.
     cam = CAM.with_offset(5000.0, 5000.0)
