@@ -10,6 +10,12 @@ keep theirs):
 - :func:`model_from_triangles` -- the loader's back end: weld vertices, drop degenerate triangles,
   merge coplanar adjacent triangles into planar faces, orient and classify the faces.
 
+Merging departs from plain plane binning (quantised normal + offset, then connected components):
+binning splits a flat roof whose triangles' normals straddle a bin edge, which slightly
+non-planar CityGML/CityJSON polygons do all the time. Instead neighbours across a shared edge are
+compared directly (angle and distance tolerances), and quantised plane bins are only used to
+re-split the rare face that drifted off planarity through a chain of small bends.
+
 Orientation and classification (:func:`orient_and_classify`): the paper only needs outlines, but
 texturing needs to know which side of a face is outside. Faces are first made consistent with their
 neighbours (a breadth-first walk over shared edges flips faces whose winding disagrees); each

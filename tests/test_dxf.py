@@ -315,6 +315,15 @@ def test_polygon_mesh_plane_and_closed_cylinder():
     assert total_area(m) == pytest.approx(8 * side * 12)
 
 
+def test_fine_curved_surface_is_not_merged_into_one_face():
+    # a 720-sided cylinder: neighbours differ by 0.5 deg (< the 1 deg tolerance), so pairwise
+    # merging alone would chain the whole wall into one "planar" face; the drift guard re-splits
+    m = load_dxf(fx.polygon_mesh(2, 720, closed_n=True, radius=50.0, height=10.0))
+    check_model_invariants(m)  # includes: every face planar within 5 cm
+    assert 180 <= len(m.faces) <= 720
+    assert total_area(m) == pytest.approx(720 * 2 * 50 * math.sin(math.pi / 720) * 10)
+
+
 def test_mesh_entity_with_concave_ngons():
     m = load_dxf(fx.mesh_l_prism(7.0))
     check_model_invariants(m)
