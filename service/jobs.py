@@ -46,8 +46,8 @@ from .worker import (
     iso,
     problem_of,
     result_key,
+    slowdown_for_tests,
     store_inputs,
-    test_slowdown,
     utcnow,
     worker_lost_problem,
 )
@@ -216,7 +216,7 @@ class InProcessBackend:
         deadline = time.monotonic() + self.timeout_s
 
         def progress(stage: str, fraction: float) -> None:
-            test_slowdown()
+            slowdown_for_tests()
             if job.cancel.is_set():
                 raise JobCancelled(f"cancelled at stage {stage!r}")
             if time.monotonic() > deadline:

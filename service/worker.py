@@ -20,7 +20,8 @@ Nothing accepted is lost. RQ runs each job in a forked "work horse" while the wo
 a heartbeat for it. If the horse dies (OOM killer, a crash in a native kernel), the worker sees it
 and retries the job; if the whole worker dies (SIGKILL, a lost machine), the heartbeat stops and
 the next maintenance pass of any worker -- or of an API replica asked about the job -- retries it
-(RQ's ``StartedJobRegistry.cleanup``). After ``job_retries`` retries the job fails with a reason.
+(RQ's ``StartedJobRegistry.cleanup``); a horse whose worker died exits at its next progress
+report rather than race the retry. After ``job_retries`` retries the job fails with a reason.
 A job that fails because of its input (a 4xx of the synchronous endpoint) or a bug is not retried:
 the same input would fail the same way.
 """
@@ -39,6 +40,7 @@ from typing import Any
 import redis
 from rq import Queue, Worker
 from rq.job import Job, get_current_job
+from rq.timeouts import JobTimeoutException
 
 # ``work`` (the pipeline, numba, OpenCV) and ``errors`` (FastAPI) are imported where used, so that
 # ``--check`` -- the container health check, run every 30 s -- starts in a fraction of a second.
@@ -109,7 +111,7 @@ def worker_lost_problem(reason: str) -> dict[str, Any]:
             "detail": f"the worker running this job died and the job was not retried again: {reason}"}
 
 
-def test_slowdown() -> None:
+def slowdown_for_tests() -> None:
     """TEST-ONLY: sleep when ``SIDEVIEW_TEST_PROGRESS_SLEEP_S`` is set (never in production)."""
     delay = os.environ.get(TEST_SLEEP_ENV)
     if delay:
@@ -186,7 +188,7 @@ class _ProgressWriter:
         self.last_stage: str | None = None
 
     def __call__(self, stage: str, fraction: float) -> None:
-        test_slowdown()
+        slowdown_for_tests()
         _exit_if_orphaned()
         if self.job.connection.exists(cancel_key(self.job.id)):
             raise JobCancelled(f"cancelled at stage {stage!r}")
@@ -244,6 +246,10 @@ def perform(job_id: str) -> str:
         )
     except JobCancelled:
         _fail_without_retry(job, None, cancelled=True)
+        raise
+    except JobTimeoutException:  # RQ's alarm after job_timeout_s: the same input would time out again
+        _fail_without_retry(job, {"type": "/problems/unavailable", "title": "Job timed out", "status": 503,
+                                  "detail": f"the job exceeded job_timeout_s = {settings.job_timeout_s} s"})
         raise
     except Exception as exc:
         _fail_without_retry(job, problem_of(exc))

@@ -86,7 +86,7 @@ def test_api_command_is_the_makefile_serve_and_the_dockerfile_cmd(config):
     # compose may add uvicorn's --workers (several processes in one container), nothing else.
     extra = api[len(serve):]
     assert api[: len(serve)] == serve, (api, serve)
-    assert extra in ([], ) or (len(extra) == 2 and extra[0] == "--workers" and extra[1].isdigit()), extra
+    assert extra == [] or (len(extra) == 2 and extra[0] == "--workers" and extra[1].isdigit()), extra
     port = serve[serve.index("--port") + 1]
     assert dockerfile_instruction("EXPOSE") == port
     assert any(str(p["target"]) == port for p in config["services"]["api"]["ports"])
