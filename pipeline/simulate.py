@@ -1638,8 +1638,9 @@ def write_scene(scene: Scene, out_dir, format: str = "png", style: str = "3dface
         import tifffile
 
         p = out / "tile.tif"
+        # zlib with horizontal differencing: lossless, ~10 % smaller on noisy 16-bit data
         tifffile.imwrite(p, scene.image_4band, photometric="minisblack", planarconfig="contig",
-                         compression="zlib", metadata={"bands": "NIR,R,G,B"})
+                         compression="zlib", predictor=True, metadata={"bands": "NIR,R,G,B"})
         paths["tiff"] = str(p)
     p = out / "model.dxf"
     p.write_bytes(export_dxf(scene.model, style))
