@@ -379,3 +379,51 @@ def test_page_asks_nothing_of_other_origins(page, server):
     assert any(u.endswith("/viewer/main.js") for u in requests)
     elsewhere = [u for u in requests if not u.startswith((server.url + "/", "data:", "blob:"))]
     assert not elsewhere, elsewhere
+
+
+# --- a real texture job's result, by its URL --------------------------------------------------------
+
+def test_page_shows_a_texture_job_result(browser, server, client, tmp_path):
+    """``/viewer?src=/jobs/{id}/result`` on a real job: the page waits out the job's 409s, then
+    draws /texture's glb, and its figures are those of the glb's extras."""
+    from pipeline.dxf import export_dxf
+    from pipeline.simulate import simulate_scene
+
+    from .conftest import png_bytes
+
+    scene = simulate_scene(5, size=(512, 512), offset=(2600.0, 300.0), n_buildings=6)
+    cam = scene.camera
+    camera = {"focal_px": cam.focal_px, "center": list(cam.center), "u0": cam.u0, "v0": cam.v0}
+    r = client.post("/jobs/texture", data={"camera": json.dumps(camera)}, files={
+        "image": ("tile.png", png_bytes(scene.image_rgb), "image/png"),
+        "model": ("model.dxf", export_dxf(scene.model, "3dface"), "application/dxf")})
+    assert r.status_code == 202, r.text
+    src = f"/jobs/{r.json()['id']}/result"
+
+    out = ARTIFACTS / "viewer-texture-job.png"
+    result = run_browser(["--goto", f"{server.url}/viewer?src={quote(src, safe='')}", "--shot", str(out)],
+                         timeout_ms=90000)
+    state = result["shots"][0]["state"]
+    assert state["error"] is None and state["ready"], result
+
+    glb = client.get(src)
+    assert glb.status_code == 200 and glb.headers["content-type"] == "model/gltf-binary"
+    clen = struct.unpack("<I", glb.content[12:16])[0]
+    doc = json.loads(glb.content[20:20 + clen])
+    extras = [p["extras"] for m in doc["meshes"] for p in m["primitives"]]
+    fractions = [v for e in extras for v in e["visible_fraction"]]
+    assert state["buildings"] == len(doc["meshes"]) == len(scene.model.buildings)
+    assert state["faces"] == len(fractions) == len(scene.model.faces)
+    assert state["visibleFraction"] == pytest.approx(np.mean(fractions), abs=1e-9)
+
+    # The tile is east and south of its nadir: it saw west and north walls, the view comes from there.
+    x, _, z = state["viewDirection"]
+    assert x < 0 and z < 0, state["viewDirection"]
+    # Imagery is drawn, not only flat faces: inside the drawn area (less its outlines) the
+    # Laplacian finds the facades' detail. Untextured boxes give 3 % here, this scene 34 %.
+    view = cv2.imread(str(out))[:, 360:]
+    drawn = (np.abs(view[:, :, ::-1].astype(int) - BACKGROUND_RGB).max(axis=2) > 6).astype(np.uint8)
+    inner = cv2.erode(drawn, np.ones((7, 7), np.uint8)).astype(bool)
+    detail = np.abs(cv2.Laplacian(cv2.cvtColor(view, cv2.COLOR_BGR2GRAY).astype(np.float32), cv2.CV_32F))
+    assert drawn.mean() > 0.1, drawn.mean()
+    assert (detail[inner] > 10).mean() > 0.12, (detail[inner] > 10).mean()
