@@ -15,7 +15,16 @@ Writing (:func:`export_dxf`) styles:
 - ``"extrusion"`` -- one closed LWPOLYLINE footprint per roof face with elevation = ground and
   thickness = height; prismatic buildings only (ValueError otherwise).
 
-Every file gets ``$INSUNITS = 6`` (metres).
+Every file gets ``$INSUNITS = 6`` (metres). Building names become layer / block names with the
+characters DXF forbids there replaced by ``_`` (and ``#2``, ``#3`` for case-insensitive repeats).
+
+Reading (:func:`load_dxf`) treats the file as hostile: ezdxf's recover mode for ASCII (its recover
+mode does not read binary DXF, which goes through ezdxf's binary tag loader and the same audit),
+every failure a :class:`~pipeline.errors.ModelError`, a triangle budget checked before INSERT /
+MINSERT expansion, recursion and depth guards, NaN / absurd coordinates dropped and counted.
+Entities are converted to triangles with numpy here rather than through ezdxf's
+``virtual_entities()`` explosion: each BLOCK is flattened once (its nested INSERTs included) and
+each INSERT is then one matrix product, so a block used a thousand times costs one conversion.
 """
 from __future__ import annotations
 
@@ -410,9 +419,10 @@ class DxfLoadParams:
 class _Limits:
     """Mutable reading state: the face budget, counters and the block cache."""
 
-    def __init__(self, doc, p: DxfLoadParams, max_faces: int, max_depth: int):
+    def __init__(self, doc, p: DxfLoadParams, max_faces: int, max_depth: int, weld: float):
         self.doc = doc
         self.p = p
+        self.weld = weld  # GeometryParams.weld_tol_m in drawing units (before $INSUNITS)
         self.max_faces = max_faces
         self.max_depth = max_depth
         self.total = 0  # triangles produced so far (after INSERT expansion)
@@ -752,7 +762,7 @@ def _container_tris(entities, lim: _Limits, depth: int, chain: tuple[str, ...]) 
         parts.append(_quads_to_tris(np.asarray(quads, float).reshape(-1, 4, 3)))
     parts.extend(t for t in tris if len(t))
     if extr:
-        parts.append(_extrusion_tris(extr, 1e-6))
+        parts.append(_extrusion_tris(extr, lim.weld))
     own = sum(len(x) for x in parts)
     lim.charge(own)
     for ins in inserts:
@@ -921,7 +931,7 @@ def _model_from_doc(doc, n_fixes, n_errors, p, g, max_faces, max_insert_depth) -
         scale, unit_note = 1.0, f"unknown $INSUNITS {units}, taken as metres"
 
     msp = doc.modelspace()
-    lim = _Limits(doc, p, max_faces, max_insert_depth)
+    lim = _Limits(doc, p, max_faces, max_insert_depth, g.weld_tol_m / scale)
     entities = list(msp)
     counts = Counter(e.dxftype() for e in entities)
     if len(entities) == 0 and n_errors:
