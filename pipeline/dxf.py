@@ -172,7 +172,9 @@ def _face_polys(face: Face, max_vertices: int) -> list[tuple[np.ndarray, int]]:
     return out
 
 
-def _prism_footprints(faces: list[Face], tol: float, name: str) -> list[tuple[np.ndarray, float, float]]:
+def _prism_footprints(
+    faces: list[Face], tol: float, name: str
+) -> list[tuple[np.ndarray, float, float]]:
     """Footprint rings, ground z and height of a prismatic building, or ValueError."""
     verts = np.concatenate([f.vertices for f in faces])
     z0, z1 = float(verts[:, 2].min()), float(verts[:, 2].max())
@@ -800,7 +802,8 @@ def _insert_tris(ins, lim: _Limits, depth: int, chain: tuple[str, ...]) -> list[
     if len(local) == 0:
         return []
     try:
-        cells = max(1, int(ins.dxf.get("row_count", 1))) * max(1, int(ins.dxf.get("column_count", 1)))
+        cells = (max(1, int(ins.dxf.get("row_count", 1)))
+                 * max(1, int(ins.dxf.get("column_count", 1))))
     except (TypeError, ValueError):
         cells = 1
     lim.charge(len(local) * cells)  # before building a (possibly huge) MINSERT grid
@@ -909,7 +912,9 @@ def load_dxf(
         raise ModelError("the DXF's blocks are nested too deeply") from None
     except Exception as exc:  # a structure ezdxf accepted but that makes no sense as a model
         reason = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
-        raise ModelError(f"the DXF could not be interpreted ({type(exc).__name__}: {reason})") from None
+        raise ModelError(
+            f"the DXF could not be interpreted ({type(exc).__name__}: {reason})"
+        ) from None
 
 
 def _entity_layer(e) -> str:

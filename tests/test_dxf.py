@@ -520,8 +520,10 @@ def test_mutated_files_never_crash_or_hang():
     """Seeded mutations of valid files (values, deleted / duplicated / swapped lines, byte flips,
     binary corruption): each loads or raises ModelError / LimitExceededError, quickly."""
     rng = np.random.default_rng(11)
-    bases = [fx.box_3dfaces(), fx.polyface_box(), fx.mesh_l_prism(), fx.nested_inserts(ocs=True)[0],
-             fx.lwpolyline_extruded(fx.L_FOOT, 1, 2), fx.minsert_grid(), fx.box_3dfaces(binary=True)]
+    bases = [fx.box_3dfaces(), fx.polyface_box(), fx.mesh_l_prism(),
+             fx.nested_inserts(ocs=True)[0], fx.lwpolyline_extruded(fx.L_FOOT, 1, 2),
+             fx.minsert_grid(), fx.box_3dfaces(binary=True)]
+    values = [b"nan", b"1e308", b"-1", b"99999999", b"abc", b""]
     worst = 0.0
     for it in range(70):
         b = bases[it % len(bases)]
@@ -536,7 +538,7 @@ def test_mutated_files_never_crash_or_hang():
             for _ in range(int(rng.integers(1, 10))):
                 i = int(rng.integers(0, len(lines)))
                 if op == 0:
-                    lines[i] = [b"nan", b"1e308", b"-1", b"99999999", b"abc", b""][int(rng.integers(0, 6))]
+                    lines[i] = values[int(rng.integers(0, len(values)))]
                 elif op == 1:
                     del lines[i]
                 else:
