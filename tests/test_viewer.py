@@ -384,8 +384,9 @@ def test_page_asks_nothing_of_other_origins(page, server):
 # --- a real texture job's result, by its URL --------------------------------------------------------
 
 def test_page_shows_a_texture_job_result(browser, server, client, tmp_path):
-    """``/viewer?src=/jobs/{id}/result`` on a real job: the page waits out the job's 409s, then
-    draws /texture's glb, and its figures are those of the glb's extras."""
+    """``/viewer?src=/jobs/{id}/result`` on a real job: the page waits out the job's 409s (the
+    first one is made sure of by the browser script), then draws /texture's glb, and its figures
+    are those of the glb's extras."""
     from pipeline.dxf import export_dxf
     from pipeline.simulate import simulate_scene
 
@@ -401,10 +402,11 @@ def test_page_shows_a_texture_job_result(browser, server, client, tmp_path):
     src = f"/jobs/{r.json()['id']}/result"
 
     out = ARTIFACTS / "viewer-texture-job.png"
-    result = run_browser(["--goto", f"{server.url}/viewer?src={quote(src, safe='')}", "--shot", str(out)],
-                         timeout_ms=90000)
+    result = run_browser(["--busy", "1", "--goto", f"{server.url}/viewer?src={quote(src, safe='')}",
+                          "--shot", str(out)], timeout_ms=90000)
     state = result["shots"][0]["state"]
     assert state["error"] is None and state["ready"], result
+    assert sum(u.endswith(src) for u in result["requests"]) >= 2, result["requests"]  # asked again
 
     glb = client.get(src)
     assert glb.status_code == 200 and glb.headers["content-type"] == "model/gltf-binary"

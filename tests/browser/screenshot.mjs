@@ -8,6 +8,8 @@
 //   --goto URL    open URL
 //   --file PATH   give PATH to the page's file input (#file)
 //   --drop PATH   drop PATH on the page, as a drag from the file manager does
+//   --busy N      answer the next N requests for a job's result (/jobs/{id}/result) with the 409
+//                 problem the jobs API gives while the job runs (before --goto: from the start)
 //   --shot PNG    wait until the viewer has drawn its model (window.__sideview.ready) or shows an
 //                 error, then save a screenshot to PNG and record the page's state
 // e.g. --goto http://127.0.0.1:8000/viewer --file a.glb --shot a.png --drop b.glb --shot b.png
@@ -23,7 +25,7 @@ import { basename, join } from 'node:path';
 const require = createRequire(new URL('../../viewer/package.json', import.meta.url));
 const { chromium } = require('playwright-core');
 
-const ACTIONS = ['goto', 'file', 'drop', 'shot'];
+const ACTIONS = ['busy', 'goto', 'file', 'drop', 'shot'];
 
 function parse(argv) {
   const opts = { timeoutMs: 30000, size: '1000x700', chromium: '/usr/bin/chromium' };
@@ -35,7 +37,7 @@ function parse(argv) {
     else if (key in opts) opts[key] = argv[i + 1];
     else throw new Error(`unknown option ${argv[i]}`);
   }
-  if (actions[0]?.[0] !== 'goto') throw new Error('the first action must be --goto URL');
+  if (!actions.some(([a]) => a === 'goto')) throw new Error('no --goto URL');
   return { opts, actions };
 }
 
@@ -48,6 +50,20 @@ async function drop(page, path) {
   }, { name: basename(path), b64: readFileSync(path).toString('base64') });
   await page.dispatchEvent('body', 'dragover', { dataTransfer });
   await page.dispatchEvent('body', 'drop', { dataTransfer });
+}
+
+async function busy(page, n) {
+  let left = n;
+  await page.route('**/jobs/*/result', (route) => {
+    if (left <= 0) return route.continue();
+    left -= 1;
+    return route.fulfill({
+      status: 409,
+      contentType: 'application/problem+json',
+      body: JSON.stringify({ type: '/problems/conflict', title: 'Conflict', status: 409,
+        detail: 'the job is running (test)' }),
+    });
+  });
 }
 
 async function shot(page, path, timeoutMs) {
@@ -88,7 +104,8 @@ try {
   page.on('console', (message) => result.console.push(`${message.type()}: ${message.text()}`));
   page.on('pageerror', (error) => result.console.push(`pageerror: ${error.message}`));
   for (const [action, value] of actions) {
-    if (action === 'goto') await page.goto(value, { waitUntil: 'load' });
+    if (action === 'busy') await busy(page, Number(value));
+    else if (action === 'goto') await page.goto(value, { waitUntil: 'load' });
     else if (action === 'file') await page.setInputFiles('#file', value);
     else if (action === 'drop') await drop(page, value);
     else result.shots.push(await shot(page, value, Number(opts.timeoutMs)));
