@@ -3,8 +3,8 @@
 The paper runs a Canny detector and keeps, besides the edge mask, the gradient phase of every edge
 pixel, labelled 0..7 without any inverse trigonometric function. This module does exactly that:
 
-1. Gaussian smoothing (``cv2.GaussianBlur``) and a 3x3 Sobel derivative (``cv2.Sobel``) on a
-   *float32* image. ``cv2.Canny`` takes 8-bit input only, which would quantise a stretched 16-bit
+1. Gaussian smoothing and a 3x3 Sobel derivative, composed into one separable filter
+   (``cv2.sepFilter2D``), on a *float32* image. ``cv2.Canny`` takes 8-bit input only, which would quantise a stretched 16-bit
    tile back to 256 grey levels; working in float keeps its full dynamic range.
 2. Non-maximum suppression, vectorised over the candidate pixels only (those above the low
    threshold), along the gradient sector given by the phase label itself (``label % 4``), so the
@@ -16,9 +16,11 @@ Gradients are Sobel / 8, i.e. grey levels per pixel; a step of height ``h`` blur
 peaks at ``h / (sqrt(2 pi) sigma)``.
 
 Departures from the paper (which gives no thresholds): the thresholds are either absolute
-(grey levels per pixel, the default, tuned on YorkUrban) or, with ``edge_threshold_mode="relative"``,
-multiples of a robust noise estimate of the image itself, which makes the detector invariant to an
-affine intensity change (useful for tiles whose radiometry varies).
+(grey levels per pixel, the default) or, with ``edge_threshold_mode="relative"``, multiples of a
+robust noise estimate of the image itself (the median gradient magnitude), which makes the detector
+invariant to an affine intensity change (useful for tiles whose radiometry varies). Both default
+pairs were tuned on YorkUrban-dev (``bench/bench_lines.py``): pixel F at 2 px 0.824 absolute
+(3, 6) and 0.816 relative (1.0, 2.2); a smaller smoothing sigma (0.65) scored best there.
 """
 from __future__ import annotations
 
@@ -71,15 +73,19 @@ class EdgeParams:
                               ge=0.0, le=10.0)
     edge_threshold_mode: str = param(
         "absolute",
-        "'absolute': edge_low/edge_high are gradient magnitudes in grey levels per px; "
-        "'relative': they are multiples of the image's robust gradient-noise estimate "
-        "(affine-invariant in intensity)",
+        "'absolute': hysteresis thresholds edge_low/edge_high in grey levels per px; "
+        "'relative': edge_low_rel/edge_high_rel times the image's robust gradient-noise "
+        "estimate (invariant to an affine intensity change)",
         choices=("absolute", "relative"),
     )
-    edge_low: float = param(3.0, "hysteresis low threshold on the gradient magnitude "
-                                 "(grey levels/px, or noise multiples in relative mode)", gt=0.0)
-    edge_high: float = param(6.0, "hysteresis high threshold on the gradient magnitude "
-                                  "(grey levels/px, or noise multiples in relative mode)", gt=0.0)
+    edge_low: float = param(3.0, "absolute mode: hysteresis low threshold on the gradient "
+                                 "magnitude, grey levels per px", gt=0.0)
+    edge_high: float = param(6.0, "absolute mode: hysteresis high threshold on the gradient "
+                                  "magnitude, grey levels per px", gt=0.0)
+    edge_low_rel: float = param(1.0, "relative mode: low threshold as a multiple of the median "
+                                     "gradient magnitude", gt=0.0)
+    edge_high_rel: float = param(2.2, "relative mode: high threshold as a multiple of the median "
+                                      "gradient magnitude", gt=0.0)
     edge_noise_floor: float = param(
         1e-3,
         "relative mode only: lower bound of the noise estimate as a fraction of the image's "
@@ -89,10 +95,10 @@ class EdgeParams:
 
     def validate(self) -> None:
         """Cross-field rule: the low threshold may not exceed the high one."""
-        if self.edge_low > self.edge_high:
-            raise ParameterError(
-                f"params.edge_low ({self.edge_low}) must be <= params.edge_high ({self.edge_high})"
-            )
+        for lo, hi in (("edge_low", "edge_high"), ("edge_low_rel", "edge_high_rel")):
+            if getattr(self, lo) > getattr(self, hi):
+                raise ParameterError(f"params.{lo} ({getattr(self, lo)}) must be <= "
+                                     f"params.{hi} ({getattr(self, hi)})")
 
 
 @dataclass(frozen=True)
@@ -142,7 +148,9 @@ def validate_intensity(intensity: np.ndarray) -> np.ndarray:
     if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
         raise InputError(f"intensity image must be of a real numeric dtype, got {a.dtype}")
     a = np.ascontiguousarray(a, dtype=np.float32)
-    if np.issubdtype(np.asarray(intensity).dtype, np.floating) and not np.isfinite(a).all():
+    # A float64 sum of float32 values cannot overflow, so it is finite exactly when every value
+    # is: one pass and no 16-Mpixel boolean temporary.
+    if not math.isfinite(float(np.add.reduce(a, axis=None, dtype=np.float64))):
         raise InputError("intensity image holds NaN or infinite values (or values beyond float32)")
     return a
 
@@ -194,6 +202,23 @@ def _noise_scale(img: np.ndarray, mag: np.ndarray, floor_frac: float) -> float:
     return max(med, floor_frac * float(hi - lo), np.finfo(np.float32).tiny)
 
 
+def _gradients(img: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Sobel / 8 of the Gaussian-smoothed image: grey levels per pixel.
+
+    The Gaussian and the Sobel kernels are composed into one separable kernel pair (the same
+    numbers as ``cv2.Sobel(cv2.GaussianBlur(img))``, border handling included), which saves a
+    full pass and a full-size intermediate image on a 16-Mpixel tile.
+    """
+    diff = np.array([-0.5, 0.0, 0.5])  # central difference, correlation order
+    smooth = np.array([0.25, 0.5, 0.25])
+    if sigma > 0:
+        g = cv2.getGaussianKernel(int(round(sigma * 8 + 1)) | 1, sigma, cv2.CV_64F).ravel()
+        diff, smooth = np.convolve(g, diff), np.convolve(g, smooth)
+    gx = cv2.sepFilter2D(img, cv2.CV_32F, diff, smooth)
+    gy = cv2.sepFilter2D(img, cv2.CV_32F, smooth, diff)
+    return gx, gy
+
+
 def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> EdgeMap:
     """Canny edges of a float intensity image, keeping gradient, magnitude and phase labels.
 
@@ -216,25 +241,23 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
     """
     img = validate_intensity(intensity)
     h, w = img.shape
-    smooth = cv2.GaussianBlur(img, (0, 0), edge.edge_sigma) if edge.edge_sigma > 0 else img
-    # Sobel / 8 -> grey levels per pixel, so thresholds do not depend on the kernel's gain.
-    gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-    gy = cv2.Sobel(smooth, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+    gx, gy = _gradients(img, edge.edge_sigma)
     mag = cv2.magnitude(gx, gy)
 
     if edge.edge_threshold_mode == "relative":
         s = _noise_scale(img, mag, edge.edge_noise_floor)
-        low, high = edge.edge_low * s, edge.edge_high * s
+        low, high = edge.edge_low_rel * s, edge.edge_high_rel * s
     else:
         low, high = edge.edge_low, edge.edge_high
 
-    # NMS reads neighbours at +-1 px: a zeroed border keeps every read in bounds. The magnitude
-    # returned keeps the border values (only the candidate selection ignores it).
-    inner = mag.copy()
-    inner[0, :] = inner[-1, :] = 0
-    inner[:, 0] = inner[:, -1] = 0
-    flat = inner.ravel()
-    cand = np.flatnonzero(flat >= np.float32(low))
+    # NMS reads neighbours at +-1 px: candidates keep off the 1-px border so every read is in
+    # bounds (a boolean mask is edited, not a copy of the float magnitude: 16 Mpx tiles).
+    above = mag >= np.float32(low)
+    above[0, :] = above[-1, :] = False
+    above[:, 0] = above[:, -1] = False
+    cand = np.flatnonzero(above)
+    del above
+    flat = mag.ravel()
 
     labels_c = label_phase(gx.ravel()[cand], gy.ravel()[cand])
     sector = labels_c & 3
@@ -255,12 +278,12 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
     strong[comp_n[flat[nms] >= np.float32(high)]] = True
     sel = strong[comp_n]
     final = nms[sel]
+    del comp
 
-    mask = np.zeros(h * w, bool)
-    mask[final] = True
+    thin[nms[~sel]] = 0  # the thinned mask becomes the final one
     labels = np.zeros(h * w, np.uint8)
     labels[final] = labels_n[sel]
-    return EdgeMap(mask=mask.reshape(h, w), gx=gx, gy=gy, magnitude=mag,
+    return EdgeMap(mask=thin.view(bool).reshape(h, w), gx=gx, gy=gy, magnitude=mag,
                    labels=labels.reshape(h, w), low=float(low), high=float(high))
 
 

@@ -158,7 +158,7 @@ def _cross(a, b):
     return a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
 
 
-def _tls(w, mx, my, cxx, cxy, cyy):
+def _tls(cxx, cxy, cyy):
     """Direction (unit, (N, 2)) and residual variance (smallest eigenvalue) of 2-D moments."""
     ang = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)
     u = np.column_stack([np.cos(ang), np.sin(ang)])
@@ -166,6 +166,12 @@ def _tls(w, mx, my, cxx, cxy, cyy):
     disc = np.sqrt(np.maximum(0.25 * (cxx - cyy) ** 2 + cxy**2, 0.0))
     lam_min = np.maximum(0.5 * tr - disc, 0.0)
     return u, lam_min
+
+
+#: Chains are processed in batches of about this many pixels: every temporary array then stays
+#: cache-sized (a 16-Mpixel tile has ~0.5 M chain pixels, x ~7 angles, in ~20 such arrays), which
+#: on a loaded machine is several times faster than one pass over all chains at once.
+_BATCH_PIXELS = 1 << 14
 
 
 def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams()) -> _Fitted:
@@ -182,11 +188,33 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
     Returns
     -------
     _Fitted
-        One segment per chain that keeps at least two voters.
+        One segment per chain that keeps at least two voters, in chain order.
     """
     n = len(chains)
     if n == 0:
         return _Fitted(LineSegments.empty(), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 3)))
+    # batch boundaries (in chains) every ~_BATCH_PIXELS pixels
+    cuts = np.searchsorted(chains.offsets, np.arange(_BATCH_PIXELS, chains.offsets[-1],
+                                                     _BATCH_PIXELS))
+    bounds = np.unique(np.concatenate([[0], cuts, [n]]))
+    parts = []
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        o = chains.offsets[a:b + 1]
+        sub = Chains(chains.xs[o[0]:o[-1]], chains.ys[o[0]:o[-1]], o - o[0], chains.codes[a:b])
+        parts.append(_hough_batch(sub, edges, line))
+    if len(parts) == 1:
+        return parts[0]
+    cat = np.concatenate
+    return _Fitted(
+        LineSegments(cat([p.segs.p1 for p in parts]), cat([p.segs.p2 for p in parts]),
+                     cat([p.segs.support for p in parts]), cat([p.segs.contrast for p in parts]),
+                     cat([p.segs.normal for p in parts])),
+        cat([p.w for p in parts]), cat([p.mean for p in parts]), cat([p.cov for p in parts]))
+
+
+def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
+    """:func:`hough_segments` on one batch of (non-empty) chains, all at once."""
+    n = len(chains)
     lens = chains.lengths
     cid = np.repeat(np.arange(n), lens)
     starts = chains.offsets[:-1]
@@ -211,43 +239,47 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
     rel = (chord - centre + np.pi / 2) % np.pi - np.pi / 2  # chord relative to centre, mod pi
     lo = np.maximum(-half, rel - ch_half)
     hi = np.minimum(half, rel + ch_half)
-    bad = lo > hi  # cannot happen for a chain the filter accepted; keep the code range then
-    lo = np.where(bad, -half, lo) + centre
-    hi = np.where(bad, half, hi) + centre
+    # Disjoint only when tolerated faults made the chain drift out of its code sector: the chord
+    # is the stronger evidence then.
+    bad = lo > hi
+    lo = np.where(bad, rel - ch_half, lo) + centre
+    hi = np.where(bad, rel + ch_half, hi) + centre
     step = np.arctan2(rs, radius)  # one rho bin across the chain's radius
     nk = np.floor((hi - lo) / step).astype(np.int64) + 1
 
-    # Votes of every (pixel, angle) pair of every chain. cos/sin are tabulated per (chain, angle)
-    # "row", not per vote; votes stay grouped by chain.
-    kbase = np.zeros(n + 1, np.int64)
-    np.cumsum(nk, out=kbase[1:])
-    kc = np.repeat(np.arange(n), nk)
-    phis = lo[kc] + (np.arange(kbase[-1]) - kbase[kc]) * step[kc]
-    cos_t, sin_t = np.cos(phis), np.sin(phis)
-    rep = nk[cid]
-    pix = np.repeat(np.arange(len(x)), rep)
-    first = np.zeros(len(x) + 1, np.int64)
-    np.cumsum(rep, out=first[1:])
-    row = np.arange(first[-1]) - np.repeat(first[:-1] - kbase[cid], rep)
-    rho = dy[pix] * cos_t[row] - dx[pix] * sin_t[row]  # signed distance along the normal
-    cell = np.floor(rho * (1.0 / rs)).astype(np.int64)
+    # Votes of every chain pixel at each of its chain's angles, as a (pixels, K) array. A chain
+    # with fewer than K angles repeats its last one: the duplicate rows hold duplicate votes, so
+    # the maximum (and the first cell reaching it) is unchanged, and no mask is needed.
+    kmax = int(nk.max())
+    kk = np.minimum(np.arange(kmax)[None, :], nk[:, None] - 1)
+    phis = lo[:, None] + kk * step[:, None]
+    cos_t = np.cos(phis).astype(np.float32)
+    sin_t = np.sin(phis).astype(np.float32)
+    dx32 = dx.astype(np.float32)[:, None]
+    dy32 = dy.astype(np.float32)[:, None]
+    rho = dy32 * cos_t[cid]
+    rho -= dx32 * sin_t[cid]  # signed distance along the normal, chain-centred
+    if rs != 1.0:
+        rho *= np.float32(1.0 / rs)
+    cell = np.floor(rho).astype(np.int64)
+    del rho
     # The rho range actually hit (small: the angle range hugs the chain) sizes each accumulator;
     # one empty bin on either side keeps the angle rows apart for the two-bin window below.
-    vstart = first[starts]
-    o = np.minimum.reduceat(cell, vstart) - 1
-    nr = np.maximum.reduceat(cell, vstart) - o + 2
-    size = nk * nr
+    o = np.minimum.reduceat(cell.min(axis=1), starts) - 1
+    nr = np.maximum.reduceat(cell.max(axis=1), starts) - o + 2
+    size = kmax * nr
     base = np.zeros(n + 1, np.int64)
     np.cumsum(size, out=base[1:])
-    row_off = base[kc] + (np.arange(kbase[-1]) - kbase[kc]) * nr[kc] - o[kc]
-    cell += row_off[row]
-    acc = np.bincount(cell, minlength=base[-1]).astype(np.int64)
+    row_off = base[:-1, None] + np.arange(kmax)[None, :] * nr[:, None] - o[:, None]
+    cell += row_off[cid]
+    acc = np.bincount(cell.ravel(), minlength=base[-1]).astype(np.int64)
+    del cell
     acc[:-1] += acc[1:]  # window of two rho bins
     # Per-chain argmax in one reduceat: the count in the high bits, the reversed flat index in the
     # low 32 bits, so the maximum key is the largest count at its first cell.
     key = (acc << 32) | (0xFFFFFFFF - np.arange(base[-1], dtype=np.int64))
     best = (0xFFFFFFFF - (np.maximum.reduceat(key, base[:-1]) & 0xFFFFFFFF)) - base[:-1]
-    phi_b = lo + (best // nr) * step
+    phi_b = lo + np.minimum(best // nr, nk - 1) * step
     rho_b = ((best % nr) + o + 1.0) * rs  # the boundary between the two bins of the window
 
     # Voters: pixels within hough_voter_distance of the winning line.
@@ -275,7 +307,7 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
     cxx = np.bincount(vc, wv * px * px, n) / sw_safe - mx * mx
     cxy = np.bincount(vc, wv * px * py, n) / sw_safe - mx * my
     cyy = np.bincount(vc, wv * py * py, n) / sw_safe - my * my
-    u, _ = _tls(sw, mx, my, cxx, cxy, cyy)
+    u, _ = _tls(cxx, cxy, cyy)
 
     # End points: extreme projections of the voters on the refit line.
     t = (px - mx[vc]) * u[vc, 0] + (py - my[vc]) * u[vc, 1]
@@ -341,16 +373,8 @@ def fuse_segments(fitted: _Fitted, line: LineParams = LineParams()) -> _Fitted:
     if ng == n:
         return fitted
 
-    # Pool the members' moments (parallel-axis theorem) about each group's weighted mean.
-    w = fitted.w
-    gw = np.bincount(grp, w, ng)
-    gm = np.column_stack([np.bincount(grp, w * fitted.mean[:, 0], ng),
-                          np.bincount(grp, w * fitted.mean[:, 1], ng)]) / gw[:, None]
-    off = fitted.mean - gm[grp]
-    gxx = np.bincount(grp, w * (fitted.cov[:, 0] + off[:, 0] ** 2), ng) / gw
-    gxy = np.bincount(grp, w * (fitted.cov[:, 1] + off[:, 0] * off[:, 1]), ng) / gw
-    gyy = np.bincount(grp, w * (fitted.cov[:, 2] + off[:, 1] ** 2), ng) / gw
-    gu, lam = _tls(gw, 0.0, 0.0, gxx, gxy, gyy)
+    gw, gm, gcov = _pool(fitted, grp, ng)
+    _, lam = _tls(gcov[:, 0], gcov[:, 1], gcov[:, 2])
     size = np.bincount(grp, minlength=ng)
     good = (np.sqrt(lam) <= line.fuse_max_rms) | (size == 1)
     # members of rejected sets stay on their own: give each its own group again
@@ -361,9 +385,13 @@ def fuse_segments(fitted: _Fitted, line: LineParams = LineParams()) -> _Fitted:
     return _merge_groups(fitted, grp, ng)
 
 
-def _merge_groups(fitted: _Fitted, grp: np.ndarray, ng: int) -> _Fitted:
-    """Refit every group of segments from pooled moments; end points from members' end points."""
-    s, w = fitted.segs, fitted.w
+def _pool(fitted: _Fitted, grp: np.ndarray, ng: int):
+    """Weight, mean and central second moments of the union of each group's voters.
+
+    Exact (parallel-axis theorem): the moments of a union are the weighted members' moments
+    shifted to the union's mean.
+    """
+    w = fitted.w
     gw = np.bincount(grp, w, ng)
     gm = np.column_stack([np.bincount(grp, w * fitted.mean[:, 0], ng),
                           np.bincount(grp, w * fitted.mean[:, 1], ng)]) / gw[:, None]
@@ -373,8 +401,14 @@ def _merge_groups(fitted: _Fitted, grp: np.ndarray, ng: int) -> _Fitted:
         np.bincount(grp, w * (fitted.cov[:, 1] + off[:, 0] * off[:, 1]), ng),
         np.bincount(grp, w * (fitted.cov[:, 2] + off[:, 1] ** 2), ng),
     ]) / gw[:, None]
-    u, _ = _tls(gw, 0.0, 0.0, cov[:, 0], cov[:, 1], cov[:, 2])
-    # A singleton keeps its own direction sign; orient groups consistently with their members.
+    return gw, gm, cov
+
+
+def _merge_groups(fitted: _Fitted, grp: np.ndarray, ng: int) -> _Fitted:
+    """Refit every group of segments from pooled moments; end points from members' end points."""
+    s = fitted.segs
+    gw, gm, cov = _pool(fitted, grp, ng)
+    u, _ = _tls(cov[:, 0], cov[:, 1], cov[:, 2])
     t1 = np.einsum("ij,ij->i", s.p1 - gm[grp], u[grp])
     t2 = np.einsum("ij,ij->i", s.p2 - gm[grp], u[grp])
     tmin = np.full(ng, np.inf)

@@ -85,7 +85,7 @@ def test_relative_thresholds_affine_invariant():
     img, _ = _rotated_rectangle()
     rng = np.random.default_rng(1)
     img = img + rng.normal(0, 2.0, img.shape).astype(np.float32)
-    p = EdgeParams(edge_threshold_mode="relative", edge_low=3.0, edge_high=8.0)
+    p = EdgeParams(edge_threshold_mode="relative")
     a = detect_edges(img, p)
     b = detect_edges(img * 0.05 + 1000.0, p)
     assert abs(int(a.mask.sum()) - int(b.mask.sum())) <= 0.01 * a.mask.sum()
@@ -106,6 +106,18 @@ def test_params_validation():
     with pytest.raises(ParameterError):
         parse_params([EdgeParams], {"edge_low": 9.0, "edge_high": 3.0})
     with pytest.raises(ParameterError):
+        parse_params([EdgeParams], {"edge_low_rel": 3.0})
+    with pytest.raises(ParameterError):
         parse_params([EdgeParams], {"edge_threshold_mode": "quantile"})
     (p,) = parse_params([EdgeParams], {"edge_sigma": 1})
     assert p.edge_sigma == 1.0 and math.isclose(p.edge_low, 3.0)
+
+
+def test_gradients_equal_blur_then_sobel():
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (64, 80)).astype(np.float32), (0, 0), 1.5)
+    for sigma in (0.0, 0.65, 1.7):
+        em = detect_edges(img, EdgeParams(edge_sigma=sigma))
+        s = cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0 else img
+        assert np.allclose(em.gx, cv2.Sobel(s, cv2.CV_32F, 1, 0, scale=0.125), atol=1e-3)
+        assert np.allclose(em.gy, cv2.Sobel(s, cv2.CV_32F, 0, 1, scale=0.125), atol=1e-3)

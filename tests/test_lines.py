@@ -137,7 +137,7 @@ def test_sixteen_bit_tiny_contrast_after_stretch():
 def test_relative_thresholds_make_detect_lines_affine_invariant():
     img = _step_edge((120, 160), (-30.0, 20.0), (200.0, 95.0), noise=2.0)
     img = np.maximum(img, _step_edge((120, 160), (50.0, -40.0), (90.0, 200.0), noise=0.0) - 40)
-    p = EdgeParams(edge_threshold_mode="relative", edge_low=3.0, edge_high=8.0)
+    p = EdgeParams(edge_threshold_mode="relative")
     a = detect_lines(img, p)
     b = detect_lines(img * 0.01 + 1000.0, p)
     assert len(a) == len(b) >= 2
