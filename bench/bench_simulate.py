@@ -16,7 +16,8 @@ Rows:
 
 Times are the minimum of ``--repeat`` runs after one warm-up run (numba kernels compile on the
 first call, or load from the on-disk cache), single process; the machine may be shared, so the
-minimum is the fairest number. The load average is printed with the table.
+minimum is the fairest number; the CPU time (``time.process_time``, all threads of the process)
+is printed next to it, and the load average with the table.
 """
 from __future__ import annotations
 
@@ -41,13 +42,15 @@ def _city(size, n, seed=0, offset=(4000.0, 0.0)):
 
 
 def _best(fn, repeat):
+    """Minimum wall and CPU seconds of ``repeat`` runs after a warm-up, and the last result."""
     fn()  # warm-up (numba compile / cache load)
-    best, out = np.inf, None
+    best, cpu, out = np.inf, np.inf, None
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         best = min(best, time.perf_counter() - t)
-    return best, out
+        cpu = min(cpu, time.process_time() - c)
+    return (best, cpu), out
 
 
 def main(argv=None) -> int:
@@ -75,10 +78,10 @@ def main(argv=None) -> int:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"bench_simulate (min of {a.repeat} runs; load average {load:.2f} on "
           f"{os.cpu_count()} cores)")
-    print(f"{'case':<52} {'seconds':>8}  notes")
-    print("-" * 110)
-    for name, t, note in rows:
-        print(f"{name:<52} {t:8.3f}  {note}")
+    print(f"{'case':<50} {'wall s':>7} {'cpu s':>7}  notes")
+    print("-" * 118)
+    for name, (t, c), note in rows:
+        print(f"{name:<50} {t:7.3f} {c:7.3f}  {note}")
     return 0
 
 

@@ -241,7 +241,7 @@ def _hash01_reference(key: int, *ints) -> np.ndarray:
         return (h >> _U64(11)).astype(np.float64) * _TO01
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _mix_nb(z):
     z = z ^ (z >> np.uint64(30))
     z = z * np.uint64(0xBF58476D1CE4E5B9)
@@ -250,7 +250,7 @@ def _mix_nb(z):
     return z ^ (z >> np.uint64(31))
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _step_nb(h, k):
     return _mix_nb(h ^ (np.uint64(k) * np.uint64(0x9E3779B97F4A7C15)
                         + np.uint64(0x632BE59BD9B4E019)))
@@ -285,7 +285,7 @@ def _vn(x, y, inv_cell, key):
     return top + sy * (bot - top)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _u01(h):
     return np.float64(h >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
@@ -586,7 +586,7 @@ _PARK_PERIOD_M = 16.0  # parking lot: 5 m stalls, 6 m aisle, 5 m stalls
 _STALL_W_M = 2.5
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _kf(key, off):
     return key + np.uint64(off)
 
