@@ -55,6 +55,12 @@ SCENES = {
     "4k": (9003, (4096, 4096), (4500.0, -800.0), 200),
 }
 TARGET_S = {"1k": 0.5, "4k": 5.0}
+#: Real LoD2 models from ../shared/data/models rendered by the simulator (skipped when absent):
+#: name -> (file, seed, (W, H), offset).
+REAL = {
+    "rotterdam": ("rotterdam_subset_lod2.dxf", 9011, (1024, 1024), (4000.0, 1000.0)),
+}
+SHARED_MODELS = ROOT.parent / "shared" / "data" / "models"
 
 
 def load_scene(name: str, use_cache: bool = True) -> dict:
@@ -65,9 +71,16 @@ def load_scene(name: str, use_cache: bool = True) -> dict:
             return pickle.load(fh)
     from pipeline.simulate import simulate_scene
 
-    seed, size, offset, nb = SCENES[name]
     t0 = time.perf_counter()
-    sc = simulate_scene(seed, size=size, offset=offset, n_buildings=nb)
+    if name in REAL:
+        from pipeline.dxf import load_dxf
+
+        file, seed, size, offset = REAL[name]
+        model = load_dxf((SHARED_MODELS / file).read_bytes())
+        sc = simulate_scene(seed, size=size, offset=offset, model=model)
+    else:
+        seed, size, offset, nb = SCENES[name]
+        sc = simulate_scene(seed, size=size, offset=offset, n_buildings=nb)
     c = sc.camera
     data = {
         "image_rgb": sc.image_rgb,
@@ -186,7 +199,8 @@ def validate(paths: list[Path]) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--scenes", default="1k,2k,4k")
+    ap.add_argument("--scenes", default="1k,2k,4k,rotterdam",
+                    help=f"comma-separated, from {', '.join([*SCENES, *REAL])}")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-cache", action="store_true")
     ap.add_argument("--json", action="store_true", help="print one JSON object instead of text")
@@ -196,6 +210,9 @@ def main(argv=None) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_texture_"))
     glbs = []
     for name in args.scenes.split(","):
+        if name in REAL and not (SHARED_MODELS / REAL[name][0]).exists():
+            print(f"skipping {name}: {SHARED_MODELS / REAL[name][0]} not found", file=sys.stderr)
+            continue
         sc = load_scene(name, not args.no_cache)
         f, c, u0, v0 = sc["camera"]
         cam = SimpleCamera(f, c, u0, v0)
@@ -221,7 +238,7 @@ def main(argv=None) -> int:
         glbs += [path, path16]
         ev = evaluate(glb, model, cam, sc["image_rgb"], sc["gt_face_id"],
                       params.texture_fill_grey, np.random.default_rng(0))
-        W, H = SCENES[name][1]
+        H, W = sc["image_rgb"].shape[:2]
         results[name] = {
             "size": [W, H],
             "buildings": len(model.buildings),

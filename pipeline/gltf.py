@@ -51,9 +51,11 @@ _LINEAR, _LINEAR_MIPMAP_LINEAR, _CLAMP = 9729, 9987, 33071
 _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
 _DTYPE = {_FLOAT: np.float32, _U16: np.uint16, _U32: np.uint32, 5121: np.uint8}
 
-# PNG zlib level: 1 is several times faster than the default 3 on 16-Mpixel atlases for ~10 %
-# more bytes; the service is latency-bound, not bandwidth-bound.
-_PNG_LEVEL = 1
+# PNG encoding for speed: the SUB filter with zlib's RLE strategy encodes a 2.3-Mpixel photo
+# atlas in ~65 ms against ~270 ms for OpenCV's default (adaptive filters, level 1), at about the
+# same size (2.9 MB vs 3.0 MB). The service is latency-bound, not bandwidth-bound.
+_PNG_FLAGS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_SUB,
+              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE]
 
 
 def default_origin(model) -> tuple[float, float, float]:
@@ -130,7 +132,7 @@ def _encode_image(atlas: np.ndarray, fmt: str, quality: int) -> tuple[bytes, str
         ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
         mime = "image/jpeg"
     else:
-        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, _PNG_LEVEL])
+        ok, buf = cv2.imencode(".png", bgr, _PNG_FLAGS)
         mime = "image/png"
     if not ok:  # pragma: no cover - OpenCV encodes any uint8 RGB image
         raise RuntimeError(f"could not encode a {atlas.shape} atlas as {fmt}")
@@ -143,7 +145,11 @@ def _face_geometry(face, origin):
     v = np.asarray(face.vertices, float)
     tri = np.asarray(face.triangles, np.int64).reshape(-1, 3)
     t = v[tri]
-    cross = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    a, c = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]
+    # np.cross costs ~50 us of dispatch per call; written out it is ~5 us (one call per face).
+    cross = np.column_stack([a[:, 1] * c[:, 2] - a[:, 2] * c[:, 1],
+                             a[:, 2] * c[:, 0] - a[:, 0] * c[:, 2],
+                             a[:, 0] * c[:, 1] - a[:, 1] * c[:, 0]])
     norm = np.linalg.norm(n)
     if not np.isfinite(norm) or norm < 1e-9:
         n = cross.sum(axis=0)

@@ -288,9 +288,19 @@ def _default_bands(n: int) -> tuple[int, int, int]:
     raise ImageDecodeError(f"an image of {n} bands has no default R, G, B; give rgb_bands")
 
 
+#: The stretch percentiles are taken on a regular grid subsample of at most about this many
+#: pixels (exact for smaller tiles): ample for a 0.5 % percentile, 16x faster on a 4096^2 tile.
+_STRETCH_SAMPLES = 1 << 20
+
+
 def band_lut_u16(band: np.ndarray, params: TextureParams = TextureParams()) -> np.ndarray:
-    """The 65,536-entry uint8 lookup table that turns one 16-bit band into sRGB texture colour."""
-    counts = np.bincount(band.reshape(-1), minlength=65536)
+    """The 65,536-entry uint8 lookup table that turns one 16-bit band into sRGB texture colour.
+
+    Percentiles are inverted-CDF ones (the smallest value with at least that share of pixels
+    at or below it) of the band, or of a regular subsample of it on large tiles.
+    """
+    step = max(1, math.ceil(math.sqrt(band.size / _STRETCH_SAMPLES)))
+    counts = np.bincount(np.ascontiguousarray(band[::step, ::step]).reshape(-1), minlength=65536)
     cdf = np.cumsum(counts)
     n = cdf[-1]
     lo = int(np.searchsorted(cdf, params.texture_stretch_low_pct / 100.0 * n, side="left"))
@@ -330,16 +340,28 @@ def texture_colour(
         raise ParameterError(
             f"rgb_bands must be three band indices in 0..{img.shape[2] - 1}, got {rgb_bands!r}"
         )
-    out = np.empty(img.shape[:2] + (3,), np.uint8)
+    if img.dtype == np.uint8 and bands == (0, 1, 2) and img.shape[2] == 3:
+        return np.ascontiguousarray(img)  # already sRGB in band order: no copy (read only)
+    if img.dtype == np.uint8:
+        return np.ascontiguousarray(img[:, :, list(bands)])
     luts: dict[int, np.ndarray] = {}
-    for c, b in enumerate(bands):
-        if img.dtype == np.uint8:
-            out[:, :, c] = img[:, :, b]
-        else:
-            if b not in luts:
-                luts[b] = band_lut_u16(img[:, :, b], params)
-            out[:, :, c] = luts[b][img[:, :, b]]
+    for b in bands:
+        if b not in luts:
+            luts[b] = band_lut_u16(img[:, :, b], params)
+    out = np.empty(img.shape[:2] + (3,), np.uint8)
+    _apply_luts(img, np.array(bands, np.int64), np.stack([luts[b] for b in bands]), out)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _apply_luts(img, bands, luts, out):
+    # One pass over the tile for the three bands (numpy fancy indexing: one pass and one
+    # temporary per band, ~4x slower on a 4096^2 4-band tile).
+    H, W = img.shape[0], img.shape[1]
+    for y in range(H):
+        for x in range(W):
+            for c in range(3):
+                out[y, x, c] = luts[c, img[y, x, bands[c]]]
 
 
 # --------------------------------------------------------------------------------------------

@@ -461,3 +461,13 @@ def test_default_zbuffer_agrees_with_ray_cast():
     for fa, fb in zip(a.faces, b.faces):
         assert fa.visible_fraction == pytest.approx(fb.visible_fraction, abs=0.05)
         assert fa.textured == fb.textured
+
+
+def test_16bit_stretch_on_a_subsample_of_large_tiles():
+    rng = np.random.default_rng(9)
+    img = rng.normal(2000, 300, (1100, 1300, 3)).clip(0, 65535).astype(np.uint16)
+    out = texture_colour(img, params=TextureParams(texture_srgb_transfer=False))
+    for c in range(3):
+        lo, hi = np.percentile(img[..., c], [0.5, 99.5], method="inverted_cdf")
+        want = np.rint(np.clip((img[..., c] - lo) / (hi - lo), 0, 1) * 255)
+        assert np.abs(out[..., c] - want).max() <= 2  # the subsample's percentiles are close
