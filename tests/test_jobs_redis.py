@@ -34,6 +34,14 @@ def redis_srv():
 
 
 @pytest.fixture(scope="module")
+def first_worker(redis_srv):
+    """A worker for the first test, booting while the API server boots (module scope: before it)."""
+    w = WorkerProcess(redis_srv.url, "w1")
+    yield w
+    w.stop()
+
+
+@pytest.fixture(scope="module")
 def api(redis_srv):
     s = LiveServer(env={"SIDEVIEW_REDIS_URL": redis_srv.url, **FAST_FAILOVER})
     yield s
@@ -85,6 +93,8 @@ class WorkerProcess:
         return horses
 
     def stop(self) -> None:
+        if self.log.closed:
+            return
         if self.proc.poll() is None:
             self.proc.send_signal(signal.SIGTERM)  # RQ's warm shutdown
             try:
@@ -149,8 +159,7 @@ def without_timings(body: dict) -> dict:
     return {k: v for k, v in body.items() if k != "timings_ms"}
 
 
-def test_worker_runs_the_job_and_the_result_is_the_synchronous_body(client, workers, redis_srv):
-    workers("w1")
+def test_worker_runs_the_job_and_the_result_is_the_synchronous_body(first_worker, client, redis_srv):
     img = tile(0)
     jid = submit(client, img, {"min_length": 12})
     st = wait_status(client, jid)
@@ -170,10 +179,11 @@ def test_worker_runs_the_job_and_the_result_is_the_synchronous_body(client, work
     check = subprocess.run([sys.executable, "-m", "service.worker", "--check"], cwd=ROOT, capture_output=True,
                            env={**os.environ, "SIDEVIEW_REDIS_URL": redis_srv.url}, timeout=30)
     assert check.returncode == 0, check.stderr
+    first_worker.stop()  # the next tests choose their own workers
 
 
 def test_cancel_and_workers_killed_mid_job(client, workers, redis_srv):
-    slow = [workers(f"slow{i}", slow_s=1.5) for i in (1, 2)]
+    slow = [workers(f"slow{i}", "--no-warmup", slow_s=1.0) for i in (1, 2)]
     # --- cancelling: running jobs (their horses are stopped) and a queued one -----------------------
     a, b = submit(client, tile(1)), submit(client, tile(2))
     wait_status(client, a, {"running"}, timeout_s=40)
