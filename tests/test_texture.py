@@ -469,5 +469,6 @@ def test_16bit_stretch_on_a_subsample_of_large_tiles():
     out = texture_colour(img, params=TextureParams(texture_srgb_transfer=False))
     for c in range(3):
         lo, hi = np.percentile(img[..., c], [0.5, 99.5], method="inverted_cdf")
-        want = np.rint(np.clip((img[..., c] - lo) / (hi - lo), 0, 1) * 255)
+        band = img[..., c].astype(float)
+        want = np.rint(np.clip((band - float(lo)) / (float(hi) - float(lo)), 0, 1) * 255)
         assert np.abs(out[..., c] - want).max() <= 2  # the subsample's percentiles are close
