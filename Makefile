@@ -5,8 +5,9 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 PORT   ?= 8000
 VALIDATOR := tools/gltf-validator
+VIEWER := viewer
 
-.PHONY: serve test openapi openapi-check worker bench examples clean validator
+.PHONY: serve test openapi openapi-check worker bench examples clean validator viewer viewer-deps
 
 # (Re)create the virtual environment when it is missing or older than pyproject.toml.
 $(STAMP): pyproject.toml
@@ -28,13 +29,24 @@ $(VALIDATOR)/node_modules/.installed: $(VALIDATOR)/package.json $(VALIDATOR)/pac
 
 validator: $(VALIDATOR)/node_modules/.installed
 
+# The viewer's bundle (service/static/viewer) is committed, so `make serve` needs no node;
+# edit viewer/src, then `make viewer` and commit the bundle (a test checks it is up to date).
+$(VIEWER)/node_modules/.installed: $(VIEWER)/package.json $(VIEWER)/package-lock.json
+	npm ci --silent --no-audit --no-fund --prefix $(VIEWER)
+	@touch $@
+
+viewer-deps: $(VIEWER)/node_modules/.installed
+
+viewer: viewer-deps
+	npm run --silent --prefix $(VIEWER) build
+
 openapi: $(STAMP)
 	$(PY) -m service.openapi --write openapi/openapi.json
 
 openapi-check: $(STAMP)
 	$(PY) -m service.openapi --check openapi/openapi.json
 
-test: $(STAMP) validator openapi-check
+test: $(STAMP) validator viewer-deps openapi-check
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
@@ -44,4 +56,4 @@ examples: $(STAMP)
 	$(PY) -m pipeline.simulate --seed 7 --offset 3000,0 --size 1024x1024 --format png --out examples
 
 clean:
-	rm -rf $(VENV) .pytest_cache $(VALIDATOR)/node_modules
+	rm -rf $(VENV) .pytest_cache $(VALIDATOR)/node_modules $(VIEWER)/node_modules

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import re
 from http import HTTPStatus
 from typing import Any
 
@@ -81,6 +82,29 @@ def problem_for(exc: BaseException) -> JSONResponse:
     return problem(status, slug, str(exc), getattr(exc, "title", None))
 
 
+def _allowed_methods(app: FastAPI, path: str) -> list[str]:
+    """The methods the OpenAPI document lists for the path template matching ``path``."""
+    table = getattr(app.state, "_allow_table", None)
+    if table is None:
+        table = []
+        for template, ops in app.openapi().get("paths", {}).items():
+            rx = re.compile("^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$")
+            table.append((template, rx, sorted(m.upper() for m in ops if m in _HTTP_METHODS)))
+        app.state._allow_table = table
+    # OpenAPI: a concrete path is matched before its templated counterparts.
+    for template, _, methods in table:
+        if template == path:
+            return methods
+    out: set[str] = set()
+    for _, rx, methods in table:
+        if rx.match(path):
+            out.update(methods)
+    return sorted(out)
+
+
+_HTTP_METHODS = {"get", "put", "post", "delete", "options", "head", "patch", "trace"}
+
+
 def install(app: FastAPI) -> None:
     """Register the handlers so that FastAPI's own errors are problem+json too."""
 
@@ -104,6 +128,12 @@ def install(app: FastAPI) -> None:
         resp = problem(exc.status_code, slug, str(exc.detail))
         for k, v in (exc.headers or {}).items():
             resp.headers[k] = v
+        if exc.status_code == 405:
+            # Starlette lists only the first matching route's methods; a path served by several
+            # routes (GET and DELETE /jobs/{id}) must list them all (RFC 9110 Allow).
+            methods = _allowed_methods(request.app, request.url.path)
+            if methods:
+                resp.headers["Allow"] = ", ".join(methods)
         return resp
 
     @app.exception_handler(Exception)

@@ -85,33 +85,84 @@ class MatchResponse(BaseModel):
     timings_ms: dict[str, float]
 
 
-CAMERA_DOC = (
-    "JSON object: {\"focal_px\": float > 0, \"center\": [Cx, Cy, Cz], \"u0\"?: float, \"v0\"?: float, "
-    "\"search_radius_px\"?: float} (CONVENTIONS.md section 2)"
-)
 PARAMS_DOC = "JSON object of algorithm parameters (flat); every key has a default; an unknown key is a 422"
 
 
-def multipart_body(*, model: bool, camera: bool) -> dict[str, Any]:
-    """The ``requestBody`` of an endpoint taking the common multipart parts."""
+CAMERA_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "description": "The camera of CONVENTIONS.md section 2",
+    "required": ["focal_px", "center"],
+    "additionalProperties": False,
+    "properties": {
+        "focal_px": {"type": "number", "exclusiveMinimum": 0, "description": "alpha in pixels (ADS40: 9657)"},
+        "center": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3,
+                   "description": "projection centre [Cx, Cy, Cz] in model metres, Cz above the model"},
+        "u0": {"type": "number", "description": "offset guess (/match) or known offset (/texture); with v0"},
+        "v0": {"type": "number", "description": "see u0"},
+        "search_radius_px": {"type": "number", "minimum": 0, "maximum": 24000,
+                             "description": "search radius around the guess (default 64)"},
+    },
+}
+
+
+def params_schema(param_classes: tuple[type, ...]) -> dict[str, Any]:
+    """The JSON schema of the flat ``params`` object, from the pipeline's parameter dataclasses."""
+    from pipeline.params import describe_params
+
+    props: dict[str, Any] = {}
+    for name, d in describe_params(param_classes).items():
+        default = d["default"]
+        if isinstance(default, bool):
+            typ: Any = "boolean"
+        elif isinstance(default, int):
+            typ = "integer"
+        elif isinstance(default, float):
+            typ = "number"
+        elif isinstance(default, str):
+            typ = "string"
+        else:
+            typ = ["string", "null"]
+        prop: dict[str, Any] = {"type": typ, "default": default, "description": f"{d['doc']} [{d['stage']}]"}
+        for key, js in (("ge", "minimum"), ("gt", "exclusiveMinimum"), ("le", "maximum"), ("lt", "exclusiveMaximum")):
+            if key in d:
+                prop[js] = d[key]
+        if "choices" in d:
+            prop["enum"] = list(d["choices"])
+        props[name] = prop
+    return {"type": "object", "additionalProperties": False, "description": PARAMS_DOC, "properties": props}
+
+
+def multipart_body(*, model: bool, camera: bool, param_classes: tuple[type, ...] = ()) -> dict[str, Any]:
+    """The ``requestBody`` of an endpoint taking the common multipart parts.
+
+    ``camera`` and ``params`` are JSON parts (``application/json``); their schemas are exact:
+    ``params`` lists every parameter the endpoint accepts with its default, range and doc,
+    generated from the pipeline's parameter dataclasses.
+    """
     props: dict[str, Any] = {
         "image": {"type": "string", "format": "binary", "description": "PNG, JPEG or TIFF; 8/16-bit; 1, 3 or 4 bands"},
     }
     required = ["image"]
+    encoding: dict[str, Any] = {
+        "image": {"contentType": "image/png, image/jpeg, image/tiff, application/octet-stream"},
+    }
     if model:
         props["model"] = {"type": "string", "format": "binary", "description": "DXF city model (ASCII or binary)"}
         required.append("model")
+        encoding["model"] = {"contentType": "application/dxf, image/vnd.dxf, application/octet-stream"}
     if camera:
-        props["camera"] = {"type": "string", "description": CAMERA_DOC}
+        props["camera"] = CAMERA_SCHEMA
         required.append("camera")
-    props["params"] = {"type": "string", "description": PARAMS_DOC}
+        encoding["camera"] = {"contentType": "application/json"}
+    props["params"] = params_schema(param_classes) if param_classes else {"type": "object", "description": PARAMS_DOC}
+    encoding["params"] = {"contentType": "application/json"}
     return {
         "requestBody": {
             "required": True,
             "content": {
                 "multipart/form-data": {
                     "schema": {"type": "object", "properties": props, "required": required},
-                    "encoding": {"image": {"contentType": "image/png, image/jpeg, image/tiff, application/octet-stream"}},
+                    "encoding": encoding,
                 }
             },
         }
