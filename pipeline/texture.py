@@ -24,17 +24,22 @@ Per face
 4. Texels rectified with :func:`cv2.warpPerspective` (bilinear, dst-to-src homography, so even a
    singular homography of a face seen edge-on is fine).
 5. Texel visibility. Each texel's 3D point is projected; the z-buffer's face id and depth at the
-   nearest pixel are read (the same homography, nearest-neighbour). A texel is *seen* when that
+   nearest pixel (``floor(x + 0.5)``) are read, in one numba pass over the face's texels that also
+   writes the fill (:func:`texel_states_reference` is the plain version the tests compare
+   against). A texel is *seen* when that
    pixel belongs to the face itself, or nothing there lies in front of the texel by more than a
    tolerance (``texture_depth_tolerance_m`` plus ``texture_depth_slope_px`` times the face's own
    depth change per image pixel, at most ``texture_depth_tolerance_max_m``): the second case
    catches texels whose nearest pixel centre went to the neighbouring face along a shared edge.
    Depth is ``Cz - Z``, strictly monotonic along every ray of this camera, so a small depth
-   difference at the same pixel means the same 3D point, not a coincidence. A face that wins no
-   z-buffer pixel at all is not seen anywhere: this is what rejects back-facing walls (whose
-   projection lies under their own roof and would otherwise pass the tolerance along the roof
-   edge) without needing reliably oriented normals. Unseen texels are *occluded by another
-   building*, *occluded by the same building* or *outside the tile*; they get the neutral
+   difference at the same pixel means the same 3D point, not a coincidence. A face that wins
+   fewer z-buffer pixels than ``texture_min_owned_fraction`` of its projected area inside the
+   tile is not seen anywhere: this is what rejects back-facing walls (whose projection lies under
+   their own roof and would otherwise pass the tolerance along the roof edge, and which may win a
+   pixel or two by a depth tie on the shared edge) without needing reliably oriented normals;
+   such faces are classified on a coarse texel grid only, as their fractions are all that is
+   reported. Unseen texels are *occluded by another building*, *occluded by the same building* or
+   *outside the tile*; they get the neutral
    ``texture_fill_grey`` and are never filled from the image (so never with the occluder's
    colour). Texels outside the face polygon beyond a one-texel ring get the fill too.
 6. Faces smaller than ``texture_min_area_px`` in the image (edge-on or sub-pixel) and faces with
@@ -45,7 +50,8 @@ Colour
 Texture colour is 8-bit sRGB. 8-bit input is taken to be display-encoded already and used as is.
 16-bit input (e.g. the 12-bit ADS40 bands) is taken as linear in radiance: each of the three bands
 is stretched linearly between its ``texture_stretch_low_pct`` and ``texture_stretch_high_pct``
-percentiles (exact, from the band's histogram) to 0..1, then encoded with the sRGB transfer
+percentiles (inverted-CDF, from the histogram of the band, or of a regular subsample of about
+1 M pixels on larger tiles) to 0..1, then encoded with the sRGB transfer
 function (IEC 61966-2-1) unless ``texture_srgb_transfer`` is false. :func:`texture_colour` is
 that conversion, for tests and clients that compare with the image.
 
@@ -834,7 +840,8 @@ def map_textures(
     rgb_bands : (int, int, int), optional
         Band indices of R, G, B (default by band count, see :func:`texture_colour`).
     timings : dict, optional
-        Filled with stage durations in milliseconds.
+        Filled with stage durations in milliseconds: ``colour``, ``zbuffer``, ``geometry``,
+        ``rectify``, ``pack`` and ``texture`` (the whole call).
     progress : callable, optional
         ``progress(stage, fraction)``.
     zbuffer : object with ``face_id`` (H, W) int32 and ``depth`` (H, W) float32, optional
@@ -987,6 +994,7 @@ def map_textures(
         "texels": int(used),
         "packing_efficiency": used / total if total else 1.0,
     }
-    tm["total"] = (time.perf_counter() - t_start) * 1e3
+    # "texture", not "total": callers share one timings dict across stages.
+    tm["texture"] = (time.perf_counter() - t_start) * 1e3
     report("texture", 1.0)
     return TexturedModel(model, camera, faces_out, atlases, params, (H, W), stats, dict(tm))
