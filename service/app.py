@@ -160,7 +160,7 @@ async def metrics_endpoint() -> Response:
                                                "description": "RFC 7946 FeatureCollection"}}}},
         **problem_responses(400, 413, 415, 422, 503),
     },
-    openapi_extra=multipart_body(model=False, camera=False),
+    openapi_extra=multipart_body(model=False, camera=False, param_classes=work.PARAM_CLASSES["features"]),
 )
 async def features(request: Request):
     return await _sync(request, "features")
@@ -172,7 +172,7 @@ async def features(request: Request):
     summary="The offset (u0, v0) matching the tile to the model (paper II.D)",
     response_model=MatchResponse,
     responses=problem_responses(400, 413, 415, 422, 503),
-    openapi_extra=multipart_body(model=True, camera=True),
+    openapi_extra=multipart_body(model=True, camera=True, param_classes=work.PARAM_CLASSES["match"]),
 )
 async def match(request: Request):
     return await _sync(request, "match")
@@ -187,7 +187,7 @@ async def match(request: Request):
         200: {"description": "Binary glTF 2.0", "content": {work.GLB: {"schema": {"type": "string", "format": "binary"}}}},
         **problem_responses(400, 413, 415, 422, 503),
     },
-    openapi_extra=multipart_body(model=True, camera=True),
+    openapi_extra=multipart_body(model=True, camera=True, param_classes=work.PARAM_CLASSES["texture"]),
 )
 async def texture(request: Request):
     return await _sync(request, "texture")
