@@ -386,6 +386,32 @@ def unique_rows(keys: np.ndarray, *, return_index: bool = False, return_counts: 
     return tuple(res)
 
 
+def _gsum(idx: np.ndarray, vals: np.ndarray, n: int) -> np.ndarray:
+    """Per-group sums of ``vals`` (1-D or (N, k)) over group ``idx`` (``np.add.at`` is slow)."""
+    idx = np.asarray(idx, np.int64)
+    vals = np.asarray(vals, float)
+    if vals.ndim == 1:
+        return np.bincount(idx, weights=vals, minlength=n)[:n]
+    return np.stack([np.bincount(idx, weights=vals[:, j], minlength=n)[:n]
+                     for j in range(vals.shape[1])], axis=1)
+
+
+def _gext(idx: np.ndarray, vals: np.ndarray, n: int, ufunc) -> np.ndarray:
+    """Per-group min or max (``ufunc`` = np.minimum / np.maximum) by sorting and ``reduceat``;
+    empty groups get the ufunc's neutral value (+inf / -inf)."""
+    idx = np.asarray(idx, np.int64)
+    vals = np.asarray(vals, float)
+    fill = np.inf if ufunc is np.minimum else -np.inf
+    out = np.full((n,) + vals.shape[1:], fill)
+    if len(idx) == 0:
+        return out
+    order = np.argsort(idx, kind="stable")
+    si = idx[order]
+    starts = np.flatnonzero(np.r_[True, si[1:] != si[:-1]])
+    out[si[starts]] = ufunc.reduceat(vals[order], starts, axis=0)
+    return out
+
+
 def _weld(points: np.ndarray, tol: float) -> np.ndarray:
     """Vertex ids: points in the same ``tol`` grid cell get the same id."""
     if len(points) == 0:
@@ -512,8 +538,7 @@ def orient_and_classify(
         return np.zeros(0, bool), [], np.zeros((0, 3))
     tri_face = np.asarray(tri_face, np.int64)
     area_vec = _tri_normals(tri_xyz) * 0.5
-    fn = np.zeros((F, 3))
-    np.add.at(fn, tri_face, area_vec)
+    fn = _gsum(tri_face, area_vec, F)
     fnorm = np.linalg.norm(fn, axis=1)
     fn = fn / np.maximum(fnorm, 1e-300)[:, None]
 
@@ -538,43 +563,24 @@ def orient_and_classify(
     # building extents for the heuristics
     B = int(face_building.max()) + 1
     tf_b = face_building[tri_face]
-    pts = tri_xyz.reshape(-1, 3)
-    pb = np.repeat(tf_b, 3)
-    bmin = np.full((B, 3), np.inf)
-    bmax = np.full((B, 3), -np.inf)
-    np.minimum.at(bmin, pb, pts)
-    np.maximum.at(bmax, pb, pts)
+    bmin = _gext(tf_b, tri_xyz.min(axis=1), B, np.minimum)
     tri_area = np.linalg.norm(area_vec, axis=1)
     tri_c = tri_xyz.mean(axis=1)
-    bc = np.zeros((B, 3))
-    bw = np.zeros(B)
-    np.add.at(bc, tf_b, tri_c * tri_area[:, None])
-    np.add.at(bw, tf_b, tri_area)
-    bc /= np.maximum(bw, 1e-300)[:, None]
-    fc = np.zeros((F, 3))
-    fa = np.zeros(F)
-    np.add.at(fc, tri_face, tri_c * tri_area[:, None])
-    np.add.at(fa, tri_face, tri_area)
-    fc /= np.maximum(fa, 1e-300)[:, None]
-    fzmax = np.full(F, -np.inf)
-    np.maximum.at(fzmax, np.repeat(tri_face, 3), pts[:, 2])
+    bc = _gsum(tf_b, tri_c * tri_area[:, None], B)
+    bc /= np.maximum(_gsum(tf_b, tri_area, B), 1e-300)[:, None]
+    fc = _gsum(tri_face, tri_c * tri_area[:, None], F)
+    fc /= np.maximum(_gsum(tri_face, tri_area, F), 1e-300)[:, None]
+    fzmax = _gext(tri_face, tri_xyz[:, :, 2].max(axis=1), F, np.maximum)
 
     # 2. each shell: signed volume about its centroid -> flip the whole shell if negative
     tri_shell = shell[tri_face]
-    sc = np.zeros((n_shell, 3))
-    sw = np.zeros(n_shell)
-    np.add.at(sc, tri_shell, tri_c * tri_area[:, None])
-    np.add.at(sw, tri_shell, tri_area)
-    sc /= np.maximum(sw, 1e-300)[:, None]
+    sc = _gsum(tri_shell, tri_c * tri_area[:, None], n_shell)
+    sc /= np.maximum(_gsum(tri_shell, tri_area, n_shell), 1e-300)[:, None]
     rel = tri_xyz - sc[tri_shell][:, None, :]
     vol6 = np.einsum("ij,ij->i", rel[:, 0], cross3(rel[:, 1], rel[:, 2])) * sign[tri_face]
-    svol = np.zeros(n_shell)
-    np.add.at(svol, tri_shell, vol6 / 6.0)
-    smin = np.full((n_shell, 3), np.inf)
-    smax = np.full((n_shell, 3), -np.inf)
-    ps = np.repeat(tri_shell, 3)
-    np.minimum.at(smin, ps, pts)
-    np.maximum.at(smax, ps, pts)
+    svol = _gsum(tri_shell, vol6 / 6.0, n_shell)
+    smin = _gext(tri_shell, tri_xyz.min(axis=1), n_shell, np.minimum)
+    smax = _gext(tri_shell, tri_xyz.max(axis=1), n_shell, np.maximum)
     box_vol = np.prod(np.maximum(smax - smin, 0.0), axis=1)
     closed = np.abs(svol) > p.min_shell_volume_frac * np.maximum(box_vol, 1e-300)
     closed &= box_vol > 0
@@ -819,14 +825,12 @@ def model_from_triangles(
     # the face's reference direction: area-weighted sum of normals after aligning each to the
     # face's largest triangle (so opposite windings do not cancel)
     ref = np.zeros((F, 3))
-    big = np.full(F, -1.0)
-    np.maximum.at(big, face, dbl_area)
+    big = _gext(face, dbl_area, F, np.maximum)
     is_big = dbl_area >= big[face]
     ref[face[is_big]] = unit[is_big]
     align = np.sign(np.einsum("ij,ij->i", unit, ref[face]))
     align[align == 0] = 1.0
-    vote = np.zeros(F)
-    np.add.at(vote, face, align * dbl_area)
+    vote = _gsum(face, align * dbl_area, F)
     # winding sign of each triangle relative to its face's majority
     rewind = align * np.where(vote[face] < 0, -1.0, 1.0) < 0
     ids = ids.copy()
@@ -895,17 +899,12 @@ def _resplit_drifting(face, tri_xyz, unit, dbl_area, a, b, p: GeometryParams) ->
     first[face[::-1]] = np.arange(T)[::-1]
     s = np.sign(np.einsum("ij,ij->i", unit, unit[first[face]]))
     s[s == 0] = 1
-    nsum = np.zeros((F, 3))
-    np.add.at(nsum, face, unit * (s * dbl_area)[:, None])
+    nsum = _gsum(face, unit * (s * dbl_area)[:, None], F)
     nf = nsum / np.maximum(np.linalg.norm(nsum, axis=1), 1e-300)[:, None]
-    cen = np.zeros((F, 3))
-    w = np.zeros(F)
-    np.add.at(cen, face, tri_xyz.mean(axis=1) * dbl_area[:, None])
-    np.add.at(w, face, dbl_area)
-    cen /= np.maximum(w, 1e-300)[:, None]
+    cen = _gsum(face, tri_xyz.mean(axis=1) * dbl_area[:, None], F)
+    cen /= np.maximum(_gsum(face, dbl_area, F), 1e-300)[:, None]
     dev = np.abs(np.einsum("ikj,ij->ik", tri_xyz - cen[face][:, None, :], nf[face])).max(axis=1)
-    fdev = np.zeros(F)
-    np.maximum.at(fdev, face, dev)
+    fdev = _gext(face, dev, F, np.maximum)
     bad = fdev[face] > p.max_face_deviation_m
     if not bad.any():
         return face

@@ -140,6 +140,23 @@ def test_quads_to_tris_handles_concave_and_triangle_quads():
     assert len(tris) == 1
 
 
+def test_group_reductions_match_ufunc_at():
+    from pipeline.model_build import _gext, _gsum
+
+    rng = np.random.default_rng(2)
+    idx = rng.integers(0, 50, 1000)
+    idx[idx == 7] = 8  # group 7 stays empty
+    v = rng.normal(size=(1000, 3))
+    ref = np.zeros((60, 3))
+    np.add.at(ref, idx, v)
+    np.testing.assert_allclose(_gsum(idx, v, 60), ref)
+    np.testing.assert_allclose(_gsum(idx, v[:, 0], 60), ref[:, 0])
+    for uf, fill in ((np.minimum, np.inf), (np.maximum, -np.inf)):
+        r = np.full((60, 3), fill)
+        uf.at(r, idx, v)
+        np.testing.assert_array_equal(_gext(idx, v, 60, uf), r)
+
+
 def test_bfs_parity_kernel_matches_python_reference():
     from pipeline.model_build import _bfs_parity, _bfs_parity_py, _face_graph
 
