@@ -419,6 +419,8 @@ class RedisBackend:
             elif st not in (RQ.FINISHED, RQ.FAILED, RQ.STOPPED, RQ.CANCELED):
                 try:
                     job.cancel()
+                    # RQ keeps a cancelled job forever; here it expires like every other job.
+                    self.conn.expire(job.key, self.settings.job_ttl_s)
                     self.conn.delete(inputs_key(job_id))
                 except InvalidJobOperation:
                     pass
@@ -430,6 +432,9 @@ class RedisBackend:
         from rq.registry import CanceledJobRegistry, FailedJobRegistry, FinishedJobRegistry, StartedJobRegistry
 
         q = self.queue
+        # RQ never cleans its CanceledJobRegistry (scored by the time of cancelling): drop the
+        # entries whose job hash has expired, so that the count stays the jobs one can still see.
+        self.conn.zremrangebyscore(CanceledJobRegistry(queue=q).key, 0, time.time() - self.settings.job_ttl_s)
         queued = q.count
         # Stopped and flag-cancelled jobs sit in RQ's FailedJobRegistry: counted as failed here.
         n = {

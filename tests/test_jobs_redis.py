@@ -193,6 +193,7 @@ def test_cancel_and_workers_killed_mid_job(client, workers, redis_srv):
     r = client.delete(f"/jobs/{c}")
     assert r.status_code == 200 and r.json()["status"] == "cancelled"
     assert not redis_srv.client().exists(inputs_key(c))
+    assert 0 < redis_srv.client().ttl(f"rq:job:{c}") <= Settings().job_ttl_s  # it expires like the others
     for jid in (a, b):
         r = client.delete(f"/jobs/{jid}")
         assert r.status_code in (200, 202) and r.json()["status"] in ("running", "cancelled")
