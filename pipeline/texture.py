@@ -550,15 +550,17 @@ def plane_homography(frame: FaceFrame, camera: SimpleCamera) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True)
 def _texel_kernel(warp, w, h, face_id, building_of, zb_id, zb_depth, tol, owns, ring, fill,
-                  tex, states):
+                  tex, states, mask, counts):
     """States of the texels of one face and, in the same pass, the fill of the unseen ones.
 
     Per texel: project its centre (row 3 of ``warp`` is its depth), take the z-buffer's face id
     and depth at the nearest pixel (``floor(x + 0.5)``), classify. ``tex`` (h, w, 3) is
     overwritten with ``fill`` wherever the texel is not seen or lies outside ``ring``.
+    ``counts[0, s]`` counts the texels of state ``s`` inside ``mask``, ``counts[1, s]`` all.
     """
     H, W = zb_id.shape
     own_b = building_of[face_id]
+    counts[:, :] = 0
     for j in range(h):
         fj = float(j)
         for i in range(w):
@@ -584,6 +586,9 @@ def _texel_kernel(warp, w, h, face_id, building_of, zb_id, zb_depth, tol, owns, 
             elif zid >= 0 and building_of[zid] != own_b:
                 state = 2  # OCCLUDED_OTHER
             states[j, i] = state
+            counts[1, state] += 1
+            if mask[j, i] != 0:
+                counts[0, state] += 1
             if state != 1 or ring[j, i] == 0:
                 tex[j, i, 0] = fill
                 tex[j, i, 1] = fill
@@ -618,14 +623,24 @@ def texel_states(
     owns_pixels : bool
         Whether the face wins enough z-buffer pixels; if not, nothing of it is seen.
     """
+    states, _ = _states_counts(warp, size, face_id, building_of, zb_face_id, zb_depth,
+                               tolerance, owns_pixels, None)
+    return states
+
+
+def _states_counts(warp, size, face_id, building_of, zb_face_id, zb_depth, tolerance,
+                   owns_pixels, mask):
+    """:func:`texel_states` and the (2, 5) state counts inside ``mask`` and overall."""
     w, h = size
     states = np.empty((h, w), np.uint8)
     scratch = np.empty((h, w, 3), np.uint8)
     ring = np.ones((h, w), np.uint8)
+    counts = np.zeros((2, 5), np.int64)
     _texel_kernel(np.ascontiguousarray(warp, np.float64), w, h, int(face_id),
                   np.ascontiguousarray(building_of, np.int64), zb_face_id, zb_depth,
-                  float(tolerance), bool(owns_pixels), ring, np.uint8(0), scratch, states)
-    return states
+                  float(tolerance), bool(owns_pixels), ring, np.uint8(0), scratch, states,
+                  ring if mask is None else mask, counts)
+    return states, counts
 
 
 def texel_states_reference(
@@ -804,15 +819,28 @@ def _polygon_mask(g: _Geometry, k: int, face: Face, tw: int, th: int) -> np.ndar
     return mask
 
 
-def _fractions(states: np.ndarray, mask: np.ndarray | None) -> dict:
-    s = states[mask > 0] if mask is not None and mask.any() else states.reshape(-1)
-    counts = np.bincount(s, minlength=5)
-    n = float(max(s.size, 1))
+@numba.njit(cache=True, nogil=True)
+def _count_ids(face_id, n):
+    # Pixels won by each face: one pass, no temporaries (16 M pixels in ~15 ms).
+    out = np.zeros(n, np.int64)
+    for y in range(face_id.shape[0]):
+        for x in range(face_id.shape[1]):
+            f = face_id[y, x]
+            if 0 <= f < n:
+                out[f] += 1
+    return out
+
+
+def _fractions(counts: np.ndarray) -> dict:
+    """Shares of each state from the kernel's counts (inside the polygon; all texels when the
+    polygon covers no texel centre)."""
+    c = counts[0] if counts[0].sum() > 0 else counts[1]
+    n = float(max(c.sum(), 1))
     return {
-        "visible_fraction": counts[SEEN] / n,
-        "occluded_other_fraction": counts[OCCLUDED_OTHER] / n,
-        "occluded_self_fraction": counts[OCCLUDED_SELF] / n,
-        "outside_fraction": counts[OUTSIDE] / n,
+        "visible_fraction": float(c[SEEN]) / n,
+        "occluded_other_fraction": float(c[OCCLUDED_OTHER]) / n,
+        "occluded_self_fraction": float(c[OCCLUDED_SELF]) / n,
+        "outside_fraction": float(c[OUTSIDE]) / n,
     }
 
 
@@ -886,7 +914,7 @@ def map_textures(
         zbuffer = render_zbuffer(model, camera, (H, W))
     zb_id, zb_depth = _zbuffer_arrays(zbuffer, (H, W))
     n_faces = len(model.faces)
-    owned = np.bincount(zb_id[zb_id >= 0].ravel(), minlength=n_faces)[:n_faces]
+    owned = _count_ids(zb_id, n_faces)
     building_of = np.array([f.building for f in model.faces], np.int64)
     tm["zbuffer"] = (time.perf_counter() - t0) * 1e3
     report("texture", 0.15)
@@ -920,15 +948,15 @@ def map_textures(
             # Classify on a coarse grid first: it gives the share inside the tile for the
             # ownership rule, and is all a face that is not seen needs.
             cw, ch = min(tw, _COARSE_SIDE), min(th, _COARSE_SIDE)
-            cst = texel_states(_texel_warp(g, k, cw, ch), (cw, ch), k, building_of, zb_id,
-                               zb_depth, tol[k], True)
-            in_tile = float(np.count_nonzero(cst != OUTSIDE)) / cst.size
+            _, cc = _states_counts(_texel_warp(g, k, cw, ch), (cw, ch), k, building_of, zb_id,
+                                   zb_depth, tol[k], True, None)
+            in_tile = 1.0 - cc[1, OUTSIDE] / float(cw * ch)
             seen_enough = owned[k] >= p.texture_min_owned_fraction * g.area_px[k] * in_tile
         if not seen_enough:
             cw, ch = min(tw, _COARSE_SIDE), min(th, _COARSE_SIDE)
-            cst = texel_states(_texel_warp(g, k, cw, ch), (cw, ch), k, building_of, zb_id,
-                               zb_depth, tol[k], False)
-            fractions[k] = _fractions(cst, _polygon_mask(g, k, face, cw, ch))
+            _, cc = _states_counts(_texel_warp(g, k, cw, ch), (cw, ch), k, building_of, zb_id,
+                                   zb_depth, tol[k], False, _polygon_mask(g, k, face, cw, ch))
+            fractions[k] = _fractions(cc)
             continue
         warp = _texel_warp(g, k, tw, th)
         tex = cv2.warpPerspective(colour, warp, (tw, th),
@@ -939,9 +967,10 @@ def map_textures(
         # outline read them); farther ones are never looked up and get the fill.
         ring = cv2.dilate(mask, np.ones((3, 3), np.uint8)) if tw * th > 1 else one
         states = np.empty((th, tw), np.uint8)
+        counts = np.zeros((2, 5), np.int64)
         _texel_kernel(warp, tw, th, int(k), building_of, zb_id, zb_depth, float(tol[k]), True,
-                      ring, fill, tex, states)
-        fr = _fractions(states, mask)
+                      ring, fill, tex, states, mask, counts)
+        fr = _fractions(counts)
         fractions[k] = fr
         if fr["visible_fraction"] > 0:
             textures[k] = tex
