@@ -588,7 +588,8 @@ def _add_submit_route(kind: str) -> None:
                 "Location": {"description": "/jobs/{id}", "schema": {"type": "string"}}}},
             **problem_responses(400, 413, 415, 422, 503),
         },
-        openapi_extra=multipart_body(model=needs_model, camera=needs_model),
+        openapi_extra=multipart_body(model=needs_model, camera=needs_model,
+                                     param_classes=work.PARAM_CLASSES.get(kind, ())),
     )
 
 

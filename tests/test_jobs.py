@@ -138,6 +138,7 @@ def test_openapi_documents_every_job_status(client):
         assert "multipart/form-data" in post["requestBody"]["content"]
         required = post["requestBody"]["content"]["multipart/form-data"]["schema"]["required"]
         assert ("model" in required) == (kind != "features")
+        assert post["requestBody"] == paths[f"/{kind}"]["post"]["requestBody"]  # the same body as the sync form
     get = paths["/jobs/{job_id}"]["get"]
     assert {"200", "404"} <= set(get["responses"])
     schema = spec["components"]["schemas"]["JobStatus"]
