@@ -83,7 +83,8 @@ def server():
 @pytest.fixture(scope="session")
 def small_server():
     """A live uvicorn with tiny limits, for the over-size tests."""
-    s = LiveServer(env={"SIDEVIEW_MAX_UPLOAD_BYTES": "200000", "SIDEVIEW_MAX_PIXELS": "250000"})
+    s = LiveServer(env={"SIDEVIEW_MAX_UPLOAD_BYTES": "200000", "SIDEVIEW_MAX_PIXELS": "250000",
+                        "SIDEVIEW_MAX_FACES": "2000"})
     yield s
     s.stop()
 
