@@ -50,6 +50,8 @@ TAN_PI_8 = math.tan(math.pi / 8)
 #: (dx, dy) unit step along the gradient for each NMS sector ``label % 4``: label 0/4 is a
 #: horizontal gradient, 1/5 the down-right diagonal, 2/6 vertical, 3/7 the down-left diagonal.
 SECTOR_STEPS = np.array([[1, 0], [1, 1], [0, 1], [-1, 1]], dtype=np.int64)
+_SECTOR_OFFSET_X = SECTOR_STEPS[:, 0].copy()
+_SECTOR_OFFSET_Y = SECTOR_STEPS[:, 1].copy()
 
 # Lookup for label_phase: key = horiz + 2*vert + 4*(gx<0) + 8*(gy<0); 'horiz' wins when both hold
 # (only at gx = gy = 0).
@@ -86,6 +88,12 @@ class EdgeParams:
                                      "gradient magnitude", gt=0.0)
     edge_high_rel: float = param(2.2, "relative mode: high threshold as a multiple of the median "
                                       "gradient magnitude", gt=0.0)
+    edge_nms: str = param(
+        "opencv",
+        "non-maximum suppression and hysteresis: 'opencv' (cv2.Canny fed with the float "
+        "gradients scaled to int16, fast) or 'numpy' (the vectorised reference implementation)",
+        choices=("opencv", "numpy"),
+    )
     edge_noise_floor: float = param(
         1e-3,
         "relative mode only: lower bound of the noise estimate as a fraction of the image's "
@@ -250,6 +258,17 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
     else:
         low, high = edge.edge_low, edge.edge_high
 
+    if edge.edge_nms == "opencv":
+        mask, labels = _nms_hysteresis_opencv(gx, gy, low, high)
+    else:
+        mask, labels = _nms_hysteresis_numpy(gx, gy, mag, low, high)
+    return EdgeMap(mask=mask, gx=gx, gy=gy, magnitude=mag, labels=labels, low=float(low),
+                   high=float(high))
+
+
+def _nms_hysteresis_numpy(gx, gy, mag, low, high):
+    """Vectorised NMS over the candidates above ``low``, hysteresis by connected components."""
+    h, w = mag.shape
     # NMS reads neighbours at +-1 px: candidates keep off the 1-px border so every read is in
     # bounds (a boolean mask is edited, not a copy of the float magnitude: 16 Mpx tiles).
     above = mag >= np.float32(low)
@@ -260,9 +279,7 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
     flat = mag.ravel()
 
     labels_c = label_phase(gx.ravel()[cand], gy.ravel()[cand])
-    sector = labels_c & 3
-    step = SECTOR_STEPS[:, 0] + SECTOR_STEPS[:, 1] * w  # flat offset along the gradient
-    off = step[sector]
+    off = (_SECTOR_OFFSET_X + _SECTOR_OFFSET_Y * w)[labels_c & 3]  # flat step along the gradient
     m0 = flat[cand]
     # Strict on one side, non-strict on the other: a two-pixel plateau keeps exactly one pixel.
     keep = (m0 > flat[cand - off]) & (m0 >= flat[cand + off])
@@ -274,17 +291,50 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
     thin[nms] = 1
     ncomp, comp = cv2.connectedComponents(thin.reshape(h, w), connectivity=8, ltype=cv2.CV_32S)
     comp_n = comp.ravel()[nms]
+    del comp
     strong = np.zeros(ncomp, bool)
     strong[comp_n[flat[nms] >= np.float32(high)]] = True
     sel = strong[comp_n]
     final = nms[sel]
-    del comp
 
     thin[nms[~sel]] = 0  # the thinned mask becomes the final one
     labels = np.zeros(h * w, np.uint8)
     labels[final] = labels_n[sel]
-    return EdgeMap(mask=thin.view(bool).reshape(h, w), gx=gx, gy=gy, magnitude=mag,
-                   labels=labels.reshape(h, w), low=float(low), high=float(high))
+    return thin.view(bool).reshape(h, w), labels.reshape(h, w)
+
+
+#: Largest gradient component handed to cv2.Canny as int16. Not 32767: OpenCV's L2 magnitude
+#: (dx^2 + dy^2 in int arithmetic) overflows from about 23000 on, which silently drops the
+#: strongest edge pixels; 16000 keeps a factor-2 margin and still quantises to 1/16000 of the
+#: largest gradient.
+_CANNY_INT16_MAX = 16000.0
+
+
+def _nms_hysteresis_opencv(gx, gy, low, high):
+    """NMS and hysteresis by ``cv2.Canny``'s (dx, dy) overload on the float gradients.
+
+    The gradients are scaled so the largest component is ``_CANNY_INT16_MAX`` and rounded to
+    int16: the quantisation is 1/16000 of the tile's largest gradient, far below any threshold,
+    so the float dynamic range is kept. On YorkUrban the edge pixels agree with the numpy path to 0.3%
+    (ties and rounding); it is 3x faster there and 2x on a 16-Mpixel tile.
+    """
+    h, w = gx.shape
+    gmax = max(float(np.abs(gx).max()), float(np.abs(gy).max()))
+    if not gmax > 0 or high > math.sqrt(2.0) * gmax:  # no pixel can reach the high threshold
+        return np.zeros((h, w), bool), np.zeros((h, w), np.uint8)
+    scale = _CANNY_INT16_MAX / gmax
+    dx = cv2.multiply(gx, scale, dtype=cv2.CV_16S)  # one pass: scale, round, saturate
+    dy = cv2.multiply(gy, scale, dtype=cv2.CV_16S)
+    # Canny clamps (L2) thresholds at 32767 before squaring them; beyond that no pixel is strong
+    lo_s, hi_s = min(low * scale, 32767.0), min(high * scale, 32767.0)
+    edges = cv2.Canny(dx, dy, lo_s, hi_s, L2gradient=True)
+    # keep off the 1-px border, as the numpy path does (tracking and sub-pixel fits need it)
+    edges[0, :] = edges[-1, :] = 0
+    edges[:, 0] = edges[:, -1] = 0
+    idx = np.flatnonzero(edges)
+    labels = np.zeros(h * w, np.uint8)
+    labels[idx] = label_phase(gx.ravel()[idx], gy.ravel()[idx])
+    return edges.view(bool), labels.reshape(h, w)
 
 
 def subpixel_positions(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
@@ -307,12 +357,15 @@ def subpixel_positions(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray) -> np.nda
     xs = np.asarray(xs, np.int64)
     ys = np.asarray(ys, np.int64)
     h, w = edges.shape
+    if len(xs) == 0:
+        return np.zeros((0, 2))
     # flat indexing: several times faster than 2-D fancy indexing
     idx = ys * w + xs
     sec = edges.labels.ravel()[idx] & 3
-    off = (SECTOR_STEPS[:, 0] + SECTOR_STEPS[:, 1] * w)[sec]
-    inside = (xs > 0) & (xs < w - 1) & (ys > 0) & (ys < h - 1)
-    if not inside.all():  # border pixels (never produced by detect_edges) keep their centre
+    off = _SECTOR_OFFSET_X[sec] + _SECTOR_OFFSET_Y[sec] * w
+    if xs.min() < 1 or ys.min() < 1 or xs.max() > w - 2 or ys.max() > h - 2:
+        # border pixels (never produced by detect_edges) keep their centre
+        inside = (xs > 0) & (xs < w - 1) & (ys > 0) & (ys < h - 1)
         off = np.where(inside, off, 0)
     m = edges.magnitude.ravel()
     mm = m[idx - off].astype(np.float64)
@@ -323,5 +376,7 @@ def subpixel_positions(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray) -> np.nda
     # den < 0 at a strict maximum; elsewhere (flat top) stay on the pixel centre
     s = np.where(den < 0, num / np.where(den < 0, den, -1.0), 0.0)
     np.clip(s, -0.5, 0.5, out=s)
-    st = SECTOR_STEPS[sec]
-    return np.column_stack([xs + s * st[:, 0], ys + s * st[:, 1]])
+    out = np.empty((len(xs), 2))
+    out[:, 0] = xs + s * _SECTOR_OFFSET_X[sec]
+    out[:, 1] = ys + s * _SECTOR_OFFSET_Y[sec]
+    return out

@@ -61,7 +61,7 @@ class LineParams:
                                   le=4.0)
     hough_margin_deg: float = param(5.0, "margin added on each side of the angle range given by "
                                          "the direction codes, degrees", ge=0.0, le=45.0)
-    hough_chord_margin: float = param(2.5, "the line may deviate by this much (px) from the "
+    hough_chord_margin: float = param(1.5, "the line may deviate by this much (px) from the "
                                            "chain's chord at either end; limits the angle range",
                                       gt=0.0)
     hough_voter_distance: float = param(1.0, "a chain pixel votes for the maximum if it lies "
@@ -265,8 +265,9 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
     del rho
     # The rho range actually hit (small: the angle range hugs the chain) sizes each accumulator;
     # one empty bin on either side keeps the angle rows apart for the two-bin window below.
-    o = np.minimum.reduceat(cell.min(axis=1), starts) - 1
-    nr = np.maximum.reduceat(cell.max(axis=1), starts) - o + 2
+    flat_starts = starts * kmax  # a chain's rows are contiguous in the flattened (P, K) array
+    o = np.minimum.reduceat(cell.ravel(), flat_starts) - 1
+    nr = np.maximum.reduceat(cell.ravel(), flat_starts) - o + 2
     size = kmax * nr
     base = np.zeros(n + 1, np.int64)
     np.cumsum(size, out=base[1:])

@@ -121,3 +121,25 @@ def test_gradients_equal_blur_then_sobel():
         s = cv2.GaussianBlur(img, (0, 0), sigma) if sigma > 0 else img
         assert np.allclose(em.gx, cv2.Sobel(s, cv2.CV_32F, 1, 0, scale=0.125), atol=1e-3)
         assert np.allclose(em.gy, cv2.Sobel(s, cv2.CV_32F, 0, 1, scale=0.125), atol=1e-3)
+
+
+@pytest.mark.parametrize("angle", [0.0, 45.0, 30.0])
+def test_opencv_and_numpy_nms_agree(angle):
+    img, _ = _rotated_rectangle(angle=angle)
+    rng = np.random.default_rng(2)
+    img = img + rng.normal(0, 2.0, img.shape).astype(np.float32)
+    img[150:190, 20:60] = 255.0  # a much stronger edge sets the int16 scale
+    a = detect_edges(img, EdgeParams(edge_nms="numpy"))
+    b = detect_edges(img, EdgeParams(edge_nms="opencv"))
+    n = max(a.mask.sum(), b.mask.sum())
+    assert (a.mask & b.mask).sum() >= 0.995 * n
+    assert np.array_equal(a.labels[a.mask & b.mask], b.labels[a.mask & b.mask])
+    # the strongest edge pixels survive the int16 scaling (no overflow in cv2.Canny's L2 norm)
+    strong = a.mask & (a.magnitude > 0.8 * a.magnitude[a.mask].max())
+    assert b.mask[strong].all()
+
+
+def test_no_edges_when_high_threshold_unreachable():
+    img, _ = _rotated_rectangle(lo=100.0, hi=101.0)
+    for nms in ("numpy", "opencv"):
+        assert not detect_edges(img, EdgeParams(edge_nms=nms)).mask.any()

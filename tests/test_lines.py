@@ -139,10 +139,12 @@ def test_relative_thresholds_make_detect_lines_affine_invariant():
     img = np.maximum(img, _step_edge((120, 160), (50.0, -40.0), (90.0, 200.0), noise=0.0) - 40)
     p = EdgeParams(edge_threshold_mode="relative")
     a = detect_lines(img, p)
-    b = detect_lines(img * 0.01 + 1000.0, p)
+    # (float32 keeps ~1e-7 relative precision: a shift by 1000 of a 0.01-scaled image would
+    # quantise the noise itself, so the change stays moderate)
+    b = detect_lines(img * 0.25 + 300.0, p)
     assert len(a) == len(b) >= 2
     assert np.allclose(a.as_array(), b.as_array(), atol=0.05)
-    assert np.allclose(b.contrast, a.contrast * 0.01, rtol=1e-3)
+    assert np.allclose(b.contrast, a.contrast * 0.25, rtol=1e-3)
 
 
 def test_timings_and_param_classes():
