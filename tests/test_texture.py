@@ -168,9 +168,9 @@ def east_wall(model, building=0):
     raise AssertionError("no east wall")
 
 
-def visible_points(face, rc, pts, margin=1.5):
+def visible_points(face, rc, pts, margin=1.5, cam=CAM):
     """Points whose projection is well inside the face's visible region (ground truth)."""
-    uv, _ = CAM.project(pts)
+    uv, _ = cam.project(pts)
     H, W = SHAPE
     xi, yi = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
     ok = (xi >= 2) & (xi < W - 2) & (yi >= 2) & (yi < H - 2)
@@ -472,3 +472,47 @@ def test_16bit_stretch_on_a_subsample_of_large_tiles():
         band = img[..., c].astype(float)
         want = np.rint(np.clip((band - float(lo)) / (float(hi) - float(lo)), 0, 1) * 255)
         assert np.abs(out[..., c] - want).max() <= 2  # the subsample's percentiles are close
+
+
+def test_roof_with_a_courtyard_hole():
+    outer = np.array([[100.0, -10, 0], [120, -10, 0], [120, 10, 0], [100, 10, 0]])
+    hole = np.array([[106.0, -4, 0], [114, -4, 0], [114, 4, 0], [106, 4, 0]])
+    roof = [outer + [0, 0, 30], hole + [0, 0, 30]]
+    model = model_from_buildings([("court", [roof])])
+    rc = ray_cast(model, CAM, SHAPE)
+    img = albedo(rc.face_id, rc.xyz, np.array([[180, 90, 40]]))
+    tm = map_textures(img, model, CAM, zbuffer=rc)
+    ft = tm.faces[0]
+    assert ft.textured and ft.visible_fraction > 0.97
+    atlas = tm.atlases[ft.atlas]
+    # The courtyard's middle (seen as ground) is not part of the face: fill grey, not ground.
+    got = texture_lookup(tm, 0, np.array([[110.0, 0.0, 30.0]]))
+    assert np.abs(got - 128).max() <= 1
+    ring_pts = np.array([[103.0, 0.0, 30.0], [110.0, 7.0, 30.0]])
+    uv, _ = CAM.project(ring_pts)
+    want = bilinear(img, uv[:, 0], uv[:, 1])
+    assert np.abs(texture_lookup(tm, 0, ring_pts) - want).max() <= 20
+    assert atlas.dtype == np.uint8
+
+
+def test_sloped_roofs_and_gables_match_the_image():
+    from pipeline.model_build import gable_building
+
+    model = model_from_buildings([gable_building((100.0, -10.0, 0.0), (16.0, 20.0, 12.0), 8.0,
+                                                 "G", yaw_deg=20.0)])
+    cam = SimpleCamera(1000.0, (0.0, -150.0, 300.0), u0=-250.0, v0=600.0)  # sees the south gable
+    rc = ray_cast(model, cam, SHAPE)
+    palette = np.random.default_rng(4).integers(60, 200, size=(len(model.faces), 3))
+    img = albedo(rc.face_id, rc.xyz, palette)
+    tm = map_textures(img, model, cam, zbuffer=rc)
+    rng = np.random.default_rng(5)
+    kinds = set()
+    for face in model.faces:
+        pts = sample_face(face, 400, rng)
+        ok, uv = visible_points(face, rc, pts, cam=cam)
+        if ok.sum() < 20:
+            continue
+        err = np.abs(texture_lookup(tm, face.id, pts[ok]) - bilinear(img, uv[ok, 0], uv[ok, 1]))
+        assert np.mean(err.max(axis=1) <= 20) >= 0.95, face.kind
+        kinds.add((face.kind, len(face.vertices)))
+    assert ("roof", 4) in kinds and ("wall", 5) in kinds  # a roof plane and a gable end
