@@ -35,7 +35,7 @@ def _city(size, n, seed=0, offset=(4000.0, 0.0)):
     cp = S.CityParams()
     rng = np.random.default_rng(seed)
     cam = S.strip_camera(size, offset, ground_xy=(0.0, 0.0))
-    grid = S._make_grid(cp, rng)
+    grid = S.street_grid(cp, rng)
     region = np.concatenate([S._tile_ground_footprint(cam, size, 0.0),
                              S._tile_ground_footprint(cam, size, cp.max_height_m)])
     return S.procedural_city(rng, grid, region, n, cp, np.zeros(3)), cam

@@ -81,6 +81,8 @@ __all__ = [
     "SceneTruth",
     "MATERIALS",
     "ADS40_FOCAL_PX",
+    "StreetGrid",
+    "street_grid",
     "procedural_city",
     "strip_camera",
     "simulate_scene",
@@ -447,8 +449,14 @@ def _tile_ground_footprint(camera: SimpleCamera, size, z: float) -> np.ndarray:
 # ============================================================================================
 
 @dataclass(frozen=True)
-class _Grid:
-    """The street grid: grid coordinates ``q = R(-angle) (xy_local) + phase``."""
+class StreetGrid:
+    """The street grid: grid coordinates ``q = R(-angle) (xy_local) + phase``.
+
+    Blocks of ``block`` metres between streets of ``street`` metres (period ``block + street``;
+    in grid coordinates the streets occupy ``[0, street)`` of every period), a sidewalk ring and
+    ``lots x lots`` building lots per block. The local frame is the model frame minus the tile's
+    ground centre.
+    """
 
     angle: float
     phase: tuple[float, float]
@@ -468,17 +476,18 @@ class _Grid:
         return _rot(q - np.asarray(self.phase), self.angle)
 
 
-def _make_grid(p: CityParams, rng: np.random.Generator) -> _Grid:
+def street_grid(p: CityParams, rng: np.random.Generator) -> StreetGrid:
+    """The street grid of a procedural city: rotation (random unless fixed) and phase."""
     angle = rng.uniform(-45.0, 45.0) if p.random_grid_angle else p.grid_angle_deg
     period = p.block_m + p.street_m
     phase = rng.uniform(0.0, period, 2)
-    return _Grid(math.radians(angle), (float(phase[0]), float(phase[1])), p.block_m, p.street_m,
-                 p.sidewalk_m, p.lots_per_side)
+    return StreetGrid(math.radians(angle), (float(phase[0]), float(phase[1])), p.block_m,
+                      p.street_m, p.sidewalk_m, p.lots_per_side)
 
 
 def procedural_city(
     rng: np.random.Generator,
-    grid: _Grid,
+    grid: StreetGrid,
     region: np.ndarray,
     n_buildings: int,
     params: CityParams,
@@ -489,8 +498,8 @@ def procedural_city(
     Parameters
     ----------
     rng : Generator
-    grid : _Grid
-        The street grid (local frame = model frame minus ``origin``).
+    grid : StreetGrid
+        The street grid (see :func:`street_grid`; local frame = model frame minus ``origin``).
     region : (k, 2) float
         Local ground points whose bounding box the buildings' lots should lie in.
     n_buildings : int
@@ -514,8 +523,10 @@ def procedural_city(
         box = np.array([[lo[0] - grow, lo[1] - grow], [hi[0] + grow, lo[1] - grow],
                         [hi[0] + grow, hi[1] + grow], [lo[0] - grow, hi[1] + grow]])
         q = grid.to_grid(box)
-        ix = np.arange(math.floor(q[:, 0].min() / period) - 1, math.floor(q[:, 0].max() / period) + 1)
-        iy = np.arange(math.floor(q[:, 1].min() / period) - 1, math.floor(q[:, 1].max() / period) + 1)
+        ix = np.arange(math.floor(q[:, 0].min() / period) - 1,
+                       math.floor(q[:, 0].max() / period) + 1)
+        iy = np.arange(math.floor(q[:, 1].min() / period) - 1,
+                       math.floor(q[:, 1].max() / period) + 1)
         li = np.arange(grid.lots)
         IX, IY, LI, LJ = (a.ravel() for a in np.meshgrid(ix, iy, li, li, indexing="ij"))
         # lot minimum corner in grid coordinates
@@ -550,7 +561,8 @@ def procedural_city(
                 [(ax, py), (ax, ay), (px, ay)]
             fp = np.array(pts)
         u = rng.uniform()
-        height = params.min_height_m + (params.max_height_m - params.min_height_m) * u ** params.height_skew
+        span = params.max_height_m - params.min_height_m
+        height = params.min_height_m + span * u ** params.height_skew
         world = grid.to_local(fp) + origin[:2]
         specs.append(prism_building(world, float(origin[2]), float(height), f"B{k:03d}"))
     model = model_from_buildings(specs)
@@ -900,7 +912,8 @@ def _roof_kernel(ff, s, t, px, py, f_building, ring_off, ring_xy, b_roof, fixtur
             dx, dy = px[i] - ax - u * ex, py[i] - ay - u * ey
             d2 = min(d2, dx * dx + dy * dy)
         if d2 < 0.25:
-            r, g, bl = min(r * 1.18 + 12, 250.0), min(g * 1.18 + 12, 250.0), min(bl * 1.18 + 12, 250.0)
+            r, g, bl = (min(r * 1.18 + 12, 250.0), min(g * 1.18 + 12, 250.0),
+                        min(bl * 1.18 + 12, 250.0))
         cs, ct = np.floor(si / cell), np.floor(ti / cell)
         h1 = _h3(_kf(key, 41), f, cs, ct)
         if h1 < fixture_p:
@@ -942,7 +955,7 @@ def _pcf_kernel(x, y, d, fid, map_depth, map_id, bias, out):
 class _Appearance:
     """Per-building styles, per-face local frames, and the albedo function they define."""
 
-    def __init__(self, model: CityModel, origin: np.ndarray, grid: _Grid, key: int,
+    def __init__(self, model: CityModel, origin: np.ndarray, grid: StreetGrid, key: int,
                  rng: np.random.Generator, clutter: ClutterParams):
         self.origin = np.asarray(origin, float)
         self.grid, self.clutter = grid, clutter
@@ -1097,7 +1110,9 @@ class _ShadowMap:
     zbuf: ZBuffer
 
     def coords(self, p):
-        return (p @ self.e1 - self.a0) / self.res, (p @ self.e2 - self.b0) / self.res, -(p @ self.sun)
+        x = (p @ self.e1 - self.a0) / self.res
+        y = (p @ self.e2 - self.b0) / self.res
+        return x, y, -(p @ self.sun)
 
     def lit(self, p: np.ndarray, fid: np.ndarray) -> np.ndarray:
         """Fraction 0..1 of direct sun at local points on faces ``fid`` (-1 = ground); 2x2 PCF."""
@@ -1215,7 +1230,9 @@ class Scene:
     zbuffer : ZBuffer
         Face ids (of ``model``) and depths at the tile's pixel centres.
     shading : (H, W) float32
-        The shading factor that multiplied the albedo at each pixel centre (before PSF/noise).
+        The shading factor that multiplied the albedo at each pixel centre (before PSF/noise;
+        with ``supersample > 1`` the image averages sub-pixel samples, the truth buffers are
+        taken at the pixel centres).
     material : (H, W) uint8
         Material code (:data:`MATERIALS`) at each pixel centre.
     outlines : list of FaceOutline
@@ -1352,13 +1369,28 @@ class _Renderer:
             lam *= lit
         return self.lp.ambient + self.lp.sun_strength * lam
 
-    def render(self, camera, shape, ground_z_local):
+    def render(self, camera, shape, ground_z_local, band_px: int = 1 << 20):
+        """Z-buffer, albedo (H, W, 4) float32, shading (H, W) float32 and material (H, W).
+
+        Per-pixel work runs in bands of rows of about ``band_px`` pixels, so that the float64
+        temporaries of a large tile stay small.
+        """
         zb = render_zbuffer(self.model, camera, shape)
-        p, fid, r = self.surface_points(camera, zb, ground_z_local)
-        alb, mat, extra = self.app.albedo4(fid, p)
-        sh = self.shade(p, fid, r, extra)
         h, w = shape
-        return zb, alb.reshape(h, w, 4), sh.reshape(h, w), mat.reshape(h, w)
+        alb = np.empty((h, w, 4), np.float32)
+        sh = np.empty((h, w), np.float32)
+        mat = np.empty((h, w), np.uint8)
+        rows = max(1, band_px // w)
+        for y0 in range(0, h, rows):
+            y1 = min(h, y0 + rows)
+            band = ZBuffer(zb.face_id[y0:y1], zb.depth[y0:y1])
+            cam = camera.with_offset(camera.u0, camera.v0 - y0)  # the band's own pixel frame
+            p, fid, r = self.surface_points(cam, band, ground_z_local)
+            a, m, extra = self.app.albedo4(fid, p)
+            alb[y0:y1] = a.reshape(y1 - y0, w, 4)
+            sh[y0:y1] = self.shade(p, fid, r, extra).reshape(y1 - y0, w)
+            mat[y0:y1] = m.reshape(y1 - y0, w)
+        return zb, alb, sh, mat
 
 
 def _centre_model_origin(model: CityModel) -> tuple[np.ndarray, float]:
@@ -1430,8 +1462,8 @@ def simulate_scene(
         Buildings of the procedural city (ignored when ``model`` is given).
     model : CityModel, optional
         A city model to render instead; it is centred under the tile (the median of its
-        buildings' centroids is seen at the tile's centre; its lowest point is the ground level). The street grid is
-        still painted on the ground.
+        buildings' centroids is seen at the tile's centre; its lowest point is the ground
+        level). The street grid is still painted on the ground.
     **appearance
         Any field of :class:`CityParams`, :class:`SensorParams`, :class:`LightParams`,
         :class:`ClutterParams`, :class:`TruthParams`.
@@ -1482,7 +1514,7 @@ def simulate_scene(
         origin = np.array([xy[0], xy[1], z0])
     camera = strip_camera((w, h), (ox, oy), focal_px=sp.focal_px, gsd_m=sp.gsd_m,
                           ground_xy=origin[:2], ground_z=origin[2])
-    grid = _make_grid(cp, rng_layout)
+    grid = street_grid(cp, rng_layout)
     if model is None:
         top_z = origin[2] + min(cp.max_height_m, 0.9 * sp.focal_px * sp.gsd_m)
         region = np.concatenate([_tile_ground_footprint(camera, (w, h), origin[2]),
@@ -1505,24 +1537,37 @@ def simulate_scene(
     k = sp.supersample
     zb, alb, sh, mat = rend.render(camera, (h, w), 0.0)
     if k == 1:
-        rad = alb * sh[..., None]
+        alb *= sh[..., None]  # radiance, in place
+        rad = alb
     else:
+        # k x k samples per pixel: the same camera with focal k f, pixel centres re-gridded
         cam_k = SimpleCamera(camera.focal_px * k, camera.center,
                              (camera.u0 + 0.5) * k - 0.5, (camera.v0 + 0.5) * k - 0.5)
         _, alb_k, sh_k, _ = rend.render(cam_k, (h * k, w * k), 0.0)
-        rad = (alb_k * sh_k[..., None]).reshape(h, k, w, k, 4).mean(axis=(1, 3))
+        alb_k *= sh_k[..., None]
+        rad = alb_k.reshape(h, k, w, k, 4).mean(axis=(1, 3), dtype=np.float32)
+        del alb_k, sh_k
     t0 = lap("render", t0)
 
-    img = rad.astype(np.float32)
+    # sensor: in-place float32 work, so a 4096^2 tile needs a few of its (H, W, 4) buffers only
+    img = np.ascontiguousarray(rad, np.float32)
+    del rad, alb
     if sp.psf_sigma_px > 0:
         import cv2
 
-        img = cv2.GaussianBlur(img, (0, 0), sp.psf_sigma_px, borderType=cv2.BORDER_REFLECT)
+        cv2.GaussianBlur(img, (0, 0), sp.psf_sigma_px, dst=img, borderType=cv2.BORDER_REFLECT)
     if sp.read_noise_dn > 0 or sp.shot_noise_gain > 0:
-        var = sp.read_noise_dn ** 2 + sp.shot_noise_gain * np.clip(img, 0, None)
-        img = img + np.sqrt(var) * rng_noise.standard_normal(img.shape, dtype=np.float32)
+        sd = np.clip(img, 0, None)
+        sd *= sp.shot_noise_gain
+        sd += sp.read_noise_dn ** 2
+        np.sqrt(sd, out=sd)  # sigma of shot + read noise
+        sd *= rng_noise.standard_normal(img.shape, dtype=np.float32)
+        img += sd
+        del sd
     rgb = np.clip(np.rint(img[..., :3]), 0, 255).astype(np.uint8)
-    four = np.clip(np.rint(img[..., [3, 0, 1, 2]] * sp.tiff_scale), 0, 65535).astype(np.uint16)
+    four = np.empty((h, w, 4), np.uint16)
+    for band, src in enumerate((3, 0, 1, 2)):  # NIR, R, G, B
+        four[..., band] = np.clip(np.rint(img[..., src] * sp.tiff_scale), 0, 65535)
     t0 = lap("sensor", t0)
 
     outlines, quads = _outlines(model, camera, zb, (h, w), tp)
@@ -1674,7 +1719,7 @@ def write_scene(scene: Scene, out_dir, format: str = "png", style: str = "3dface
 
 
 def read_truth(out_dir) -> SceneTruth:
-    """Read back ``camera.json``, ``truth.json`` and ``truth.npz`` written by :func:`write_scene`."""
+    """Read back ``camera.json``, ``truth.json`` and ``truth.npz`` of :func:`write_scene`."""
     out = Path(out_dir)
     cam = json.loads((out / "camera.json").read_text())
     truth = json.loads((out / "truth.json").read_text())
@@ -1707,7 +1752,8 @@ def _pair(text: str, sep: str, kind=float):
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m pipeline.simulate``: write a simulated tile, its model and its ground truth."""
-    ap = argparse.ArgumentParser(prog="python -m pipeline.simulate", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m pipeline.simulate",
+                                 description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--offset", type=lambda s: _pair(s, ","), default=(3000.0, 0.0),
                     help="tile centre offset from the nadir, px: OX,OY (default 3000,0)")

@@ -21,7 +21,8 @@ coordinates, so the clipped vertex is exact even when a vertex is behind the cam
 
 Depth is interpolated perspective-correctly: ``1 / depth`` is affine in screen space for a planar
 triangle under a pinhole camera, so it is interpolated linearly with the screen barycentrics. The
-orthographic sun camera of the shadow map interpolates depth itself linearly (``perspective=False``).
+orthographic sun camera of the shadow map interpolates depth itself linearly
+(``perspective=False``).
 
 The rasteriser proper is a numba kernel looping over triangles and the pixels of their bounding box
 clipped to the tile (inherently sequential: later triangles test against earlier ones); the plain
@@ -226,7 +227,7 @@ def _raster_kernel(uv, depth, ids, h, w, face_id, zbuf, counts, perspective, cou
         fymax = min(h - 1.0, np.floor(max(y0, y1, y2)))
         if fxmin > fxmax or fymin > fymax:
             continue
-        xmin, xmax, ymin, ymax = int(fxmin), int(fxmax), int(fymin), int(fymax)
+        ymin, ymax = int(fymin), int(fymax)
         # Edge i is opposite vertex i: e0 = 1->2, e1 = 2->0, e2 = 0->1.
         o0x, o0y, e0x, e0y, s0, w0own = _edge_setup(x1, y1, x2, y2)
         o1x, o1y, e1x, e1y, s1, w1own = _edge_setup(x2, y2, x0, y0)

@@ -157,11 +157,12 @@ def test_clip_near_pieces():
 
 
 def test_degenerate_input_does_not_crash():
-    uv = np.array([[[1, 1], [5, 5], [9, 9]], [[1, 1], [1, 1], [1, 1]], [[np.inf, 0], [0, 0], [0, 5]],
-                   [[1e30, -1e30], [-1e30, 1e30], [0, 1e30]]], float)
+    uv = np.array([[[1, 1], [5, 5], [9, 9]], [[1, 1], [1, 1], [1, 1]],
+                   [[np.inf, 0], [0, 0], [0, 5]], [[1e30, -1e30], [-1e30, 1e30], [0, 1e30]]], float)
     zb = rasterize_triangles(uv, np.ones((4, 3)), np.arange(4), (16, 16))
     assert (zb.face_id[(zb.face_id >= 0)] == 3).all()  # only the huge triangle can draw
-    empty = rasterize_triangles(np.zeros((0, 3, 2)), np.zeros((0, 3)), np.zeros(0, np.int32), (4, 5))
+    empty = rasterize_triangles(np.zeros((0, 3, 2)), np.zeros((0, 3)), np.zeros(0, np.int32),
+                                (4, 5))
     assert empty.face_id.shape == (4, 5) and (empty.face_id == -1).all()
     assert np.isinf(empty.depth).all() and empty.depth.dtype == np.float32
 
