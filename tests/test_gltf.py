@@ -184,10 +184,13 @@ def test_unseen_faces_kept_untextured():
 def test_trimesh_reads_it():
     trimesh = pytest.importorskip("trimesh")
     tm, _, _ = textured_scene()
-    sc = trimesh.load(io.BytesIO(export_glb(tm)), file_type="glb")
+    glb = export_glb(tm)
+    sc = trimesh.load(io.BytesIO(glb), file_type="glb")
     n_vertices = sum(len(g.vertices) for g in sc.geometry.values())
     assert n_vertices == sum(len(f.vertices) for f in tm.model.faces)
-    assert len(sc.graph.nodes_geometry) == sum(len(m) for m in [[1, 1, 1, 1]])  # 2 buildings x 2 prims
+    n_prims = sum(1 for _ in primitives(read_glb(glb)[0]))
+    assert n_prims == 4  # 2 buildings x (textured, unseen)
+    assert len(sc.graph.nodes_geometry) == n_prims
 
 
 def test_big_indices_use_uint32():
