@@ -1776,15 +1776,15 @@ def main(argv: list[str] | None = None) -> int:
             extra[k] = json.loads(v)
         except json.JSONDecodeError:
             extra[k] = v
-    model = None
-    if a.model is not None:
-        from .dxf import load_dxf
-
-        model = load_dxf(a.model.read_bytes())
     try:
+        model = None
+        if a.model is not None:
+            from .dxf import load_dxf
+
+            model = load_dxf(a.model.read_bytes())
         scene = simulate_scene(a.seed, a.size, a.offset, a.buildings, model, **extra)
         paths = write_scene(scene, a.out, a.format, a.style)
-    except (ParameterError, ModelError) as exc:
+    except (ValueError, OSError) as exc:  # bad parameters, unusable DXF, unwritable output
         print(f"error: {exc}", file=sys.stderr)
         return 2
     summary = {"u0": scene.u0, "v0": scene.v0, "faces": len(scene.model.faces),

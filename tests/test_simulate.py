@@ -361,3 +361,5 @@ def test_cli_writes_tile_model_camera_truth(tmp_path, capsys):
     assert summary["u0"] == cam["u0"]
     assert read_truth(tmp_path).meta["params"]["tree_probability"] == 0.2
     assert main(["--out", str(tmp_path), "--set", "nope=1"]) == 2
+    assert main(["--out", str(tmp_path), "--size", "64x64", "--style", "nope"]) == 2
+    assert main(["--out", str(tmp_path), "--model", str(tmp_path / "missing.dxf")]) == 2
