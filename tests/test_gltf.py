@@ -194,16 +194,13 @@ def test_trimesh_reads_it():
 
 
 def test_big_indices_use_uint32():
-    # One building with 70,000 vertices in untextured faces (tiny triangles), seen nowhere.
-    rng = np.random.default_rng(0)
-    faces = []
-    tri = np.array([[0, 1, 2]], np.int32)
-    bnd = np.array([[0, 1], [1, 2], [2, 0]], np.int32)
-    for i in range(23_334):
-        o = rng.random(3) * 10
-        v = np.array([o, o + [1, 0, 0], o + [0, 1, 0]])
-        faces.append(Face(i, 0, v, tri, bnd, np.array([0, 0, 1.0])))
-    model = CityModel([Building(0, "many", tuple(range(len(faces))))], faces)
+    # One planar face of 70,000 vertices (a fine circle, fan-triangulated), seen nowhere.
+    n = 70_000
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    v = np.column_stack([10 * np.cos(ang), 10 * np.sin(ang), np.full(n, 5.0)])
+    tri = np.column_stack([np.zeros(n - 2), np.arange(1, n - 1), np.arange(2, n)]).astype(np.int32)
+    bnd = np.column_stack([np.arange(n), np.roll(np.arange(n), -1)]).astype(np.int32)
+    model = CityModel([Building(0, "disc", (0,))], [Face(0, 0, v, tri, bnd, np.array([0, 0, 1.0]))])
     cam = SimpleCamera(1000.0, (0, 0, 300.0), u0=1e5, v0=1e5)
     img = np.zeros((8, 8, 3), np.uint8)
 
@@ -212,7 +209,9 @@ def test_big_indices_use_uint32():
         depth = np.full((8, 8), np.inf, np.float32)
 
     tm = map_textures(img, model, cam, zbuffer=ZB())
+    assert tm.faces[0].outside_fraction == 1.0
     gltf, bin_data = read_glb(export_glb(tm))
     (prim,) = gltf["meshes"][0]["primitives"]
     assert gltf["accessors"][prim["indices"]]["componentType"] == 5125
-    assert read_accessor(gltf, bin_data, prim["indices"]).max() == 3 * len(faces) - 1
+    ind = read_accessor(gltf, bin_data, prim["indices"])
+    assert ind.max() == n - 1 and len(ind) == 3 * (n - 2)
