@@ -74,7 +74,7 @@ class GeometryParams:
     min_triangle_height_m: float = param(
         1e-4,
         "triangles whose smallest height (2 area / longest edge) is below this are collinear "
-        "slivers and dropped (m)",
+        "slivers: they join a neighbouring face they lie in, or are dropped (m)",
         ge=0,
     )
     plane_angle_tol_deg: float = param(
@@ -721,6 +721,25 @@ def _components(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return connected_components(g, directed=False)[1]
 
 
+def _plane_dist(s: np.ndarray, t: np.ndarray, tri_xyz: np.ndarray, unit: np.ndarray) -> np.ndarray:
+    """Largest distance of triangle ``s``'s vertices from triangle ``t``'s plane (per pair)."""
+    if len(s) == 0:
+        return np.zeros(0)
+    d = np.einsum("ikj,ij->ik", tri_xyz[s] - tri_xyz[t][:, :1], unit[t])
+    return np.abs(d).max(axis=1)
+
+
+def _coplanar(a: np.ndarray, b: np.ndarray, tri_xyz, unit, p: GeometryParams) -> np.ndarray:
+    """Pairs of triangles on one plane: normals within the angle tolerance (either sign) and
+    each one's vertices within the distance tolerance of the other's plane."""
+    if len(a) == 0:
+        return np.zeros(0, bool)
+    cos_tol = math.cos(math.radians(p.plane_angle_tol_deg))
+    dot = np.einsum("ij,ij->i", unit[a], unit[b])
+    dist = np.maximum(_plane_dist(b, a, tri_xyz, unit), _plane_dist(a, b, tri_xyz, unit))
+    return (np.abs(dot) >= cos_tol) & (dist <= p.plane_dist_tol_m)
+
+
 def model_from_triangles(
     tri_xyz: np.ndarray,
     tri_building: np.ndarray,
@@ -735,8 +754,9 @@ def model_from_triangles(
     face-level orientation walk loop in Python):
 
     1. weld vertices on a ``weld_tol_m`` grid; drop degenerate triangles (repeated welded vertex,
-       area below ``min_triangle_area_m2`` or height below ``min_triangle_height_m``) and
-       duplicates (same welded vertices in the same building, either winding);
+       area below ``min_triangle_area_m2``) and duplicates (same welded vertices in the same
+       building, either winding); slivers (height below ``min_triangle_height_m``) are kept only
+       where they join a neighbouring face whose plane they lie in;
     2. pair triangles of the same building that share an edge and are coplanar (normals within
        ``plane_angle_tol_deg`` of each other, either sign, and each one's far vertex within
        ``plane_dist_tol_m`` of the other's plane); connected components are the faces. A face that
@@ -769,18 +789,15 @@ def model_from_triangles(
     tri_building = np.asarray(tri_building, np.int64).reshape(-1)
     stats["triangles_in"] = int(len(tri_xyz))
 
-    # 1. weld, drop degenerate
+    # 1. weld, drop degenerate (repeated welded vertex, no area) and duplicate triangles
     ids = _weld(tri_xyz.reshape(-1, 3), p.weld_tol_m).reshape(-1, 3)
     cross = _tri_normals(tri_xyz - tri_xyz[:, :1])  # relative coordinates keep precision
     dbl_area = np.linalg.norm(cross, axis=1)
-    edges = np.linalg.norm(tri_xyz[:, [1, 2, 0]] - tri_xyz, axis=2)
-    longest = edges.max(axis=1)
     ok = (
         (ids[:, 0] != ids[:, 1]) & (ids[:, 1] != ids[:, 2]) & (ids[:, 0] != ids[:, 2])
         & (0.5 * dbl_area > p.min_triangle_area_m2)
-        & (dbl_area > p.min_triangle_height_m * np.maximum(longest, 1e-300))
     )
-    stats["dropped_degenerate"] = int((~ok).sum())
+    n_degenerate = int((~ok).sum())
     tri_xyz, ids, cross, dbl_area, tri_building = (
         tri_xyz[ok], ids[ok], cross[ok], dbl_area[ok], tri_building[ok]
     )
@@ -799,21 +816,67 @@ def model_from_triangles(
     )
     T = len(tri_xyz)
     unit = cross / np.maximum(dbl_area, 1e-300)[:, None]
+    # slivers: (nearly) collinear triangles, whose normal says nothing. Dropping them outright
+    # would cut a roof in two where an ear-cutter left a sliver between its halves, so they only
+    # join a neighbouring face they lie in, and are dropped when no neighbour takes them.
+    longest = np.linalg.norm(tri_xyz[:, [1, 2, 0]] - tri_xyz, axis=2).max(axis=1)
+    sliver = dbl_area <= p.min_triangle_height_m * np.maximum(longest, 1e-300)
 
     # 2. coplanar adjacency -> faces
     t1, t2, _ = _edge_pairs(ids)
-    cos_tol = math.cos(math.radians(p.plane_angle_tol_deg))
-    dot = np.einsum("ij,ij->i", unit[t1], unit[t2])
-    # distance of every vertex of one triangle to the other's plane (both ways)
-    d12 = np.abs(np.einsum("ikj,ij->ik", tri_xyz[t2] - tri_xyz[t1][:, :1], unit[t1])).max(axis=1)
-    d21 = np.abs(np.einsum("ikj,ij->ik", tri_xyz[t1] - tri_xyz[t2][:, :1], unit[t2])).max(axis=1)
-    cop = (
-        (np.abs(dot) >= cos_tol)
-        & (np.maximum(d12, d21) <= p.plane_dist_tol_m)
-        & (tri_building[t1] == tri_building[t2])
-    )
-    a, b, dot = t1[cop], t2[cop], dot[cop]
+    same_b = tri_building[t1] == tri_building[t2]
+    t1, t2 = t1[same_b], t2[same_b]
+    proper = ~sliver[t1] & ~sliver[t2]
+    a, b = t1[proper], t2[proper]
+    cop = _coplanar(a, b, tri_xyz, unit, p)
+    ua, ub = [a[cop]], [b[cop]]
+    one = sliver[t1] ^ sliver[t2]
+    sl = np.where(sliver[t1], t1, t2)[one]
+    nb = np.where(sliver[t1], t2, t1)[one]
+    lies = _plane_dist(sl, nb, tri_xyz, unit) <= p.plane_dist_tol_m
+    sl, nb = sl[lies], nb[lies]
+    order = np.lexsort((nb, sl))
+    sl, nb = sl[order], nb[order]
+    # a sliver joins the neighbouring faces it lies in; on a crease (a sliver along a roof's
+    # edge also lies in the wall below) it joins only the largest group of mutually coplanar
+    # neighbours, so it never bridges two planes
+    starts = np.flatnonzero(np.r_[True, sl[1:] != sl[:-1]]) if len(sl) else np.zeros(0, int)
+    counts = np.diff(np.r_[starts, len(sl)])
+    single = np.repeat(counts == 1, counts)
+    ua.append(sl[single])
+    ub.append(nb[single])
+    for st, c in zip(starts[counts > 1].tolist(), counts[counts > 1].tolist()):  # rare
+        cand = nb[st:st + c]
+        ii, jj = np.triu_indices(c, 1)
+        okp = _coplanar(cand[ii], cand[jj], tri_xyz, unit, p)
+        adj = np.eye(c, dtype=bool)
+        adj[ii[okp], jj[okp]] = adj[jj[okp], ii[okp]] = True
+        group = cand[adj[np.argmax(adj.sum(axis=1))]]
+        ua.append(np.full(len(group), sl[st]))
+        ub.append(group)
+    a, b = np.concatenate(ua), np.concatenate(ub)
     face = _components(T, a, b)
+    # slivers that no face took are dropped
+    taken = np.zeros(T, bool)
+    taken[a] = True
+    taken[b] = True
+    lone = sliver & ~taken
+    n_degenerate += int(lone.sum())
+    stats["dropped_degenerate"] = n_degenerate
+    if lone.any():
+        keep = ~lone
+        remap = np.cumsum(keep) - 1
+        pair_ok = keep[a] & keep[b]
+        a, b = remap[a[pair_ok]], remap[b[pair_ok]]
+        tri_xyz, ids, unit, dbl_area, tri_building = (
+            tri_xyz[keep], ids[keep], unit[keep], dbl_area[keep], tri_building[keep]
+        )
+        T = len(tri_xyz)
+        face = _components(T, a, b)
+
+    if T == 0:
+        stats.update(triangles=0, faces=0, buildings=0)
+        return CityModel([], [], stats)
 
     # guard against drift: re-split faces that are not planar within max_face_deviation_m
     face = _resplit_drifting(face, tri_xyz, unit, dbl_area, a, b, p)

@@ -140,6 +140,25 @@ def test_quads_to_tris_handles_concave_and_triangle_quads():
     assert len(tris) == 1
 
 
+def test_sliver_bridges_a_roof_but_not_the_crease_to_the_wall():
+    # a V-shaped flat roof whose two halves meet only through a sliver along the front edge
+    # (as an ear-cutter leaves for nearly collinear ring vertices), above a front wall
+    z = 3.0
+    a, c, y, x = (0, 0, z), (10, 0, z), (10, 5, z), (0, 5, z)
+    b = (5, 1e-6, z)  # 1 micron inside the front edge a-c
+    roof = [(c, y, b), (b, x, a), (a, c, b)]  # the last one is the sliver
+    wall = [((0, 0, 0), (10, 0, 0), c), ((0, 0, 0), c, a)]
+    tris = np.array(roof + wall, float)
+    m = model_from_triangles(tris, np.zeros(len(tris), int), ["v"])
+    assert m.stats["dropped_degenerate"] == 0
+    assert sorted(len(f.triangles) for f in m.faces) == [2, 3]
+    roof_face = next(f for f in m.faces if len(f.triangles) == 3)
+    assert roof_face.kind == "roof" and np.allclose(roof_face.vertices[:, 2], z)
+    # without a wall, a sliver with no face to join is dropped
+    lone = model_from_triangles(np.array([(a, c, b)], float), np.zeros(1, int), ["s"])
+    assert lone.stats["dropped_degenerate"] == 1 and len(lone.faces) == 0
+
+
 def test_group_reductions_match_ufunc_at():
     from pipeline.model_build import _gext, _gsum
 
@@ -751,6 +770,15 @@ def test_real_models_round_trip_through_every_style():
         np.testing.assert_allclose(back.bounds(), src.bounds(), atol=1e-6)
         for k, v in kind_areas(src).items():
             assert kind_areas(back)[k] == pytest.approx(v, rel=1e-6)
+
+
+def test_real_footprints_round_trip_through_extrusion():
+    src = load_dxf(shared("3dbag_footprints_lwpoly_thickness.dxf"))
+    back = load_dxf(export_dxf(src, "extrusion"))
+    assert len(back.buildings) == len(src.buildings) and len(back.faces) == len(src.faces)
+    np.testing.assert_allclose(back.bounds(), src.bounds(), atol=1e-6)
+    for k, v in kind_areas(src).items():
+        assert kind_areas(back)[k] == pytest.approx(v, rel=1e-5)
 
 
 def test_loading_speed():
