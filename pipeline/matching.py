@@ -99,8 +99,10 @@ class MatchParams:
         "view (1 = the plain maximum); below 1 it tolerates occluded model edges and clutter",
         gt=0.0, le=1.0)
     match_max_distance_px: float = param(
-        20.0, "distances from model to image edges are capped at this many px (bounds the "
-        "influence of a missing edge; the capped DT stays 1-Lipschitz)", ge=2.0, le=100.0)
+        15.0, "distances from model to image edges are capped at this many px (bounds the "
+        "influence of a missing edge; the capped DT stays 1-Lipschitz); up to 15.9 px the "
+        "squared distances fit a byte, which halves the search's memory traffic",
+        ge=2.0, le=100.0)
     match_sample_spacing_px: float = param(
         1.0, "spacing of the samples along each projected model edge, px", ge=0.25, le=16.0)
     match_candidates: int = param(
@@ -299,6 +301,7 @@ def model_edge_samples(
     params: MatchParams = MatchParams(),
     *,
     region: tuple[float, float, float, float] | None = None,
+    with_quads: bool = True,
 ) -> ModelEdges:
     """Sample the model edges the camera sees, in the projection frame.
 
@@ -311,6 +314,8 @@ def model_edge_samples(
     region : (xmin, ymin, xmax, ymax), optional
         Part of the projection frame that matters (what can come into view over the search
         window); edges outside it are not sampled and the z-buffer covers only it.
+    with_quads : bool
+        Also project the visible quadrilateral faces (for cursory matching).
 
     Returns
     -------
@@ -375,7 +380,7 @@ def model_edge_samples(
     visible = _visible(zb.face_id, zb.depth, p, depth, edge, efaces, params.match_visibility_tol_m)
 
     # Visible quads for the cursory step.
-    qids, qverts = _quads(model)
+    qids, qverts = _quads(model) if with_quads else (np.zeros(0, np.int64), None)
     quads = np.zeros((0, 4, 2))
     if len(qids):
         nf = len(model.faces)
@@ -427,7 +432,7 @@ class DistanceField:
 
     Attributes
     ----------
-    d2 : (H + 2 pad, W + 2 pad) uint16
+    d2 : (H + 2 pad, W + 2 pad) uint8 (cap2 <= 255) or uint16
         ``min(round(d^2), cap2)``: the exact squared Euclidean distance from each pixel centre to
         the nearest edge pixel (integers), capped. Index ``[y + pad, x + pad]`` is tile pixel
         ``(x, y)``; outside the array the value is ``cap2``.
@@ -462,7 +467,7 @@ def distance_field(edge_mask: np.ndarray, max_distance_px: float) -> DistanceFie
     src = np.ones((edge_mask.shape[0] + 2 * pad, edge_mask.shape[1] + 2 * pad), np.uint8)
     src[pad:-pad, pad:-pad][edge_mask] = 0
     d = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # exact EDT (Felzenszwalb)
-    d2 = np.empty(d.shape, np.uint16)
+    d2 = np.empty(d.shape, np.uint8 if cap2 <= 255 else np.uint16)
     _square_cap(d, cap2, np.float32(cap), d2)
     return DistanceField(d2, d, pad, cap, cap2)
 
@@ -475,7 +480,7 @@ def _square_cap(d, cap2, cap, d2):
         for x in range(wp):
             v = np.float64(d[y, x])
             q = np.floor(v * v + 0.5)
-            d2[y, x] = cap2 if q > cap2 else np.uint16(q)
+            d2[y, x] = cap2 if q > cap2 else q
             if d[y, x] > cap:
                 d[y, x] = cap
 
@@ -557,9 +562,20 @@ def search_window(
 def _view_count(samples: np.ndarray, tile_shape, win: SearchWindow) -> int:
     """Largest number of samples inside the tile over (a lattice of) the window's offsets."""
     hgt, wid = tile_shape
+    if win.radius is not None and win.radius <= 256:
+        # A small disc: count exactly at its centre and 8 points on its rim.
+        a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+        us = np.rint(np.concatenate([[win.gu], win.gu + win.radius * np.cos(a)]))
+        vs = np.rint(np.concatenate([[win.gv], win.gv + win.radius * np.sin(a)]))
+        best = 0
+        for u, v in zip(us, vs):
+            x, y = samples[:, 0] + int(u), samples[:, 1] + int(v)
+            best = max(best, int(((x >= 0) & (x < wid) & (y >= 0) & (y < hgt)).sum()))
+        return best
     lo = samples.min(axis=0)
     span = samples.max(axis=0) - lo + 1
-    b = max(1, int(math.ceil(math.sqrt(float(span[0]) * span[1] / 4e6))))
+    # bins of >= 4 px: a 1-px histogram of a large frame costs more than the search it sizes
+    b = max(4, int(math.ceil(math.sqrt(float(span[0]) * span[1] / 1e6))))
     hx, hy = int(span[0] // b + 2), int(span[1] // b + 2)
     cell = (samples - lo) // b
     hist = np.bincount(cell[:, 1] * hx + cell[:, 0], minlength=hx * hy).reshape(hy, hx)
@@ -588,91 +604,63 @@ def _view_count(samples: np.ndarray, tile_shape, win: SearchWindow) -> int:
 # =============================================================================================
 
 @numba.njit(cache=True, nogil=True)
-def _eval_cell(E, level, sx, sy, cu, cv, pad, cap2, k, t2, hist):
-    """(h2, T) of the cell of side 2**level with corner (cu, cv); (-1, 0) when h2 > t2.
-
-    ``h2`` is the k-th smallest (box-min) squared distance, ``T`` the sum of the k smallest.
-    Stops early once more than ``n - k`` samples exceed ``t2`` (then the k-th smallest does).
-    """
-    n = sx.shape[0]
-    hp = E.shape[1]
-    wp = E.shape[2]
-    side = 1 << level
-    allow = n - k
-    bad = 0
-    for b in range(t2 + 1):
-        hist[b] = 0
-    ox = cu + pad
-    oy = cv + pad
-    for i in range(n):
-        x = sx[i] + ox
-        y = sy[i] + oy
-        if x >= wp or y >= hp or x + side <= 0 or y + side <= 0:
-            val = cap2
-        else:
-            # A box straddling the array's top/left border: the box-min at the clamped corner
-            # covers a superset of the box's in-array part, so it is still a lower bound.
-            if x < 0:
-                x = 0
-            if y < 0:
-                y = 0
-            val = np.int64(E[level, y, x])
-        if val > t2:
-            bad += 1
-            if bad > allow:
-                return -1, 0
-        else:
-            hist[val] += 1
-    c = 0
-    tot = 0
-    for b in range(t2 + 1):
-        cnt = hist[b]
-        if c + cnt >= k:
-            tot += (k - c) * b
-            return b, tot
-        c += cnt
-        tot += cnt * b
-    return -1, 0
-
-
-@numba.njit(cache=True, nogil=True)
 def _box_min_level(prev, h, cap2, out):
-    """out[y, x] = min of prev over [y, y + 2h) x [x, x + 2h) given prev is the h-box min."""
+    """out[y, x] = min(prev[y, x], prev[y, x + h], prev[y + h, x], prev[y + h, x + h]).
+
+    With ``prev`` the box-min of side ``a >= h`` this is the box-min of side ``a + h``.
+    """
     hp, wp = prev.shape
+    row = np.empty(wp, prev.dtype)
     for y in range(hp):
-        for x in range(wp):
-            m = prev[y, x]
-            if x + h < wp:
-                m = min(m, prev[y, x + h])
-            else:
-                m = min(m, cap2)
-            if y + h < hp:
-                m = min(m, prev[y + h, x])
-                if x + h < wp:
-                    m = min(m, prev[y + h, x + h])
-            else:
-                m = min(m, cap2)
-            out[y, x] = m
+        # row pass: min(prev[y], prev[y + h]) (outside = cap2), then the column shift by h
+        if y + h < hp:
+            for x in range(wp):
+                row[x] = min(prev[y, x], prev[y + h, x])
+        else:
+            for x in range(wp):
+                row[x] = min(prev[y, x], cap2)
+        lim = max(0, wp - h)
+        for x in range(lim):
+            out[y, x] = min(row[x], row[x + h])
+        for x in range(lim, wp):
+            out[y, x] = min(row[x], cap2)
 
 
-def _pyramid(d2: np.ndarray, levels: int, cap2: int) -> np.ndarray:
-    """Box-min pyramid: E[l][y, x] = min of d2 over [y, y + 2^l) x [x, x + 2^l), outside = cap2."""
-    E = np.empty((levels + 1,) + d2.shape, np.uint16)
+PYRAMID_SIZES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
+
+
+def _pyramid(d2: np.ndarray, max_size: int, cap2: int) -> tuple[np.ndarray, np.ndarray]:
+    """Box-min pyramid of ``d2`` for the box sides of :data:`PYRAMID_SIZES` up to ``max_size``.
+
+    ``E[j][y, x]`` = min of ``d2`` over ``[y, y + s_j) x [x, x + s_j)`` (outside the array:
+    ``cap2``). A side ``a + b`` (``b <= a``) is the min of four side-``a`` boxes shifted by
+    ``{0, b}^2``, one pass per size.
+
+    Returns ``(E, sizes)``.
+    """
+    sizes = [sz for sz in PYRAMID_SIZES if sz <= max(1, max_size)]
+    if sizes[-1] < max_size and max_size <= PYRAMID_SIZES[-1]:
+        sizes.append(next(sz for sz in PYRAMID_SIZES if sz >= max_size))
+    E = np.empty((len(sizes),) + d2.shape, d2.dtype)
     E[0] = d2
-    for lev in range(levels):
-        _box_min_level(E[lev], 1 << lev, np.uint16(cap2), E[lev + 1])
-    return E
+    for j in range(1, len(sizes)):
+        n = sizes[j]
+        a = max(i for i in range(j) if 2 * sizes[i] >= n)  # the largest smaller box to build from
+        _box_min_level(E[a], n - sizes[a], d2.dtype.type(cap2), E[j])
+    return E, np.asarray(sizes, np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
-def _score_list(E0, sx, sy, us, vs, pad, cap2, k):
-    """Exact (h2, T) at a list of offsets."""
-    E = E0.reshape((1,) + E0.shape)
+def _score_list(E, PX, PY, PW, PWC, SP, xmin, n, us, vs, pad, cap2, k):
+    """Exact (h2, T) at a list of offsets (level-0 point set)."""
     hist = np.zeros(cap2 + 1, np.int64)
+    lo = np.empty(SP.shape[0], np.int64)
+    hi = np.empty(SP.shape[0], np.int64)
     h2 = np.empty(us.shape[0], np.int64)
     tt = np.empty(us.shape[0], np.int64)
     for j in range(us.shape[0]):
-        a, b = _eval_cell(E, 0, sx, sy, us[j], vs[j], pad, cap2, k, cap2, hist)
+        a, b = _score_set(E, 0, 1, PX, PY, PW, PWC, SP, 0, SP.shape[0] - 1, xmin, n, us[j],
+                          vs[j], pad, cap2, k, cap2, hist, lo, hi)
         h2[j] = a
         tt[j] = b
     return h2, tt
@@ -698,10 +686,14 @@ def score_offsets(df: DistanceField, samples: np.ndarray, offsets: np.ndarray, k
     T : (N,) int64
         Sum of the k smallest.
     """
-    s = np.ascontiguousarray(samples, np.int64)
+    s = np.ascontiguousarray(samples, np.int64).reshape(-1, 2)
     o = np.ascontiguousarray(offsets, np.int64).reshape(-1, 2)
-    return _score_list(df.d2, s[:, 0].copy(), s[:, 1].copy(), o[:, 0].copy(), o[:, 1].copy(),
-                       df.pad, df.cap2, int(k))
+    if not 1 <= k <= len(s):
+        raise ParameterError(f"k must be in 1..{len(s)}, got {k}")
+    ps = _PointSets.build([(s[:, 0], s[:, 1], np.ones(len(s), np.int64), 0, 1)])
+    return _score_list(df.d2.reshape((1,) + df.d2.shape), ps.PX, ps.PY, ps.PW, ps.PWC, ps.SP,
+                       int(ps.xmin[0]), len(s), o[:, 0].copy(), o[:, 1].copy(), df.pad,
+                       df.cap2, int(k))
 
 
 def _gather(df: DistanceField, samples: np.ndarray, offsets: np.ndarray) -> np.ndarray:
@@ -792,13 +784,245 @@ def _heap_pop(K, size, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _bnb_kernel(E, levels, sx, sy, pad, cap2, k, umin, vmin, nu, nv, use_disc, gu, gv, r2,
-                seeds_u, seeds_v, margin, rho2, max_cands, max_evals):
+def _kth(hist, t2, k):
+    """(k-th smallest value, sum of the k smallest) from a histogram of values <= t2."""
+    c = 0
+    tot = 0
+    for b in range(t2 + 1):
+        cnt = hist[b]
+        if c + cnt >= k:
+            tot += (k - c) * b
+            return b, tot
+        c += cnt
+        tot += cnt * b
+    return -1, 0
+
+
+#: Width of the column strips the point sets are bucketed in (px).
+STRIP_PX = 64
+
+
+@dataclass(frozen=True)
+class _PointSets:
+    """Point sets (samples, or sample blocks per level) bucketed for range-restricted scoring.
+
+    Set ``j``'s points are sorted by (64-px column strip, row, column); its strip ``t`` holds
+    ``PX[SP[sp0[j] + t] : SP[sp0[j] + t + 1]]``. ``PW`` are the points' weights (samples per
+    block), ``PWC`` their exclusive prefix sums. A score then visits only the strips and the row
+    ranges (binary search) that can land on the padded tile and counts the rest as capped up
+    front, so its cost follows the samples in view, not the model's size, and the early exit
+    starts with everything out of view already counted.
+    """
+
+    PX: np.ndarray
+    PY: np.ndarray
+    PW: np.ndarray
+    PWC: np.ndarray
+    SP: np.ndarray
+    sp0: np.ndarray
+    nstrips: np.ndarray
+    xmin: np.ndarray
+    look: np.ndarray
+    side: np.ndarray
+
+    @staticmethod
+    def build(sets) -> "_PointSets":
+        """From ``[(x, y, w, look, side), ...]``."""
+        PX, PY, PW, SP, sp0, nst, xmin, look, side = [], [], [], [], [], [], [], [], []
+        base, spbase = 0, 0
+        for x, y, w, lk, sd in sets:
+            x, y, w = (np.asarray(a, np.int64) for a in (x, y, w))
+            x0 = int(x.min()) if len(x) else 0
+            strip = (x - x0) // STRIP_PX
+            order = np.lexsort((x, y, strip))
+            x, y, w, strip = x[order], y[order], w[order], strip[order]
+            ns = int(strip[-1]) + 1 if len(x) else 1
+            ptr = base + np.searchsorted(strip, np.arange(ns + 1))
+            PX.append(x)
+            PY.append(y)
+            PW.append(w)
+            SP.append(ptr)
+            sp0.append(spbase)
+            nst.append(ns)
+            xmin.append(x0)
+            look.append(lk)
+            side.append(sd)
+            base += len(x)
+            spbase += ns + 1
+        PW_ = np.concatenate(PW)
+        return _PointSets(np.concatenate(PX), np.concatenate(PY), PW_,
+                          np.concatenate([[0], np.cumsum(PW_)]).astype(np.int64),
+                          np.concatenate(SP).astype(np.int64), np.asarray(sp0, np.int64),
+                          np.asarray(nst, np.int64), np.asarray(xmin, np.int64),
+                          np.asarray(look, np.int64), np.asarray(side, np.int64))
+
+
+@numba.njit(cache=True, nogil=True)
+def _ranges(PY, SP, sp0, nstrips, xmin, xa, xb, ya, yb, lo, hi):
+    """Index ranges of the points with x in [xa, xb) (strip granularity) and y in [ya, yb)."""
+    s0 = (xa - xmin) // STRIP_PX
+    s1 = (xb - 1 - xmin) // STRIP_PX
+    if s0 < 0:
+        s0 = 0
+    if s1 > nstrips - 1:
+        s1 = nstrips - 1
+    m = 0
+    for st in range(s0, s1 + 1):
+        a = SP[sp0 + st]
+        b = SP[sp0 + st + 1]
+        if a == b:
+            continue
+        i0 = a + np.searchsorted(PY[a:b], ya)
+        i1 = a + np.searchsorted(PY[a:b], yb)
+        if i1 > i0:
+            lo[m] = i0
+            hi[m] = i1
+            m += 1
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _score_set(E, lk, side, PX, PY, PW, PWC, SP, sp0, nstrips, xmin, n, cu, cv, pad, cap2, k,
+               t2, hist, lo, hi):
+    """(h2, T) bound of the cell with corner (cu, cv) from one point set; (-1, 0) if h2 > t2.
+
+    Each point (weight ``w``) is looked up at ``point + (cu, cv)`` in ``E[lk]``, the box-min of
+    side ``side`` (for level 0: the exact capped squared distance). ``h2`` is the k-th smallest
+    value, ``T`` the sum of the k smallest. The score stops as soon as more than ``n - k``
+    samples are known to exceed ``t2``.
+    """
+    hp = E.shape[1]
+    wp = E.shape[2]
+    ox = cu + pad
+    oy = cv + pad
+    # A box at p = point + offset touches the array iff -side < p < size.
+    m = _ranges(PY, SP, sp0, nstrips, xmin, 1 - side - ox, wp - ox, 1 - side - oy, hp - oy,
+                lo, hi)
+    inview = 0
+    for j in range(m):
+        inview += PWC[hi[j]] - PWC[lo[j]]
+    allow = n - k
+    for b in range(t2 + 1):
+        hist[b] = 0
+    bad = 0
+    if cap2 > t2:
+        bad = n - inview
+        if bad > allow:
+            return -1, 0
+    else:
+        hist[cap2] += n - inview
+    for j in range(m):
+        for i in range(lo[j], hi[j]):
+            x = PX[i] + ox
+            if x <= -side or x >= wp:
+                val = cap2
+            else:
+                y = PY[i] + oy
+                # A box straddling the top/left border: the box-min at the clamped corner covers
+                # a superset of the box's in-array part, so it is still a lower bound.
+                if x < 0:
+                    x = 0
+                if y < 0:
+                    y = 0
+                val = np.int64(E[lk, y, x])
+            w = PW[i]
+            if val > t2:
+                bad += w
+                if bad > allow:
+                    return -1, 0
+            else:
+                hist[val] += w
+    return _kth(hist, t2, k)
+
+
+@numba.njit(cache=True, nogil=True)
+def _score_leaves4(E, PX, PY, SP, nstrips, xmin, n, cu, cv, pad, cap2, k, t2, hist4, valid,
+                   out, lo, hi):
+    """Exact (h2, T) of the 2 x 2 offsets (cu + q % 2, cv + q // 2) in one pass (level-0 set).
+
+    ``valid[q]`` False skips an offset; ``out[q] = (h2, T)`` or ``(-1, 0)`` when h2 > t2.
+    """
+    hp = E.shape[1]
+    wp = E.shape[2]
+    ox = cu + pad
+    oy = cv + pad
+    m = _ranges(PY, SP, 0, nstrips, xmin, -1 - ox, wp - ox, -1 - oy, hp - oy, lo, hi)
+    inview = 0
+    for j in range(m):
+        inview += hi[j] - lo[j]
+    nout = n - inview
+    allow = n - k
+    live = valid.copy()
+    bad = np.zeros(4, np.int64)
+    alive = 0
+    for q in range(4):
+        out[q, 0] = -1
+        out[q, 1] = 0
+        for b in range(t2 + 1):
+            hist4[q, b] = 0
+        if live[q]:
+            if cap2 > t2:
+                bad[q] = nout
+                if nout > allow:
+                    live[q] = False
+            else:
+                hist4[q, cap2] += nout
+        if live[q]:
+            alive += 1
+    if alive == 0:
+        return
+    vals = np.empty(4, np.int64)
+    for j in range(m):
+        for i in range(lo[j], hi[j]):
+            x = PX[i] + ox
+            y = PY[i] + oy
+            if x >= 0 and y >= 0 and x + 1 < wp and y + 1 < hp:
+                vals[0] = E[0, y, x]
+                vals[1] = E[0, y, x + 1]
+                vals[2] = E[0, y + 1, x]
+                vals[3] = E[0, y + 1, x + 1]
+            else:
+                for q in range(4):
+                    xx = x + (q & 1)
+                    yy = y + (q >> 1)
+                    if xx >= 0 and yy >= 0 and xx < wp and yy < hp:
+                        vals[q] = E[0, yy, xx]
+                    else:
+                        vals[q] = cap2
+            for q in range(4):
+                if live[q]:
+                    val = vals[q]
+                    if val > t2:
+                        bad[q] += 1
+                        if bad[q] > allow:
+                            live[q] = False
+                            alive -= 1
+                    else:
+                        hist4[q, val] += 1
+            if alive == 0:
+                return
+    for q in range(4):
+        if live[q]:
+            a, b = _kth(hist4[q], t2, k)
+            out[q, 0] = a
+            out[q, 1] = b
+
+
+@numba.njit(cache=True, nogil=True)
+def _bnb_kernel(E, levels, PX, PY, PW, PWC, SP, sp0, nstrips, xmin, look, side, n, pad, cap2, k,
+                umin, vmin, nu, nv, use_disc, gu, gv, r2, seeds_u, seeds_v, margin, rho2,
+                max_cands, max_evals):
     hist = np.zeros(cap2 + 1, np.int64)
-    # Cells above the pyramid's top level are not scored: their box-min bound is ~0 anyway (a
-    # box much wider than the cap contains an edge for nearly every sample), so they inherit the
-    # parent's (valid) bound and are split straight away.
-    top_eval = E.shape[0] - 1
+    hist4 = np.zeros((4, cap2 + 1), np.int64)
+    lo = np.empty(SP.shape[0], np.int64)
+    hi = np.empty(SP.shape[0], np.int64)
+    per_level = np.zeros(levels + 1, np.int64)
+    valid = np.zeros(4, np.bool_)
+    out4 = np.zeros((4, 2), np.int64)
+    # Cells above the top scored level are not scored: their bound is ~0 anyway (a box much
+    # wider than the cap contains an edge for nearly every sample), so they inherit the parent's
+    # (valid) bound and are split straight away.
+    top_eval = look.shape[0] - 1
     u_end = umin + nu
     v_end = vmin + nv
     evals = 0
@@ -808,7 +1032,8 @@ def _bnb_kernel(E, levels, sx, sy, pad, cap2, k, umin, vmin, nu, nv, use_disc, g
     inc_u = seeds_u[0]
     inc_v = seeds_v[0]
     for j in range(seeds_u.shape[0]):
-        a, b = _eval_cell(E, 0, sx, sy, seeds_u[j], seeds_v[j], pad, cap2, k, cap2, hist)
+        a, b = _score_set(E, 0, 1, PX, PY, PW, PWC, SP, sp0[0], nstrips[0], xmin[0], n,
+                          seeds_u[j], seeds_v[j], pad, cap2, k, cap2, hist, lo, hi)
         evals += 1
         if a < inc or (a == inc and b < inc_t):
             inc, inc_t, inc_u, inc_v = a, b, seeds_u[j], seeds_v[j]
@@ -820,7 +1045,9 @@ def _bnb_kernel(E, levels, sx, sy, pad, cap2, k, umin, vmin, nu, nv, use_disc, g
     if levels > top_eval:
         a, b = 0, 0
     else:
-        a, b = _eval_cell(E, levels, sx, sy, umin, vmin, pad, cap2, k, t2, hist)
+        a, b = _score_set(E, look[levels], side[levels], PX, PY, PW, PWC, SP, sp0[levels],
+                          nstrips[levels], xmin[levels], n, umin, vmin, pad, cap2, k, t2, hist,
+                          lo, hi)
         evals += 1
     if a >= 0:
         size = _heap_push(K, size, a, b, vmin, umin, -levels)
@@ -856,9 +1083,9 @@ def _bnb_kernel(E, levels, sx, sy, pad, cap2, k, umin, vmin, nu, nv, use_disc, g
             if nc >= max_cands:
                 break
             continue
-        side = 1 << lev
-        u1 = min(u + side, u_end) - 1
-        v1 = min(v + side, v_end) - 1
+        cside = 1 << lev
+        u1 = min(u + cside, u_end) - 1
+        v1 = min(v + cside, v_end) - 1
         inside_basin = False
         for c in range(nc):
             du = max(abs(u - cands[c, 0]), abs(u1 - cands[c, 0]))
@@ -873,46 +1100,92 @@ def _bnb_kernel(E, levels, sx, sy, pad, cap2, k, umin, vmin, nu, nv, use_disc, g
             K2[:size] = K[:size]
             K = K2
             cap *= 2
-        half = side >> 1
+        half = cside >> 1
         clev = lev - 1
+        nvalid = 0
         for q in range(4):
             cu = u + (q & 1) * half
             cv = v + (q >> 1) * half
-            if cu >= u_end or cv >= v_end:
-                continue
-            if use_disc:
+            ok = cu < u_end and cv < v_end
+            if ok and use_disc:
                 cu1 = min(cu + half, u_end) - 1
                 cv1 = min(cv + half, v_end) - 1
                 dx = max(cu - gu, 0.0, gu - cu1)
                 dy = max(cv - gv, 0.0, gv - cv1)
-                if dx * dx + dy * dy > r2:
+                ok = dx * dx + dy * dy <= r2
+            valid[q] = ok
+            if ok:
+                nvalid += 1
+        if evals + nvalid > max_evals:
+            exact = False
+            break
+        if clev == 0:
+            _score_leaves4(E, PX, PY, SP, nstrips[0], xmin[0], n, u, v, pad, cap2, k, t2, hist4,
+                           valid, out4, lo, hi)
+            evals += nvalid
+            per_level[0] += nvalid
+            for q in range(4):
+                a = out4[q, 0]
+                if not valid[q] or a < 0:
                     continue
-            if clev > top_eval:
-                size = _heap_push(K, size, h2, top[1], cv, cu, -clev)
-                continue
-            if evals >= max_evals:
-                exact = False
-                break
-            a, b = _eval_cell(E, clev, sx, sy, cu, cv, pad, cap2, k, t2, hist)
-            evals += 1
-            if a < 0:
-                continue
-            if clev == 0:
+                b = out4[q, 1]
+                cu = u + (q & 1)
+                cv = v + (q >> 1)
                 if a < inc or (a == inc and b < inc_t):
                     inc, inc_t, inc_u, inc_v = a, b, cu, cv
                 t2 = min(t2, _thr2_nb(a, margin, cap2))
-                if a > t2:
-                    continue
-            size = _heap_push(K, size, a, b, cv, cu, -clev)
-        if not exact:
-            break
+                if a <= t2:
+                    size = _heap_push(K, size, a, b, cv, cu, 0)
+            continue
+        for q in range(4):
+            if not valid[q]:
+                continue
+            cu = u + (q & 1) * half
+            cv = v + (q >> 1) * half
+            if clev > top_eval:
+                size = _heap_push(K, size, h2, top[1], cv, cu, -clev)
+                continue
+            a, b = _score_set(E, look[clev], side[clev], PX, PY, PW, PWC, SP, sp0[clev],
+                              nstrips[clev], xmin[clev], n, cu, cv, pad, cap2, k, t2, hist, lo, hi)
+            evals += 1
+            per_level[clev] += 1
+            if a >= 0:
+                size = _heap_push(K, size, a, b, cv, cu, -clev)
     if nc == 0:
         cands[0, 0] = inc_u
         cands[0, 1] = inc_v
         cands[0, 2] = inc
         cands[0, 3] = inc_t
         nc = 1
-    return cands[:nc].copy(), evals, exact
+    return cands[:nc].copy(), evals, exact, per_level
+
+
+def _level_sets(s: np.ndarray, levels: int, group_from: int, sizes: np.ndarray) -> _PointSets:
+    """The point set each cell level l = 0..levels is scored with.
+
+    Below level ``group_from`` every sample is looked up on its own in the box-min of side
+    ``2^l`` (the tightest bound). From ``group_from`` up, where the bound prunes little and a full
+    pass over the samples is the cost, samples are grouped in aligned blocks of side
+    ``2^(l-1)``, each looked up once (weighted by its count) in the box-min of side
+    ``1.5 * 2^l >= 2^l + 2^(l-1) - 1``: still a valid bound, at 2^(l-1) times fewer lookups.
+    """
+    index = {int(sz): j for j, sz in enumerate(sizes)}
+    ones = np.ones(len(s), np.int64)
+    sets = [(s[:, 0], s[:, 1], ones, 0, 1)]
+    for lev in range(1, levels + 1):
+        bl = lev - 1 if lev >= max(2, group_from) else 0
+        need = (1 << lev) + (1 << bl) - 1 if bl else 1 << lev
+        sz = next(int(z) for z in sizes if z >= need)
+        if bl == 0:
+            sets.append((s[:, 0], s[:, 1], ones, index[sz], sz))
+            continue
+        b = (s >> bl) << bl  # floor to the block corner (arithmetic shift: also for negatives)
+        lo = b.min(axis=0)
+        span = int((b[:, 0].max() - lo[0]) >> bl) + 1
+        key = ((b[:, 1] - lo[1]) >> bl) * span + ((b[:, 0] - lo[0]) >> bl)
+        uk, cnt = np.unique(key, return_counts=True)
+        sets.append(((uk % span << bl) + lo[0], (uk // span << bl) + lo[1], cnt, index[sz], sz))
+    return _PointSets.build(sets)
 
 
 def _top_level(cap: float) -> int:
@@ -936,7 +1209,8 @@ def search_bnb(
     basin_radius: float = 4.0,
     max_candidates: int = 3,
     max_evaluations: int = 2_000_000,
-    pyramid: np.ndarray | None = None,
+    pyramid: tuple[np.ndarray, np.ndarray] | None = None,
+    group_from: int = 4,
 ):
     """Exact best-first branch and bound over the window's integer offsets (numba kernel).
 
@@ -957,8 +1231,10 @@ def search_bnb(
     max_candidates : int
     max_evaluations : int
         Work bound; when reached the search stops with ``exact = False``.
-    pyramid : ndarray, optional
-        A precomputed box-min pyramid of ``df.d2`` with enough levels.
+    pyramid : (E, sizes), optional
+        A precomputed box-min pyramid of ``df.d2`` (:func:`_pyramid`) with large enough boxes.
+    group_from : int
+        Cell level from which samples are grouped in blocks for cheaper, looser bounds.
 
     Returns
     -------
@@ -971,11 +1247,13 @@ def search_bnb(
     if not 1 <= k <= len(s):
         raise ParameterError(f"k must be in 1..{len(s)}, got {k}")
     levels = _levels_for(win)
-    top = min(levels, _top_level(df.cap))
-    if pyramid is not None and pyramid.shape[0] > top:
-        E = pyramid[: top + 1]
+    top = min(levels, _top_level(df.cap))  # highest scored cell level
+    need = (1 << top) + (1 << (top - 1)) if top >= max(2, group_from) else 1 << top
+    if pyramid is not None and pyramid[1][-1] >= need:
+        E, sizes = pyramid
     else:
-        E = _pyramid(df.d2, top, df.cap2)
+        E, sizes = _pyramid(df.d2, need, df.cap2)
+    ps = _level_sets(s, top, group_from, sizes)
     if seeds is None or len(seeds) == 0:
         seeds = np.array([[win.umin + win.nu // 2, win.vmin + win.nv // 2]])
     seeds = np.asarray(seeds, np.int64).reshape(-1, 2)
@@ -987,11 +1265,12 @@ def search_bnb(
         seeds = seeds[ok]
     use_disc = win.radius is not None
     r2 = float(win.radius) ** 2 if use_disc else 0.0
-    cands, evals, exact = _bnb_kernel(
-        E, levels, s[:, 0].copy(), s[:, 1].copy(), df.pad, df.cap2, int(k), win.umin, win.vmin, win.nu,
-        win.nv, use_disc, float(win.gu), float(win.gv), r2, seeds[:, 0].copy(),
-        seeds[:, 1].copy(), float(margin), float(basin_radius) ** 2, int(max_candidates),
-        int(max_evaluations))
+    cands, evals, exact, per_level = _bnb_kernel(
+        E, levels, ps.PX, ps.PY, ps.PW, ps.PWC, ps.SP, ps.sp0, ps.nstrips, ps.xmin, ps.look,
+        ps.side, len(s), df.pad, df.cap2, int(k), win.umin, win.vmin, win.nu, win.nv, use_disc,
+        float(win.gu), float(win.gv), r2, seeds[:, 0].copy(), seeds[:, 1].copy(),
+        float(margin), float(basin_radius) ** 2, int(max_candidates), int(max_evaluations))
+    search_bnb.last_per_level = per_level  # diagnostics: cells scored per level
     return cands, int(evals), bool(exact)
 
 
@@ -1099,16 +1378,22 @@ def cursory_offsets(
         ang = np.maximum(_dtheta(t1, t2), _dtheta(s1, s2))
         return np.minimum(1 - side / tol, 1 - ang / atol)
 
-    w1 = agreement(ia[:, None], ib[:, None], ita[:, None], itb[:, None], ma[None], mb[None],
-                   mta[None], mtb[None])
-    w2 = agreement(ia[:, None], ib[:, None], ita[:, None], itb[:, None], mb[None], ma[None],
-                   mtb[None], mta[None])
-    w = np.maximum(w1, w2)
-    pi, qi = np.nonzero(w > 0)
+    # Cheap prefilter on the (P, Q) grid: the longer and the shorter sides must agree.
+    ilong, ishort = np.maximum(ia, ib), np.minimum(ia, ib)
+    mlong, mshort = np.maximum(ma, mb), np.minimum(ma, mb)
+    pre = (np.abs(ilong[:, None] - mlong[None]) <= tol * np.maximum(ilong[:, None], mlong[None])) \
+        & (np.abs(ishort[:, None] - mshort[None]) <= tol * np.maximum(ishort[:, None], mshort[None]))
+    pi, qi = np.nonzero(pre)
+    if len(pi) == 0:
+        return np.zeros((0, 2), np.int64)
+    w = np.maximum(
+        agreement(ia[pi], ib[pi], ita[pi], itb[pi], ma[qi], mb[qi], mta[qi], mtb[qi]),
+        agreement(ia[pi], ib[pi], ita[pi], itb[pi], mb[qi], ma[qi], mtb[qi], mta[qi]))
+    ok = w > 0
+    pi, qi, wt = pi[ok], qi[ok], w[ok]
     if len(pi) == 0:
         return np.zeros((0, 2), np.int64)
     off = ic[pi] - mc[qi]
-    wt = w[pi, qi]
     ok = win.contains(np.rint(off[:, 0]), np.rint(off[:, 1]))
     off, wt = off[ok], wt[ok]
     if len(off) == 0:
@@ -1133,11 +1418,21 @@ def cursory_offsets(
 # =============================================================================================
 
 def _bilinear_values(df: DistanceField, pts: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """(M, N) capped bilinear DT at ``pts + offset`` for each offset (float32)."""
-    mx = (pts[None, :, 0] + offsets[:, None, 0] + df.pad).astype(np.float32)
-    my = (pts[None, :, 1] + offsets[:, None, 1] + df.pad).astype(np.float32)
-    return cv2.remap(df.d, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                     borderValue=float(df.cap))
+    """(M, N) capped bilinear DT at ``pts + offset`` for each offset (cap outside the array)."""
+    hp, wp = df.d.shape
+    x = pts[None, :, 0] + offsets[:, None, 0] + df.pad
+    y = pts[None, :, 1] + offsets[:, None, 1] + df.pad
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
+    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
+    out = np.zeros(x.shape, np.float32)
+    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
+                      (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
+        xi, yi = x0 + dx, y0 + dy
+        inb = (xi >= 0) & (xi < wp) & (yi >= 0) & (yi < hp)
+        v = np.where(inb, df.d[np.clip(yi, 0, hp - 1), np.clip(xi, 0, wp - 1)], np.float32(df.cap))
+        out += w * v
+    return out
 
 
 def _surrogate(df, pts, offsets, kk):
@@ -1266,7 +1561,9 @@ def match_edges(
         gu, gv = camera.u0, camera.v0
         region = (-pad - (gu + radius) - 1, -pad - (gv + radius) - 1,
                   wid - 1 + pad - (gu - radius) + 1, hgt - 1 + pad - (gv - radius) + 1)
-    me = model_edge_samples(model, camera, params, region=region)
+    use_para = bool(params.match_use_parallelograms and parallelograms is not None
+                    and len(np.asarray(parallelograms)) > 0)
+    me = model_edge_samples(model, camera, params, region=region, with_quads=use_para)
     vis = me.visible
     uv = me.uv[vis]
     if len(uv) < params.match_min_samples:
@@ -1309,8 +1606,7 @@ def match_edges(
     seeds = []
     if has_guess:
         seeds.append([round(camera.u0), round(camera.v0)])
-    if (params.match_use_parallelograms and parallelograms is not None
-            and len(np.asarray(parallelograms)) > 0):
+    if use_para:
         cs = cursory_offsets(np.asarray(parallelograms, float), me.quads, win, params)
         if len(cs):
             # Best exact score in each peak's bin neighbourhood: a tighter incumbent.
@@ -1341,15 +1637,20 @@ def match_edges(
     sep = np.clip((h2nd - h1) / params.match_confidence_margin_px, 0.0, 1.0)
     quality = np.clip(1.0 - h1 / cap, 0.0, 1.0)
     confidence = float(sep * quality) if exact or len(h) > 1 else float(0.5 * sep * quality)
-    # sub-pixel samples (not deduplicated) and the matching rank
-    kk = max(1, min(len(uv), int(round(k * len(uv) / len(samples)))))
-    out = []
-    for u, v, hh2, _ in cands[: params.match_candidates]:
-        if params.match_subpixel:
-            ru, rv, dist = refine_subpixel(df, uv, (float(u), float(v)), kk)
-        else:
-            ru, rv, dist = float(u), float(v), math.sqrt(float(hh2))
-        out.append((float(ru), float(rv), float(dist)))
+    # Sub-pixel samples (not deduplicated) near the tile at the optimum, and the same rank
+    # fraction of those inside it.
+    ou, ov = float(cands[0, 0]), float(cands[0, 1])
+    x, y = uv[:, 0] + ou, uv[:, 1] + ov
+    near = (x >= -pad) & (x <= wid - 1 + pad) & (y >= -pad) & (y <= hgt - 1 + pad)
+    inside = int(((x >= -0.5) & (x < wid - 0.5) & (y >= -0.5) & (y < hgt - 0.5)).sum())
+    uv = uv[near]
+    kk = max(1, min(len(uv), int(math.ceil(params.match_rank_fraction * inside))))
+    # Only the optimum is refined: refining a runner-up can slide it down into the optimum's
+    # basin; the others are reported at their exact grid optimum and grid distance.
+    out = [(float(u), float(v), math.sqrt(float(hh2))) for u, v, hh2, _ in
+           cands[: params.match_candidates]]
+    if params.match_subpixel:
+        out[0] = refine_subpixel(df, uv, out[0][:2], kk)
     tm["refine"] = _ms(t0)
     tm["match"] = _ms(t_all)
     return MatchResult(

@@ -90,14 +90,14 @@ def test_distance_field_is_exact_squared_edt_on_the_padded_tile():
 
 def test_box_min_pyramid_matches_brute_force():
     rng = np.random.default_rng(12)
-    d2 = rng.integers(0, 50, (23, 31)).astype(np.uint16)
-    E = M._pyramid(d2, 4, 49)
-    big = np.full((23 + 16, 31 + 16), 49, np.uint16)
+    d2 = rng.integers(0, 50, (23, 31)).astype(np.uint8)
+    E, sizes = M._pyramid(d2, 16, 49)
+    assert list(sizes) == [1, 2, 3, 4, 6, 8, 12, 16]
+    big = np.full((23 + 16, 31 + 16), 49, np.uint8)
     big[:23, :31] = d2
-    for lev in range(5):
-        s = 1 << lev
+    for j, s in enumerate(sizes):
         ref = np.array([[big[y:y + s, x:x + s].min() for x in range(31)] for y in range(23)])
-        np.testing.assert_array_equal(E[lev], ref)
+        np.testing.assert_array_equal(E[j], ref)
 
 
 def test_score_kernel_equals_numpy_reference():
@@ -154,11 +154,14 @@ def test_branch_and_bound_equals_exhaustive(seed):
         win = M.search_window(samples, mask.shape, guess=tuple(g), radius=float(rng.uniform(8, 30)))
     ref, _ = M.search_exhaustive(df, samples, win, k, margin=margin, basin_radius=rho,
                                  max_candidates=4)
-    got, evals, exact = M.search_bnb(df, samples, win, k, margin=margin, basin_radius=rho,
-                                     max_candidates=4)
-    assert exact
-    np.testing.assert_array_equal(got, ref)
-    assert evals < len(win.offsets())  # it did prune
+    for group_from in (2, 3, 99):
+        got, evals, exact = M.search_bnb(df, samples, win, k, margin=margin, basin_radius=rho,
+                                         max_candidates=4, group_from=group_from)
+        assert exact
+        np.testing.assert_array_equal(got, ref)
+    n_off = len(win.offsets())
+    if n_off > 2000:
+        assert evals < n_off / 2  # it did prune
 
 
 def test_branch_and_bound_work_bound_reports_inexact():

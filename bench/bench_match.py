@@ -1,0 +1,239 @@
+"""Benchmark of image-to-model matching (pipeline.matching) on simulated ADS40-like scenes.
+
+Every scene goes through what the service does: the simulator renders a tile of a procedural city
+or of a real LoD2 model (``../shared/data/models``, skipped when absent), the tile is encoded as PNG
+(8-bit RGB) or as a 16-bit 4-band TIFF and decoded again, the model is exported in one of the DXF
+styles and loaded again, then :func:`pipeline.matching.match_image` runs with a guess off by up to
+40 px (search radius 64) and, on some scenes, without a guess (whole tile).
+
+Printed: one row per scene (error px, wall and CPU ms, exact?, confidence), the accuracy and speed
+summary against the targets, and the competitor: scipy's ``directed_hausdorff`` (the plain directed
+maximum, not the partial distance) called per offset, timed on a sample of offsets and extrapolated
+to the whole window, against the branch and bound's search time. The exhaustive check scores every
+offset of the window with the same objective and compares its optimum with the branch and bound's.
+
+Usage::
+
+    .venv/bin/python bench/bench_match.py            # ~25 scenes
+    .venv/bin/python bench/bench_match.py --quick    # 8 scenes
+    .venv/bin/python bench/bench_match.py --scenes 60 --no-guess-every 2
+
+Seeds start at 5000 (the tests use none of the simulator's seeds).
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import math
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from pipeline import matching as M  # noqa: E402
+from pipeline.dxf import EXPORT_STYLES, export_dxf, load_dxf  # noqa: E402
+from pipeline.edges import detect_edges  # noqa: E402
+from pipeline.imageio import intensity_image, load_image  # noqa: E402
+from pipeline.simulate import simulate_scene  # noqa: E402
+
+SHARED = ROOT.parent / "shared" / "data" / "models"
+REAL_MODELS = ["rotterdam_subset_lod2.dxf", "3dbag_multi_lod22.dxf",
+               "3dbag_multi_lod22_polyface.dxf", "3dbag_footprints_lwpoly_thickness.dxf",
+               "denhaag_lod2_mesh.dxf"]
+
+
+def encode(scene, fmt: str) -> bytes:
+    if fmt == "png":
+        ok, buf = cv2.imencode(".png", np.ascontiguousarray(scene.image_rgb[..., ::-1]))
+        assert ok
+        return buf.tobytes()
+    import tifffile
+
+    bio = io.BytesIO()
+    tifffile.imwrite(bio, scene.image_4band, photometric="minisblack", planarconfig="contig")
+    return bio.getvalue()
+
+
+def timed(f):
+    t0, c0 = time.perf_counter(), time.process_time()
+    r = f()
+    return r, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
+
+
+def scenes(n: int, seed0: int, size: int):
+    """(name, seed, offset, fmt, style, model or None) for n scenes."""
+    rng = np.random.default_rng(seed0)
+    real = [p for p in REAL_MODELS if (SHARED / p).exists()]
+    out = []
+    for i in range(n):
+        seed = seed0 + i
+        r = rng.uniform(800, 4500)
+        a = rng.uniform(-0.6, 0.6) + (np.pi if rng.random() < 0.5 else 0.0)  # mostly across-track
+        offset = (r * math.cos(a), r * math.sin(a))
+        fmt = ("png", "tiff")[i % 2]
+        style = EXPORT_STYLES[i % len(EXPORT_STYLES)]
+        src = None
+        if real and i % 3 == 2:
+            src = real[(i // 3) % len(real)]
+            style = "as-is"
+        out.append((seed, offset, fmt, style, src))
+    return out
+
+
+def competitor(edge_mask, model, camera, params, n_offsets=12, seed=0):
+    """Seconds per offset of scipy's directed_hausdorff (plain max) on the same point sets."""
+    from scipy.spatial.distance import directed_hausdorff
+
+    me = M.model_edge_samples(model, camera, params, with_quads=False)
+    s = np.unique(np.rint(me.uv[me.visible]).astype(np.int64), axis=0)
+    ys, xs = np.nonzero(edge_mask)
+    img = np.column_stack([xs, ys]).astype(np.float64)
+    rng = np.random.default_rng(seed)
+    offs = np.column_stack([camera.u0, camera.v0]) + rng.uniform(-64, 64, (n_offsets, 2))
+    t0 = time.perf_counter()
+    for o in np.rint(offs):
+        directed_hausdorff(s + o, img, seed=0)
+    return (time.perf_counter() - t0) / n_offsets, len(s), len(img)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", type=int, default=25)
+    ap.add_argument("--quick", action="store_true", help="8 scenes")
+    ap.add_argument("--size", type=int, default=1024)
+    ap.add_argument("--seed", type=int, default=5000)
+    ap.add_argument("--no-guess-every", type=int, default=3,
+                    help="also match without a guess on every n-th scene (0 = never)")
+    ap.add_argument("--exhaustive-every", type=int, default=4,
+                    help="check the optimum against the exhaustive search on every n-th scene")
+    ap.add_argument("--buildings", type=int, default=60, help="procedural city size")
+    args = ap.parse_args(argv)
+    n = 8 if args.quick else args.scenes
+    params = M.MatchParams()
+    rows, ng_rows, comp = [], [], []
+    print(f"{'scene':>6} {'model':>28} {'fmt':>4} {'tris':>5} {'err px':>7} {'wall ms':>8} "
+          f"{'cpu ms':>7} {'search':>7} {'exact':>5} {'conf':>5} {'evals':>6} | "
+          f"{'no-guess err':>12} {'wall ms':>8} {'exact':>5}")
+    warm = False
+    for i, (seed, offset, fmt, style, src) in enumerate(scenes(n, args.seed, args.size)):
+        model_in = None
+        if src is not None:
+            model_in = load_dxf((SHARED / src).read_bytes())
+        sc = simulate_scene(seed, size=(args.size, args.size), offset=offset,
+                            n_buildings=args.buildings, model=model_in)
+        data = encode(sc, fmt)
+        if src is None:
+            model = load_dxf(export_dxf(sc.model, style))
+            label = f"city/{style}"
+        else:
+            model = sc.model
+            label = src.replace(".dxf", "")[:28]
+        gray = intensity_image(load_image(data))
+        cam = sc.camera
+        rng = np.random.default_rng(seed)
+        d = rng.uniform(0, 40) * np.array([math.cos(t := rng.uniform(0, 2 * np.pi)), math.sin(t)])
+        guess = cam.with_offset(cam.u0 + d[0], cam.v0 + d[1])
+        if not warm:  # compile the numba kernels outside the measurement
+            M.match_image(gray, model, guess, has_guess=True, search_radius_px=64, params=params)
+            warm = True
+        tm: dict = {}
+        r, wall, cpu = timed(lambda: M.match_image(gray, model, guess, has_guess=True,
+                                                   search_radius_px=64, params=params, timings=tm))
+        err = math.hypot(r.u0 - cam.u0, r.v0 - cam.v0)
+        rows.append(dict(err=err, wall=wall, cpu=cpu, search=tm["search"], exact=r.exact,
+                         conf=r.confidence, tris=model.triangle_count, evals=r.offsets_evaluated,
+                         label=label))
+        tail = ""
+        if args.no_guess_every and i % args.no_guess_every == 0:
+            tn: dict = {}
+            rn, wn, cn = timed(lambda: M.match_image(gray, model, cam.with_offset(0.0, 0.0),
+                                                     has_guess=False, search_radius_px=None,
+                                                     params=params, timings=tn))
+            en = math.hypot(rn.u0 - cam.u0, rn.v0 - cam.v0)
+            ng_rows.append(dict(err=en, wall=wn, cpu=cn, exact=rn.exact, search=tn["search"],
+                                evals=rn.offsets_evaluated))
+            tail = f"{en:12.3f} {wn:8.0f} {str(rn.exact):>5}"
+        print(f"{seed:6d} {label:>28} {fmt:>4} {model.triangle_count:5d} {err:7.3f} {wall:8.0f} "
+              f"{cpu:7.0f} {tm['search']:7.1f} {str(r.exact):>5} {r.confidence:5.2f} "
+              f"{r.offsets_evaluated:6d} | {tail}", flush=True)
+        if args.exhaustive_every and i % args.exhaustive_every == 0:
+            em = detect_edges(gray)
+            comp.append(exhaustive_check(em.mask, model, guess, params, r, seed))
+    summary(rows, ng_rows, comp)
+    return 0
+
+
+def exhaustive_check(mask, model, guess, params, r, seed):
+    """Same optimum as exhaustive scoring? And the competitor's extrapolated time."""
+    me = M.model_edge_samples(model, guess, params, with_quads=False)
+    si = np.rint(me.uv[me.visible]).astype(np.int64)
+    win = M.search_window(si, mask.shape, guess=(guess.u0, guess.v0), radius=64.0)
+    hgt, wid = mask.shape
+    pad = int(math.ceil(params.match_max_distance_px)) + 1
+    reach = ((si[:, 0] + win.umin + win.nu - 1 >= -pad) & (si[:, 0] + win.umin <= wid - 1 + pad)
+             & (si[:, 1] + win.vmin + win.nv - 1 >= -pad) & (si[:, 1] + win.vmin <= hgt - 1 + pad))
+    s = np.unique(si[reach], axis=0)
+    s = s[np.lexsort((s[:, 0], s[:, 1]))]
+    k = max(1, int(math.ceil(params.match_rank_fraction * M._view_count(s, mask.shape, win))))
+    df = M.distance_field(mask, params.match_max_distance_px)
+    offs = win.offsets()
+    (h2, tt), t_exh, _ = timed(lambda: M.score_offsets(df, s, offs, k))
+    best = np.lexsort((offs[:, 0], offs[:, 1], tt, h2))[0]
+    (cands, evals, exact), t_bnb, _ = timed(lambda: M.search_bnb(
+        df, s, win, k, seeds=np.array([[round(guess.u0), round(guess.v0)]]),
+        margin=params.match_confidence_margin_px, basin_radius=params.match_basin_radius_px,
+        max_candidates=max(2, params.match_candidates)))
+    same = bool(exact and cands[0, 0] == offs[best, 0] and cands[0, 1] == offs[best, 1])
+    per, ns, ni = competitor(mask, model, guess, params, seed=seed)
+    return dict(same=same, n_off=len(offs), t_exh=t_exh, t_bnb=t_bnb, t_scipy_offset=per * 1e3,
+                t_scipy_all=per * len(offs) * 1e3, n_samples=ns, n_img=ni, evals=evals)
+
+
+def summary(rows, ng_rows, comp):
+    def pct(xs, q):
+        return float(np.percentile(xs, q)) if len(xs) else float("nan")
+
+    err = np.array([r["err"] for r in rows])
+    wall = np.array([r["wall"] for r in rows])
+    cpu = np.array([r["cpu"] for r in rows])
+    print("\n== with a guess (off by <= 40 px, radius 64) ==")
+    print(f"scenes {len(rows)}; within 1 px: {np.mean(err <= 1.0) * 100:.1f} % (target >= 95 %); "
+          f"median error {np.median(err):.3f} px, 90th pct {pct(err, 90):.3f} px")
+    print(f"whole match_image (edges included): wall median {np.median(wall):.0f} ms, max "
+          f"{wall.max():.0f} ms; CPU median {np.median(cpu):.0f} ms, max {cpu.max():.0f} ms "
+          f"(target <= 250 ms)")
+    print(f"all exact: {all(r['exact'] for r in rows)}; confidence median "
+          f"{np.median([r['conf'] for r in rows]):.2f}; triangles "
+          f"{min(r['tris'] for r in rows)}..{max(r['tris'] for r in rows)}")
+    if ng_rows:
+        e = np.array([r["err"] for r in ng_rows])
+        w = np.array([r["wall"] for r in ng_rows])
+        c = np.array([r["cpu"] for r in ng_rows])
+        print("\n== without a guess (whole tile) ==")
+        print(f"scenes {len(ng_rows)}; within 1 px: {np.mean(e <= 1.0) * 100:.1f} %; wall median "
+              f"{np.median(w):.0f} ms, max {w.max():.0f} ms; CPU max {c.max():.0f} ms (target "
+              f"<= 2000 ms); all exact: {all(r['exact'] for r in ng_rows)}")
+    if comp:
+        print("\n== search vs competitor (scipy.spatial.distance.directed_hausdorff per offset; "
+              "note: it is the plain max, not the partial distance) ==")
+        print(f"{'offsets':>8} {'samples':>8} {'img px':>7} {'scipy/off ms':>12} "
+              f"{'scipy all s':>11} {'exh ms':>8} {'B&B ms':>7} {'evals':>6} {'x scipy':>9} "
+              f"{'x exh':>6} {'same opt':>8}")
+        for c in comp:
+            print(f"{c['n_off']:8d} {c['n_samples']:8d} {c['n_img']:7d} {c['t_scipy_offset']:12.2f} "
+                  f"{c['t_scipy_all'] / 1e3:11.1f} {c['t_exh']:8.1f} {c['t_bnb']:7.1f} "
+                  f"{c['evals']:6d} {c['t_scipy_all'] / c['t_bnb']:9.0f} "
+                  f"{c['t_exh'] / c['t_bnb']:6.1f} {str(c['same']):>8}")
+        ratio = np.array([c["t_scipy_all"] / c["t_bnb"] for c in comp])
+        print(f"speed-up over scipy: median {np.median(ratio):.0f}x, min {ratio.min():.0f}x "
+              f"(target >= 10,000x); same optimum as exhaustive: "
+              f"{sum(c['same'] for c in comp)}/{len(comp)}")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
