@@ -54,6 +54,7 @@ bench: $(STAMP)
 
 examples: $(STAMP)
 	$(PY) -m pipeline.simulate --seed 7 --offset 3000,0 --size 1024x1024 --format png --out examples
+	$(PY) -m pipeline.simulate --seed 7 --offset 5000,0 --size 320x320 --format tiff --style blocks --out examples/tiff320
 
 clean:
 	rm -rf $(VENV) .pytest_cache $(VALIDATOR)/node_modules $(VIEWER)/node_modules
