@@ -589,9 +589,10 @@ def _extrusion_tris(records: list[tuple[np.ndarray, bool, np.ndarray]], weld: fl
         else:
             caps.extend([_quads_to_tris(r), _quads_to_tris(r + hh)[:, ::-1]])
     A, B, H = np.concatenate(A), np.concatenate(B), np.concatenate(H)
-    qa = np.floor(A / weld + 0.5).astype(np.int64)
-    qb = np.floor(B / weld + 0.5).astype(np.int64)
-    qh = np.floor(H / weld + 0.5).astype(np.int64)
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN / huge rings are dropped later
+        qa = np.floor(A / weld + 0.5).astype(np.int64)
+        qb = np.floor(B / weld + 0.5).astype(np.int64)
+        qh = np.floor(H / weld + 0.5).astype(np.int64)
     # undirected key: (min(a, b), max(a, b), h) with a lexicographic comparison of a and b
     diff = qa != qb
     first_diff = np.argmax(diff, axis=1)
