@@ -8,11 +8,12 @@ Command (from the repository root)::
 
 1. On ``../shared/data/yorkurban-dev`` (skipped with a message when absent) both detectors run
    through ``../shared/tools/line_eval.py``'s ``evaluate`` (pixel P/R/F at 2 px, pooled over the
-   dataset; per-image time = minimum of ``--repeat`` calls on the grey uint8 image, Sideview's
-   float conversion included).
+   dataset; per-image wall time = minimum of ``--repeat`` calls on the grey uint8 image,
+   Sideview's float conversion included), then are timed again image by image, interleaved, in
+   CPU time of the calling thread ("cpu" columns: robust on a loaded machine).
 2. A synthetic aerial-like tile (``--tile`` px square, seeded): rotated rectangular roofs with
    shadows, roads, low-frequency ground texture and sensor noise; both detectors timed on it
-   (minimum of ``--tile-repeat`` runs), with Sideview's own edges/lines split.
+   (minimum of ``--tile-repeat`` runs, wall and CPU time), with Sideview's edges/lines split.
 """
 from __future__ import annotations
 
@@ -85,12 +86,12 @@ def aerial_tile(size: int = 4096, seed: int = 0) -> np.ndarray:
     return np.clip(img, 0, 255)
 
 
-def _best_ms(fn, repeat: int) -> float:
+def _best_ms(fn, repeat: int, clock=time.perf_counter) -> float:
     best = np.inf
     for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
+        t0 = clock()
         fn()
-        best = min(best, time.perf_counter() - t0)
+        best = min(best, clock() - t0)
     return best * 1e3
 
 
@@ -102,17 +103,22 @@ def bench_york(repeat: int) -> None:
     import line_eval  # noqa: E402  (shared tool, not part of the project)
 
     items = line_eval.load_dataset(str(YORK))
-    rows = []
-    for name, fn in (("sideview", sideview_detect), ("opencv_lsd", make_lsd())):
-        r = line_eval.evaluate(fn, items, name=name, tols=(2.0,), repeat=repeat)
-        rows.append(r)
+    dets = (("sideview", sideview_detect), ("opencv_lsd", make_lsd()))
+    rows = [line_eval.evaluate(fn, items, name=name, tols=(2.0,), repeat=repeat) for name, fn in dets]
+    # CPU time of the calling thread, both detectors interleaved image by image: on a shared,
+    # loaded machine wall time mostly measures the wait for a core.
+    cpu = {name: [_best_ms(lambda: fn(g), repeat, time.thread_time) for _, g, _ in items]
+           for name, fn in dets}
     print(f"YorkUrban dev: {len(items)} images 640x480, cv2 {cv2.__version__}, "
-          f"threads={cv2.getNumThreads()}, repeat={repeat}")
-    print(f"{'detector':<12}{'P@2':>7}{'R@2':>7}{'F@2':>7}{'ms med':>9}{'ms mean':>9}{'seg/img':>9}")
+          f"threads={cv2.getNumThreads()}, repeat={repeat} (best of), pixel P/R/F at 2 px pooled")
+    print(f"{'detector':<12}{'P@2':>7}{'R@2':>7}{'F@2':>7}{'ms med':>9}{'ms mean':>9}"
+          f"{'cpu med':>9}{'cpu mean':>9}{'seg/img':>9}")
     for r in rows:
         m = r["metrics"][2.0]
+        c = cpu[r["name"]]
         print(f"{r['name']:<12}{m['P']:>7.3f}{m['R']:>7.3f}{m['F']:>7.3f}"
-              f"{r['ms_median']:>9.2f}{r['ms_mean']:>9.2f}{r['seg_mean']:>9.1f}")
+              f"{r['ms_median']:>9.2f}{r['ms_mean']:>9.2f}{np.median(c):>9.2f}{np.mean(c):>9.2f}"
+              f"{r['seg_mean']:>9.1f}")
 
 
 def bench_tile(size: int, repeat: int) -> None:
@@ -121,15 +127,17 @@ def bench_tile(size: int, repeat: int) -> None:
     lsd = make_lsd()
     detect_lines(img[:256, :256])  # warm-up (numba cache load)
     timings: dict = {}
-    ms_sv = _best_ms(lambda: detect_lines(img, timings=timings), repeat)
-    n_sv = len(detect_lines(img))
-    ms_lsd = _best_ms(lambda: lsd(gray), repeat)
-    n_lsd = len(lsd(gray))
+    rows = []
+    for name, fn in (("sideview", lambda: detect_lines(img, timings=timings)),
+                     ("opencv_lsd", lambda: lsd(gray))):
+        wall = _best_ms(fn, repeat)
+        cpu = _best_ms(fn, repeat, time.thread_time)
+        rows.append((name, wall, cpu, len(fn())))
     print(f"aerial-like tile {size}x{size} (seed 0), best of {repeat}:")
-    print(f"{'detector':<12}{'ms':>9}{'segments':>10}")
-    print(f"{'sideview':<12}{ms_sv:>9.1f}{n_sv:>10d}   (last run: edges {timings['edges']:.1f} ms, "
-          f"lines {timings['lines']:.1f} ms)")
-    print(f"{'opencv_lsd':<12}{ms_lsd:>9.1f}{n_lsd:>10d}")
+    print(f"{'detector':<12}{'ms':>9}{'cpu ms':>9}{'segments':>10}")
+    for name, wall, cpu, n in rows:
+        print(f"{name:<12}{wall:>9.1f}{cpu:>9.1f}{n:>10d}")
+    print(f"(sideview last run: edges {timings['edges']:.1f} ms, lines {timings['lines']:.1f} ms)")
 
 
 def main(argv=None) -> None:

@@ -319,7 +319,9 @@ def _nms_hysteresis_opencv(gx, gy, low, high):
     (ties and rounding); it is 3x faster there and 2x on a 16-Mpixel tile.
     """
     h, w = gx.shape
-    gmax = max(float(np.abs(gx).max()), float(np.abs(gy).max()))
+    lo_x, hi_x, _, _ = cv2.minMaxLoc(gx)  # no |g| temporaries
+    lo_y, hi_y, _, _ = cv2.minMaxLoc(gy)
+    gmax = max(-lo_x, hi_x, -lo_y, hi_y)
     if not gmax > 0 or high > math.sqrt(2.0) * gmax:  # no pixel can reach the high threshold
         return np.zeros((h, w), bool), np.zeros((h, w), np.uint8)
     scale = _CANNY_INT16_MAX / gmax
@@ -331,10 +333,12 @@ def _nms_hysteresis_opencv(gx, gy, low, high):
     # keep off the 1-px border, as the numpy path does (tracking and sub-pixel fits need it)
     edges[0, :] = edges[-1, :] = 0
     edges[:, 0] = edges[:, -1] = 0
-    idx = np.flatnonzero(edges)
+    np.minimum(edges, 1, out=edges)  # Canny writes 0/255: make it 0/1, a valid bool buffer
+    mask = edges.view(bool)  # (and flatnonzero on bool is twice as fast as on uint8)
+    idx = np.flatnonzero(mask)
     labels = np.zeros(h * w, np.uint8)
     labels[idx] = label_phase(gx.ravel()[idx], gy.ravel()[idx])
-    return edges.view(bool), labels.reshape(h, w)
+    return mask, labels.reshape(h, w)
 
 
 def subpixel_positions(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
