@@ -19,9 +19,10 @@ re-split the rare face that drifted off planarity through a chain of small bends
 Orientation and classification (:func:`orient_and_classify`): the paper only needs outlines, but
 texturing needs to know which side of a face is outside. Faces are first made consistent with their
 neighbours (a breadth-first walk over shared edges flips faces whose winding disagrees); each
-connected shell is then flipped as a whole so its signed volume is positive (normals outward).
-A shell that encloses no volume (an open sheet, a lone wall) falls back to heuristics: walls face
-away from the building's centroid, other faces face up, except horizontal faces at the building's
+connected shell is then flipped as a whole so its signed volume is positive (normals outward),
+if it is closed (watertight within ``max_open_edge_frac``). An open shell (T-junctions, missing
+ground, a lone wall) is flipped as a whole by an area-weighted vote of per-face heuristics: walls
+face away from the building's centroid, other faces face up, except faces at the building's
 lowest level, which face down. ``kind`` is then decided by geometry only (a ``WALL`` layer in the
 source does not override it): ``wall`` when ``|nz| < wall_max_abs_nz``, ``roof`` when the face
 points up, ``ground`` when it points down.
@@ -598,18 +599,22 @@ def orient_and_classify(
     shell_flip = closed & (svol < 0)
     n = n * np.where(shell_flip[shell], -1.0, 1.0)[:, None]
 
-    # 3. open shells: heuristics per face
+    # 3. open shells: each face's heuristic (walls away from the building's centroid, other faces
+    # up, or down at ground level) votes, weighted by area, on flipping its whole shell; the
+    # shell's faces are already consistent with each other, so one wrong vote (the inner wall
+    # of an L-shaped building faces the centroid) is outvoted instead of being followed
     heur = ~closed[shell]
     wall = np.abs(n[:, 2]) < p.wall_max_abs_nz
     fb = face_building
     at_bottom = fzmax <= bmin[fb, 2] + p.ground_level_tol_m
     out_xy = fc[:, :2] - bc[fb, :2]
-    hw = heur & wall
-    hflip = np.zeros(F, bool)
-    hflip[hw] = np.einsum("ij,ij->i", n[hw, :2], out_xy[hw]) < 0
-    hh = heur & ~wall
-    want_down = at_bottom[hh]
-    hflip[hh] = np.where(want_down, n[hh, 2] > 0, n[hh, 2] < 0)
+    wants = np.zeros(F, bool)  # the face's heuristic wants it flipped
+    wants[wall] = np.einsum("ij,ij->i", n[wall, :2], out_xy[wall]) < 0
+    nw = ~wall
+    wants[nw] = np.where(at_bottom[nw], n[nw, 2] > 0, n[nw, 2] < 0)
+    face_area = _gsum(tri_face, tri_area, F)
+    vote = _gsum(shell, np.where(wants, face_area, -face_area), n_shell)
+    hflip = heur & (vote[shell] > 0)
     n[hflip] *= -1
 
     total_flip = flip ^ shell_flip[shell] ^ hflip

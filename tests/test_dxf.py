@@ -103,6 +103,29 @@ def test_builders_orient_outward_whatever_the_input_winding():
         assert r.area == pytest.approx(20 * math.hypot(4, 5))
 
 
+def test_open_u_shaped_building_walls_face_out():
+    """No ground polygon (an open shell) and random windings: the courtyard walls of a U face
+    its centroid, so per-face heuristics would turn them inward; the shell vote does not."""
+    u = [(0, 0), (10, 0), (10, 10), (7, 10), (7, 3), (3, 3), (3, 10), (0, 10)]  # CCW
+    name, polys = prism_building(u, 0.0, 6.0, "U")
+    polys = [polys[0]] + polys[2:]  # drop the ground
+    rng = np.random.default_rng(4)
+    polys = [q[::-1] if rng.random() < 0.5 else q for q in polys]
+    m = model_from_buildings([(name, polys)])
+    check_model_invariants(m)
+    walls = [f for f in m.faces if f.kind == "wall"]
+    assert len(walls) == 8
+    fp = np.array(u, float)
+    for f in walls:
+        c = f.vertices.mean(axis=0)[:2]
+        # the footprint edge this wall stands on, and its outward normal (CCW: (dy, -dx))
+        i = int(np.argmin([np.linalg.norm((fp[k] + fp[(k + 1) % 8]) / 2 - c) for k in range(8)]))
+        d = fp[(i + 1) % 8] - fp[i]
+        out = np.array([d[1], -d[0]]) / np.linalg.norm(d)
+        assert f.normal[:2] @ out > 0.99
+    assert next(f for f in m.faces if f.kind == "roof").normal[2] > 0.99
+
+
 def test_prism_concave_footprint_and_polygon_with_hole():
     m = model_from_buildings([prism_building(fx.L_FOOT, 2.0, 7.0, "L")])
     check_model_invariants(m)
