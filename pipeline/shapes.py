@@ -1,0 +1,1127 @@
+"""Parallelograms by perceptual organisation: corners, U-shapes, parallelograms (paper II.C).
+
+Line segments are grouped bottom-up, as the paper's Figure 3 describes:
+
+1. **Parts.** A part is a line with a side. As in the paper, a steep line (``|dx| < |dy|``) has a
+   left and a right side (smaller / larger x at the same row), a flat line an upper and a lower
+   side (smaller / larger y at the same column). Side ``+1`` is right (steep) or below (flat).
+   This is exactly the half-plane on one side of the line's infinite extension, so it is computed
+   with the line's *canonical normal* (the unit normal pointing to +x for a steep line, to +y for
+   a flat one).
+2. **Corners.** Two lines a, b whose infinite extensions meet at P. The paper's beliefs::
+
+       Bel_a1 = 1 - dist(P, P_a0) / dist(P, P_a1)      P_a0 the end of a nearer to P, P_a1 the other
+       Bel_a2 = 1 if dist(P, P_a1) > lenTh else 0
+       Bel_b1, Bel_b2 likewise for b
+       Bel(C) = min(Bel_a1, Bel_a2, Bel_b1, Bel_b2)
+
+   The printed formula has typos (``dist(P, P)`` and ``= 1`` in Bel_a1, the roles of ``P_b0`` and
+   ``P_b1`` swapped for b, and ``min{Bel_a0, Bel_a1, Bel_b0, Bel_b1}`` naming beliefs that were never
+   defined); the reading above is the only one consistent with Figure 4 and the text ("the
+   minimum side length of an accepted corner"). The corner's parts are (a, the side of a holding
+   b's far end) and (b, the side of b holding a's far end).
+3. **U-shapes.** Two corners sharing a part (same line b, same side), at opposite ends of b, with
+   arms a and c. The paper's parallel belief ``Bel(P) = 1 - angle(a, c) / Angle`` when a lies on
+   c's proper side and c on a's (else 0), and ``Bel(U) = min(Bel(C1), Bel(C2), Bel(P))``.
+4. **Parallelograms.** Two U-shapes with the same arm parts and different bases b, d (at opposite
+   ends of the arms) close a parallelogram a-b-c-d; its belief is the min of the two U-shapes'
+   beliefs and ``Bel(P)`` of b and d, i.e. the min over its four corners and both pairs of sides.
+5. **Complementation.** A U-shape used by no closed parallelogram and with a belief above
+   ``complement_belief_min`` is closed by a synthetic fourth side parallel to its base, placed at
+   the ends of its arms.
+6. **Conflicts**, in the paper's four rules: block-off (on corners, before U-shapes), then
+   neighbour-absorb (on complemented sides), outer contour and higher belief (on parallelograms).
+
+Grouping goes through spatial indices, never over all pairs of lines: corner candidates are pairs
+of end points close enough for a belief above ``corner_belief_min`` (k-d tree; a k-nearest query
+bounds the work in dense clutter); block-off, U-shapes and parallelograms are pairs within small
+groups (sort by key, pairs within runs); lines near a complemented side (absorbers) and, when
+enabled, T-junction stems come from a grid hash of the segments; overlapping parallelograms from a
+sweep over their bounding boxes. Inherently sequential steps (greedy suppression by belief, convex
+clipping) are numba kernels, each with a plain-Python reference the tests compare against.
+
+Departures from the paper, and why (numbers from ``bench/bench_shapes.py`` on 12 simulated
+1024^2 tiles, recall / precision at IoU 0.5 against true roof and wall outlines):
+
+* **Absolute gap.** The paper's ``Bel_a1`` is relative only, so a 1000 px line could "meet" a
+  partner 300 px away with belief 0.7. The gap is also measured against ``corner_gap_px``:
+  ``Bel_a1 = 1 - gap / min(dist(P, P_a1), corner_gap_px)``, which also bounds the spatial search.
+  The default is large (32 px) because extracted lines stop well short of corners (chains break
+  where the edge turns, parapets double the edges): 12 px gave recall 0.17 where 32 px gives 0.35.
+* **lenTh** (``corner_min_side_px``) is 20 px (4 m at 0.2 m): at 10 px, cars, parking stalls and
+  road markings outnumber buildings (precision 0.11 instead of 0.25 for recall 0.36 vs 0.35).
+* **Block-off rule** (Figure 7a): a corner (a, c) whose vertex lies beyond a's end is deleted when
+  a line b forming a corner at the same end of a crosses the gap between a's end and the vertex
+  (``block_tolerance_px`` of slack). The paper only says "b blocks a and c"; crossing the bridged
+  gap is what blocking means.
+* **T-junctions** (off by default, ``corner_t_belief``): a line cut by the vertex far inside its
+  extent can offer both pieces as arms, for roof edges fused with collinear edges of neighbours.
+  On the simulated tiles it added no recall and many false parallelograms, so it is disabled.
+* **Complement placement.** The paper does not say where the fourth side goes. It is placed
+  parallel to the base at the *longer* arm's reach (lines are truncated by occlusion and low
+  contrast far more often than extended), and unequal arms lower the belief by
+  ``complement_agreement_weight``. Placing it at the mean reach and capping the belief by the
+  arms' full ratio gave recall 0.21 instead of 0.31 (same precision).
+* **Neighbour-absorb** (Figure 7c): the synthetic side is replaced by the real line that covers
+  it best (largest overlap, within ``absorb_distance_px`` and ``absorb_max_angle_deg``); the
+  parallelogram's side then lies on that line, from arm to arm, which is how the absorbing line is
+  "enlarged" (the input lines are not modified). The result keeps ``complemented=True`` (its
+  corners were not found) but has four line ids and ``absorbed=True``.
+* **Outer contour** (Figure 7b): a parallelogram sharing a line with a larger one and lying inside
+  it (at least ``contain_min_fraction`` of its area) is deleted.
+* **Higher belief** (Figure 7d): the conflict test is polygon IoU above ``overlap_iou_max``
+  (a roof and its facade share a line but do not overlap, so shared lines alone would be a wrong
+  conflict test); conflicts are resolved greedily in order of belief (closed before complemented,
+  then larger first).
+* U-shapes and closures also check that the corners lie in order along the shared line (at least
+  lenTh apart); parallelograms that are not convex are dropped; with ``image_shape`` given,
+  corners and parallelograms with a vertex more than ``corner_gap_px`` outside the image are
+  dropped.
+* The lines' ``normal`` (gradient polarity) is not used: a facade lies between a roof and the
+  ground, so its sides' polarities are not predictable. Measured on the simulated tiles, 36 % of
+  the correct complemented parallelograms had all sides of one polarity, against 45 % of the
+  false ones: no cue.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numba
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import InputError
+from .params import param
+
+__all__ = [
+    "ShapeParams",
+    "SHAPE_PARAM_CLASSES",
+    "Corners",
+    "Parallelograms",
+    "Shapes",
+    "organise",
+    "part_sides",
+    "quad_intersection_areas",
+]
+
+#: Largest coordinate magnitude accepted (px); keeps the grid hash's integer keys exact.
+_MAX_COORD = 1e7
+#: Work bound of one grid query (candidate pairs). Lines from the extractor never come near it
+#: (each edge pixel supports one line); for pathological overlapping input the queries beyond it
+#: get no candidates (a complemented side is then simply not absorbed).
+_MAX_GRID_PAIRS = 4_000_000
+
+
+@dataclass(frozen=True)
+class ShapeParams:
+    """Parameters of corner, U-shape and parallelogram extraction (paper II.C)."""
+
+    corner_gap_px: float = param(
+        32.0, "largest gap (px) between a line's end and the corner vertex; the gap belief falls "
+              "linearly to 0 at this gap (and at the line's own extent, as in the paper)",
+        ge=1.0, le=256.0)
+    corner_min_side_px: float = param(
+        20.0, "lenTh: a corner's lines must reach farther than this (px) from the vertex (20 px "
+              "= 4 m at the ADS40's 0.2 m: below that, cars and road markings dominate)", ge=0.0)
+    corner_t_belief: float = param(
+        0.0, "belief of a T-junction arm: a line that a corner's vertex cuts more than "
+             "corner_gap_px inside offers both pieces as arms with this belief (not above "
+             "corner_belief_min, e.g. 0: no T-junctions, as in the paper)", ge=0.0, le=1.0)
+    corner_min_angle_deg: float = param(
+        20.0, "smallest angle between the two lines of a corner, degrees", gt=0.0, lt=90.0)
+    corner_belief_min: float = param(
+        0.5, "a corner is accepted if its belief is greater than this", ge=0.0, lt=1.0)
+    corner_neighbours: int = param(
+        16, "in dense clutter only this many nearest end points around each end point are "
+            "considered (bounds the work; unused when end points are sparse)", ge=1, le=256)
+    block_tolerance_px: float = param(
+        2.0, "block-off rule: a line blocks a corner if it crosses the gap between a line's end "
+             "and the vertex, reaching it within this tolerance (px); crossings this close to "
+             "the vertex do not block", ge=0.0)
+    parallel_max_angle_deg: float = param(
+        15.0, "Angle: largest angle between opposite sides of a parallelogram, degrees "
+              "(the parallel belief is 1 - angle / Angle; a facade's vertical edges converge "
+              "towards the nadir by its width over its distance from the nadir)",
+        gt=0.0, le=45.0)
+    parallelogram_belief_min: float = param(
+        0.3, "a closed parallelogram is accepted if its belief is greater than this",
+        ge=0.0, lt=1.0)
+    complement_belief_min: float = param(
+        0.6, "a U-shape with no closed parallelogram is complemented if its belief (and its "
+             "arms' length agreement) is greater than this; 1 disables complementation",
+        ge=0.0, le=1.0)
+    complement_agreement_weight: float = param(
+        0.25, "how much unequal arms lower a complemented parallelogram's belief: the belief is "
+              "capped by 1 - weight * (1 - shorter arm / longer arm)", ge=0.0, le=1.0)
+    absorb_distance_px: float = param(
+        6.0, "neighbour-absorb rule: a real line within this distance (px) of a complemented "
+             "side replaces it", ge=0.0)
+    absorb_max_angle_deg: float = param(
+        10.0, "neighbour-absorb rule: largest angle between the complemented side and the "
+              "absorbing line, degrees", ge=0.0, le=45.0)
+    absorb_min_overlap: float = param(
+        0.3, "neighbour-absorb rule: the absorbing line must cover at least this fraction of "
+             "the complemented side", gt=0.0, le=1.0)
+    contain_min_fraction: float = param(
+        0.9, "outer contour rule: a parallelogram sharing a line with a larger one is deleted "
+             "if at least this fraction of its area lies inside the larger one", gt=0.0, le=1.0)
+    overlap_iou_max: float = param(
+        0.5, "higher belief rule: parallelograms whose IoU exceeds this conflict, and only the "
+             "one with the higher belief is kept", gt=0.0, le=1.0)
+
+
+SHAPE_PARAM_CLASSES = (ShapeParams,)
+
+
+@dataclass(frozen=True)
+class Corners:
+    """Accepted corners.
+
+    Attributes
+    ----------
+    vertex : (K, 2) float64
+        Intersection of the two lines' infinite extensions, image frame (x, y).
+    lines : (K, 2) int32
+        Ids (indices into the input lines) of the two lines, smaller id first.
+    belief : (K,) float32
+        ``min(Bel_a1, Bel_a2, Bel_b1, Bel_b2)`` in (corner_belief_min, 1].
+    """
+
+    vertex: np.ndarray
+    lines: np.ndarray
+    belief: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.belief)
+
+
+@dataclass(frozen=True)
+class Parallelograms:
+    """Accepted parallelograms, in order of decreasing belief.
+
+    Attributes
+    ----------
+    vertices : (P, 4, 2) float64
+        Corner points, **clockwise in the image** (positive shoelace sum in x, y with y pointing
+        down). Side k runs from vertex k to vertex k+1 (mod 4) and lies on line ``lines[p][k]``.
+        A closed parallelogram starts at its top-most vertex (smallest y, then smallest x); a
+        complemented one is ordered so that its complemented side is the last, vertex 3 -> 0.
+    belief : (P,) float32
+        Combined belief (min over corners, parallel beliefs and, for a complemented one, the
+        arms' agreement).
+    complemented : (P,) bool
+        Closed by complementation of a U-shape (paper II.C iv).
+    absorbed : (P,) bool
+        Complemented, and the synthetic side was then absorbed by a real line (neighbour-absorb
+        rule); its ``lines`` then holds 4 ids, the absorbing line last.
+    lines : list of tuple of int
+        Ids of the supporting lines, side by side: 4 ids, or 3 for a complemented parallelogram
+        whose fourth side (vertex 3 -> vertex 0) is synthetic.
+    """
+
+    vertices: np.ndarray
+    belief: np.ndarray
+    complemented: np.ndarray
+    absorbed: np.ndarray
+    lines: list
+
+    def __len__(self) -> int:
+        return len(self.belief)
+
+
+@dataclass(frozen=True)
+class Shapes:
+    """Result of :func:`organise`."""
+
+    corners: Corners
+    parallelograms: Parallelograms
+
+
+# --------------------------------------------------------------------------------------------
+# Small geometric helpers
+# --------------------------------------------------------------------------------------------
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
+def _shoelace(v: np.ndarray) -> np.ndarray:
+    """Signed area of polygons (..., n, 2); positive = clockwise in the image (y down)."""
+    return 0.5 * _cross(v, np.roll(v, -1, axis=-2)).sum(axis=-1)
+
+
+def _intersect_lines(p: np.ndarray, u: np.ndarray, q: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Intersection of the lines p + t u and q + s w (vectorised; callers exclude parallels)."""
+    den = _cross(u, w)
+    t = _cross(q - p, w) / den
+    return p + t[..., None] * u
+
+
+def _unique_int(x: np.ndarray) -> np.ndarray:
+    """Sorted unique values of an integer array (sort-based; numpy's hash-based unique is slow
+    on large int64 arrays)."""
+    x = np.sort(np.asarray(x, np.int64))
+    return x[np.r_[True, x[1:] != x[:-1]]] if len(x) else x
+
+
+def _expand_ranges(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For ranges ``[start_i, start_i + count_i)``: (owner i, position) of every element."""
+    count = np.asarray(count, np.int64)
+    total = int(count.sum())
+    owner = np.repeat(np.arange(len(count)), count)
+    offs = np.arange(total, dtype=np.int64) - np.repeat(np.cumsum(count) - count, count)
+    return owner, np.repeat(np.asarray(start, np.int64), count) + offs
+
+
+def _pairs_within_groups(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All index pairs (i, j), i != j unordered, of elements with equal ``keys``."""
+    n = len(keys)
+    if n < 2:
+        e = np.zeros(0, np.int64)
+        return e, e
+    order = np.argsort(keys, kind="stable")
+    k = keys[order]
+    first = np.r_[True, k[1:] != k[:-1]]
+    gid = np.cumsum(first) - 1
+    gstart = np.flatnonzero(first)
+    gend = np.r_[gstart[1:], n]
+    later = gend[gid] - np.arange(n) - 1  # elements after i in its group
+    owner, pos = _expand_ranges(np.arange(n) + 1, later)
+    return order[owner], order[pos]
+
+
+def part_sides(p1: np.ndarray, p2: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The paper's side of ``points`` relative to each line (its *part* definition).
+
+    Parameters
+    ----------
+    p1, p2 : (N, 2) float64
+        Line end points.
+    points : (N, 2) float64
+        One query point per line.
+
+    Returns
+    -------
+    (N,) int8
+        +1 for the right side of a steep line (``|dx| < |dy|``) or the lower side (larger y) of
+        a flat one, -1 for the other side, 0 on the line.
+    """
+    n = _canonical_normals(np.asarray(p2, float) - np.asarray(p1, float))
+    return np.sign(_dot(n, np.asarray(points, float) - p1)).astype(np.int8)
+
+
+def _canonical_normals(d: np.ndarray) -> np.ndarray:
+    """Unit normals pointing to +x for steep lines, to +y for flat ones (the paper's sides)."""
+    steep = np.abs(d[:, 0]) < np.abs(d[:, 1])
+    n = np.column_stack([-d[:, 1], d[:, 0]])  # +90 degrees
+    flip = np.where(steep, n[:, 0] < 0, n[:, 1] < 0)
+    n[flip] *= -1
+    ln = np.hypot(n[:, 0], n[:, 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return n / np.where(ln > 0, ln, 1.0)[:, None]
+
+
+@dataclass(frozen=True)
+class _Lines:
+    p1: np.ndarray
+    p2: np.ndarray
+    d: np.ndarray        # p2 - p1
+    length: np.ndarray
+    u: np.ndarray        # unit direction
+    n: np.ndarray        # canonical unit normal (the paper's side +1)
+    mid: np.ndarray
+    valid: np.ndarray    # non-degenerate
+
+    def __len__(self) -> int:
+        return len(self.p1)
+
+
+def _prepare(lines: Any) -> _Lines:
+    try:
+        p1 = np.asarray(lines.p1, dtype=np.float64)
+        p2 = np.asarray(lines.p2, dtype=np.float64)
+    except AttributeError as exc:
+        raise InputError("lines must have p1 and p2 arrays of end points") from exc
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"line end points must be numeric arrays: {exc}") from exc
+    if p1.size == 0 and p2.size == 0:
+        p1 = p1.reshape(0, 2)
+        p2 = p2.reshape(0, 2)
+    if p1.ndim != 2 or p1.shape[1:] != (2,) or p2.shape != p1.shape:
+        raise InputError(f"line end points must be two (N, 2) arrays, got {p1.shape} and {p2.shape}")
+    if not (np.isfinite(p1).all() and np.isfinite(p2).all()):
+        raise InputError("line end points must be finite")
+    if len(p1) and max(np.abs(p1).max(), np.abs(p2).max()) > _MAX_COORD:
+        raise InputError(f"line end points must lie within +-{_MAX_COORD:g} px")
+    d = p2 - p1
+    length = np.hypot(d[:, 0], d[:, 1])
+    valid = length > 1e-6
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = d / np.where(valid, length, 1.0)[:, None]
+    return _Lines(p1, p2, d, length, u, _canonical_normals(d), 0.5 * (p1 + p2), valid)
+
+
+# --------------------------------------------------------------------------------------------
+# Spatial indices
+# --------------------------------------------------------------------------------------------
+
+
+def _endpoint_line_pairs(L: _Lines, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unique line pairs (a < b) having end points within ``radius`` of each other."""
+    N = len(L)
+    ends = np.concatenate([L.p1, L.p2])
+    idx = np.flatnonzero(np.concatenate([L.valid, L.valid]))
+    if len(idx) < 2:
+        e = np.zeros(0, np.int64)
+        return e, e
+    pts = ends[idx]
+    tree = cKDTree(pts)
+    # Cheap upper bound of the pair count (grid occupancy, Cauchy-Schwarz) decides between the
+    # exact all-pairs query (fast when sparse) and a k-nearest query (bounded when cluttered).
+    cells = np.floor(pts / max(radius, 1.0)).astype(np.int64)  # >= radius: still an upper bound
+    ck = np.sort(cells[:, 0] * (1 << 32) + cells[:, 1])
+    occ = np.diff(np.flatnonzero(np.r_[True, ck[1:] != ck[:-1], True]))
+    if 4.5 * float((occ.astype(np.float64) ** 2).sum()) <= 64.0 * len(pts) + 1e5:
+        pr = tree.query_pairs(radius, output_type="ndarray")
+        i, j = pr[:, 0], pr[:, 1]
+    else:
+        kk = min(k + 1, len(pts))
+        _, nb = tree.query(pts, k=list(range(1, kk + 1)), distance_upper_bound=radius)
+        i = np.repeat(np.arange(len(pts)), kk)
+        j = nb.ravel()
+        ok = j < len(pts)
+        i, j = i[ok], j[ok]
+    la = idx[i] % N
+    lb = idx[j] % N
+    ok = la != lb
+    a = np.minimum(la[ok], lb[ok]).astype(np.int64)
+    b = np.maximum(la[ok], lb[ok]).astype(np.int64)
+    key = _unique_int(a * N + b)
+    return key // N, key % N
+
+
+def _t_junction_pairs(L: _Lines, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unique line pairs (a < b) where an end point of one lies within ``radius`` of the other."""
+    N = len(L)
+    grid = _SegmentGrid(L, max(2.0 * radius, 8.0))
+    ids = np.flatnonzero(L.valid)
+    E = np.concatenate([L.p1[ids], L.p2[ids]])
+    owner = np.concatenate([ids, ids])
+    qi, li = grid.candidates(E, E, max_pairs=_MAX_GRID_PAIRS)
+    stem = owner[qi]
+    ok = stem != li
+    qi, li, stem = qi[ok], li[ok], stem[ok]
+    # Distance from the end point to the other segment.
+    w = E[qi] - L.p1[li]
+    t = np.clip(_dot(w, L.u[li]), 0.0, L.length[li])
+    r = w - t[:, None] * L.u[li]
+    ok = _dot(r, r) <= radius * radius
+    a = np.minimum(stem[ok], li[ok])
+    b = np.maximum(stem[ok], li[ok])
+    key = _unique_int(a * N + b)
+    return key // N, key % N
+
+
+def _sample_segments(p1: np.ndarray, p2: np.ndarray, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points along each segment at spacing <= ``step`` (both ends included): (owner, points)."""
+    d = p2 - p1
+    n = np.ceil(np.hypot(d[:, 0], d[:, 1]) / step).astype(np.int64) + 1
+    owner, pos = _expand_ranges(np.zeros(len(n), np.int64), n)
+    t = pos / np.maximum(n - 1, 1)[owner]
+    return owner, p1[owner] + t[:, None] * d[owner]
+
+
+class _SegmentGrid:
+    """Grid hash of line segments: which lines pass within ``cell / 2`` of a query segment.
+
+    Each segment is sampled at half-cell spacing and registered in every cell a sample falls in;
+    a query samples its segment likewise and looks up the 3 x 3 cells around each sample. A line
+    within distance r of the query is then always found when ``cell >= 2 r`` (sample spacing
+    ``cell / 2`` puts a sample of each within ``cell / 4`` of the closest points).
+    """
+
+    def __init__(self, L: _Lines, cell: float):
+        self.cell = float(cell)
+        ids = np.flatnonzero(L.valid)
+        owner, pts = _sample_segments(L.p1[ids], L.p2[ids], self.cell / 2)
+        keys = self._keys(np.floor(pts / self.cell).astype(np.int64))
+        line = ids[owner]
+        order = np.lexsort((line, keys))
+        keys, line = keys[order], line[order]
+        keep = np.r_[True, (keys[1:] != keys[:-1]) | (line[1:] != line[:-1])]
+        self.keys, self.line, self.n = keys[keep], line[keep], len(L)
+
+    @staticmethod
+    def _keys(c: np.ndarray) -> np.ndarray:
+        return c[..., 0] * (1 << 32) + (c[..., 1] + (1 << 31))
+
+    def candidates(self, q1: np.ndarray, q2: np.ndarray,
+                   max_pairs: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Unique (query index, line id) pairs of lines near the query segments.
+
+        With ``max_pairs``, queries are served in order until that many raw candidates; the
+        remaining queries get none.
+        """
+        if len(q1) == 0 or len(self.keys) == 0:
+            e = np.zeros(0, np.int64)
+            return e, e
+        owner, pts = _sample_segments(q1, q2, self.cell / 2)
+        c = np.floor(pts / self.cell).astype(np.int64)
+        off = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
+        keys = self._keys(c[:, None, :] + off[None, :, :]).ravel()
+        q = np.repeat(owner, len(off))
+        lo = np.searchsorted(self.keys, keys, "left")
+        hi = np.searchsorted(self.keys, keys, "right")
+        if max_pairs is not None:
+            per_q = np.bincount(q, weights=hi - lo, minlength=len(q1))
+            served = np.cumsum(per_q) <= max_pairs
+            hi = np.where(served[q], hi, lo)
+        which, pos = _expand_ranges(lo, hi - lo)
+        pair = _unique_int(q[which].astype(np.int64) * self.n + self.line[pos])
+        return pair // self.n, pair % self.n
+
+
+# --------------------------------------------------------------------------------------------
+# Convex clipping and greedy suppression (numba kernels + plain-Python references)
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _quad_inter_nb(A, B):  # pragma: no cover - compiled; checked against _quad_inter_py
+    m = A.shape[0]
+    out = np.zeros(m)
+    cap = 32  # a convex quad clipped by 4 half-planes has <= 8 vertices; the cap guards the rest
+    px = np.empty(cap)
+    py = np.empty(cap)
+    qx = np.empty(cap)
+    qy = np.empty(cap)
+    for k in range(m):
+        n = 4
+        for i in range(4):
+            px[i] = A[k, i, 0]
+            py[i] = A[k, i, 1]
+        for e in range(4):
+            ex0 = B[k, e, 0]
+            ey0 = B[k, e, 1]
+            ex1 = B[k, (e + 1) % 4, 0]
+            ey1 = B[k, (e + 1) % 4, 1]
+            nn = 0
+            for i in range(n):
+                cx = px[i]
+                cy = py[i]
+                nx = px[(i + 1) % n]
+                ny = py[(i + 1) % n]
+                dc = (ex1 - ex0) * (cy - ey0) - (ey1 - ey0) * (cx - ex0)
+                dn = (ex1 - ex0) * (ny - ey0) - (ey1 - ey0) * (nx - ex0)
+                if dc >= 0 and nn < cap:
+                    qx[nn] = cx
+                    qy[nn] = cy
+                    nn += 1
+                if (dc >= 0) != (dn >= 0) and nn < cap:
+                    t = dc / (dc - dn)
+                    qx[nn] = cx + t * (nx - cx)
+                    qy[nn] = cy + t * (ny - cy)
+                    nn += 1
+            n = nn
+            for i in range(n):
+                px[i] = qx[i]
+                py[i] = qy[i]
+            if n == 0:
+                break
+        s = 0.0
+        for i in range(n):
+            s += px[i] * py[(i + 1) % n] - px[(i + 1) % n] * py[i]
+        out[k] = 0.5 * s if n >= 3 else 0.0
+    return out
+
+
+def _quad_inter_py(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Reference for :func:`_quad_inter_nb`: Sutherland-Hodgman clipping in plain Python."""
+    out = np.zeros(len(A))
+    for k in range(len(A)):
+        poly = [tuple(v) for v in A[k]]
+        for e in range(4):
+            (ex0, ey0), (ex1, ey1) = B[k, e], B[k, (e + 1) % 4]
+            side = [(ex1 - ex0) * (y - ey0) - (ey1 - ey0) * (x - ex0) for x, y in poly]
+            new = []
+            for i, (c, dc) in enumerate(zip(poly, side)):
+                nxt, dn = poly[(i + 1) % len(poly)], side[(i + 1) % len(poly)]
+                if dc >= 0:
+                    new.append(c)
+                if (dc >= 0) != (dn >= 0):
+                    t = dc / (dc - dn)
+                    new.append((c[0] + t * (nxt[0] - c[0]), c[1] + t * (nxt[1] - c[1])))
+            poly = new
+            if not poly:
+                break
+        if len(poly) >= 3:
+            out[k] = 0.5 * sum(
+                poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1]
+                for i in range(len(poly))
+            )
+    return out
+
+
+def quad_intersection_areas(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Intersection areas of pairs of convex quadrilaterals.
+
+    Parameters
+    ----------
+    A, B : (M, 4, 2) float64
+        Convex quadrilaterals, both clockwise in the image (positive :func:`_shoelace` area).
+
+    Returns
+    -------
+    (M,) float64
+        Area of ``A[k] & B[k]``.
+    """
+    A = np.ascontiguousarray(A, dtype=np.float64).reshape(-1, 4, 2)
+    B = np.ascontiguousarray(B, dtype=np.float64).reshape(-1, 4, 2)
+    if len(A) == 0:
+        return np.zeros(0)
+    return _quad_inter_nb(A, B)
+
+
+@numba.njit(cache=True, nogil=True)
+def _greedy_keep_nb(order, indptr, indices, alive):  # pragma: no cover - compiled
+    removed = ~alive
+    for i in order:
+        if removed[i]:
+            continue
+        for k in range(indptr[i], indptr[i + 1]):
+            removed[indices[k]] = True  # i is kept; every later conflicting one goes
+    return ~removed
+
+
+def _greedy_keep_py(order, indptr, indices, alive):
+    """Reference for :func:`_greedy_keep_nb`."""
+    removed = ~np.asarray(alive, bool).copy()
+    for i in order:
+        if removed[i]:
+            continue
+        removed[indices[indptr[i]:indptr[i + 1]]] = True
+    return ~removed
+
+
+def _csr(i: np.ndarray, j: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric adjacency of the pairs (i, j) in CSR form."""
+    a = np.concatenate([i, j]).astype(np.int64)
+    b = np.concatenate([j, i]).astype(np.int64)
+    order = np.argsort(a, kind="stable")
+    indptr = np.r_[0, np.cumsum(np.bincount(a, minlength=n))].astype(np.int64)
+    return indptr, b[order]
+
+
+# --------------------------------------------------------------------------------------------
+# Corners
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _CornerSet:
+    a: np.ndarray        # line ids
+    b: np.ndarray
+    vertex: np.ndarray   # (K, 2)
+    belief: np.ndarray
+    side_a: np.ndarray   # side (+-1) of a holding b's far end
+    side_b: np.ndarray
+    end_a: np.ndarray    # end of a at the vertex (0: p1, the arm runs towards p2; 1: p2)
+    end_b: np.ndarray
+    gap_a: np.ndarray    # signed gap: > 0 when the vertex lies beyond a's end
+    gap_b: np.ndarray
+
+    def take(self, m: np.ndarray) -> "_CornerSet":
+        return _CornerSet(*(getattr(self, f)[m] for f in self.__dataclass_fields__))
+
+
+def _arms(t: np.ndarray, length: np.ndarray, prm: ShapeParams):
+    """The arm(s) a line offers to a corner whose vertex lies at parameter ``t`` along it.
+
+    A line whose nearer end is within ``corner_gap_px`` of the vertex (beyond the end: a gap;
+    before it: an overshoot) offers one arm, itself, with the paper's gap belief. A line that
+    the vertex cuts farther inside (a T-junction) offers both pieces as arms, with belief
+    ``corner_t_belief``. Returns ``(valid, end, far, bel, signed)``, each (2, n), and ``stem``
+    (n,), whether the line offers a single arm (its end is at the vertex): slot 0 the
+    single arm or the piece towards p2, slot 1 the piece towards p1. ``end`` is the end of the
+    line at the vertex's side of the arm (0: the arm extends towards p2); ``far`` the arm's
+    reach from the vertex; ``signed`` the signed gap (> 0 when the vertex lies beyond the end).
+    """
+    d0 = np.abs(t) * length        # vertex to p1
+    d1 = np.abs(1.0 - t) * length  # vertex to p2
+    near = np.minimum(d0, d1)
+    gcap = prm.corner_gap_px
+    stem = near <= gcap
+    split = ~stem & (t > 0) & (t < 1) & (prm.corner_t_belief > 0)
+    near_end = (d1 < d0).astype(np.int8)
+    far_stem = np.maximum(d0, d1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        bel_stem = 1.0 - near / np.minimum(far_stem, gcap)
+    signed = np.where(near_end == 0, -t, t - 1.0) * length
+    tb = prm.corner_t_belief
+    valid = np.stack([stem | split, split])
+    end = np.stack([np.where(stem, near_end, 0), np.ones_like(near_end)]).astype(np.int8)
+    far = np.stack([np.where(stem, far_stem, d1), d0])
+    bel = np.stack([np.where(stem, bel_stem, tb), np.full_like(d0, tb)])
+    sg = np.stack([np.where(stem, signed, -d0), -d1])
+    return valid, end, far, bel, sg, stem
+
+
+def _corners(L: _Lines, a: np.ndarray, b: np.ndarray, prm: ShapeParams) -> _CornerSet:
+    """The paper's corner beliefs for candidate line pairs, angle-gated and thresholded."""
+    sin_min = math.sin(math.radians(prm.corner_min_angle_deg))
+    cr = _cross(L.u[a], L.u[b])  # sin of the angle between the lines
+    ok = np.abs(cr) >= sin_min
+    a, b, cr = a[ok], b[ok], cr[ok]
+    w = L.p1[b] - L.p1[a]
+    # P = p1a + t * da = p1b + s * db (t, s in units of the full segment)
+    t = _cross(w, L.u[b]) / cr / L.length[a]
+    s = _cross(w, L.u[a]) / cr / L.length[b]
+    P = L.p1[a] + (t * L.length[a])[:, None] * L.u[a]
+    va, ea, fa, ba, ga, stem_a = _arms(t, L.length[a], prm)
+    vb, eb, fb, bb, gb, stem_b = _arms(s, L.length[b], prm)
+    parts = []
+    for i, j in ((0, 0), (1, 0), (0, 1)):  # (1, 1) would need two split lines: an X, not a corner
+        m = np.flatnonzero(va[i] & vb[j] & (stem_a | stem_b))
+        bel = np.minimum(ba[i, m], bb[j, m])
+        bel = np.where((fa[i, m] > prm.corner_min_side_px) & (fb[j, m] > prm.corner_min_side_px),
+                       bel, 0.0)
+        bel = np.clip(np.nan_to_num(bel, nan=0.0), 0.0, 1.0)
+        k = bel > prm.corner_belief_min
+        m = m[k]
+        parts.append((m, bel[k], ea[i, m], eb[j, m], ga[i, m], gb[j, m]))
+    m = np.concatenate([p[0] for p in parts])
+    bel = np.concatenate([p[1] for p in parts])
+    end_a = np.concatenate([p[2] for p in parts])
+    end_b = np.concatenate([p[3] for p in parts])
+    sg_a = np.concatenate([p[4] for p in parts])
+    sg_b = np.concatenate([p[5] for p in parts])
+    a, b, P = a[m], b[m], P[m]
+    # The arm reaches from the vertex towards p2 (end 0) or p1 (end 1).
+    far_pt_a = np.where((end_a == 0)[:, None], L.p2[a], L.p1[a])
+    far_pt_b = np.where((end_b == 0)[:, None], L.p2[b], L.p1[b])
+    side_a = np.sign(_dot(L.n[a], far_pt_b - P)).astype(np.int8)
+    side_b = np.sign(_dot(L.n[b], far_pt_a - P)).astype(np.int8)
+    keep = (side_a != 0) & (side_b != 0)
+    cs = _CornerSet(a, b, P, bel.astype(np.float32), side_a, side_b, end_a, end_b, sg_a, sg_b)
+    return cs.take(keep)
+
+
+def _block_off(L: _Lines, C: _CornerSet, prm: ShapeParams) -> np.ndarray:
+    """Block-off rule: True for corners (a, c) whose bridged gap is crossed by a line b that
+    forms a corner with a at the same end of a (paper: "both a, b and a, c can form a corner
+    structure, but b blocks a and c").
+
+    A corner bridges a gap along a when its vertex lies beyond a's end by more than
+    ``block_tolerance_px``; b blocks it when b (extended by that tolerance at both ends) crosses
+    the bridge from a's end to the vertex, stopping that tolerance short of the vertex. Only
+    pairs of corners sharing a line end are examined (small groups), so the work stays linear.
+    """
+    tol = prm.block_tolerance_px
+    K = len(C.belief)
+    blocked = np.zeros(K, bool)
+    if K < 2:
+        return blocked
+    # One entry per (corner, line): the line, its end at the corner, the other line, the gap.
+    line = np.concatenate([C.a, C.b])
+    end = np.concatenate([C.end_a, C.end_b])
+    other = np.concatenate([C.b, C.a])
+    sg = np.concatenate([C.gap_a, C.gap_b])
+    corner = np.concatenate([np.arange(K), np.arange(K)])
+    i, j = _pairs_within_groups(2 * line.astype(np.int64) + end)
+    # Test both directions: the other line of entry `i` against the bridge of entry `j`.
+    i, j = np.r_[i, j], np.r_[j, i]
+    ok = (sg[j] > tol) & (other[i] != other[j])
+    i, j = i[ok], j[ok]
+    if len(i) == 0:
+        return blocked
+    a = line[j]
+    out = np.where((end[j] == 0)[:, None], -L.u[a], L.u[a])  # outward at a's end
+    E = np.where((end[j] == 0)[:, None], L.p1[a], L.p2[a])
+    q1 = E - tol * out
+    qd = (C.vertex[corner[j]] - tol * out) - q1
+    b = other[i]
+    b1 = L.p1[b] - tol * L.u[b]
+    bd = L.d[b] + 2 * tol * L.u[b]
+    d1 = b1 - q1
+    den = _cross(qd, bd)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = _cross(d1, bd) / den
+        mu = _cross(d1, qd) / den
+        # ... at a real angle (a collinear piece of the same side is not a blocker).
+        sin = np.abs(den) / (np.hypot(qd[:, 0], qd[:, 1]) * np.hypot(bd[:, 0], bd[:, 1]))
+    hit = (lam >= 0) & (lam <= 1) & (mu >= 0) & (mu <= 1)
+    hit &= sin >= math.sin(math.radians(prm.corner_min_angle_deg))
+    blocked[corner[j[hit]]] = True
+    return blocked
+
+
+# --------------------------------------------------------------------------------------------
+# U-shapes and parallelograms
+# --------------------------------------------------------------------------------------------
+
+
+def _parallel_belief(L: _Lines, a, side_a, c, side_c, max_angle_deg: float) -> np.ndarray:
+    """Paper: 1 - angle(a, c) / Angle if a is on c's side_c and c on a's side_a, else 0."""
+    on_c = np.sign(_dot(L.n[c], L.mid[a] - L.p1[c])) == side_c
+    on_a = np.sign(_dot(L.n[a], L.mid[c] - L.p1[a])) == side_a
+    cosang = np.clip(np.abs(_dot(L.u[a], L.u[c])), 0.0, 1.0)
+    ang = np.degrees(np.arccos(cosang))
+    bel = 1.0 - ang / max_angle_deg
+    return np.where(on_c & on_a & (ang < max_angle_deg), bel, 0.0)
+
+
+@dataclass(frozen=True)
+class _USet:
+    base: np.ndarray
+    side_base: np.ndarray
+    arm_a: np.ndarray
+    side_a: np.ndarray
+    end_a: np.ndarray     # end of arm a at its corner with the base
+    arm_c: np.ndarray
+    side_c: np.ndarray
+    end_c: np.ndarray
+    k_a: np.ndarray       # corner index (arm a, base)
+    k_c: np.ndarray       # corner index (arm c, base)
+    belief: np.ndarray
+
+    def take(self, m) -> "_USet":
+        return _USet(*(getattr(self, f)[m] for f in self.__dataclass_fields__))
+
+
+def _u_shapes(L: _Lines, C: _CornerSet, prm: ShapeParams, floor: float) -> _USet:
+    """U-shapes: pairs of corners sharing a part, at opposite ends of the shared line."""
+    K = len(C.belief)
+    # One entry per (corner, line): the line, its side and end, and the other line's part.
+    line = np.concatenate([C.a, C.b])
+    side = np.concatenate([C.side_a, C.side_b])
+    end = np.concatenate([C.end_a, C.end_b])
+    other = np.concatenate([C.b, C.a])
+    oside = np.concatenate([C.side_b, C.side_a])
+    oend = np.concatenate([C.end_b, C.end_a])
+    corner = np.concatenate([np.arange(K), np.arange(K)])
+    part = 2 * line.astype(np.int64) + (side > 0)
+    i, j = _pairs_within_groups(part)
+    ok = (end[i] != end[j]) & (other[i] != other[j])
+    i, j = i[ok], j[ok]
+    # The base runs from the vertex of its end-0 corner towards p2, to the end-1 corner's vertex.
+    i, j = np.where(end[i] == 0, i, j), np.where(end[i] == 0, j, i)
+    run = _dot(C.vertex[corner[j]] - C.vertex[corner[i]], L.u[line[i]])
+    ok = run > prm.corner_min_side_px
+    i, j = i[ok], j[ok]
+    # Order the arms by part id so that U-shapes with the same arms share one key.
+    pi = 2 * other[i].astype(np.int64) + (oside[i] > 0)
+    pj = 2 * other[j].astype(np.int64) + (oside[j] > 0)
+    sw = pi > pj
+    i, j = np.where(sw, j, i), np.where(sw, i, j)
+    par = _parallel_belief(L, other[i], oside[i], other[j], oside[j], prm.parallel_max_angle_deg)
+    bel = np.minimum(np.minimum(C.belief[corner[i]], C.belief[corner[j]]), par)
+    U = _USet(line[i], side[i], other[i], oside[i], oend[i], other[j], oside[j], oend[j],
+              corner[i], corner[j], bel.astype(np.float32))
+    return U.take(bel > floor)
+
+
+def _close(L: _Lines, C: _CornerSet, U: _USet, prm: ShapeParams):
+    """Pairs of U-shapes with the same arm parts and different bases: closed parallelograms."""
+    N2 = 2 * len(L)
+    pa = 2 * U.arm_a.astype(np.int64) + (U.side_a > 0)
+    pc = 2 * U.arm_c.astype(np.int64) + (U.side_c > 0)
+    i, j = _pairs_within_groups(pa * N2 + pc)
+    ok = (U.base[i] != U.base[j]) & (U.end_a[i] != U.end_a[j]) & (U.end_c[i] != U.end_c[j])
+    i, j = i[ok], j[ok]
+    # Along each arm, the base at the arm's end 0 must come before the one at its end 1.
+    for arm, k, e in ((U.arm_a, U.k_a, U.end_a), (U.arm_c, U.k_c, U.end_c)):
+        d = _dot(C.vertex[k[j]] - C.vertex[k[i]], L.u[arm[i]])
+        ok = np.where(e[i] == 0, d, -d) > prm.corner_min_side_px
+        i, j = i[ok], j[ok]
+    par = _parallel_belief(L, U.base[i], U.side_base[i], U.base[j], U.side_base[j],
+                           prm.parallel_max_angle_deg)
+    bel = np.minimum(np.minimum(U.belief[i], U.belief[j]), par)
+    ok = bel > prm.parallelogram_belief_min
+    i, j, bel = i[ok], j[ok], bel[ok]
+    used = np.zeros(len(U.belief), bool)
+    used[i] = used[j] = True
+    # Cycle a -> b -> c -> d with b = base of U_i, d = base of U_j.
+    V = np.stack([C.vertex[U.k_a[i]], C.vertex[U.k_c[i]], C.vertex[U.k_c[j]], C.vertex[U.k_a[j]]],
+                 axis=1)
+    lines = np.stack([U.base[i], U.arm_c[i], U.base[j], U.arm_a[i]], axis=1).astype(np.int64)
+    # Each parallelogram is found through both pairs of opposite sides: keep one.
+    _, first = np.unique(np.sort(lines, axis=1), axis=0, return_index=True)
+    first = np.sort(first)
+    return V[first], bel[first].astype(np.float32), lines[first], used
+
+
+def _complement(L: _Lines, C: _CornerSet, U: _USet, prm: ShapeParams):
+    """Close strong unused U-shapes with a synthetic side parallel to the base at the arm ends."""
+    b, sb = U.base, U.side_base.astype(np.float64)
+    Va, Vc = C.vertex[U.k_a], C.vertex[U.k_c]
+    far_a = np.where((U.end_a == 0)[:, None], L.p2[U.arm_a], L.p1[U.arm_a])
+    far_c = np.where((U.end_c == 0)[:, None], L.p2[U.arm_c], L.p1[U.arm_c])
+    nb = L.n[b] * sb[:, None]  # normal of the base pointing into the U
+    ha = _dot(nb, far_a - Va)
+    hc = _dot(nb, far_c - Vc)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        agree = np.minimum(ha, hc) / np.maximum(ha, hc)
+    # Lines are truncated (occlusion, low contrast, chain breaks) far more often than extended,
+    # so the longer arm marks where the shape ends; unequal arms only lower the belief a little.
+    h = np.maximum(ha, hc)
+    w = prm.complement_agreement_weight
+    bel = np.minimum(U.belief, 1.0 - w * (1.0 - np.nan_to_num(agree, nan=0.0)))
+    ok = (ha > 0) & (hc > 0) & (bel > prm.complement_belief_min)
+    # Where the arms' lines reach distance h from the base's line.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        Xa = Va + (h / _dot(nb, L.u[U.arm_a]))[:, None] * L.u[U.arm_a]
+        Xc = Vc + (h / _dot(nb, L.u[U.arm_c]))[:, None] * L.u[U.arm_c]
+    V = np.stack([Xa, Va, Vc, Xc], axis=1)
+    lines = np.stack([U.arm_a, b, U.arm_c], axis=1).astype(np.int64)
+    return V[ok], bel[ok].astype(np.float32), lines[ok], U.take(ok)
+
+
+def _absorb(L: _Lines, V: np.ndarray, bel: np.ndarray, lines: np.ndarray, U: _USet,
+            prm: ShapeParams):
+    """Neighbour-absorb rule: replace a synthetic side (V[:,3] -> V[:,0]) by a nearby real line."""
+    P = len(bel)
+    absorber = np.full(P, -1, np.int64)
+    if P == 0:
+        return V, bel, absorber
+    grid = _SegmentGrid(L, max(64.0, 2.0 * prm.absorb_distance_px))
+    q1, q2 = V[:, 0], V[:, 3]  # the synthetic side, from arm a's end to arm c's end
+    qi, e = grid.candidates(q1, q2, max_pairs=_MAX_GRID_PAIRS)
+    ok = (e != lines[qi, 0]) & (e != lines[qi, 1]) & (e != lines[qi, 2])
+    qi, e = qi[ok], e[ok]
+    qd = q2[qi] - q1[qi]
+    qlen = np.hypot(qd[:, 0], qd[:, 1])
+    w = qd / qlen[:, None]
+    ang = np.degrees(np.arccos(np.clip(np.abs(_dot(w, L.u[e])), 0.0, 1.0)))
+    t1 = _dot(L.p1[e] - q1[qi], w)
+    t2 = _dot(L.p2[e] - q1[qi], w)
+    h1 = _cross(w, L.p1[e] - q1[qi])
+    h2 = _cross(w, L.p2[e] - q1[qi])
+    lo = np.clip(np.minimum(t1, t2), 0.0, qlen)
+    hi = np.clip(np.maximum(t1, t2), 0.0, qlen)
+    frac = (hi - lo) / qlen
+    # Perpendicular offset of the line at both ends of the overlap (linear along the line).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dt = np.where(np.abs(t2 - t1) > 1e-9, t2 - t1, 1.0)
+        off_lo = h1 + (lo - t1) / dt * (h2 - h1)
+        off_hi = h1 + (hi - t1) / dt * (h2 - h1)
+    dist = np.maximum(np.abs(off_lo), np.abs(off_hi))
+    ok = (ang <= prm.absorb_max_angle_deg) & (frac >= prm.absorb_min_overlap)
+    ok &= dist <= prm.absorb_distance_px
+    qi, e, frac, dist = qi[ok], e[ok], frac[ok], dist[ok]
+    if len(qi) == 0:
+        return V, bel, absorber
+    # The absorbing line must lie beyond the base like the synthetic side, and be parallel to it.
+    side_e = np.sign(_dot(L.n[e], L.mid[U.base[qi]] - L.p1[e])).astype(np.int8)
+    par = _parallel_belief(L, U.base[qi], U.side_base[qi], e, side_e, prm.parallel_max_angle_deg)
+    new_bel = np.minimum(U.belief[qi], par)
+    ok = new_bel > prm.complement_belief_min
+    qi, e, frac, dist, new_bel = qi[ok], e[ok], frac[ok], dist[ok], new_bel[ok]
+    if len(qi) == 0:
+        return V, bel, absorber
+    # Best per synthetic side: the largest overlap, then the nearest.
+    order = np.lexsort((dist, -frac, qi))
+    qi, e, new_bel = qi[order], e[order], new_bel[order]
+    first = np.r_[True, qi[1:] != qi[:-1]]
+    qi, e, new_bel = qi[first], e[first], new_bel[first]
+    V = V.copy()
+    bel = bel.copy()
+    V[qi, 0] = _intersect_lines(V[qi, 1], L.u[U.arm_a[qi]], L.p1[e], L.u[e])
+    V[qi, 3] = _intersect_lines(V[qi, 2], L.u[U.arm_c[qi]], L.p1[e], L.u[e])
+    bel[qi] = new_bel
+    absorber[qi] = e
+    return V, bel, absorber
+
+
+# --------------------------------------------------------------------------------------------
+# Conflict rules on parallelograms
+# --------------------------------------------------------------------------------------------
+
+
+def _bbox_pairs(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs of polygons whose bounding boxes overlap (sweep along x)."""
+    lo = V.min(axis=1)
+    hi = V.max(axis=1)
+    order = np.argsort(lo[:, 0], kind="stable")
+    xs = lo[order, 0]
+    end = np.searchsorted(xs, hi[order, 0], "right")
+    cnt = np.maximum(end - np.arange(len(order)) - 1, 0)
+    i, j = _expand_ranges(np.arange(len(order)) + 1, cnt)
+    i, j = order[i], order[j]
+    ok = (lo[i, 1] <= hi[j, 1]) & (lo[j, 1] <= hi[i, 1])
+    return i[ok], j[ok]
+
+
+def _outer_contour(V, area, bel, lines, prm: ShapeParams) -> np.ndarray:
+    """Outer contour rule: True for parallelograms inside a larger one they share a line with."""
+    P = len(area)
+    inner = np.zeros(P, bool)
+    real = lines >= 0
+    owner = np.repeat(np.arange(P), real.sum(axis=1))
+    i, j = _pairs_within_groups(lines[real])
+    if len(i) == 0:
+        return inner
+    i, j = owner[i], owner[j]
+    ok = i != j
+    key = _unique_int(np.minimum(i[ok], j[ok]) * P + np.maximum(i[ok], j[ok]))
+    i, j = key // P, key % P
+    # The smaller one (on equal area the lower belief) is the candidate inner.
+    small_i = (area[i] < area[j]) | ((area[i] == area[j]) & (bel[i] < bel[j]))
+    s = np.where(small_i, i, j)
+    big = np.where(small_i, j, i)
+    inter = quad_intersection_areas(V[s], V[big])
+    inner[s[inter >= prm.contain_min_fraction * area[s]]] = True
+    return inner
+
+
+def _higher_belief(V, area, bel, complemented, alive, prm: ShapeParams) -> np.ndarray:
+    """Higher belief rule: greedy by belief over the conflict graph (IoU > overlap_iou_max)."""
+    P = len(area)
+    idx = np.flatnonzero(alive)
+    i, j = _bbox_pairs(V[idx])
+    i, j = idx[i], idx[j]
+    inter = quad_intersection_areas(V[i], V[j])
+    iou = inter / np.maximum(area[i] + area[j] - inter, 1e-12)
+    conflict = iou > prm.overlap_iou_max
+    indptr, indices = _csr(i[conflict], j[conflict], P)
+    order = np.lexsort((np.arange(P), -area, complemented, -bel)).astype(np.int64)
+    return _greedy_keep_nb(order, indptr, indices, np.asarray(alive, bool).copy())
+
+
+def _orient(V: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Signed area, a flag for clockwise order needed reversing, and convexity of quads."""
+    area = _shoelace(V)
+    e = np.roll(V, -1, axis=1) - V
+    turn = _cross(e, np.roll(e, -1, axis=1)) * np.sign(area)[:, None]
+    convex = (turn > 1e-9 * np.maximum(np.abs(area), 1.0)[:, None]).all(axis=1)
+    return area, area < 0, convex
+
+
+# --------------------------------------------------------------------------------------------
+# The whole grouping
+# --------------------------------------------------------------------------------------------
+
+
+def _empty_shapes() -> Shapes:
+    return Shapes(
+        Corners(np.zeros((0, 2)), np.zeros((0, 2), np.int32), np.zeros(0, np.float32)),
+        Parallelograms(np.zeros((0, 4, 2)), np.zeros(0, np.float32), np.zeros(0, bool),
+                       np.zeros(0, bool), []),
+    )
+
+
+def organise(
+    lines: Any,
+    params: ShapeParams = ShapeParams(),
+    image_shape: tuple[int, int] | None = None,
+) -> Shapes:
+    """Group line segments into corners and parallelograms (paper II.C).
+
+    Parameters
+    ----------
+    lines : object with ``p1``, ``p2`` attributes
+        (N, 2) end points in the image frame (x = column, y = row), e.g.
+        :class:`pipeline.lines.LineSegments`. Other attributes are ignored. Line ids in the
+        result are indices into these arrays.
+    params : ShapeParams
+        Thresholds (see :class:`ShapeParams`).
+    image_shape : (H, W), optional
+        When given, corners and parallelograms with a vertex farther than ``corner_gap_px``
+        outside the image are dropped.
+
+    Returns
+    -------
+    Shapes
+        Accepted corners and parallelograms (see :class:`Corners`, :class:`Parallelograms`).
+
+    Raises
+    ------
+    InputError
+        If ``lines`` has no ``p1``/``p2`` or they are not finite (N, 2) arrays of equal shape.
+    """
+    if not isinstance(params, ShapeParams):
+        raise TypeError(f"params must be a ShapeParams, got {type(params).__name__}")
+    L = _prepare(lines)
+    if image_shape is not None:
+        try:
+            hw = tuple(int(v) for v in tuple(image_shape)[:2])
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"image_shape must be (H, W), got {image_shape!r}") from exc
+        if len(hw) != 2 or min(hw) <= 0:
+            raise InputError(f"image_shape must be (H, W) with H, W > 0, got {image_shape!r}")
+        image_shape = hw
+    if len(L) < 2:
+        return _empty_shapes()
+
+    def inside(pts: np.ndarray) -> np.ndarray:
+        if image_shape is None:
+            return np.ones(pts.shape[:-1], bool)
+        h, w = image_shape[:2]
+        m = params.corner_gap_px
+        return (pts[..., 0] >= -m) & (pts[..., 0] <= w - 1 + m) & \
+               (pts[..., 1] >= -m) & (pts[..., 1] <= h - 1 + m)
+
+    # Corner candidates. A corner's belief exceeds corner_belief_min only if each line's gap is
+    # below reach = (1 - corner_belief_min) * corner_gap_px, so end points are within 2 reach.
+    reach = (1.0 - params.corner_belief_min) * params.corner_gap_px
+    a, b = _endpoint_line_pairs(L, 2.0 * reach, params.corner_neighbours)
+    if params.corner_t_belief > params.corner_belief_min:
+        ta, tb = _t_junction_pairs(L, reach)
+        key = _unique_int(np.r_[a * len(L) + b, ta * len(L) + tb])
+        a, b = key // len(L), key % len(L)
+    C = _corners(L, a, b, params)
+    C = C.take(~_block_off(L, C, params) & inside(C.vertex))
+
+    # U-shapes, closed parallelograms, complemented ones.
+    floor = min(params.parallelogram_belief_min, params.complement_belief_min)
+    U = _u_shapes(L, C, params, floor)
+    Vc, bc, lc, used = _close(L, C, U, params)
+    Vs, bs, ls, Us = _complement(L, C, U.take(~used), params)
+    Vs, bs, absorber = _absorb(L, Vs, bs, ls, Us, params)
+
+    V = np.concatenate([Vc, Vs]).reshape(-1, 4, 2)
+    bel = np.concatenate([bc, bs]).astype(np.float32)
+    lines4 = np.concatenate([lc.reshape(-1, 4),
+                             np.column_stack([ls.reshape(-1, 3), absorber])]).astype(np.int64)
+    comp = np.r_[np.zeros(len(bc), bool), np.ones(len(bs), bool)]
+    absorbed = lines4[:, 3] >= 0
+    absorbed[: len(bc)] = False
+
+    # Clockwise order (reversing keeps side k on lines[k] after a shift) and convexity.
+    area, rev, convex = _orient(V)
+    # v0 v1 v2 v3 with sides l0..l3  ->  v3 v2 v1 v0 with sides l2 l1 l0 l3
+    V[rev] = V[rev][:, ::-1]
+    lines4[rev] = lines4[rev][:, [2, 1, 0, 3]]
+    area = np.abs(area)
+    alive = convex & inside(V).all(axis=1) & (area > 0)
+
+    # Conflict rules on parallelograms: outer contour, then higher belief.
+    alive &= ~_outer_contour(V, area, bel, np.where(alive[:, None], lines4, -1), params)
+    keep = _higher_belief(V, area, bel, comp, alive, params) if alive.any() else alive
+    k = np.flatnonzero(keep)
+    k = k[np.lexsort((k, -bel[k]))]
+    V, bel, comp, absorbed, lines4 = V[k], bel[k], comp[k], absorbed[k], lines4[k]
+
+    # Closed ones start at their top-most vertex (complemented keep the synthetic side last).
+    start = np.argmin(V[:, :, 1] + 1e-6 * V[:, :, 0], axis=1)
+    start = np.where(comp, 0, start)
+    roll = (np.arange(4)[None, :] + start[:, None]) % 4
+    V = np.take_along_axis(V, roll[:, :, None], axis=1)
+    lines4 = np.take_along_axis(lines4, roll, axis=1)
+    out_lines = [tuple(int(x) for x in row if x >= 0) for row in lines4]
+
+    # One output corner per line pair (T-junction pieces can give two), the more believed.
+    pkey = np.minimum(C.a, C.b).astype(np.int64) * len(L) + np.maximum(C.a, C.b)
+    o = np.lexsort((-C.belief, pkey))
+    o = o[np.r_[True, pkey[o][1:] != pkey[o][:-1]]] if len(o) else o
+    pair = np.column_stack([pkey[o] // len(L), pkey[o] % len(L)]).astype(np.int32)
+    return Shapes(
+        Corners(C.vertex[o].astype(np.float64), pair, C.belief[o].astype(np.float32)),
+        Parallelograms(V.astype(np.float64), bel, comp, absorbed, out_lines),
+    )
