@@ -39,6 +39,8 @@ def _configure_logging(level: str) -> None:
         root.addHandler(handler)
         root.propagate = False
     root.setLevel(level.upper())
+    # ezdxf logs a warning per repair it makes; a hostile DXF would flood the logs.
+    logging.getLogger("ezdxf").setLevel(logging.ERROR)
 
 
 _limiter: anyio.CapacityLimiter | None = None
