@@ -626,28 +626,25 @@ def _box_min_level(prev, h, cap2, out):
             out[y, x] = min(row[x], cap2)
 
 
-PYRAMID_SIZES = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256)
-
-
-def _pyramid(d2: np.ndarray, max_size: int, cap2: int) -> tuple[np.ndarray, np.ndarray]:
-    """Box-min pyramid of ``d2`` for the box sides of :data:`PYRAMID_SIZES` up to ``max_size``.
+def _pyramid(d2: np.ndarray, sizes, cap2: int) -> tuple[np.ndarray, np.ndarray]:
+    """Box-min pyramid of ``d2`` holding (at least) the box sides ``sizes``.
 
     ``E[j][y, x]`` = min of ``d2`` over ``[y, y + s_j) x [x, x + s_j)`` (outside the array:
     ``cap2``). A side ``a + b`` (``b <= a``) is the min of four side-``a`` boxes shifted by
-    ``{0, b}^2``, one pass per size.
+    ``{0, b}^2``: one pass per size; the powers of two up to the largest size are built as
+    stepping stones.
 
-    Returns ``(E, sizes)``.
+    Returns ``(E, sizes)`` with the sizes actually held, ascending.
     """
-    sizes = [sz for sz in PYRAMID_SIZES if sz <= max(1, max_size)]
-    if sizes[-1] < max_size and max_size <= PYRAMID_SIZES[-1]:
-        sizes.append(next(sz for sz in PYRAMID_SIZES if sz >= max_size))
-    E = np.empty((len(sizes),) + d2.shape, d2.dtype)
+    need = sorted({int(z) for z in np.atleast_1d(sizes)} | {1})
+    allz = sorted(set(need) | {1 << i for i in range(int(need[-1]).bit_length()) if 1 << i <= need[-1]})
+    E = np.empty((len(allz),) + d2.shape, d2.dtype)
     E[0] = d2
-    for j in range(1, len(sizes)):
-        n = sizes[j]
-        a = max(i for i in range(j) if 2 * sizes[i] >= n)  # the largest smaller box to build from
-        _box_min_level(E[a], n - sizes[a], d2.dtype.type(cap2), E[j])
-    return E, np.asarray(sizes, np.int64)
+    for j in range(1, len(allz)):
+        n = allz[j]
+        a = max(i for i in range(j) if 2 * allz[i] >= n)  # the largest smaller box to build from
+        _box_min_level(E[a], n - allz[a], d2.dtype.type(cap2), E[j])
+    return E, np.asarray(allz, np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -827,14 +824,24 @@ class _PointSets:
 
     @staticmethod
     def build(sets) -> "_PointSets":
-        """From ``[(x, y, w, look, side), ...]``."""
+        """From ``[(x, y, w, look, side), ...]``; ``x = None`` reuses set 0's points."""
         PX, PY, PW, SP, sp0, nst, xmin, look, side = [], [], [], [], [], [], [], [], []
         base, spbase = 0, 0
         for x, y, w, lk, sd in sets:
+            if x is None:  # the same points as set 0, another box
+                sp0.append(sp0[0])
+                nst.append(nst[0])
+                xmin.append(xmin[0])
+                look.append(lk)
+                side.append(sd)
+                continue
             x, y, w = (np.asarray(a, np.int64) for a in (x, y, w))
             x0 = int(x.min()) if len(x) else 0
+            y0 = int(y.min()) if len(y) else 0
             strip = (x - x0) // STRIP_PX
-            order = np.lexsort((x, y, strip))
+            wx = int(x.max() - x0 + 1) if len(x) else 1
+            hy = int(y.max() - y0 + 1) if len(y) else 1
+            order = np.argsort((strip * hy + (y - y0)) * wx + (x - x0), kind="stable")
             x, y, w, strip = x[order], y[order], w[order], strip[order]
             ns = int(strip[-1]) + 1 if len(x) else 1
             ptr = base + np.searchsorted(strip, np.arange(ns + 1))
@@ -850,7 +857,8 @@ class _PointSets:
             base += len(x)
             spbase += ns + 1
         PW_ = np.concatenate(PW)
-        return _PointSets(np.concatenate(PX), np.concatenate(PY), PW_,
+        return _PointSets(np.concatenate(PX).astype(np.int32), np.concatenate(PY).astype(np.int32),
+                          PW_.astype(np.int32),
                           np.concatenate([[0], np.cumsum(PW_)]).astype(np.int64),
                           np.concatenate(SP).astype(np.int64), np.asarray(sp0, np.int64),
                           np.asarray(nst, np.int64), np.asarray(xmin, np.int64),
@@ -1037,6 +1045,43 @@ def _bnb_kernel(E, levels, PX, PY, PW, PWC, SP, sp0, nstrips, xmin, look, side, 
         evals += 1
         if a < inc or (a == inc and b < inc_t):
             inc, inc_t, inc_u, inc_v = a, b, seeds_u[j], seeds_v[j]
+    # Greedy dive: from the root, always into the child with the best bound, down to a leaf.
+    # Its exact score is a good incumbent early, so the early exits of the best-first search below
+    # fire from its first cells instead of only once it has descended on its own.
+    du_, dv_ = umin, vmin
+    dl = levels
+    while dl > 0 and evals + 4 <= max_evals:
+        half = (1 << dl) >> 1
+        best_a = np.int64(-1)
+        best_b = np.int64(0)
+        bu, bv = du_, dv_
+        for q in range(4):
+            cu = du_ + (q & 1) * half
+            cv = dv_ + (q >> 1) * half
+            if cu >= u_end or cv >= v_end:
+                continue
+            if use_disc:
+                cu1 = min(cu + half, u_end) - 1
+                cv1 = min(cv + half, v_end) - 1
+                dx = max(cu - gu, 0.0, gu - cu1)
+                dy = max(cv - gv, 0.0, gv - cv1)
+                if dx * dx + dy * dy > r2:
+                    continue
+            if dl - 1 > top_eval:
+                a, b = 0, 0
+            else:
+                a, b = _score_set(E, look[dl - 1], side[dl - 1], PX, PY, PW, PWC, SP, sp0[dl - 1],
+                                  nstrips[dl - 1], xmin[dl - 1], n, cu, cv, pad, cap2, k, cap2,
+                                  hist, lo, hi)
+                evals += 1
+            if best_a < 0 or a < best_a or (a == best_a and b < best_b):
+                best_a, best_b, bu, bv = a, b, cu, cv
+        if best_a < 0:
+            break
+        du_, dv_ = bu, bv
+        dl -= 1
+        if dl == 0 and (best_a < inc or (best_a == inc and best_b < inc_t)):
+            inc, inc_t, inc_u, inc_v = best_a, best_b, bu, bv
     t2 = _thr2_nb(inc, margin, cap2)
 
     cap = 1024
@@ -1160,6 +1205,15 @@ def _bnb_kernel(E, levels, PX, PY, PW, PWC, SP, sp0, nstrips, xmin, look, side, 
     return cands[:nc].copy(), evals, exact, per_level
 
 
+def _level_boxes(levels: int, group_from: int) -> list[int]:
+    """Box side each cell level 0..levels is bounded with (see :func:`_level_sets`)."""
+    out = []
+    for lev in range(levels + 1):
+        bl = lev - 1 if lev >= max(2, group_from) else 0
+        out.append((1 << lev) + (1 << bl) - 1 if bl else 1 << lev)
+    return out
+
+
 def _level_sets(s: np.ndarray, levels: int, group_from: int, sizes: np.ndarray) -> _PointSets:
     """The point set each cell level l = 0..levels is scored with.
 
@@ -1167,17 +1221,17 @@ def _level_sets(s: np.ndarray, levels: int, group_from: int, sizes: np.ndarray) 
     ``2^l`` (the tightest bound). From ``group_from`` up, where the bound prunes little and a full
     pass over the samples is the cost, samples are grouped in aligned blocks of side
     ``2^(l-1)``, each looked up once (weighted by its count) in the box-min of side
-    ``1.5 * 2^l >= 2^l + 2^(l-1) - 1``: still a valid bound, at 2^(l-1) times fewer lookups.
+    ``2^l + 2^(l-1) - 1``: still a valid bound, at 2^(l-1) times fewer lookups.
     """
     index = {int(sz): j for j, sz in enumerate(sizes)}
     ones = np.ones(len(s), np.int64)
     sets = [(s[:, 0], s[:, 1], ones, 0, 1)]
-    for lev in range(1, levels + 1):
+    for lev, sz in enumerate(_level_boxes(levels, group_from)):
+        if lev == 0:
+            continue
         bl = lev - 1 if lev >= max(2, group_from) else 0
-        need = (1 << lev) + (1 << bl) - 1 if bl else 1 << lev
-        sz = next(int(z) for z in sizes if z >= need)
         if bl == 0:
-            sets.append((s[:, 0], s[:, 1], ones, index[sz], sz))
+            sets.append((None, None, None, index[sz], sz))  # the samples themselves (set 0)
             continue
         b = (s >> bl) << bl  # floor to the block corner (arithmetic shift: also for negatives)
         lo = b.min(axis=0)
@@ -1248,8 +1302,8 @@ def search_bnb(
         raise ParameterError(f"k must be in 1..{len(s)}, got {k}")
     levels = _levels_for(win)
     top = min(levels, _top_level(df.cap))  # highest scored cell level
-    need = (1 << top) + (1 << (top - 1)) if top >= max(2, group_from) else 1 << top
-    if pyramid is not None and pyramid[1][-1] >= need:
+    need = _level_boxes(top, group_from)
+    if pyramid is not None and all(int(z) in set(pyramid[1].tolist()) for z in need):
         E, sizes = pyramid
     else:
         E, sizes = _pyramid(df.d2, need, df.cap2)
@@ -1417,28 +1471,65 @@ def cursory_offsets(
 # 4. Sub-pixel refinement
 # =============================================================================================
 
-def _bilinear_values(df: DistanceField, pts: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """(M, N) capped bilinear DT at ``pts + offset`` for each offset (cap outside the array)."""
-    hp, wp = df.d.shape
-    x = pts[None, :, 0] + offsets[:, None, 0] + df.pad
-    y = pts[None, :, 1] + offsets[:, None, 1] + df.pad
-    x0, y0 = np.floor(x), np.floor(y)
-    fx, fy = (x - x0).astype(np.float32), (y - y0).astype(np.float32)
-    x0, y0 = x0.astype(np.int64), y0.astype(np.int64)
-    out = np.zeros(x.shape, np.float32)
-    for dx, dy, w in ((0, 0, (1 - fx) * (1 - fy)), (1, 0, fx * (1 - fy)),
-                      (0, 1, (1 - fx) * fy), (1, 1, fx * fy)):
-        xi, yi = x0 + dx, y0 + dy
-        inb = (xi >= 0) & (xi < wp) & (yi >= 0) & (yi < hp)
-        v = np.where(inb, df.d[np.clip(yi, 0, hp - 1), np.clip(xi, 0, wp - 1)], np.float32(df.cap))
-        out += w * v
-    return out
+@numba.njit(cache=True, nogil=True)
+def _surrogate_kernel(d, cap, px, py, ou, ov, kk, mean, kth):
+    """Trimmed mean of the kk smallest and the kk-th smallest bilinear DT value, per offset."""
+    hp, wp = d.shape
+    vals = np.empty(px.shape[0], np.float64)
+    for j in range(ou.shape[0]):
+        for i in range(px.shape[0]):
+            x = px[i] + ou[j]
+            y = py[i] + ov[j]
+            x0 = int(np.floor(x))
+            y0 = int(np.floor(y))
+            fx = x - x0
+            fy = y - y0
+            acc = 0.0
+            for dy in range(2):
+                for dx in range(2):
+                    xi = x0 + dx
+                    yi = y0 + dy
+                    w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy)
+                    if xi >= 0 and yi >= 0 and xi < wp and yi < hp:
+                        acc += w * d[yi, xi]
+                    else:
+                        acc += w * cap
+            vals[i] = acc
+        part = np.partition(vals, kk - 1)
+        mean[j] = part[:kk].mean()
+        kth[j] = part[kk - 1]
 
 
 def _surrogate(df, pts, offsets, kk):
-    vals = _bilinear_values(df, pts, offsets)
-    part = np.partition(vals, kk - 1, axis=1)[:, :kk]
-    return part.mean(axis=1), part.max(axis=1)
+    """Trimmed mean and kk-th smallest of the capped bilinear DT at ``pts + offset``."""
+    offsets = np.asarray(offsets, float).reshape(-1, 2)
+    mean = np.empty(len(offsets))
+    kth = np.empty(len(offsets))
+    _surrogate_kernel(df.d, float(df.cap), pts[:, 0] + df.pad, pts[:, 1] + df.pad,
+                      offsets[:, 0].copy(), offsets[:, 1].copy(), int(kk), mean, kth)
+    return mean, kth
+
+
+def _surrogate_reference(df, pts, offsets, kk):
+    """Plain numpy twin of :func:`_surrogate` (for tests)."""
+    hp, wp = df.d.shape
+    out_m, out_k = [], []
+    for ou, ov in np.asarray(offsets, float).reshape(-1, 2):
+        x, y = pts[:, 0] + ou + df.pad, pts[:, 1] + ov + df.pad
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = x - x0, y - y0
+        acc = np.zeros(len(pts))
+        for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+            xi, yi = x0 + dx, y0 + dy
+            w = (fx if dx else 1 - fx) * (fy if dy else 1 - fy)
+            inb = (xi >= 0) & (yi >= 0) & (xi < wp) & (yi < hp)
+            v = np.full(len(pts), float(df.cap))
+            v[inb] = df.d[yi[inb], xi[inb]]
+            acc += w * v
+        part = np.sort(acc)[:kk]
+        out_m.append(part.mean())
+        out_k.append(part[-1])
+    return np.array(out_m), np.array(out_k)
 
 
 def refine_subpixel(
@@ -1448,8 +1539,8 @@ def refine_subpixel(
 
     The surrogate is the trimmed mean (the ``kk`` smallest) of bilinearly interpolated DT values
     of the sub-pixel samples ``pts``; it is evaluated on a 5 x 5 grid at 0.5 px around ``center``,
-    fitted by a quadratic whose minimum (clamped to the grid) is the first estimate, then once more
-    on a 0.25 px grid around it.
+    fitted by a quadratic whose minimum (kept on the grid) is the first estimate, then once more
+    on a 3 x 3 grid at 0.25 px around it.
 
     Returns
     -------
@@ -1457,11 +1548,11 @@ def refine_subpixel(
         ``distance_px`` is the kk-th smallest bilinear DT value at the refined offset.
     """
     cu, cv = float(center[0]), float(center[1])
-    g = np.arange(-2, 3, dtype=float)
-    gx, gy = np.meshgrid(g, g)
-    gx, gy = gx.ravel(), gy.ravel()
-    A = np.column_stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy])
-    for step in (0.5, 0.25):
+    for step, half in ((0.5, 2), (0.25, 1)):
+        g = np.arange(-half, half + 1, dtype=float)
+        gx, gy = np.meshgrid(g, g)
+        gx, gy = gx.ravel(), gy.ravel()
+        A = np.column_stack([np.ones_like(gx), gx, gy, gx * gx, gx * gy, gy * gy])
         offs = np.column_stack([cu + step * gx, cv + step * gy])
         f, _ = _surrogate(df, pts, offs, kk)
         coef, *_ = np.linalg.lstsq(A, f.astype(np.float64), rcond=None)
@@ -1471,7 +1562,7 @@ def refine_subpixel(
         dx, dy = gx[best], gy[best]
         if np.linalg.det(H) > 1e-12 and H[0, 0] > 0:
             sol = -np.linalg.solve(H, [b, c])
-            if np.all(np.abs(sol) <= 2.0):
+            if np.all(np.abs(sol) <= half):
                 dx, dy = sol
         cu, cv = cu + step * dx, cv + step * dy
     _, kth = _surrogate(df, pts, np.array([[cu, cv]]), kk)

@@ -91,7 +91,7 @@ def test_distance_field_is_exact_squared_edt_on_the_padded_tile():
 def test_box_min_pyramid_matches_brute_force():
     rng = np.random.default_rng(12)
     d2 = rng.integers(0, 50, (23, 31)).astype(np.uint8)
-    E, sizes = M._pyramid(d2, 16, 49)
+    E, sizes = M._pyramid(d2, [3, 6, 12, 16], 49)
     assert list(sizes) == [1, 2, 3, 4, 6, 8, 12, 16]
     big = np.full((23 + 16, 31 + 16), 49, np.uint8)
     big[:23, :31] = d2
@@ -170,8 +170,8 @@ def test_branch_and_bound_work_bound_reports_inexact():
     df = M.distance_field(mask, 10.0)
     win = M.search_window(samples, mask.shape, guess=None, radius=None)
     k = int(0.75 * len(samples))
-    got, evals, exact = M.search_bnb(df, samples, win, k, max_evaluations=5)
-    assert not exact and evals <= 5 + 1 and len(got) >= 1
+    got, evals, exact = M.search_bnb(df, samples, win, k, max_evaluations=30)
+    assert not exact and evals <= 30 and len(got) >= 1
 
 
 # ---------------------------------------------------------------------------------------------
@@ -376,3 +376,14 @@ def test_params_are_declared_and_prefixed():
     assert p.match_rank_fraction == 0.8
     with pytest.raises(ParameterError):
         parse_params(M.MATCH_PARAM_CLASSES, {"match_rank_fraction": 1.5})
+
+
+def test_surrogate_kernel_equals_reference():
+    rng = np.random.default_rng(28)
+    df = M.distance_field(rng.random((50, 70)) < 0.03, 7.0)
+    pts = rng.uniform(-20, 90, (300, 2))
+    offs = rng.uniform(-10, 10, (7, 2))
+    m, k = M._surrogate(df, pts, offs, 200)
+    rm, rk = M._surrogate_reference(df, pts, offs, 200)
+    np.testing.assert_allclose(m, rm, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(k, rk, rtol=1e-5, atol=1e-5)
