@@ -130,8 +130,9 @@ class MatchParams:
     match_cursory_peaks: int = param(
         5, "cursory: number of histogram peaks used as seeds", ge=1, le=64)
     match_basin_radius_px: float = param(
-        4.0, "offsets within this distance of a reported candidate belong to its basin; the "
-        "runner-up is the best offset outside it, px", gt=0.0, le=256.0)
+        8.0, "offsets within this distance of a reported candidate belong to its basin; the "
+        "runner-up is the best offset outside it, px (smaller radii mostly find the slope of an "
+        "elongated optimum's own basin)", gt=0.0, le=256.0)
     match_confidence_margin_px: float = param(
         2.0, "confidence = (runner-up - optimum) / this margin, clipped to 0..1, times the "
         "match quality 1 - optimum / match_max_distance_px, px", gt=0.0, le=50.0)
@@ -1260,7 +1261,7 @@ def search_bnb(
     *,
     seeds: np.ndarray | None = None,
     margin: float = 2.0,
-    basin_radius: float = 4.0,
+    basin_radius: float = 8.0,
     max_candidates: int = 3,
     max_evaluations: int = 2_000_000,
     pyramid: tuple[np.ndarray, np.ndarray] | None = None,
@@ -1335,7 +1336,7 @@ def search_exhaustive(
     k: int,
     *,
     margin: float = 2.0,
-    basin_radius: float = 4.0,
+    basin_radius: float = 8.0,
     max_candidates: int = 3,
 ):
     """Plain reference of :func:`search_bnb`: score every offset (numpy), same total order.
