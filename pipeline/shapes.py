@@ -112,6 +112,9 @@ _MAX_COORD = 1e7
 #: (each edge pixel supports one line); for pathological overlapping input the queries beyond it
 #: get no candidates (a complemented side is then simply not absorbed).
 _MAX_GRID_PAIRS = 4_000_000
+#: Work bound of the conflict rules (pairs of parallelograms with overlapping x-extents). Beyond
+#: it only the most believed candidates enter conflict resolution (pathological clutter only).
+_MAX_CONFLICT_PAIRS = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -958,6 +961,35 @@ def _bbox_pairs(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return i[ok], j[ok]
 
 
+def _bbox_pair_count(V: np.ndarray) -> int:
+    """Number of pairs :func:`_bbox_pairs` would examine (x-overlaps), without listing them."""
+    if len(V) < 2:
+        return 0
+    lo = np.sort(V[:, :, 0].min(axis=1))
+    hi = V[:, :, 0].max(axis=1)[np.argsort(V[:, :, 0].min(axis=1), kind="stable")]
+    end = np.searchsorted(lo, hi, "right")
+    return int(np.maximum(end - np.arange(len(lo)) - 1, 0).sum())
+
+
+def _within_pair_budget(V: np.ndarray, bel: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """Guard for pathological clutter: keep the most believed candidates whose overlap pairs fit
+    in ``_MAX_CONFLICT_PAIRS`` (real tiles never come near it)."""
+    idx = np.flatnonzero(alive)
+    if _bbox_pair_count(V[idx]) <= _MAX_CONFLICT_PAIRS:
+        return alive
+    idx = idx[np.argsort(-bel[idx], kind="stable")]
+    lo, hi = 1, len(idx)  # the pair count grows with the number kept: bisect
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if _bbox_pair_count(V[idx[:mid]]) <= _MAX_CONFLICT_PAIRS:
+            lo = mid
+        else:
+            hi = mid - 1
+    out = np.zeros_like(alive)
+    out[idx[:lo]] = True
+    return out
+
+
 def _outer_contour(V, area, bel, lines, prm: ShapeParams) -> np.ndarray:
     """Outer contour rule: True for parallelograms inside a larger one they share a line with."""
     P = len(area)
@@ -1102,6 +1134,7 @@ def organise(
     alive = convex & inside(V).all(axis=1) & (area > 0)
 
     # Conflict rules on parallelograms: outer contour, then higher belief.
+    alive = _within_pair_budget(V, bel, alive)
     alive &= ~_outer_contour(V, area, bel, np.where(alive[:, None], lines4, -1), params)
     keep = _higher_belief(V, area, bel, comp, alive, params) if alive.any() else alive
     k = np.flatnonzero(keep)

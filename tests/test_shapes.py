@@ -1,0 +1,462 @@
+"""Tests of pipeline.shapes: corners, U-shapes, parallelograms and the conflict rules (paper II.C).
+
+Inputs are plain arrays of segments (known geometry) wrapped in a SimpleNamespace, so the tests do
+not depend on the line extractor.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import fields, replace
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+
+from pipeline.camera import SimpleCamera
+from pipeline.errors import InputError, ParameterError
+from pipeline.params import parse_params
+from pipeline.shapes import (
+    SHAPE_PARAM_CLASSES,
+    ShapeParams,
+    _greedy_keep_nb,
+    _greedy_keep_py,
+    _quad_inter_py,
+    organise,
+    part_sides,
+    quad_intersection_areas,
+)
+
+P0 = ShapeParams()
+
+
+def segs(*rows) -> SimpleNamespace:
+    a = np.array(rows, float).reshape(-1, 4)
+    return SimpleNamespace(p1=a[:, :2].copy(), p2=a[:, 2:].copy())
+
+
+def join(*parts: SimpleNamespace) -> SimpleNamespace:
+    return SimpleNamespace(p1=np.concatenate([p.p1 for p in parts]),
+                           p2=np.concatenate([p.p2 for p in parts]))
+
+
+def polygon_lines(v, shrink: float = 0.0) -> SimpleNamespace:
+    """The sides of polygon v as segments, each shortened by ``shrink`` px at both ends."""
+    v = np.asarray(v, float)
+    rows = []
+    for i in range(len(v)):
+        a, b = v[i], v[(i + 1) % len(v)]
+        u = (b - a) / np.linalg.norm(b - a)
+        rows.append((*(a + shrink * u), *(b - shrink * u)))
+    return segs(*rows)
+
+
+def shoelace(v) -> float:
+    v = np.asarray(v, float)
+    return 0.5 * float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
+
+
+def same_quad(a, b, tol=1e-6) -> bool:
+    """Same vertices in the same cyclic order (any start)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return any(np.allclose(np.roll(a, k, axis=0), b, atol=tol) for k in range(4))
+
+
+def iou(a, b) -> float:
+    inter, _ = cv2.intersectConvexConvex(np.float32(a), np.float32(b))
+    return inter / (abs(shoelace(a)) + abs(shoelace(b)) - inter)
+
+
+def dist_to_line(p, lines, i) -> float:
+    a, b = lines.p1[i], lines.p2[i]
+    d = (b - a) / np.linalg.norm(b - a)
+    w = np.asarray(p, float) - a
+    return abs(w[0] * d[1] - w[1] * d[0])
+
+
+def check_side_convention(P, lines, k):
+    """Clockwise in the image, and side j (vertex j -> j+1) lies on line lines[k][j]."""
+    v = P.vertices[k]
+    assert shoelace(v) > 0
+    for j, lid in enumerate(P.lines[k]):
+        mid = 0.5 * (v[j] + v[(j + 1) % 4])
+        assert dist_to_line(mid, lines, lid) < 1e-6
+
+
+RECT = np.array([[20, 30], [140, 30], [140, 110], [20, 110]], float)
+
+
+# ---------------------------------------------------------------------------------------------
+# Parts and corners
+# ---------------------------------------------------------------------------------------------
+
+
+def test_part_sides_follow_the_paper_definition():
+    # steep line (|dx| < |dy|): left / right by x; flat line: above / below by y
+    p1 = np.array([[0, 0], [0, 0], [10, 0], [10, 0]], float)
+    p2 = np.array([[1, 10], [1, 10], [0, 1], [0, 1]], float)
+    pts = np.array([[5, 5], [-5, 5], [5, 10], [5, -10]], float)
+    np.testing.assert_array_equal(part_sides(p1, p2, pts), [1, -1, 1, -1])
+
+
+def test_corner_belief_numbers():
+    lines = segs((0, 0, 100, 0), (104, 5, 104, 80))
+    c = organise(lines).corners
+    assert len(c) == 1
+    np.testing.assert_allclose(c.vertex[0], [104, 0], atol=1e-9)
+    np.testing.assert_array_equal(c.lines[0], [0, 1])
+    # gaps 4 and 5 px against min(extent, corner_gap_px = 32): min(1 - 4/32, 1 - 5/32)
+    assert c.belief[0] == pytest.approx(1 - 5 / 32, abs=1e-6)
+    # with a huge absolute gap scale the paper's relative belief remains: 1 - 5 / 80
+    c = organise(lines, replace(P0, corner_gap_px=200.0)).corners
+    assert c.belief[0] == pytest.approx(1 - 5 / 80, abs=1e-6)
+
+
+def test_corner_min_side_and_angle_and_threshold():
+    short = segs((0, 0, 100, 0), (100, 2, 100, 20))  # reaches 20 px from the vertex
+    assert len(organise(short).corners) == 0  # lenTh = 20 needs more than 20
+    assert len(organise(short, replace(P0, corner_min_side_px=10.0)).corners) == 1
+    a = math.radians(15)
+    narrow = segs((0, 0, 100, 0), (100, 0, 100 - 80 * math.cos(a), 80 * math.sin(a)))
+    assert len(organise(narrow).corners) == 0  # 15 degrees < corner_min_angle_deg
+    assert len(organise(narrow, replace(P0, corner_min_angle_deg=10.0)).corners) == 1
+    gappy = segs((0, 0, 100, 0), (120, 0, 120, 80))  # 20 px gap: belief 1 - 20/32 = 0.375
+    assert len(organise(gappy).corners) == 0
+    c = organise(gappy, replace(P0, corner_belief_min=0.3)).corners
+    assert c.belief[0] == pytest.approx(1 - 20 / 32, abs=1e-6)
+
+
+def test_crossing_lines_are_not_corners_but_t_junctions_can_be():
+    cross = segs((0, 50, 100, 50), (50, 0, 50, 100))
+    assert len(organise(cross).corners) == 0
+    tee = segs((0, 50, 100, 50), (50, 52, 50, 120))  # stem ends 2 px short of the long line
+    assert len(organise(tee).corners) == 0  # the paper's corners need an end at the vertex
+    c = organise(tee, replace(P0, corner_t_belief=0.8)).corners
+    assert len(c) == 1 and c.belief[0] == pytest.approx(0.8, abs=1e-6)
+    np.testing.assert_allclose(c.vertex[0], [50, 50], atol=1e-9)
+
+
+def test_block_off_rule():
+    a = (0, 0, 100, 0)
+    b = (103, 0, 103, 80)   # corner with a, 3 px beyond a's end
+    c = (110, 0, 110, 80)   # corner with a, 10 px beyond: belief 1 - 10/32 > 0.5
+    without = organise(segs(a, c)).corners
+    assert [tuple(x) for x in without.lines] == [(0, 1)]
+    with_b = organise(segs(a, c, b)).corners
+    pairs = {tuple(x) for x in with_b.lines}
+    assert (0, 2) in pairs and (0, 1) not in pairs  # b blocks a and c
+    # a line beyond c does not block c
+    d = (125, 0, 125, 80)
+    pairs = {tuple(x) for x in organise(segs(a, c, d)).corners.lines}
+    assert (0, 1) in pairs
+
+
+# ---------------------------------------------------------------------------------------------
+# Parallelograms
+# ---------------------------------------------------------------------------------------------
+
+
+def test_rectangle_gives_one_parallelogram_and_its_four_corners():
+    lines = polygon_lines(RECT)
+    # shuffle the order and flip two segments' directions
+    order = [2, 0, 3, 1]
+    lines = SimpleNamespace(p1=lines.p1[order].copy(), p2=lines.p2[order].copy())
+    lines.p1[[0, 3]], lines.p2[[0, 3]] = lines.p2[[0, 3]].copy(), lines.p1[[0, 3]].copy()
+    sh = organise(lines, image_shape=(200, 200))
+    P = sh.parallelograms
+    assert len(P) == 1 and not P.complemented[0] and not P.absorbed[0]
+    assert P.belief[0] == pytest.approx(1.0, abs=1e-5)
+    assert sorted(P.lines[0]) == [0, 1, 2, 3]
+    np.testing.assert_allclose(P.vertices[0], RECT, atol=1e-9)  # clockwise from the top-left
+    check_side_convention(P, lines, 0)
+    c = sh.corners
+    assert len(c) == 4 and np.all(c.belief > 0.999)
+    got = sorted(map(tuple, np.round(c.vertex, 6)))
+    assert got == sorted(map(tuple, RECT))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_rotated_parallelograms_with_gaps(seed):
+    rng = np.random.default_rng(seed)
+    o = rng.uniform(150, 250, 2)
+    th = rng.uniform(0, 2 * math.pi)
+    alpha = math.radians(rng.uniform(55, 85))  # a non-right interior angle
+    e1 = rng.uniform(80, 140) * np.array([math.cos(th), math.sin(th)])
+    e2 = rng.uniform(60, 100) * np.array([math.cos(th + alpha), math.sin(th + alpha)])
+    v = np.array([o, o + e1, o + e1 + e2, o + e2])
+    if shoelace(v) < 0:
+        v = v[::-1]
+    lines = polygon_lines(v, shrink=3.0)  # every corner has a 3 px gap on both lines
+    P = organise(lines).parallelograms
+    assert len(P) == 1 and not P.complemented[0]
+    assert same_quad(P.vertices[0], v, tol=1e-6)
+    assert P.belief[0] == pytest.approx(1 - 3 / 32, abs=1e-5)
+    check_side_convention(P, lines, 0)
+
+
+def test_u_shape_is_complemented_at_the_arm_ends():
+    left, base, right = (20, 110, 20, 30), (20, 30, 140, 30), (140, 30, 140, 110)
+    lines = segs(left, base, right)
+    P = organise(lines).parallelograms
+    assert len(P) == 1 and P.complemented[0] and not P.absorbed[0]
+    assert len(P.lines[0]) == 3 and P.lines[0][1] == 1  # arm, base, arm
+    assert P.belief[0] == pytest.approx(1.0, abs=1e-6)
+    assert same_quad(P.vertices[0], RECT)
+    check_side_convention(P, lines, 0)
+    # the synthetic side (vertex 3 -> 0) closes the arms' ends, at y = 110
+    np.testing.assert_allclose(P.vertices[0][[3, 0], 1], [110, 110], atol=1e-9)
+
+
+def test_unequal_arms_complement_at_the_longer_arm():
+    lines = segs((20, 110, 20, 30), (20, 30, 140, 30), (140, 30, 140, 90))
+    P = organise(lines).parallelograms
+    assert len(P) == 1 and P.complemented[0]
+    assert same_quad(P.vertices[0], RECT)
+    # belief 1 - weight * (1 - 60 / 80) with complement_agreement_weight = 0.25
+    assert P.belief[0] == pytest.approx(1 - 0.25 * (1 - 60 / 80), abs=1e-6)
+    # complementation can be switched off
+    assert len(organise(lines, replace(P0, complement_belief_min=1.0)).parallelograms) == 0
+
+
+def test_neighbour_absorb_replaces_the_complemented_side():
+    u = segs((20, 20, 20, 120), (20, 20, 160, 20), (160, 20, 160, 120))
+    e = segs((60, 123, 120, 123))  # 3 px beyond the arm ends, too far from them for corners
+    lines = join(u, e)
+    sh = organise(lines)
+    assert len(sh.corners) == 2  # only the U's corners
+    P = sh.parallelograms
+    assert len(P) == 1 and P.complemented[0] and P.absorbed[0]
+    assert len(P.lines[0]) == 4 and P.lines[0][3] == 3  # the absorbing line is the last side
+    expect = np.array([[20, 20], [160, 20], [160, 123], [20, 123]], float)
+    assert same_quad(P.vertices[0], expect, tol=1e-6)
+    check_side_convention(P, lines, 0)
+    # a line too far away (10 px > absorb_distance_px) is not absorbed
+    far = join(u, segs((60, 130, 120, 130)))
+    P = organise(far).parallelograms
+    assert len(P) == 1 and not P.absorbed[0] and len(P.lines[0]) == 3
+
+
+def test_outer_contour_rule_deletes_the_inner_parallelogram():
+    T, R, B, Lf = (20, 20, 220, 20), (220, 20, 220, 140), (220, 140, 20, 140), (20, 140, 20, 20)
+    R1, M, L1 = (220, 20, 220, 70), (220, 70, 20, 70), (20, 70, 20, 20)
+    lines = segs(T, R, B, Lf, R1, M, L1)
+    # the higher-belief rule off (IoU of inner and outer is 0.42 anyway), so only the outer
+    # contour rule can remove the inner one
+    p = replace(P0, overlap_iou_max=1.0)
+    P = organise(lines, p).parallelograms
+    assert len(P) == 1 and not P.complemented[0]
+    assert sorted(P.lines[0]) == [0, 1, 2, 3]
+    # a nested rectangle sharing no line (a roof-top structure) is kept
+    inner = polygon_lines([[80, 60], [160, 60], [160, 110], [80, 110]])
+    P = organise(join(segs(T, R, B, Lf), inner), p).parallelograms
+    assert len(P) == 2
+
+
+def test_higher_belief_rule_keeps_the_better_of_overlapping_parallelograms():
+    A = np.array([[20, 20], [140, 20], [140, 100], [20, 100]], float)
+    Bq = A + [10, 8]
+    lines = join(polygon_lines(A), polygon_lines(Bq, shrink=6.0))
+    assert iou(A, Bq) > 0.6
+    P = organise(lines).parallelograms
+    assert len(P) == 1
+    assert same_quad(P.vertices[0], A) and P.belief[0] == pytest.approx(1.0, abs=1e-5)
+    # without the conflict both are there, B with its lower belief
+    P = organise(lines, replace(P0, overlap_iou_max=1.0)).parallelograms
+    found = [k for k in range(len(P)) if same_quad(P.vertices[k], Bq, 1e-6)]
+    assert len(found) == 1 and P.belief[found[0]] == pytest.approx(1 - 6 / 32, abs=1e-5)
+
+
+def test_duplicated_lines_give_one_parallelogram():
+    r = polygon_lines(RECT)
+    P = organise(join(r, r)).parallelograms
+    assert len(P) == 1 and same_quad(P.vertices[0], RECT)
+
+
+def test_oblique_box_gives_roof_and_two_facades():
+    cam = SimpleCamera(focal_px=9657.0, center=(0.0, 0.0, 1931.4), u0=-3000.0, v0=-1500.0)
+    # A 40 m x 30 m x 30 m box about 3000 px east and 2000 px south of the nadir.
+    x0, x1, y0, y1, h = 620.0, 660.0, -420.0, -390.0, 30.0
+    foot = np.array([[x0, y1], [x1, y1], [x1, y0], [x0, y0]])  # NW, NE, SE, SW
+    low, _ = cam.project(np.c_[foot, np.zeros(4)])
+    top, _ = cam.project(np.c_[foot, np.full(4, h)])
+    # Nadir to the north-west: the west and north walls face it and show.
+    # West wall: SW-NW; north wall: NW-NE (indices into foot).
+    roof = top
+    west = np.array([top[3], top[0], low[0], low[3]])
+    north = np.array([top[0], top[1], low[1], low[0]])
+    rows = [(*top[i], *top[(i + 1) % 4]) for i in range(4)]          # roof outline
+    rows += [(*low[3], *low[0]), (*low[0], *low[1])]                  # footprint edges
+    rows += [(*low[i], *top[i]) for i in (3, 0, 1)]                   # vertical edges
+    lines = segs(*rows)
+    sh = organise(lines, image_shape=(1024, 1024))
+    P = sh.parallelograms
+    assert len(P) == 3 and not P.complemented.any()
+    for truth in (roof, west, north):
+        assert max(iou(P.vertices[k], truth) for k in range(3)) > 0.99
+    for k in range(3):
+        check_side_convention(P, lines, k)
+    # roof and facades share roof edges (on opposite sides), none was deleted as a conflict
+    shared = set(P.lines[0]) & set(P.lines[1]) | set(P.lines[0]) & set(P.lines[2])
+    assert shared
+
+
+def test_image_shape_drops_shapes_outside_the_image():
+    lines = polygon_lines(RECT + [150, 0])  # x up to 290
+    assert len(organise(lines, image_shape=(200, 400)).parallelograms) == 1
+    assert len(organise(lines, image_shape=(200, 200)).parallelograms) == 0
+    with pytest.raises(InputError):
+        organise(lines, image_shape=(0, 10))
+
+
+def test_permutation_invariance():
+    rng = np.random.default_rng(3)
+    base = join(polygon_lines(RECT), polygon_lines(RECT + [200, 40], shrink=2.0),
+                segs((20, 300, 20, 200), (20, 200, 160, 200), (160, 200, 160, 300)))
+    perm = rng.permutation(len(base.p1))
+    shuffled = SimpleNamespace(p1=base.p1[perm], p2=base.p2[perm])
+    a = organise(base).parallelograms
+    b = organise(shuffled).parallelograms
+    assert len(a) == len(b) == 3
+    key = lambda P, ids: sorted((round(float(P.belief[k]), 5), tuple(sorted(ids[i] for i in P.lines[k])))  # noqa: E731
+                                for k in range(len(P)))
+    assert key(a, np.arange(len(perm))) == key(b, perm)
+
+
+# ---------------------------------------------------------------------------------------------
+# Noise, scaling, inputs
+# ---------------------------------------------------------------------------------------------
+
+
+def random_segments(rng, n, size, lmin=10.0, lmax=120.0) -> SimpleNamespace:
+    c = rng.uniform(0, size, (n, 2))
+    a = rng.uniform(0, math.pi, n)
+    ln = rng.uniform(lmin, lmax, n)
+    d = np.column_stack([np.cos(a), np.sin(a)]) * ln[:, None] / 2
+    return SimpleNamespace(p1=c - d, p2=c + d)
+
+
+def test_noise_lines_do_not_create_parallelograms():
+    found = 0
+    for seed in range(10):
+        sh = organise(random_segments(np.random.default_rng(seed), 100, 1024), image_shape=(1024, 1024))
+        found += len(sh.parallelograms)
+    assert found == 0
+    # and a rectangle among noise is found with its own lines
+    rng = np.random.default_rng(11)
+    noise = random_segments(rng, 100, 1024, lmax=60)
+    lines = join(polygon_lines(RECT + [400, 400], shrink=2.0), noise)
+    P = organise(lines).parallelograms
+    hits = [k for k in range(len(P)) if sorted(P.lines[k]) == [0, 1, 2, 3]]
+    assert len(hits) == 1 and same_quad(P.vertices[hits[0]], RECT + [400, 400], 1e-6)
+
+
+def test_twenty_thousand_segments_do_not_blow_up():
+    rng = np.random.default_rng(0)
+    lines = random_segments(rng, 20_000, 4096)
+    organise(random_segments(rng, 500, 1024))  # numba kernels loaded
+    t0 = time.perf_counter()
+    sh = organise(lines, image_shape=(4096, 4096))
+    dt = time.perf_counter() - t0
+    assert dt < 3.0  # generous; the real timing is bench/bench_shapes.py
+    assert len(sh.corners) < 3 * len(lines.p1)
+    assert len(sh.parallelograms) < len(lines.p1) // 10
+
+
+def test_dense_clutter_is_bounded():
+    # 5,000 long overlapping segments in a 300 px square: every end point is near hundreds.
+    lines = random_segments(np.random.default_rng(1), 5_000, 300, lmin=30, lmax=200)
+    t0 = time.perf_counter()
+    sh = organise(lines)
+    assert time.perf_counter() - t0 < 10.0
+    assert len(sh.corners) <= 5_000 * P0.corner_neighbours * 2
+
+
+def test_empty_and_degenerate_inputs():
+    sh = organise(segs())
+    assert len(sh.corners) == 0 and len(sh.parallelograms) == 0
+    assert sh.parallelograms.vertices.shape == (0, 4, 2) and sh.corners.lines.shape == (0, 2)
+    assert len(organise(segs((0, 0, 10, 10))).parallelograms) == 0
+    zero = join(polygon_lines(RECT), segs((50, 50, 50, 50), (20, 30, 20, 30)))
+    P = organise(zero).parallelograms
+    assert len(P) == 1 and same_quad(P.vertices[0], RECT)
+
+
+@pytest.mark.parametrize("bad", [
+    SimpleNamespace(p1=np.zeros((3, 2))),
+    SimpleNamespace(p1=np.zeros((3, 2)), p2=np.zeros((4, 2))),
+    SimpleNamespace(p1=np.zeros((3, 3)), p2=np.zeros((3, 3))),
+    SimpleNamespace(p1=np.full((2, 2), np.nan), p2=np.zeros((2, 2))),
+    SimpleNamespace(p1=np.full((2, 2), 1e12), p2=np.zeros((2, 2))),
+    SimpleNamespace(p1=[["a", "b"]], p2=[[0, 0]]),
+])
+def test_invalid_lines_raise_input_error(bad):
+    with pytest.raises(InputError):
+        organise(bad)
+
+
+def test_parameters_are_documented_and_parse():
+    names = [f.name for c in SHAPE_PARAM_CLASSES for f in fields(c)]
+    assert all(fields(ShapeParams)[i].metadata["doc"] for i in range(len(names)))
+    (p,) = parse_params(SHAPE_PARAM_CLASSES, {"corner_gap_px": 20, "complement_belief_min": 1})
+    assert p.corner_gap_px == 20.0
+    with pytest.raises(ParameterError):
+        parse_params(SHAPE_PARAM_CLASSES, {"corner_belief_min": 1.0})
+    try:
+        from pipeline.lines import LINE_PARAM_CLASSES
+    except ImportError:  # pragma: no cover - the line extractor is another module
+        return
+    parse_params((*LINE_PARAM_CLASSES, *SHAPE_PARAM_CLASSES), {})  # no name collisions
+
+
+# ---------------------------------------------------------------------------------------------
+# numba kernels against their references
+# ---------------------------------------------------------------------------------------------
+
+
+def random_convex_quads(rng, n):
+    out = []
+    while len(out) < n:
+        c = rng.uniform(0, 100, 2)
+        ang = np.sort(rng.uniform(0, 2 * math.pi, 4))
+        r = rng.uniform(5, 40, 4)
+        q = c + np.c_[r * np.cos(ang), r * np.sin(ang)]
+        e = np.roll(q, -1, 0) - q
+        turn = e[:, 0] * np.roll(e, -1, 0)[:, 1] - e[:, 1] * np.roll(e, -1, 0)[:, 0]
+        if (turn > 1e-3).all():  # convex, positive (clockwise-in-the-image) orientation
+            out.append(q)
+    return np.array(out)
+
+
+def test_quad_intersection_matches_reference_and_opencv():
+    rng = np.random.default_rng(0)
+    A = random_convex_quads(rng, 300)
+    B = random_convex_quads(rng, 300)
+    got = quad_intersection_areas(A, B)
+    np.testing.assert_allclose(got, _quad_inter_py(A, B), rtol=1e-9, atol=1e-9)
+    ref = np.array([cv2.intersectConvexConvex(np.float32(a), np.float32(b))[0] for a, b in zip(A, B)])
+    np.testing.assert_allclose(got, ref, rtol=1e-3, atol=1e-2)
+    assert (got > 0).sum() > 50  # the sample exercises real overlaps
+    np.testing.assert_allclose(quad_intersection_areas(A, A), [shoelace(a) for a in A], rtol=1e-9)
+
+
+def test_greedy_suppression_matches_reference():
+    rng = np.random.default_rng(1)
+    n = 200
+    i = rng.integers(0, n, 400)
+    j = rng.integers(0, n, 400)
+    ok = i != j
+    a = np.r_[i[ok], j[ok]]
+    b = np.r_[j[ok], i[ok]]
+    o = np.argsort(a, kind="stable")
+    indptr = np.r_[0, np.cumsum(np.bincount(a, minlength=n))].astype(np.int64)
+    indices = b[o].astype(np.int64)
+    order = rng.permutation(n).astype(np.int64)
+    alive = rng.random(n) > 0.1
+    got = _greedy_keep_nb(order, indptr, indices, alive.copy())
+    np.testing.assert_array_equal(got, _greedy_keep_py(order, indptr, indices, alive.copy()))
+    # kept ones never conflict with each other, and every removed alive one has a kept neighbour
+    for k in np.flatnonzero(got):
+        assert not got[indices[indptr[k]:indptr[k + 1]]].any()
+    for k in np.flatnonzero(alive & ~got):
+        assert got[indices[indptr[k]:indptr[k + 1]]].any()
