@@ -11,6 +11,10 @@ pixel, labelled 0..7 without any inverse trigonometric function. This module doe
    phase is computed once and shared by NMS and the later tracking.
 3. Hysteresis through connected components (``cv2.connectedComponents``) of the thinned mask: a
    component is kept when it contains at least one pixel above the high threshold.
+   (``edge_nms="opencv"``, the default, does 2 and 3 in ``cv2.Canny`` fed with the float
+   gradients scaled to int16; the numpy path is its reference.)
+4. Not in the paper: the redundant pixel of each stair step of 2-px thick diagonal edges (which
+   sector NMS leaves) is removed, so a diagonal edge is an 8-connected 1-px line.
 
 Gradients are Sobel / 8, i.e. grey levels per pixel; a step of height ``h`` blurred by ``sigma``
 peaks at ``h / (sqrt(2 pi) sigma)``.
@@ -94,6 +98,8 @@ class EdgeParams:
         "gradients scaled to int16, fast) or 'numpy' (the vectorised reference implementation)",
         choices=("opencv", "numpy"),
     )
+    edge_thin: bool = param(True, "remove the redundant pixel of each step of 2-px thick "
+                                  "diagonal edges left by sector NMS")
     edge_noise_floor: float = param(
         1e-3,
         "relative mode only: lower bound of the noise estimate as a fraction of the image's "
@@ -262,6 +268,8 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
         mask, labels = _nms_hysteresis_opencv(gx, gy, low, high)
     else:
         mask, labels = _nms_hysteresis_numpy(gx, gy, mag, low, high)
+    if edge.edge_thin:
+        _thin_staircases(mask, labels)
     return EdgeMap(mask=mask, gx=gx, gy=gy, magnitude=mag, labels=labels, low=float(low),
                    high=float(high))
 
@@ -301,6 +309,44 @@ def _nms_hysteresis_numpy(gx, gy, mag, low, high):
     labels = np.zeros(h * w, np.uint8)
     labels[final] = labels_n[sel]
     return thin.view(bool).reshape(h, w), labels.reshape(h, w)
+
+
+# The four kinds of redundant staircase pixel, as flat offsets (in units of (1, w)) of the two
+# perpendicular 4-neighbours A and B it has, and of the pixel X diagonally beyond it that must be
+# empty (X is the only neighbour of p adjacent to neither A nor B, so removing p keeps every other
+# neighbour connected through A or B, and A with B through their common corner).
+_STAIR_KINDS = (  # (A dx, A dy, B dx, B dy, X dx, X dy)
+    (-1, 0, 0, 1, 1, -1),   # west + south, north-east empty
+    (1, 0, 0, -1, -1, 1),   # east + north, south-west empty
+    (1, 0, 0, 1, -1, -1),   # east + south, north-west empty
+    (-1, 0, 0, -1, 1, 1),   # west + north, south-east empty
+)
+
+
+def _thin_staircases(mask: np.ndarray, labels: np.ndarray) -> None:
+    """Remove the redundant pixel of every step of 2-px thick diagonal edges, in place.
+
+    Sector NMS (both paths, as in cv2.Canny) compares a pixel of a near-45-degree edge with its
+    diagonal neighbours only, so both pixels of each stair step survive: a 4-connected band two
+    pixels thick. Tracked, such a band gives long pure-diagonal runs that swing by a pixel to
+    either side of the edge, which the direction filter then splits. Only pixels of diagonal
+    phase (odd labels) are candidates, one kind of step at a time (a kind removed in one
+    vectorised pass never disconnects its own kind), so lines stay 8-connected.
+    """
+    h, w = mask.shape
+    m = mask.ravel()
+    lab = labels.ravel()
+    idx = np.flatnonzero(m)
+    idx = idx[(lab[idx] & 1) == 1]
+    # stay off the border so all reads are in bounds (edge pixels are never on it anyway)
+    r, c = np.divmod(idx, w)
+    idx = idx[(r > 0) & (r < h - 1) & (c > 0) & (c < w - 1)]
+    for adx, ady, bdx, bdy, xdx, xdy in _STAIR_KINDS:
+        a, b, x = adx + ady * w, bdx + bdy * w, xdx + xdy * w
+        drop = m[idx + a] & m[idx + b] & ~m[idx + x]
+        m[idx[drop]] = False
+        lab[idx[drop]] = 0
+        idx = idx[~drop]
 
 
 #: Largest gradient component handed to cv2.Canny as int16. Not 32767: OpenCV's L2 magnitude

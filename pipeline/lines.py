@@ -291,12 +291,16 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
         pos = subpixel_positions(edges, vx, vy)
     else:
         pos = np.column_stack([vx, vy]).astype(np.float64)
-    gxv = edges.gx[vy, vx].astype(np.float64)
-    gyv = edges.gy[vy, vx].astype(np.float64)
-    mag = edges.magnitude[vy, vx].astype(np.float64)
+    fidx = vy.astype(np.int64) * edges.shape[1] + vx  # flat gathers beat 2-D fancy indexing
+    gxv = edges.gx.ravel()[fidx].astype(np.float64)
+    gyv = edges.gy.ravel()[fidx].astype(np.float64)
+    mag = edges.magnitude.ravel()[fidx].astype(np.float64)
     wv = np.maximum(mag, 1e-12)
     nv = np.bincount(vc, minlength=n)
     keep = nv >= 2
+    # voters are grouped by chain: chain c's are [vfirst[c], vfirst[c] + nv[c]); clipped so that
+    # reduceat accepts them (chains without voters get garbage, and are not kept)
+    vfirst = np.minimum(np.cumsum(nv) - nv, max(len(vc) - 1, 0))
 
     # Weighted moments per chain about the chain centre (small numbers, no cancellation).
     px = pos[:, 0] - cx[vc]
@@ -312,10 +316,10 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
 
     # End points: extreme projections of the voters on the refit line.
     t = (px - mx[vc]) * u[vc, 0] + (py - my[vc]) * u[vc, 1]
-    tmin = np.full(n, np.inf)
-    tmax = np.full(n, -np.inf)
-    np.minimum.at(tmin, vc, t)
-    np.maximum.at(tmax, vc, t)
+    if len(t) == 0:
+        return _Fitted(LineSegments.empty(), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 3)))
+    tmin = np.minimum.reduceat(t, vfirst)
+    tmax = np.maximum.reduceat(t, vfirst)
     mean = np.column_stack([cx + mx, cy + my])
     p1 = mean + tmin[:, None] * u
     p2 = mean + tmax[:, None] * u

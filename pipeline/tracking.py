@@ -27,7 +27,9 @@ the total-least-squares line of the piece accepted so far (kept as running momen
 Faults are tolerated exactly as the paper says: buffered, and flushed into the piece as soon as an
 accepted step follows; after more than ``max_faults`` consecutive faults the buffer is abandoned,
 the piece ends at its last accepted pixel and a new piece starts right after it (starting *at* it
-would tie the corner pixel of the old direction to the new piece and tilt its first fit).
+would tie the corner pixel of the old direction to the new piece and tilt its first fit). A piece
+too short to keep is retried from its second pixel: near a corner the first steps of a piece can
+fix a wrong code set, and its pixels would otherwise be lost to the next side.
 """
 from __future__ import annotations
 
@@ -70,13 +72,13 @@ class TrackingParams:
 
     phase_tolerance: int = param(1, "largest circular difference of phase labels (0..7) that "
                                     "still counts as similar (0 = same label only)", ge=0, le=3)
-    min_chain_pixels: int = param(10, "tracked chains with fewer pixels are noise", ge=2)
+    min_chain_pixels: int = param(6, "tracked chains with fewer pixels are noise", ge=2)
     max_faults: int = param(2, "direction fault counter threshold C: more consecutive faulty "
                                "steps than this split the chain", ge=0)
     max_deviation: float = param(1.2, "a step whose pixel lies farther than this (px) from the "
                                       "least-squares line of the piece so far is a fault",
                                  gt=0.0)
-    min_line_pixels: int = param(10, "straight pieces with fewer pixels do not support a line",
+    min_line_pixels: int = param(6, "straight pieces with fewer pixels do not support a line",
                                  ge=2)
 
     def validate(self) -> None:  # no cross-field rule; present for symmetry with the others
@@ -450,14 +452,18 @@ def _direction_kernel(xs, ys, offsets, max_faults, max_dev, min_pixels, code_of)
                         split = True
                         break
                 i += 1
-            if last - start + 1 >= min_pixels:
+            kept = last - start + 1 >= min_pixels
+            if kept:
                 out_s[n_out] = start
                 out_e[n_out] = last + 1
                 out_c[n_out] = codes
                 n_out += 1
             if not split:
                 break
-            start = last + 1  # the direction really changed: a new piece starts after the last accepted
+            # The direction really changed: the next piece starts after the last accepted pixel.
+            # A piece too short to keep was most likely started on a corner, whose first steps
+            # fixed a wrong code set: retry from its second pixel instead of losing its pixels.
+            start = last + 1 if kept else start + 1
     return out_s[:n_out].copy(), out_e[:n_out].copy(), out_c[:n_out].copy()
 
 
@@ -528,12 +534,13 @@ def direction_filter_reference(chains: Chains, tracking: TrackingParams = Tracki
                         split = True
                         break
                 i += 1
-            if len(accepted) >= tracking.min_line_pixels:
+            kept = len(accepted) >= tracking.min_line_pixels
+            if kept:
                 pieces.append(accepted)
                 codes_out.append(sum(1 << c for c in codes))
             if not split:
                 break
-            start = last + 1
+            start = last + 1 if kept else start + 1
     return _chains_from_lists(pieces, codes_out)
 
 

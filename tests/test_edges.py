@@ -143,3 +143,20 @@ def test_no_edges_when_high_threshold_unreachable():
     img, _ = _rotated_rectangle(lo=100.0, hi=101.0)
     for nms in ("numpy", "opencv"):
         assert not detect_edges(img, EdgeParams(edge_nms=nms)).mask.any()
+
+
+@pytest.mark.parametrize("nms", ["numpy", "opencv"])
+def test_diagonal_edges_thinned_to_one_pixel(nms):
+    img, _ = _rotated_rectangle(angle=41.0)
+    thick = detect_edges(img, EdgeParams(edge_nms=nms, edge_thin=False))
+    thin = detect_edges(img, EdgeParams(edge_nms=nms))
+    m = thin.mask
+    assert thin.mask.sum() < 0.9 * thick.mask.sum()  # the stair steps were 2 px thick
+    assert not (thin.mask & ~thick.mask).any()
+    # no 4-connected L of diagonal-phase pixels with its diagonal corner set remains
+    diag = m & (thin.labels % 2 == 1)
+    l_shape = diag[1:-1, 1:-1] & m[1:-1, :-2] & m[2:, 1:-1] & ~m[:-2, 2:]
+    assert l_shape.sum() <= 2  # (the rectangle's corners may keep one)
+    # and the outline is still one 8-connected component
+    n, _ = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
+    assert n - 1 == 1

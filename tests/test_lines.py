@@ -11,7 +11,8 @@ from pipeline.errors import InputError
 from pipeline.lines import (LINE_PARAM_CLASSES, LineParams, LineSegments, _Fitted, detect_lines,
                             fuse_segments, hough_segments)
 from pipeline.params import parse_params
-from pipeline.tracking import TrackingParams, extract_chains
+
+from .test_edges import _rotated_rectangle
 
 
 def _step_edge(shape, p, q, lo=60.0, hi=160.0, blur=1.0, noise=0.0, seed=0, ss=8):
@@ -33,7 +34,7 @@ def _angle_deg(p1, p2):
     return math.degrees(math.atan2(p2[1] - p1[1], p2[0] - p1[0])) % 180.0
 
 
-@pytest.mark.parametrize("angle", [0.0, 11.3, 27.0, 45.0, 61.7, 90.0, 118.0, 163.0])
+@pytest.mark.parametrize("angle", [0.0, 11.3, 27.0, 44.0, 45.0, 61.7, 90.0, 118.0, 163.0])
 def test_hough_refit_recovers_known_segment(angle):
     # a noisy step edge crossing the image: the segment runs between the first and last pixel
     # columns (or rows) where an edge pixel can be (detect_edges keeps off the 1-px border)
@@ -57,8 +58,11 @@ def test_hough_refit_recovers_known_segment(angle):
             ta, tb = sorted([(1 - c[k]) / u[k], (lim - c[k]) / u[k]])
             t_lo, t_hi = max(t_lo, ta), min(t_hi, tb)
     got = sorted([p1, p2], key=lambda p: (p - c) @ u)
+    # At exactly 45 degrees the line's last stair step at the border is a single vertical step,
+    # which the direction filter drops as a trailing fault: that end may lose one diagonal step.
+    tol = 1.5 if angle == 45.0 else 0.5
     for t, g in zip((t_lo, t_hi), got):
-        assert np.hypot(*(c + t * u - g)) < 0.5, (c + t * u, g)
+        assert np.hypot(*(c + t * u - g)) < tol, (c + t * u, g)
     assert segs.support[i] > 0.9 * np.abs(p2 - p1).max()
     # Sobel/8 is a central difference: a step of 100 blurred to sigma s peaks at 50 erf(1/(s sqrt 2))
     s = math.sqrt(1.0 + 0.65**2 + 1 / 12)  # image blur, edge_sigma, anti-aliasing box
@@ -167,3 +171,21 @@ def test_empty_and_flat_images():
 def test_bad_input_raises(bad):
     with pytest.raises(InputError):
         detect_lines(bad)
+
+
+@pytest.mark.parametrize("angle", [0.0, 7.0, 23.0, 41.0, 66.0])
+def test_rectangle_outline_gives_its_four_sides(angle):
+    # a roof outline: one closed chain; each side must come out as one segment, the end points
+    # short of the corners only by the blur's rounding of the corner
+    img, corners = _rotated_rectangle(angle=angle)
+    img = img + np.random.default_rng(int(angle)).normal(0, 3.0, img.shape).astype(np.float32)
+    segs = detect_lines(img)
+    assert len(segs) == 4
+    for a, b in zip(corners, np.roll(corners, -1, axis=0)):
+        err = [min(np.hypot(*(p1 - a)) + np.hypot(*(p2 - b)), np.hypot(*(p1 - b)) + np.hypot(*(p2 - a)))
+               for p1, p2 in zip(segs.p1, segs.p2)]
+        i = int(np.argmin(err))
+        da = abs(_angle_deg(segs.p1[i], segs.p2[i]) - _angle_deg(a, b))
+        assert min(da, 180 - da) < 0.5
+        assert err[i] < 7.0  # both ends together
+        assert segs.length[i] > 0.9 * np.hypot(*(b - a)) - 0.5

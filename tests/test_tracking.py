@@ -114,13 +114,15 @@ def test_fault_tolerance_bridges_a_one_pixel_kink():
 
 
 def test_short_pieces_and_chains_dropped():
+    p = TrackingParams(min_chain_pixels=10, min_line_pixels=10)
     arm = _digital_line((10, 10), (16, 10))  # 7 pixels < min_line_pixels
-    assert len(direction_filter(_chain(arm))) == 0
+    assert len(direction_filter(_chain(arm), p)) == 0
+    assert len(direction_filter(_chain(arm), TrackingParams(min_line_pixels=7))) == 1
     mask = np.zeros((30, 30), bool)
     mask[5, 3:9] = True  # 6 pixels < min_chain_pixels
     mask[20, 3:25] = True
     labels = np.full(mask.shape, 2, np.uint8)
-    ch = extract_chains(mask, labels)
+    ch = extract_chains(mask, labels, p)
     assert len(ch) == 1 and ch.lengths.tolist() == [22]
 
 
