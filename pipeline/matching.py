@@ -25,8 +25,17 @@ distance, as the paper does. What this module adds to the paper, and why:
    minimised *exactly* on the integer grid of offsets by best-first branch and bound over
    quad-tree cells of offsets: the bound of a cell is the ``k``-th smallest, over the samples,
    of the minimum of the distance transform over the cell's box of positions (a box-min pyramid
-   of the DT, so the bound is the tightest per-sample one). The first leaf popped is the global
-   optimum, the following leaves outside the basins already found are the runner-up basins.
+   of the DT, so at fine levels the bound is the tightest per-sample one; at coarse levels,
+   where it prunes little, samples are grouped in blocks for a cheaper, looser valid bound).
+   The first leaf popped is the global optimum, the following leaves outside the basins already
+   found are the runner-up basins. This is Lipschitz pruning ("prune when score(c) - r exceeds
+   the best") made as tight as it gets: the box-min of a 1-Lipschitz DT is never below
+   ``D(c) - r``. Engineering that makes it fast: the samples are bucketed in column strips so a
+   score visits only what can land on the padded tile (out-of-view samples are counted as capped
+   without being touched); a score stops as soon as more than ``n - k`` samples exceed the
+   current threshold; a greedy dive to a leaf gives that threshold before the best-first search
+   starts; squared distances fit a byte (cap <= 15.9 px); the 2 x 2 leaves of a cell are scored
+   in one pass.
 
 4. **Sub-pixel refinement** of the grid optimum by a quadratic fit of a smooth surrogate (the
    trimmed mean of bilinearly interpolated DT values), and a **confidence** from how much better
@@ -150,6 +159,10 @@ class MatchParams:
     match_max_evaluations: int = param(
         2_000_000, "work bound of the branch and bound (cell evaluations); when reached the best "
         "offset found so far is returned with exact = false", ge=1)
+    match_max_work: float = param(
+        4e9, "second work bound: cell evaluations times model-edge samples (an upper bound on the "
+        "distance lookups, ~1-2 ns each); when reached the search stops with exact = false",
+        ge=1e6)
     match_zbuffer_max_pixels: int = param(
         16_000_000, "largest hidden-line z-buffer; a larger projection frame is rendered at a "
         "proportionally lower resolution", ge=10_000)
@@ -1266,6 +1279,7 @@ def search_bnb(
     max_evaluations: int = 2_000_000,
     pyramid: tuple[np.ndarray, np.ndarray] | None = None,
     group_from: int = 4,
+    max_work: float = 4e9,
 ):
     """Exact best-first branch and bound over the window's integer offsets (numba kernel).
 
@@ -1286,6 +1300,9 @@ def search_bnb(
     max_candidates : int
     max_evaluations : int
         Work bound; when reached the search stops with ``exact = False``.
+    max_work : float
+        Second work bound on evaluations times samples (each evaluation visits at most all
+        samples), so the worst case stays bounded however large the model.
     pyramid : (E, sizes), optional
         A precomputed box-min pyramid of ``df.d2`` (:func:`_pyramid`) with large enough boxes.
     group_from : int
@@ -1320,6 +1337,7 @@ def search_bnb(
         seeds = seeds[ok]
     use_disc = win.radius is not None
     r2 = float(win.radius) ** 2 if use_disc else 0.0
+    max_evaluations = int(max(8, min(max_evaluations, max_work / max(1, len(s)))))
     cands, evals, exact, per_level = _bnb_kernel(
         E, levels, ps.PX, ps.PY, ps.PW, ps.PWC, ps.SP, ps.sp0, ps.nstrips, ps.xmin, ps.look,
         ps.side, len(s), df.pad, df.cap2, int(k), win.umin, win.vmin, win.nu, win.nv, use_disc,
@@ -1718,7 +1736,7 @@ def match_edges(
         df, samples, win, k, seeds=np.array(seeds, np.int64).reshape(-1, 2),
         margin=params.match_confidence_margin_px, basin_radius=params.match_basin_radius_px,
         max_candidates=max(2, params.match_candidates),
-        max_evaluations=params.match_max_evaluations)
+        max_evaluations=params.match_max_evaluations, max_work=params.match_max_work)
     tm["search"] = _ms(t0)
 
     # 4. sub-pixel refinement and confidence
