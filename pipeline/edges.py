@@ -4,27 +4,32 @@ The paper runs a Canny detector and keeps, besides the edge mask, the gradient p
 pixel, labelled 0..7 without any inverse trigonometric function. This module does exactly that:
 
 1. Gaussian smoothing and a 3x3 Sobel derivative, composed into one separable filter
-   (``cv2.sepFilter2D``), on a *float32* image. ``cv2.Canny`` takes 8-bit input only, which would quantise a stretched 16-bit
-   tile back to 256 grey levels; working in float keeps its full dynamic range.
-2. Non-maximum suppression, vectorised over the candidate pixels only (those above the low
-   threshold), along the gradient sector given by the phase label itself (``label % 4``), so the
-   phase is computed once and shared by NMS and the later tracking.
-3. Hysteresis through connected components (``cv2.connectedComponents``) of the thinned mask: a
-   component is kept when it contains at least one pixel above the high threshold.
-   (``edge_nms="opencv"``, the default, does 2 and 3 in ``cv2.Canny`` fed with the float
-   gradients scaled to int16; the numpy path is its reference.)
-4. Not in the paper: the redundant pixel of each stair step of 2-px thick diagonal edges (which
-   sector NMS leaves) is removed, so a diagonal edge is an 8-connected 1-px line.
+   (``cv2.sepFilter2D``), on a *float32* image: ``cv2.Canny`` on an image takes 8-bit input only,
+   which would quantise a stretched 16-bit tile back to 256 grey levels.
+2. Non-maximum suppression and hysteresis, two interchangeable ways (``edge_nms``):
 
-Gradients are Sobel / 8, i.e. grey levels per pixel; a step of height ``h`` blurred by ``sigma``
-peaks at ``h / (sqrt(2 pi) sigma)``.
+   * ``"opencv"`` (default): ``cv2.Canny``'s (dx, dy) overload, fed with the float gradients
+     scaled to int16 (1/16000 of the largest gradient: exact enough, see
+     :func:`_nms_hysteresis_opencv`);
+   * ``"numpy"`` (the reference): NMS vectorised over the candidate pixels (those above the low
+     threshold) along the gradient sector given by the phase label itself (``label % 4``), and
+     hysteresis through ``cv2.connectedComponents`` of the thinned mask: a component is kept
+     when it holds at least one pixel above the high threshold.
+3. Not in the paper: the redundant pixel of each stair step of the 2-px thick diagonal edges that
+   sector NMS leaves is removed (``edge_thin``), so a diagonal edge is an 8-connected 1-px line
+   that the tracking can follow straight.
+
+Gradients are Sobel / 8, i.e. grey levels per pixel: a step of height ``h`` blurred to a total
+sigma ``s`` peaks at ``h / 2 * erf(1 / (s sqrt 2))`` (about ``h / (sqrt(2 pi) s)`` for s > 1.5).
 
 Departures from the paper (which gives no thresholds): the thresholds are either absolute
 (grey levels per pixel, the default) or, with ``edge_threshold_mode="relative"``, multiples of a
 robust noise estimate of the image itself (the median gradient magnitude), which makes the detector
 invariant to an affine intensity change (useful for tiles whose radiometry varies). Both default
-pairs were tuned on YorkUrban-dev (``bench/bench_lines.py``): pixel F at 2 px 0.824 absolute
-(3, 6) and 0.816 relative (1.0, 2.2); a smaller smoothing sigma (0.65) scored best there.
+pairs were tuned on YorkUrban-dev by small grid searches scored with ``../shared/tools/line_eval.py``
+(pixel F at 2 px through ``detect_lines`` with all other defaults): 0.827 absolute (3, 6) and
+0.819 relative (1.2, 2.2); a small smoothing sigma (0.65) scored best there (0.8: -0.006,
+1.0: -0.02), thresholds within +-1 grey level of these changed F by < 0.005.
 """
 from __future__ import annotations
 
@@ -88,7 +93,7 @@ class EdgeParams:
                                  "magnitude, grey levels per px", gt=0.0)
     edge_high: float = param(6.0, "absolute mode: hysteresis high threshold on the gradient "
                                   "magnitude, grey levels per px", gt=0.0)
-    edge_low_rel: float = param(1.0, "relative mode: low threshold as a multiple of the median "
+    edge_low_rel: float = param(1.2, "relative mode: low threshold as a multiple of the median "
                                      "gradient magnitude", gt=0.0)
     edge_high_rel: float = param(2.2, "relative mode: high threshold as a multiple of the median "
                                       "gradient magnitude", gt=0.0)
@@ -330,8 +335,11 @@ def _thin_staircases(mask: np.ndarray, labels: np.ndarray) -> None:
     diagonal neighbours only, so both pixels of each stair step survive: a 4-connected band two
     pixels thick. Tracked, such a band gives long pure-diagonal runs that swing by a pixel to
     either side of the edge, which the direction filter then splits. Only pixels of diagonal
-    phase (odd labels) are candidates, one kind of step at a time (a kind removed in one
-    vectorised pass never disconnects its own kind), so lines stay 8-connected.
+    phase (odd labels) are candidates. The four kinds of step are removed one after the other,
+    each kind in one vectorised pass; within a pass, the empty-X condition is what keeps
+    simultaneous removals from cutting a line (if A is removed too, A's own X is p's neighbour
+    next to A, which then must be empty). The tests check that an outline stays one
+    8-connected component.
     """
     h, w = mask.shape
     m = mask.ravel()
@@ -361,8 +369,9 @@ def _nms_hysteresis_opencv(gx, gy, low, high):
 
     The gradients are scaled so the largest component is ``_CANNY_INT16_MAX`` and rounded to
     int16: the quantisation is 1/16000 of the tile's largest gradient, far below any threshold,
-    so the float dynamic range is kept. On YorkUrban the edge pixels agree with the numpy path to 0.3%
-    (ties and rounding); it is 3x faster there and 2x on a 16-Mpixel tile.
+    so the float dynamic range is kept. The edge pixels agree with the numpy path's to about
+    0.01% on YorkUrban (ties and rounding; ``tests/test_edges.py`` checks 99.5%), and NMS plus
+    hysteresis is about 3x faster there and 2x on a 16-Mpixel tile.
     """
     h, w = gx.shape
     lo_x, hi_x, _, _ = cv2.minMaxLoc(gx)  # no |g| temporaries
