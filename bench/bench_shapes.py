@@ -150,7 +150,8 @@ def fmt(tot: dict) -> str:
     r_wall = tot["wall"][1] / max(tot["wall"][0], 1)
     return (f"recall {rec:.3f} ({tot['truth_ok']}/{tot['truth']}; roof {r_roof:.3f} of "
             f"{tot['roof'][0]}, wall {r_wall:.3f} of {tot['wall'][0]})  precision {prec:.3f} "
-            f"({tot['det_ok']}/{tot['det']}; complemented {tot['complemented_ok']}/"
+            f"({tot['det_ok']}/{tot['det']}; closed {tot['det_ok'] - tot['complemented_ok']}/"
+            f"{tot['det'] - tot['complemented']}, complemented {tot['complemented_ok']}/"
             f"{tot['complemented']})  organise {tot['ms']:.0f} ms")
 
 
@@ -186,6 +187,7 @@ def main(argv=None) -> int:
             lines = detect_lines(gray)
             scenes.append((gray, lines, quads, kinds))
     n_lines = sum(len(sc[1]) for sc in scenes)
+    print(f"code: {_git_state()}")
     print(f"{len(scenes)} scenes {args.size}^2 (seeds {args.seeds} at offsets {offsets}): "
           f"{n_lines} lines, {sum(len(sc[2]) for sc in scenes)} true quads")
     base = ShapeParams()
@@ -205,6 +207,21 @@ def main(argv=None) -> int:
         print(f"organise on {args.timing} random segments (4096^2): {best:.1f} ms "
               f"(min of {args.repeat})")
     return 0
+
+
+def _git_state() -> str:
+    """HEAD and the modified pipeline files: the numbers depend on the line extractor's state."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True,
+                              capture_output=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "pipeline"], cwd=ROOT,
+                               text=True, capture_output=True, timeout=10).stdout.split("\n")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    mod = [ln[3:] for ln in dirty if ln.strip()]
+    return f"{head or 'unknown'}" + (f" + uncommitted {', '.join(mod)}" if mod else "")
 
 
 def _timed(segs, p) -> float:

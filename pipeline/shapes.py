@@ -40,47 +40,52 @@ enabled, T-junction stems come from a grid hash of the segments; overlapping par
 sweep over their bounding boxes. Inherently sequential steps (greedy suppression by belief, convex
 clipping) are numba kernels, each with a plain-Python reference the tests compare against.
 
-Departures from the paper, and why (numbers from ``bench/bench_shapes.py`` on 12 simulated
-1024^2 tiles, recall / precision at IoU 0.5 against true roof and wall outlines):
+Departures from the paper, and why. Numbers are from ``bench/bench_shapes.py`` (16 simulated
+1024^2 tiles, 583 true roof and wall outlines, recall / precision at IoU 0.5) at the time of
+tuning; they move with the line extractor. Defaults: recall 0.41, precision 0.23 (closed
+parallelograms alone: 0.08 / 0.54).
 
 * **Absolute gap.** The paper's ``Bel_a1`` is relative only, so a 1000 px line could "meet" a
   partner 300 px away with belief 0.7. The gap is also measured against ``corner_gap_px``:
   ``Bel_a1 = 1 - gap / min(dist(P, P_a1), corner_gap_px)``, which also bounds the spatial search.
   The default is large (32 px) because extracted lines stop well short of corners (chains break
-  where the edge turns, parapets double the edges): 12 px gave recall 0.17 where 32 px gives 0.35.
+  where the edge turns, parapets double the edges): 12 px gives recall 0.28 instead of 0.41.
 * **lenTh** (``corner_min_side_px``) is 20 px (4 m at 0.2 m): at 10 px, cars, parking stalls and
-  road markings outnumber buildings (precision 0.11 instead of 0.25 for recall 0.36 vs 0.35).
+  road markings outnumber buildings (recall 0.43 but precision 0.11 instead of 0.23).
 * **Block-off rule** (Figure 7a): a corner (a, c) whose vertex lies beyond a's end is deleted when
   a line b forming a corner at the same end of a crosses the gap between a's end and the vertex
   (``block_tolerance_px`` of slack). The paper only says "b blocks a and c"; crossing the bridged
   gap is what blocking means.
 * **T-junctions** (off by default, ``corner_t_belief``): a line cut by the vertex far inside its
   extent can offer both pieces as arms, for roof edges fused with collinear edges of neighbours.
-  On the simulated tiles it added no recall and many false parallelograms, so it is disabled.
+  At 0.7 it raises recall to 0.44 but lowers precision to 0.18 and doubles the time.
 * **Complement placement.** The paper does not say where the fourth side goes. It is placed
   parallel to the base at the *longer* arm's reach (lines are truncated by occlusion and low
-  contrast far more often than extended), and unequal arms lower the belief by
-  ``complement_agreement_weight``. Placing it at the mean reach and capping the belief by the
-  arms' full ratio gave recall 0.21 instead of 0.31 (same precision).
+  contrast far more often than extended), and unequal arms lower the belief only by
+  ``complement_agreement_weight`` (0.25). Capping the belief by the arms' full length ratio
+  (weight 1) gives recall 0.32 instead of 0.41; during tuning, placing the side at the mean reach
+  lost a further 0.01-0.03 of recall.
 * **Neighbour-absorb** (Figure 7c): the synthetic side is replaced by the real line that covers
   it best (largest overlap, within ``absorb_distance_px`` and ``absorb_max_angle_deg``); the
   parallelogram's side then lies on that line, from arm to arm, which is how the absorbing line is
   "enlarged" (the input lines are not modified). The result keeps ``complemented=True`` (its
   corners were not found) but has four line ids and ``absorbed=True``.
 * **Outer contour** (Figure 7b): a parallelogram sharing a line with a larger one and lying inside
-  it (at least ``contain_min_fraction`` of its area) is deleted.
+  it (at least ``contain_min_fraction`` of its area) is deleted -- unless the larger one is
+  complemented and the inner one closed: a guessed fourth side is no evidence against four real
+  ones (during tuning: 27 instead of 13 correct closed ones, same recall).
 * **Higher belief** (Figure 7d): the conflict test is polygon IoU above ``overlap_iou_max``
   (a roof and its facade share a line but do not overlap, so shared lines alone would be a wrong
-  conflict test); conflicts are resolved greedily in order of belief (closed before complemented,
-  then larger first).
+  conflict test); conflicts are resolved greedily in order of belief (on ties closed before
+  complemented, then larger first).
 * U-shapes and closures also check that the corners lie in order along the shared line (at least
   lenTh apart); parallelograms that are not convex are dropped; with ``image_shape`` given,
   corners and parallelograms with a vertex more than ``corner_gap_px`` outside the image are
   dropped.
 * The lines' ``normal`` (gradient polarity) is not used: a facade lies between a roof and the
-  ground, so its sides' polarities are not predictable. Measured on the simulated tiles, 36 % of
-  the correct complemented parallelograms had all sides of one polarity, against 45 % of the
-  false ones: no cue.
+  ground, so its sides' polarities are not predictable. On the bench, 37 % of the correct
+  complemented parallelograms have all sides of one polarity, against 41 % of the false ones:
+  no cue.
 """
 from __future__ import annotations
 
@@ -990,7 +995,7 @@ def _within_pair_budget(V: np.ndarray, bel: np.ndarray, alive: np.ndarray) -> np
     return out
 
 
-def _outer_contour(V, area, bel, lines, prm: ShapeParams) -> np.ndarray:
+def _outer_contour(V, area, bel, lines, complemented, prm: ShapeParams) -> np.ndarray:
     """Outer contour rule: True for parallelograms inside a larger one they share a line with."""
     P = len(area)
     inner = np.zeros(P, bool)
@@ -1007,6 +1012,9 @@ def _outer_contour(V, area, bel, lines, prm: ShapeParams) -> np.ndarray:
     small_i = (area[i] < area[j]) | ((area[i] == area[j]) & (bel[i] < bel[j]))
     s = np.where(small_i, i, j)
     big = np.where(small_i, j, i)
+    # A complemented outer one (its fourth side a guess) does not delete a closed inner one.
+    ok = ~complemented[big] | complemented[s]
+    s, big = s[ok], big[ok]
     inter = quad_intersection_areas(V[s], V[big])
     inner[s[inter >= prm.contain_min_fraction * area[s]]] = True
     return inner
@@ -1135,7 +1143,7 @@ def organise(
 
     # Conflict rules on parallelograms: outer contour, then higher belief.
     alive = _within_pair_budget(V, bel, alive)
-    alive &= ~_outer_contour(V, area, bel, np.where(alive[:, None], lines4, -1), params)
+    alive &= ~_outer_contour(V, area, bel, np.where(alive[:, None], lines4, -1), comp, params)
     keep = _higher_belief(V, area, bel, comp, alive, params) if alive.any() else alive
     k = np.flatnonzero(keep)
     k = k[np.lexsort((k, -bel[k]))]

@@ -251,6 +251,13 @@ def test_outer_contour_rule_deletes_the_inner_parallelogram():
     inner = polygon_lines([[80, 60], [160, 60], [160, 110], [80, 110]])
     P = organise(join(segs(T, R, B, Lf), inner), p).parallelograms
     assert len(P) == 2
+    # without the bottom line the outer one is only complemented: its guessed side does not
+    # delete the closed inner one
+    P = organise(segs(T, R, Lf, R1, M, L1), p).parallelograms
+    closed = [k for k in range(len(P)) if not P.complemented[k]]
+    assert len(closed) == 1 and sorted(P.lines[closed[0]]) == [0, 3, 4, 5]
+    assert any(same_quad(P.vertices[k], [[20, 20], [220, 20], [220, 140], [20, 140]])
+               for k in range(len(P)) if P.complemented[k])
 
 
 def test_higher_belief_rule_keeps_the_better_of_overlapping_parallelograms():
