@@ -4,17 +4,19 @@ For every straight chain of :mod:`pipeline.tracking` the paper applies a *local*
 coordinates centred on the chain, an angle range limited by the chain's retained direction codes,
 the maximum vote, its voters, and the end points from the extreme voters, expressed back in image
 coordinates. Neighbouring collinear segments are then fused into line sets, and short isolated
-lines dropped (paper Figure 2).
+lines dropped (paper Figure 2): whatever is still shorter than ``min_length`` after fusion.
 
-All chains are processed at once: their votes go into one concatenated accumulator (``bincount``),
-the per-chain maxima are found with ``reduceat``; nothing loops over chains in Python.
+Chains are processed in batches of ~16k pixels (cache-sized temporaries), every chain of a batch
+at once: their votes go into one concatenated accumulator (``bincount``), the per-chain maxima are
+found with ``reduceat``; nothing loops over chains or pixels in Python.
 
 Departures from the paper, and why:
 
 * Angle range: the paper's range from the direction codes is 45 degrees wide. It is intersected
   with the chord of the chain (first to last pixel) widened by ``hough_chord_margin`` px, which a
   straight chain cannot violate; the angle step adapts to the chain's radius (one rho bin across
-  the chain). Together this is ~10 angle bins a chain instead of ~50, the same maximum.
+  the chain). Together this is 4-5 angle bins a chain (YorkUrban and the 4096 px bench tile)
+  instead of ~50 at one degree, around the same maximum.
 * Rho: votes are counted in windows of two adjacent rho bins, so a line lying on a bin boundary
   does not split its votes (which would let a slightly wrong angle win).
 * Sub-pixel refit (not in the paper): the Hough line is quantised to its bins; the segment is refit
@@ -38,9 +40,10 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .edges import EdgeMap, EdgeParams, detect_edges, subpixel_positions, validate_intensity
+from .edges import EdgeMap, EdgeParams, detect_edges, subpixel_positions
+from .errors import InputError
 from .params import param
-from .tracking import Chains, TrackingParams, extract_chains
+from .tracking import CODE_ANGLE_DEG, Chains, TrackingParams, extract_chains
 
 __all__ = [
     "LineParams",
@@ -55,7 +58,13 @@ __all__ = [
 
 @dataclass(frozen=True)
 class LineParams:
-    """Parameters of the Hough, refit and fusion stage."""
+    """Parameters of the Hough, refit and fusion stage.
+
+    Defaults were chosen on YorkUrban-dev (``bench/bench_lines.py`` measures them): pixel F at 2 px
+    moved by less than 0.005 over fuse_gap 4..12, fuse_angle_deg 2..7, fuse_offset 1..2 and
+    hough_chord_margin 1..2.5; min_length trades precision for recall (8: P .80 R .86,
+    10: P .82 R .83, 14: P .85 R .79).
+    """
 
     hough_rho_step: float = param(1.0, "rho bin size of the local Hough transform, px", gt=0.0,
                                   le=4.0)
@@ -78,9 +87,6 @@ class LineParams:
                                      "distance from the refit line is at most this, px", gt=0.0)
     min_length: float = param(10.0, "segments shorter than this (px) after fusion are dropped",
                               ge=0.0)
-
-    def validate(self) -> None:  # no cross-field rule
-        return None
 
 
 LINE_PARAM_CLASSES = (EdgeParams, TrackingParams, LineParams)
@@ -138,15 +144,14 @@ class _Fitted:
 # 16-entry tables over the retained-code bit mask: centre angle of the line direction (deg, mod
 # 180) of the direction-code sector. A single code c spans its 45-degree sector; two adjacent
 # codes span the 45 degrees between their directions. Invalid masks fall back to the full range.
-_CODE_DIR = {0: 45.0, 1: 90.0, 2: 135.0, 3: 0.0}
 _CODE_CENTRE = np.zeros(16)
 _CODE_HALF = np.full(16, 90.0)
 for _m in range(1, 16):
     _cs = [c for c in range(4) if _m >> c & 1]
     if len(_cs) == 1:
-        _CODE_CENTRE[_m], _CODE_HALF[_m] = _CODE_DIR[_cs[0]], 22.5
+        _CODE_CENTRE[_m], _CODE_HALF[_m] = CODE_ANGLE_DEG[_cs[0]], 22.5
     elif len(_cs) == 2 and sum(_cs) % 2 == 1:
-        a, b = (_CODE_DIR[c] for c in _cs)
+        a, b = (float(CODE_ANGLE_DEG[c]) for c in _cs)
         if abs(a - b) > 90:  # {0 deg, 135 deg}: the sector between them wraps through 180
             a += 180.0
         _CODE_CENTRE[_m], _CODE_HALF[_m] = ((a + b) / 2) % 180.0, 22.5
@@ -442,6 +447,8 @@ def detect_lines(
     tracking: TrackingParams = TrackingParams(),
     line: LineParams = LineParams(),
     timings: dict | None = None,
+    *,
+    edge_map: EdgeMap | None = None,
 ) -> LineSegments:
     """Detect straight line segments in an intensity image (paper II.A and II.B).
 
@@ -453,6 +460,9 @@ def detect_lines(
         Stage parameters.
     timings : dict, optional
         Receives ``"edges"`` and ``"lines"`` in milliseconds.
+    edge_map : EdgeMap, optional
+        The result of ``detect_edges(intensity, edge)`` if the caller already has it (the
+        matcher does): it is used instead of detecting the edges again (``edge`` is then unused).
 
     Returns
     -------
@@ -461,11 +471,16 @@ def detect_lines(
     Raises
     ------
     InputError
-        On a non-2-D, too small or non-finite image.
+        On a non-2-D, too small or non-finite image, or an ``edge_map`` of another shape.
     """
-    img = validate_intensity(intensity)
     t0 = time.perf_counter()
-    em = detect_edges(img, edge)
+    if edge_map is None:
+        em = detect_edges(intensity, edge)
+    else:
+        shape = np.shape(intensity)
+        if tuple(edge_map.shape) != tuple(shape):
+            raise InputError(f"edge_map has shape {edge_map.shape}, the image {shape}")
+        em = edge_map
     t1 = time.perf_counter()
     chains = extract_chains(em.mask, em.labels, tracking)
     fitted = hough_segments(chains, em, line)

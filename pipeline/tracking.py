@@ -5,7 +5,9 @@ tests compare against:
 
 1. :func:`track_edges` - 8-neighbour tracking of edge pixels whose phase label (0..7) is similar
    (circular label difference at most ``phase_tolerance``) to the current pixel's, producing ordered
-   chains; chains shorter than ``min_chain_pixels`` are noise (paper "Tracking the edge").
+   chains; chains shorter than ``min_chain_pixels`` are noise (paper "Tracking the edge"). Not in
+   the paper: a closed chain (a roof outline) is rotated to start at its sharpest turn, so that
+   its raster-order seed does not cut a side in two.
 2. :func:`direction_filter` - the paper's Table 1 undirected chain codes between successive pixels
    with the fault counter ``C`` and a temporary buffer (paper steps 1-3), splitting chains where the
    direction really changes and dropping pieces shorter than ``min_line_pixels``.
@@ -50,14 +52,12 @@ __all__ = [
     "track_reference",
     "direction_filter_reference",
     "DIRECTIONS",
-    "TABLE1_CODE",
+    "CODE_ANGLE_DEG",
 ]
 
 #: Step (dx, dy) of direction index k = 0..7, counter-clockwise on screen from +x.
 DIRECTIONS = np.array([[1, 0], [1, 1], [0, 1], [-1, 1], [-1, 0], [-1, -1], [0, -1], [1, -1]],
                       dtype=np.int64)
-#: Paper Table 1 code of direction index k (undirected, 0..3): (k + 3) % 4.
-TABLE1_CODE = np.array([3, 0, 1, 2, 3, 0, 1, 2], dtype=np.int64)
 #: Line direction angle (degrees, image frame, y down, modulo 180) of each Table 1 code.
 CODE_ANGLE_DEG = np.array([45.0, 90.0, 135.0, 0.0])
 # Neighbour search order relative to the previous step: straight on first, then ever wider turns.
@@ -80,9 +80,6 @@ class TrackingParams:
                                  gt=0.0)
     min_line_pixels: int = param(6, "straight pieces with fewer pixels do not support a line",
                                  ge=2)
-
-    def validate(self) -> None:  # no cross-field rule; present for symmetry with the others
-        return None
 
 
 @dataclass(frozen=True)

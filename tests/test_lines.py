@@ -189,3 +189,12 @@ def test_rectangle_outline_gives_its_four_sides(angle):
         assert min(da, 180 - da) < 0.5
         assert err[i] < 7.0  # both ends together
         assert segs.length[i] > 0.9 * np.hypot(*(b - a)) - 0.5
+
+
+def test_detect_lines_reuses_a_given_edge_map():
+    img = _step_edge((60, 80), (-10.0, 20.0), (100.0, 40.0), noise=1.0)
+    em = detect_edges(img)
+    a, b = detect_lines(img), detect_lines(img, edge_map=em)
+    assert np.array_equal(a.as_array(), b.as_array())
+    with pytest.raises(InputError):
+        detect_lines(img[:50], edge_map=em)
