@@ -898,7 +898,7 @@ def _absorb(L: _Lines, V: np.ndarray, bel: np.ndarray, lines: np.ndarray, U: _US
     absorber = np.full(P, -1, np.int64)
     if P == 0:
         return V, bel, absorber
-    grid = _SegmentGrid(L, max(64.0, 2.0 * prm.absorb_distance_px))
+    grid = _SegmentGrid(L, max(32.0, 2.0 * prm.absorb_distance_px))
     q1, q2 = V[:, 0], V[:, 3]  # the synthetic side, from arm a's end to arm c's end
     qi, e = grid.candidates(q1, q2, max_pairs=_MAX_GRID_PAIRS)
     ok = (e != lines[qi, 0]) & (e != lines[qi, 1]) & (e != lines[qi, 2])

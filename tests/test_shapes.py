@@ -467,3 +467,39 @@ def test_greedy_suppression_matches_reference():
         assert not got[indices[indptr[k]:indptr[k + 1]]].any()
     for k in np.flatnonzero(alive & ~got):
         assert got[indices[indptr[k]:indptr[k + 1]]].any()
+
+
+def window_grid(n=8, pitch=30.0, size=20.0, o=(50.0, 50.0)):
+    """Rows of window-like rectangles: many corners, U-shapes and nested candidates."""
+    rects = []
+    for i in range(n):
+        for j in range(n):
+            x, y = o[0] + i * pitch, o[1] + j * pitch
+            rects.append(polygon_lines([[x, y], [x + size, y], [x + size, y + size], [x, y + size]],
+                                       shrink=1.0))
+    return join(*rects)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: window_grid(),
+    lambda: join(window_grid(pitch=24.0, size=22.0), random_segments(np.random.default_rng(2), 300, 400)),
+    lambda: random_segments(np.random.default_rng(4), 3000, 800),
+    lambda: join(*[polygon_lines(RECT * s + [300 * s, 0]) for s in (1.0, 1.5, 2.0, 2.5)]),
+])
+def test_outputs_are_well_formed(make):
+    lines = make()
+    sh = organise(lines, replace(P0, corner_min_side_px=10.0), image_shape=(1024, 1024))
+    P, C = sh.parallelograms, sh.corners
+    n = len(lines.p1)
+    assert C.vertex.shape == (len(C), 2) and np.isfinite(C.vertex).all()
+    assert (C.lines[:, 0] < C.lines[:, 1]).all() and (C.lines < n).all()
+    assert np.all((C.belief > P0.corner_belief_min) & (C.belief <= 1))
+    assert len(set(map(tuple, C.lines))) == len(C)
+    assert P.vertices.shape == (len(P), 4, 2) and np.isfinite(P.vertices).all()
+    assert np.all((P.belief > 0) & (P.belief <= 1)) and np.all(np.diff(P.belief) <= 1e-7)
+    for k in range(len(P)):
+        ids = P.lines[k]
+        assert len(set(ids)) == len(ids) and all(0 <= i < n for i in ids)
+        assert len(ids) == (3 if P.complemented[k] and not P.absorbed[k] else 4)
+        assert not P.absorbed[k] or P.complemented[k]
+        check_side_convention(P, lines, k)
