@@ -112,9 +112,10 @@ def main(argv=None) -> int:
     ap.add_argument("--exhaustive-every", type=int, default=4,
                     help="check the optimum against the exhaustive search on every n-th scene")
     ap.add_argument("--buildings", type=int, default=60, help="procedural city size")
+    ap.add_argument("--rank", type=float, default=None, help="match_rank_fraction to use")
     args = ap.parse_args(argv)
     n = 8 if args.quick else args.scenes
-    params = M.MatchParams()
+    params = M.MatchParams() if args.rank is None else M.MatchParams(match_rank_fraction=args.rank)
     rows, ng_rows, comp = [], [], []
     print(f"{'scene':>6} {'model':>28} {'fmt':>4} {'tris':>5} {'err px':>7} {'wall ms':>8} "
           f"{'cpu ms':>7} {'search':>7} {'exact':>5} {'conf':>5} {'evals':>6} | "

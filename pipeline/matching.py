@@ -1797,8 +1797,8 @@ def match_image(
     progress : callable, optional
         ``progress(stage, fraction)`` for the job queue.
     feature_params : sequence, optional
-        Instances of the line and shape stage parameter classes (tracking, line, shape ...)
-        for the cursory step; defaults otherwise.
+        Instances of ``TrackingParams``, ``LineParams``, ``ShapeParams`` (any order) for the
+        cursory step's line and parallelogram extraction; defaults otherwise.
     """
     from .edges import EdgeParams, detect_edges  # local: keeps the matcher importable alone
 
@@ -1829,15 +1829,17 @@ def _parallelograms(intensity, edge_params, feature_params, tm, report):
     from .lines import detect_lines
     from .shapes import organise
 
-    fp = list(feature_params or [])
-    line_p = [p for p in fp if type(p).__name__ in ("TrackingParams", "LineParams")]
-    shape_p = [p for p in fp if p not in line_p]
+    by_name = {type(p).__name__: p for p in (feature_params or [])}
+    kw = {key: by_name[name] for key, name in (("tracking", "TrackingParams"), ("line", "LineParams"))
+          if name in by_name}
     report("lines", 0.2)
     lt: dict = {}
-    lines = detect_lines(intensity, edge_params, *line_p, timings=lt)
+    # Departure (cost): detect_lines runs its own edge detection; it takes no EdgeMap yet.
+    lines = detect_lines(intensity, edge_params, timings=lt, **kw)
     tm["lines"] = lt.get("edges", 0.0) + lt.get("lines", 0.0)
     report("shapes", 0.4)
     t0 = time.perf_counter()
-    shapes = organise(lines, *shape_p, image_shape=np.asarray(intensity).shape)
+    shape_kw = {"params": by_name["ShapeParams"]} if "ShapeParams" in by_name else {}
+    shapes = organise(lines, image_shape=np.asarray(intensity).shape, **shape_kw)
     tm["shapes"] = _ms(t0)
     return np.asarray(shapes.parallelograms.vertices, float).reshape(-1, 4, 2)
