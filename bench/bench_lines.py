@@ -80,7 +80,8 @@ def aerial_tile(size: int = 4096, seed: int = 0) -> np.ndarray:
                              (float(wh[0]), float(wh[1])), float(ang)))
         cv2.fillPoly(img, [np.round(box).astype(np.int32)], float(rng.uniform(30, 60)), cv2.LINE_AA)
         box = cv2.boxPoints(((float(c[0]), float(c[1])), (float(wh[0]), float(wh[1])), float(ang)))
-        cv2.fillPoly(img, [np.round(box).astype(np.int32)], float(rng.uniform(70, 240)), cv2.LINE_AA)
+        roof = float(rng.uniform(70, 240))
+        cv2.fillPoly(img, [np.round(box).astype(np.int32)], roof, cv2.LINE_AA)
     img = cv2.GaussianBlur(img, (0, 0), 0.8)
     img += rng.normal(0, 3.0, img.shape).astype(np.float32)
     return np.clip(img, 0, 255)
@@ -104,7 +105,8 @@ def bench_york(repeat: int) -> None:
 
     items = line_eval.load_dataset(str(YORK))
     dets = (("sideview", sideview_detect), ("opencv_lsd", make_lsd()))
-    rows = [line_eval.evaluate(fn, items, name=name, tols=(2.0,), repeat=repeat) for name, fn in dets]
+    rows = [line_eval.evaluate(fn, items, name=name, tols=(2.0,), repeat=repeat)
+            for name, fn in dets]
     # CPU time of the calling thread, both detectors interleaved image by image: on a shared,
     # loaded machine wall time mostly measures the wait for a core.
     cpu = {name: [_best_ms(lambda: fn(g), repeat, time.thread_time) for _, g, _ in items]
@@ -141,7 +143,8 @@ def bench_tile(size: int, repeat: int) -> None:
 
 
 def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3, help="timing repeats per YorkUrban image")
     ap.add_argument("--tile", type=int, default=4096, help="synthetic tile size (0: skip)")
     ap.add_argument("--tile-repeat", type=int, default=3, help="timing repeats on the tile")

@@ -26,10 +26,11 @@ Departures from the paper (which gives no thresholds): the thresholds are either
 (grey levels per pixel, the default) or, with ``edge_threshold_mode="relative"``, multiples of a
 robust noise estimate of the image itself (the median gradient magnitude), which makes the detector
 invariant to an affine intensity change (useful for tiles whose radiometry varies). Both default
-pairs were tuned on YorkUrban-dev by small grid searches scored with ``../shared/tools/line_eval.py``
-(pixel F at 2 px through ``detect_lines`` with all other defaults): 0.827 absolute (3, 6) and
-0.819 relative (1.2, 2.2); a small smoothing sigma (0.65) scored best there (0.8: -0.006,
-1.0: -0.02), thresholds within +-1 grey level of these changed F by < 0.005.
+pairs were tuned on YorkUrban-dev by small grid searches scored with
+``../shared/tools/line_eval.py`` (pixel F at 2 px through ``detect_lines`` with all other
+defaults): 0.827 absolute (3, 6) and 0.819 relative (1.2, 2.2); a small smoothing sigma (0.65)
+scored best there (0.8: -0.006, 1.0: -0.02), and thresholds within +-1 grey level of these
+changed F by < 0.005.
 """
 from __future__ import annotations
 
@@ -164,7 +165,8 @@ def validate_intensity(intensity: np.ndarray) -> np.ndarray:
         raise InputError(f"intensity image must be 2-D (one band), got shape {a.shape}")
     if a.shape[0] < 3 or a.shape[1] < 3:
         raise InputError(f"intensity image must be at least 3 x 3 pixels, got {a.shape}")
-    if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)):
+    real = np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)
+    if a.dtype == bool or not real:
         raise InputError(f"intensity image must be of a real numeric dtype, got {a.dtype}")
     a = np.ascontiguousarray(a, dtype=np.float32)
     # A float64 sum of float32 values cannot overflow, so it is finite exactly when every value

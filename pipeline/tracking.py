@@ -281,8 +281,8 @@ def track_edges(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams =
     return Chains(xs, ys, offsets, np.zeros(len(offsets) - 1, np.uint8))
 
 
-def track_reference(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams = TrackingParams()
-                    ) -> Chains:
+def track_reference(mask: np.ndarray, labels: np.ndarray,
+                    tracking: TrackingParams = TrackingParams()) -> Chains:
     """Plain-Python reference of :func:`track_edges` (same rules, for tests; slow)."""
     h, w = mask.shape
     visited = set()

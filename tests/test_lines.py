@@ -9,7 +9,7 @@ import pytest
 from pipeline.edges import EdgeParams, detect_edges
 from pipeline.errors import InputError
 from pipeline.lines import (LINE_PARAM_CLASSES, LineParams, LineSegments, _Fitted, detect_lines,
-                            fuse_segments, hough_segments)
+                            fuse_segments)
 from pipeline.params import parse_params
 
 from .test_edges import _rotated_rectangle
@@ -64,7 +64,8 @@ def test_hough_refit_recovers_known_segment(angle):
     for t, g in zip((t_lo, t_hi), got):
         assert np.hypot(*(c + t * u - g)) < tol, (c + t * u, g)
     assert segs.support[i] > 0.9 * np.abs(p2 - p1).max()
-    # Sobel/8 is a central difference: a step of 100 blurred to sigma s peaks at 50 erf(1/(s sqrt 2))
+    # Sobel/8 is a central difference: a step of 100 blurred to sigma s peaks at
+    # 50 erf(1 / (s sqrt 2))
     s = math.sqrt(1.0 + 0.65**2 + 1 / 12)  # image blur, edge_sigma, anti-aliasing box
     assert segs.contrast[i] == pytest.approx(50 * math.erf(1 / (s * math.sqrt(2))), rel=0.1)
     # normal points from dark to bright
@@ -106,8 +107,9 @@ def test_fusion_keeps_parallel_lines_apart():
 
 
 def test_fusion_respects_polarity_and_angle():
-    f = _fitted_from([((10.0, 50.0), (60.0, 50.0), (0.0, 1.0)), ((63.0, 50.0), (120.0, 50.0), (0.0, -1.0)),
-                      ((10.0, 90.0), (60.0, 90.0), (0.0, 1.0)), ((62.0, 90.0), (110.0, 100.0), (0.0, 1.0))])
+    up, down = (0.0, 1.0), (0.0, -1.0)
+    f = _fitted_from([((10.0, 50.0), (60.0, 50.0), up), ((63.0, 50.0), (120.0, 50.0), down),
+                      ((10.0, 90.0), (60.0, 90.0), up), ((62.0, 90.0), (110.0, 100.0), up)])
     assert len(fuse_segments(f).segs) == 4
 
 
@@ -156,7 +158,8 @@ def test_timings_and_param_classes():
     t: dict = {}
     detect_lines(img, timings=t)
     assert set(t) == {"edges", "lines"} and all(v >= 0 for v in t.values())
-    e, tr, ln = parse_params(LINE_PARAM_CLASSES, {"edge_sigma": 1.0, "max_faults": 3, "fuse_gap": 2})
+    e, tr, ln = parse_params(LINE_PARAM_CLASSES,
+                             {"edge_sigma": 1.0, "max_faults": 3, "fuse_gap": 2})
     assert (e.edge_sigma, tr.max_faults, ln.fuse_gap) == (1.0, 3, 2.0)
 
 
@@ -182,8 +185,8 @@ def test_rectangle_outline_gives_its_four_sides(angle):
     segs = detect_lines(img)
     assert len(segs) == 4
     for a, b in zip(corners, np.roll(corners, -1, axis=0)):
-        err = [min(np.hypot(*(p1 - a)) + np.hypot(*(p2 - b)), np.hypot(*(p1 - b)) + np.hypot(*(p2 - a)))
-               for p1, p2 in zip(segs.p1, segs.p2)]
+        err = [min(np.hypot(*(p1 - a)) + np.hypot(*(p2 - b)),
+                   np.hypot(*(p1 - b)) + np.hypot(*(p2 - a))) for p1, p2 in zip(segs.p1, segs.p2)]
         i = int(np.argmin(err))
         da = abs(_angle_deg(segs.p1[i], segs.p2[i]) - _angle_deg(a, b))
         assert min(da, 180 - da) < 0.5

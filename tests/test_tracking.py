@@ -27,7 +27,8 @@ def _scene(seed, shape=(120, 160)):
         cv2.fillPoly(img, [pts.astype(np.int32)], float(rng.uniform(0, 255)))
     for _ in range(3):
         c = rng.uniform([0, 0], [shape[1], shape[0]]).astype(int)
-        cv2.circle(img, (int(c[0]), int(c[1])), int(rng.integers(5, 40)), float(rng.uniform(0, 255)), -1)
+        r = int(rng.integers(5, 40))
+        cv2.circle(img, (int(c[0]), int(c[1])), r, float(rng.uniform(0, 255)), -1)
     img = cv2.GaussianBlur(img, (0, 0), 1.2) + rng.normal(0, 3, shape).astype(np.float32)
     return img
 
@@ -40,12 +41,11 @@ def test_tracking_numba_equals_reference(seed):
         _same(fast, track_reference(em.mask, em.labels, p))
         assert len(fast) > 5
         # every chain is 8-connected in order, and no pixel is used twice
-        steps = np.abs(np.diff(fast.xs)) + np.abs(np.diff(fast.ys))
         inner = np.ones(len(fast.xs) - 1, bool)
-        inner[fast.offsets[1:-1] - 1] = False
-        assert np.all(np.maximum(np.abs(np.diff(fast.xs)), np.abs(np.diff(fast.ys)))[inner] == 1)
+        inner[fast.offsets[1:-1] - 1] = False  # steps from one chain's end to the next's start
+        step = np.maximum(np.abs(np.diff(fast.xs)), np.abs(np.diff(fast.ys)))
+        assert np.all(step[inner] == 1)
         assert len(set(zip(fast.xs.tolist(), fast.ys.tolist()))) == len(fast.xs)
-        del steps
 
 
 def test_tracking_numba_equals_reference_random_mask():
@@ -68,7 +68,8 @@ def test_direction_filter_numba_equals_reference(seed):
 
 def _chain(points) -> Chains:
     pts = np.asarray(points, np.int32)
-    return Chains(pts[:, 0].copy(), pts[:, 1].copy(), np.array([0, len(pts)]), np.zeros(1, np.uint8))
+    return Chains(pts[:, 0].copy(), pts[:, 1].copy(), np.array([0, len(pts)]),
+                  np.zeros(1, np.uint8))
 
 
 def _digital_line(p0, p1):
