@@ -14,11 +14,13 @@ Command (from the repository root)::
 2. Lines: :func:`pipeline.lines.detect_lines` on the service's intensity image (Rec. 601 luma),
    default line parameters. Shapes: :func:`pipeline.shapes.organise`.
 3. Matching: one-to-one, greedy by IoU, a detection matches a truth quad at IoU >= ``--iou``
-   (0.5), both clipped to the tile (a face the tile shows in part counts with its visible part). Recall = matched truth / truth (also per kind: roof, wall); precision = matched
-   detections / detections (clutter the truth does not list -- roof fixtures, parked cars,
-   shadows, lane markings -- counts against precision, as it would in matching).
-4. Timing: ``organise`` on 20,000 random segments in a 4096^2 tile, single thread, minimum of
-   ``--repeat`` runs (numba kernels warmed up first).
+   (0.5), both clipped to the tile (a face the tile shows in part counts with its visible part).
+   Recall = matched truth / truth (also per kind: roof, wall); precision = matched detections /
+   detections (clutter the truth does not list -- roof fixtures, parked cars, shadows, lane
+   markings -- counts against precision, as it would in matching), also split into closed and
+   complemented parallelograms.
+4. Timing: ``organise`` on 20,000 random segments (10-120 px) in a 4096^2 tile, single thread,
+   minimum of ``--repeat`` runs, wall and CPU time (numba kernels warmed up first).
 """
 from __future__ import annotations
 
@@ -203,9 +205,11 @@ def main(argv=None) -> int:
     if args.timing:
         segs = random_segments(args.timing, 4096)
         organise(segs, base)
-        best = min(_timed(segs, base) for _ in range(args.repeat))
-        print(f"organise on {args.timing} random segments (4096^2): {best:.1f} ms "
-              f"(min of {args.repeat})")
+        runs = [_timed(segs, base) for _ in range(args.repeat)]
+        wall = min(r[0] for r in runs)
+        cpu = min(r[1] for r in runs)
+        print(f"organise on {args.timing} random segments (4096^2): wall {wall:.1f} ms, "
+              f"CPU {cpu:.1f} ms (min of {args.repeat}; CPU time is robust to a loaded machine)")
     return 0
 
 
@@ -224,10 +228,10 @@ def _git_state() -> str:
     return f"{head or 'unknown'}" + (f" + uncommitted {', '.join(mod)}" if mod else "")
 
 
-def _timed(segs, p) -> float:
-    t0 = time.perf_counter()
+def _timed(segs, p) -> tuple[float, float]:
+    t0, c0 = time.perf_counter(), time.process_time()
     organise(segs, p, image_shape=(4096, 4096))
-    return (time.perf_counter() - t0) * 1e3
+    return (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
 
 
 if __name__ == "__main__":

@@ -15,11 +15,12 @@ Line segments are grouped bottom-up, as the paper's Figure 3 describes:
        Bel_b1, Bel_b2 likewise for b
        Bel(C) = min(Bel_a1, Bel_a2, Bel_b1, Bel_b2)
 
-   The printed formula has typos (``dist(P, P)`` and ``= 1`` in Bel_a1, the roles of ``P_b0`` and
-   ``P_b1`` swapped for b, and ``min{Bel_a0, Bel_a1, Bel_b0, Bel_b1}`` naming beliefs that were never
-   defined); the reading above is the only one consistent with Figure 4 and the text ("the
-   minimum side length of an accepted corner"). The corner's parts are (a, the side of a holding
-   b's far end) and (b, the side of b holding a's far end).
+   The printed formula has typos (``dist(P, P)`` and ``= 1`` in Bel_a1, the roles of ``P_b0``
+   and ``P_b1`` swapped for b, and ``min{Bel_a0, Bel_a1, Bel_b0, Bel_b1}`` naming beliefs that
+   were never defined). The reading above is the one the text supports: the gap between a
+   line's end and the intersection relative to the line's reach, and lenTh "the minimum side
+   length of an accepted corner" (Figure 4 itself is not in our copy of the paper). The corner's
+   parts are (a, the side of a holding b's far end) and (b, the side of b holding a's far end).
 3. **U-shapes.** Two corners sharing a part (same line b, same side), at opposite ends of b, with
    arms a and c. The paper's parallel belief ``Bel(P) = 1 - angle(a, c) / Angle`` when a lies on
    c's proper side and c on a's (else 0), and ``Bel(U) = min(Bel(C1), Bel(C2), Bel(P))``.
@@ -363,7 +364,8 @@ def _prepare(lines: Any) -> _Lines:
         p1 = p1.reshape(0, 2)
         p2 = p2.reshape(0, 2)
     if p1.ndim != 2 or p1.shape[1:] != (2,) or p2.shape != p1.shape:
-        raise InputError(f"line end points must be two (N, 2) arrays, got {p1.shape} and {p2.shape}")
+        raise InputError(
+            f"line end points must be two (N, 2) arrays, got {p1.shape} and {p2.shape}")
     if not (np.isfinite(p1).all() and np.isfinite(p2).all()):
         raise InputError("line end points must be finite")
     if len(p1) and max(np.abs(p1).max(), np.abs(p2).max()) > _MAX_COORD:
@@ -570,10 +572,8 @@ def _quad_inter_py(A: np.ndarray, B: np.ndarray) -> np.ndarray:
             if not poly:
                 break
         if len(poly) >= 3:
-            out[k] = 0.5 * sum(
-                poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1]
-                for i in range(len(poly))
-            )
+            nxt = poly[1:] + poly[:1]
+            out[k] = 0.5 * sum(x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(poly, nxt))
     return out
 
 

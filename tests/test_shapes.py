@@ -325,8 +325,11 @@ def test_permutation_invariance():
     a = organise(base).parallelograms
     b = organise(shuffled).parallelograms
     assert len(a) == len(b) == 3
-    key = lambda P, ids: sorted((round(float(P.belief[k]), 5), tuple(sorted(ids[i] for i in P.lines[k])))  # noqa: E731
-                                for k in range(len(P)))
+
+    def key(P, ids):
+        return sorted((round(float(P.belief[k]), 5), tuple(sorted(ids[i] for i in P.lines[k])))
+                      for k in range(len(P)))
+
     assert key(a, np.arange(len(perm))) == key(b, perm)
 
 
@@ -346,7 +349,8 @@ def random_segments(rng, n, size, lmin=10.0, lmax=120.0) -> SimpleNamespace:
 def test_noise_lines_do_not_create_parallelograms():
     found = 0
     for seed in range(10):
-        sh = organise(random_segments(np.random.default_rng(seed), 100, 1024), image_shape=(1024, 1024))
+        lines = random_segments(np.random.default_rng(seed), 100, 1024)
+        sh = organise(lines, image_shape=(1024, 1024))
         found += len(sh.parallelograms)
     assert found == 0
     # and a rectangle among noise is found with its own lines
@@ -441,7 +445,8 @@ def test_quad_intersection_matches_reference_and_opencv():
     B = random_convex_quads(rng, 300)
     got = quad_intersection_areas(A, B)
     np.testing.assert_allclose(got, _quad_inter_py(A, B), rtol=1e-9, atol=1e-9)
-    ref = np.array([cv2.intersectConvexConvex(np.float32(a), np.float32(b))[0] for a, b in zip(A, B)])
+    ref = np.array([cv2.intersectConvexConvex(np.float32(a), np.float32(b))[0]
+                    for a, b in zip(A, B)])
     np.testing.assert_allclose(got, ref, rtol=1e-3, atol=1e-2)
     assert (got > 0).sum() > 50  # the sample exercises real overlaps
     np.testing.assert_allclose(quad_intersection_areas(A, A), [shoelace(a) for a in A], rtol=1e-9)
@@ -482,7 +487,8 @@ def window_grid(n=8, pitch=30.0, size=20.0, o=(50.0, 50.0)):
 
 @pytest.mark.parametrize("make", [
     lambda: window_grid(),
-    lambda: join(window_grid(pitch=24.0, size=22.0), random_segments(np.random.default_rng(2), 300, 400)),
+    lambda: join(window_grid(pitch=24.0, size=22.0),
+                 random_segments(np.random.default_rng(2), 300, 400)),
     lambda: random_segments(np.random.default_rng(4), 3000, 800),
     lambda: join(*[polygon_lines(RECT * s + [300 * s, 0]) for s in (1.0, 1.5, 2.0, 2.5)]),
 ])
