@@ -277,6 +277,19 @@ class SideviewWorker(Worker):
     """
 
     grace_s: int = 60
+    #: How long the command-channel thread blocks in one read (RQ uses 60 s).
+    pubsub_poll_s: float = 1.0
+
+    def subscribe(self):
+        # Why: RQ reads its command channel (stop-job, shutdown) on a thread with 60 s blocking
+        # reads, and redis-py >= 8 joins that thread, without a timeout, when the worker exits:
+        # a lost race there made a stopping worker hang for up to a minute. Same subscription,
+        # with reads of pubsub_poll_s; a command still arrives at once.
+        self.pubsub = self.connection.pubsub()
+        self.pubsub.subscribe(**{self.pubsub_channel_name: self.handle_payload})
+        self.pubsub_thread = self.pubsub.run_in_thread(
+            sleep_time=self.pubsub_poll_s, daemon=True, exception_handler=self._pubsub_exception_handler
+        )
 
     def main_work_horse(self, job: Job, queue: Queue):
         global _horse_parent

@@ -155,6 +155,13 @@ def wait_status(client, job_id: str, statuses=FINAL, timeout_s: float = 30.0) ->
         time.sleep(0.1)
 
 
+def wait_workers(client, n: int, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while client.get("/readyz").json()["checks"]["jobs"]["workers"] < n:
+        assert time.monotonic() < deadline, f"fewer than {n} workers registered"
+        time.sleep(0.1)
+
+
 def without_timings(body: dict) -> dict:
     return {k: v for k, v in body.items() if k != "timings_ms"}
 
@@ -179,11 +186,14 @@ def test_worker_runs_the_job_and_the_result_is_the_synchronous_body(first_worker
     check = subprocess.run([sys.executable, "-m", "service.worker", "--check"], cwd=ROOT, capture_output=True,
                            env={**os.environ, "SIDEVIEW_REDIS_URL": redis_srv.url}, timeout=30)
     assert check.returncode == 0, check.stderr
+    t0 = time.monotonic()
     first_worker.stop()  # the next tests choose their own workers
+    assert first_worker.proc.returncode == 0 and time.monotonic() - t0 < 10  # a prompt warm shutdown
 
 
 def test_cancel_and_workers_killed_mid_job(client, workers, redis_srv):
-    slow = [workers(f"slow{i}", "--no-warmup", slow_s=1.0) for i in (1, 2)]
+    slow = [workers(f"slow{i}", "--no-warmup", slow_s=1.5) for i in (1, 2)]
+    wait_workers(client, 2)  # both listening, so that a and b start together and c must wait
     # --- cancelling: running jobs (their horses are stopped) and a queued one -----------------------
     a, b = submit(client, tile(1)), submit(client, tile(2))
     wait_status(client, a, {"running"}, timeout_s=40)
