@@ -101,12 +101,14 @@ def features_to_json(result: FeatureResult, tile: Tile) -> dict[str, Any]:
         for i in range(len(c.belief))
     ]
     p = result.shapes.parallelograms
+    absorbed = getattr(p, "absorbed", np.zeros(len(p.belief), bool))
     paras = [
         {
             "id": i,
             "vertices": [[float(x), float(y)] for x, y in p.vertices[i]],
             "belief": float(p.belief[i]),
             "complemented": bool(p.complemented[i]),
+            "absorbed": bool(absorbed[i]),
             "lines": [int(j) for j in p.lines[i]],
         }
         for i in range(len(p.belief))

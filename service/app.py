@@ -20,7 +20,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import Response
 
 import pipeline
-from . import errors, jobs, metrics, viewer, work
+from . import errors, jobs, metrics, viewer, warmup, work
 from .inputs import read_inputs
 from .middleware import BodyLimitMiddleware, JsonLogFormatter, RequestIdMiddleware
 from .schemas import FeaturesResponse, MatchResponse, multipart_body, problem_responses
@@ -95,6 +95,8 @@ async def lifespan(app: FastAPI):
     cv2.setNumThreads(1)  # parallelism comes from concurrent requests, one thread each
     log.info("sideview starting", extra={"settings": settings.model_dump(exclude={"redis_url"})})
     await jobs.startup()  # the job backend: in-process executor, or the Redis queue
+    if settings.warmup:
+        warmup.start_background()
     try:
         yield
     finally:

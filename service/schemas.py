@@ -49,8 +49,10 @@ class Parallelogram(BaseModel):
     id: int
     vertices: list[Point] = Field(min_length=4, max_length=4)
     belief: float = Field(ge=0, le=1)
-    complemented: bool
-    lines: list[int] = Field(description="Supporting line ids (3 when complemented: the 4th side is synthetic)")
+    complemented: bool = Field(description="The fourth side was added by complementation of a U-shape")
+    absorbed: bool = Field(False, description="The added side was replaced by a real nearby line (neighbour-absorb rule)")
+    lines: list[int] = Field(description="Supporting line ids; side k (vertex k -> k+1) lies on lines[k]. "
+                                         "3 ids when complemented and not absorbed: the 4th side (vertex 3 -> 0) is synthetic")
 
 
 class FeaturesResponse(BaseModel):

@@ -48,6 +48,7 @@ class Settings(BaseSettings):
         60, gt=0, description="Redis worker: how often a worker looks for abandoned jobs of dead workers"
     )
     log_level: str = Field("INFO", description="Logging level")
+    warmup: bool = Field(True, description="Load the compiled kernels at start-up on a background thread")
 
 
 @lru_cache
