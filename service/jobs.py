@@ -362,9 +362,12 @@ class RedisBackend:
             status, progress, stage = "queued", 0.0, None
         stamps = [t for t in (job.created_at, job.enqueued_at, job.started_at, job.ended_at) if t]
         updated = max([iso(t) for t in stamps] + [meta.get("updated") or ""])
-        retries = int(meta.get("retries") or 0)
-        left = job.retries_left if job.retries_left is not None else retries
-        attempt = max(1, retries - left + 1)
+        if status != "queued" and meta.get("attempt"):
+            attempt = int(meta["attempt"])  # what the horse recorded when it started
+        else:  # waiting (perhaps for a retry): the attempt that comes next
+            retries = int(meta.get("retries") or 0)
+            left = job.retries_left if job.retries_left is not None else retries
+            attempt = max(1, retries - left + 1)
         if status == "running" and meta.get("stage") == "starting":
             progress = 0.0
         return _view(job.id, meta.get("kind", "features"), status, progress=progress, stage=stage, error=error,

@@ -229,7 +229,10 @@ def perform(job_id: str) -> str:
     conn = job.connection
     settings = get_settings()
     progress = _ProgressWriter(job)
-    job.meta["error"] = None
+    retries = int(job.meta.get("retries") or 0)
+    left = job.retries_left if job.retries_left is not None else retries
+    # Recorded now: _fail_without_retry zeroes retries_left, which would then miscount.
+    job.meta.update(error=None, attempt=max(1, retries - left + 1))
     progress.write("starting", 0.0)  # a retried job starts over
     inputs = load_inputs(conn, job_id)
     if inputs is None:

@@ -186,6 +186,17 @@ def test_worker_runs_the_job_and_the_result_is_the_synchronous_body(first_worker
     check = subprocess.run([sys.executable, "-m", "service.worker", "--check"], cwd=ROOT, capture_output=True,
                            env={**os.environ, "SIDEVIEW_REDIS_URL": redis_srv.url}, timeout=30)
     assert check.returncode == 0, check.stderr
+    # An input that fails in the worker (here: one that skipped the API's validation) fails at
+    # once with the synchronous endpoint's problem, and is not retried.
+    backend = jobs.RedisBackend(redis_srv.url, Settings(redis_url=redis_srv.url))
+    try:
+        bad = backend.submit("features", Inputs(b"GIF89a not a tile", None, None, {}), "", None)["id"]
+    finally:
+        backend.close()
+    st = wait_status(client, bad)
+    assert st["status"] == "failed" and st["attempt"] == 1, st
+    assert st["error"]["status"] == 415 and st["error"]["type"] == "/problems/unsupported-media-type", st
+    assert not r.exists(inputs_key(bad))
     t0 = time.monotonic()
     first_worker.stop()  # the next tests choose their own workers
     assert first_worker.proc.returncode == 0 and time.monotonic() - t0 < 10  # a prompt warm shutdown
