@@ -1,4 +1,5 @@
-# Sideview behind a job queue: API replicas, scalable workers (`--scale worker=N`), Redis with AOF.
+# Sideview behind a job queue: API replicas, scalable workers (`--scale worker=N`), Redis with AOF
+# (fsync on every write: a job accepted with a 202 survives a Redis crash).
 # Configuration is by environment only (SIDEVIEW_* variables, see service/settings.py).
 name: sideview
 
@@ -32,6 +33,8 @@ services:
     image: sideview:latest
     build: .
     command: ["python", "-m", "service.worker"]
+    # A busy worker finishes its job before it stops (else the job is retried later).
+    stop_grace_period: 120s
     environment:
       <<: *sideview-env
     depends_on:
@@ -47,7 +50,7 @@ services:
 
   redis:
     image: redis:7-alpine
-    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "everysec"]
+    command: ["redis-server", "--appendonly", "yes", "--appendfsync", "always"]
     volumes:
       - redis-data:/data
     healthcheck:
