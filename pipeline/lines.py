@@ -12,15 +12,17 @@ found with ``reduceat``; nothing loops over chains or pixels in Python.
 
 Departures from the paper, and why:
 
-* Angle range: the paper's range from the direction codes is 45 degrees wide. It is intersected
-  with the chord of the chain (first to last pixel) widened by ``hough_chord_margin`` px, which a
-  straight chain cannot violate; the angle step adapts to the chain's radius (one rho bin across
-  the chain). Together this is 4-5 angle bins a chain (YorkUrban and the 4096 px bench tile)
-  instead of ~50 at one degree, around the same maximum.
+* Angle range and step: the paper's range from the direction codes (45 degrees plus
+  ``hough_margin_deg`` on each side) is intersected with a bound around the least-squares
+  direction of the chain's pixels that the inlier line cannot leave (see ``_hough_maxima``);
+  the step adapts to the chain (one rho bin across its radius, not finer than
+  ``hough_min_step_deg``). That is ~10 angles a chain instead of ~50 at one degree.
 * Rho: votes are counted in windows of two adjacent rho bins, so a line lying on a bin boundary
   does not split its votes (which would let a slightly wrong angle win).
 * Shortcut: a chain whose pixels all lie within the voter distance of its own least-squares line
   skips the accumulator - that line collects every vote (about 90% of the chains on YorkUrban).
+  For long chains whose angle step was capped, the voters are chosen again around the refit
+  line and refit once more.
 * Sub-pixel refit (not in the paper): the Hough line is quantised to its bins; the segment is refit
   by total least squares on the voters at their sub-pixel edge positions (parabola fit of the
   gradient magnitude across the edge), weighted by gradient magnitude.
@@ -63,8 +65,8 @@ class LineParams:
     """Parameters of the Hough, refit and fusion stage.
 
     Defaults were chosen on YorkUrban-dev (``bench/bench_lines.py`` measures them): pixel F at 2 px
-    moved by less than 0.005 over fuse_gap 4..12, fuse_angle_deg 2..7, fuse_offset 1..2 and
-    hough_chord_margin 1..2.5; min_length trades precision for recall (8: P .80 R .86,
+    moved by less than 0.005 over fuse_gap 7..12, fuse_angle_deg 2..7 and fuse_offset 1..2
+    (fuse_gap 5: -0.005); min_length trades precision for recall (8: P .80 R .86,
     10: P .82 R .83, 14: P .85 R .79).
     """
 
@@ -72,9 +74,9 @@ class LineParams:
                                   le=4.0)
     hough_margin_deg: float = param(5.0, "margin added on each side of the angle range given by "
                                          "the direction codes, degrees", ge=0.0, le=45.0)
-    hough_chord_margin: float = param(1.5, "the line may deviate by this much (px) from the "
-                                           "chain's chord at either end; limits the angle range",
-                                      gt=0.0)
+    hough_min_step_deg: float = param(0.25, "finest angle step of the local Hough transform "
+                                            "(the step is one rho bin across the chain's "
+                                            "radius, but not finer), degrees", gt=0.0, le=10.0)
     hough_voter_distance: float = param(1.0, "a chain pixel votes for the maximum if it lies "
                                              "within this distance (px) of its line", gt=0.0)
     subpixel: bool = param(True, "refit on sub-pixel edge positions (parabola fit across the "
@@ -195,7 +197,7 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
     Returns
     -------
     _Fitted
-        One segment per chain that keeps at least two voters, in chain order.
+        One segment per chain that keeps at least two voters.
     """
     n = len(chains)
     if n == 0:
@@ -219,77 +221,68 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
         cat([p.w for p in parts]), cat([p.mean for p in parts]), cat([p.cov for p in parts]))
 
 
-def _hough_maxima(chains: Chains, dx: np.ndarray, dy: np.ndarray, line: LineParams):
+def _hough_maxima(chains: Chains, dx: np.ndarray, dy: np.ndarray, ls_angle: np.ndarray,
+                  ls_res: np.ndarray, line: LineParams):
     """Line (direction angle, signed offset from the chain centre) of each chain's Hough maximum.
 
-    ``dx, dy`` are the chain pixels relative to their chain's centre (mean pixel).
+    ``dx, dy`` are the chain pixels relative to their chain's centre (mean pixel), the paper's
+    step 1. The angle range is the one the retained direction codes allow (step 2), narrowed
+    around the least-squares direction ``ls_angle`` of all the chain's pixels: a line within
+    ``d`` px of the majority of pixels spanning half the chain's extent ``2 r`` is within
+    ``atan(4 d / 2 r)`` of it, ``d`` being the largest residual ``ls_res`` plus the voter
+    distance. Scanned in steps of one rho bin across the radius, not finer than
+    ``hough_min_step_deg``.
     """
     n = len(chains)
     lens = chains.lengths
     cid = np.repeat(np.arange(n), lens)
     starts = chains.offsets[:-1]
-    x = chains.xs.astype(np.float64)
-    y = chains.ys.astype(np.float64)
     radius = np.sqrt(np.maximum.reduceat(dx * dx + dy * dy, starts)) + 1.0
-
-    # Angle range of the line direction (radians): code sector (paper) intersected with the chord.
     rs = line.hough_rho_step
     centre = np.deg2rad(_CODE_CENTRE[chains.codes])
     half = np.deg2rad(_CODE_HALF[chains.codes] + line.hough_margin_deg)
-    last = chains.offsets[1:] - 1
-    ch_dx = x[last] - x[starts]
-    ch_dy = y[last] - y[starts]
-    chord = np.arctan2(ch_dy, ch_dx)
-    ch_len = np.hypot(ch_dx, ch_dy)
-    ch_half = np.arctan2(2.0 * line.hough_chord_margin, np.maximum(ch_len, 1.0))
-    rel = (chord - centre + np.pi / 2) % np.pi - np.pi / 2  # chord relative to centre, mod pi
-    lo = np.maximum(-half, rel - ch_half)
-    hi = np.minimum(half, rel + ch_half)
-    # Disjoint only when tolerated faults made the chain drift out of its code sector: the chord
-    # is the stronger evidence then.
-    bad = lo > hi
-    lo = np.where(bad, rel - ch_half, lo) + centre
-    hi = np.where(bad, rel + ch_half, hi) + centre
-    step = np.arctan2(rs, radius)  # one rho bin across the chain's radius
+    ls_half = np.arctan2(4.0 * (ls_res + line.hough_voter_distance), 2.0 * radius)
+    rel = (ls_angle - centre + np.pi / 2) % np.pi - np.pi / 2  # relative to the sector, mod pi
+    lo = np.maximum(-half, rel - ls_half)
+    hi = np.minimum(half, rel + ls_half)
+    bad = lo > hi  # the faults made the chain leave its code sector: trust the pixels
+    lo = np.where(bad, rel - ls_half, lo) + centre
+    hi = np.where(bad, rel + ls_half, hi) + centre
+    fine = np.arctan2(rs, radius)
+    step = np.maximum(fine, np.deg2rad(line.hough_min_step_deg))
     nk = np.floor((hi - lo) / step).astype(np.int64) + 1
 
-    # Votes of every chain pixel at each of its chain's angles, as a (pixels, K) array. A chain
-    # with fewer than K angles repeats its last one: the duplicate rows hold duplicate votes, so
-    # the maximum (and the first cell reaching it) is unchanged, and no mask is needed.
-    kmax = int(nk.max())
-    kk = np.minimum(np.arange(kmax)[None, :], nk[:, None] - 1)
-    phis = lo[:, None] + kk * step[:, None]
-    cos_t = np.cos(phis).astype(np.float32)
-    sin_t = np.sin(phis).astype(np.float32)
-    dx32 = dx.astype(np.float32)[:, None]
-    dy32 = dy.astype(np.float32)[:, None]
-    rho = dy32 * cos_t[cid]
-    rho -= dx32 * sin_t[cid]  # signed distance along the normal, chain-centred
-    if rs != 1.0:
-        rho *= np.float32(1.0 / rs)
-    cell = np.floor(rho).astype(np.int64)
-    del rho
-    # The rho range actually hit (small: the angle range hugs the chain) sizes each accumulator;
-    # one empty bin on either side keeps the angle rows apart for the two-bin window below.
-    flat_starts = starts * kmax  # a chain's rows are contiguous in the flattened (P, K) array
-    o = np.minimum.reduceat(cell.ravel(), flat_starts) - 1
-    nr = np.maximum.reduceat(cell.ravel(), flat_starts) - o + 2
-    size = kmax * nr
+    # Table of cos/sin per (chain, angle) row; votes of every pixel at each angle of its chain.
+    kbase = np.zeros(n + 1, np.int64)
+    np.cumsum(nk, out=kbase[1:])
+    kc = np.repeat(np.arange(n), nk)
+    kidx = np.arange(kbase[-1]) - kbase[kc]
+    phis = lo[kc] + kidx * step[kc]
+    cos_t, sin_t = np.cos(phis), np.sin(phis)
+    rep = nk[cid]
+    first = np.zeros(len(dx) + 1, np.int64)
+    np.cumsum(rep, out=first[1:])
+    pix = np.repeat(np.arange(len(dx)), rep)
+    row = np.arange(first[-1]) - np.repeat(first[:-1] - kbase[cid], rep)
+    rho = dy[pix] * cos_t[row] - dx[pix] * sin_t[row]  # signed distance along the normal
+    cell = np.floor(rho * (1.0 / rs)).astype(np.int64)
+    # The rho range actually hit sizes each chain's accumulator; one empty bin on either side
+    # keeps the angle rows apart for the two-bin window below. Votes are grouped by chain.
+    vstart = first[starts]
+    o = np.minimum.reduceat(cell, vstart) - 1
+    nr = np.maximum.reduceat(cell, vstart) - o + 2
     base = np.zeros(n + 1, np.int64)
-    np.cumsum(size, out=base[1:])
-    row_off = base[:-1, None] + np.arange(kmax)[None, :] * nr[:, None] - o[:, None]
-    cell += row_off[cid]
-    acc = np.bincount(cell.ravel(), minlength=base[-1]).astype(np.int64)
-    del cell
+    np.cumsum(nk * nr, out=base[1:])
+    cell += (base[kc] + kidx * nr[kc] - o[kc])[row]
+    acc = np.bincount(cell, minlength=base[-1]).astype(np.int64)
     acc[:-1] += acc[1:]  # window of two rho bins
     # Per-chain argmax in one reduceat: the count in the high bits, the reversed flat index in the
     # low 32 bits, so the maximum key is the largest count at its first cell.
     key = (acc << 32) | (0xFFFFFFFF - np.arange(base[-1], dtype=np.int64))
     best = (0xFFFFFFFF - (np.maximum.reduceat(key, base[:-1]) & 0xFFFFFFFF)) - base[:-1]
-    phi_b = lo + np.minimum(best // nr, nk - 1) * step
+    phi_b = lo + (best // nr) * step
     rho_b = ((best % nr) + o + 1.0) * rs  # the boundary between the two bins of the window
-
-    return phi_b, rho_b
+    return phi_b, rho_b, step > fine
 
 
 def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
@@ -311,21 +304,56 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
     # direction-filtered chains are such; only the others go through the accumulator.
     u0, _ = _tls(np.bincount(cid, dx * dx, n) / lens, np.bincount(cid, dx * dy, n) / lens,
                  np.bincount(cid, dy * dy, n) / lens)
-    res = np.abs(dx * u0[cid, 1] - dy * u0[cid, 0])
-    hough = np.maximum.reduceat(res, starts) > line.hough_voter_distance
+    res = np.maximum.reduceat(np.abs(dx * u0[cid, 1] - dy * u0[cid, 0]), starts)
+    hough = res > line.hough_voter_distance
     phi_b = np.arctan2(u0[:, 1], u0[:, 0])
     rho_b = np.zeros(n)  # the least-squares line passes through the chain centre
+    coarse = np.zeros(n, bool)  # chains whose Hough angle step was capped
     if hough.any():
         px = hough[cid]
         sub = Chains(chains.xs[px], chains.ys[px], np.concatenate([[0], np.cumsum(lens[hough])]),
                      chains.codes[hough])
-        phi_b[hough], rho_b[hough] = _hough_maxima(sub, dx[px], dy[px], line)
+        phi_b[hough], rho_b[hough], coarse[hough] = _hough_maxima(
+            sub, dx[px], dy[px], phi_b[hough], res[hough], line)
 
     # Voters: pixels within hough_voter_distance of the winning line.
     d = dy * np.cos(phi_b[cid]) - dx * np.sin(phi_b[cid]) - rho_b[cid]
     vote = np.abs(d) <= line.hough_voter_distance
+    u, mean, keep, fit = _fit_voters(chains, edges, cid, cx, cy, vote, line.subpixel)
+    if not coarse.any():
+        return fit
+    # A capped angle step (long chains) leaves the far voters of the Hough line up to a pixel
+    # off: those chains choose their voters again around the refit line, and are refit.
+    d = (dx - (mean[cid, 0] - cx[cid])) * u[cid, 1] - (dy - (mean[cid, 1] - cy[cid])) * u[cid, 0]
+    px = coarse[cid]
+    sub = Chains(chains.xs[px], chains.ys[px], np.concatenate([[0], np.cumsum(lens[coarse])]),
+                 chains.codes[coarse])
+    sub_cid = np.repeat(np.arange(len(sub)), sub.lengths)
+    *_, fit2 = _fit_voters(sub, edges, sub_cid, cx[coarse], cy[coarse],
+                           np.abs(d[px]) <= line.hough_voter_distance, line.subpixel)
+    own = ~coarse[keep]  # rows of fit that were not refit
+    cat = np.concatenate
+    s1, s2 = fit.segs, fit2.segs
+    return _Fitted(
+        LineSegments(cat([s1.p1[own], s2.p1]), cat([s1.p2[own], s2.p2]),
+                     cat([s1.support[own], s2.support]), cat([s1.contrast[own], s2.contrast]),
+                     cat([s1.normal[own], s2.normal])),
+        cat([fit.w[own], fit2.w]), cat([fit.mean[own], fit2.mean]), cat([fit.cov[own], fit2.cov]))
+
+
+def _fit_voters(chains, edges, cid, cx, cy, vote, subpixel):
+    """Weighted TLS refit of each chain on its voters.
+
+    Returns the direction (n, 2) and mean (n, 2) of every chain, the mask of chains kept (at
+    least two voters) and their _Fitted.
+    """
+    n = len(chains)
     vx, vy, vc = chains.xs[vote], chains.ys[vote], cid[vote]
-    if line.subpixel:
+    if len(vc) == 0:
+        empty = _Fitted(LineSegments.empty(), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 3)))
+        return (np.tile([1.0, 0.0], (n, 1)), np.column_stack([cx, cy]), np.zeros(n, bool),
+                empty)
+    if subpixel:
         pos = subpixel_positions(edges, vx, vy)
     else:
         pos = np.column_stack([vx, vy]).astype(np.float64)
@@ -338,7 +366,7 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
     keep = nv >= 2
     # voters are grouped by chain: chain c's are [vfirst[c], vfirst[c] + nv[c]); clipped so that
     # reduceat accepts them (chains without voters get garbage, and are not kept)
-    vfirst = np.minimum(np.cumsum(nv) - nv, max(len(vc) - 1, 0))
+    vfirst = np.minimum(np.cumsum(nv) - nv, len(vc) - 1)
 
     # Weighted moments per chain about the chain centre (small numbers, no cancellation).
     px = pos[:, 0] - cx[vc]
@@ -354,8 +382,6 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
 
     # End points: extreme projections of the voters on the refit line.
     t = (px - mx[vc]) * u[vc, 0] + (py - my[vc]) * u[vc, 1]
-    if len(t) == 0:
-        return _Fitted(LineSegments.empty(), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 3)))
     tmin = np.minimum.reduceat(t, vfirst)
     tmax = np.maximum.reduceat(t, vfirst)
     mean = np.column_stack([cx + mx, cy + my])
@@ -369,7 +395,8 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
     segs = LineSegments(p1[keep], p2[keep], nv[keep].astype(np.int32),
                         contrast[keep].astype(np.float32),
                         np.column_stack([nx / nn, ny / nn])[keep].astype(np.float32))
-    return _Fitted(segs, sw[keep], mean[keep], np.column_stack([cxx, cxy, cyy])[keep])
+    return u, mean, keep, _Fitted(segs, sw[keep], mean[keep],
+                                  np.column_stack([cxx, cxy, cyy])[keep])
 
 
 def fuse_segments(fitted: _Fitted, line: LineParams = LineParams()) -> _Fitted:

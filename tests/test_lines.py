@@ -11,6 +11,7 @@ from pipeline.errors import InputError
 from pipeline.lines import (LINE_PARAM_CLASSES, LineParams, LineSegments, _Fitted, detect_lines,
                             fuse_segments)
 from pipeline.params import parse_params
+from pipeline.tracking import extract_chains
 
 from .test_edges import _rotated_rectangle
 
@@ -201,3 +202,33 @@ def test_detect_lines_reuses_a_given_edge_map():
     assert np.array_equal(a.as_array(), b.as_array())
     with pytest.raises(InputError):
         detect_lines(img[:50], edge_map=em)
+
+
+@pytest.mark.parametrize("width", [120, 640])  # 640: long chain, capped Hough angle step
+def test_hough_accumulator_rejects_off_line_pixels(width):
+    # A straight chain with a hook of pixels 3 px off its line at one end (the lag of a corner):
+    # the least-squares shortcut does not apply, the accumulator decides, and the hook does not
+    # vote, so the refit line and its end points ignore it.
+    from pipeline.lines import hough_segments
+    from pipeline.tracking import Chains
+
+    ang = math.radians(17.0 if width < 300 else 7.0)
+    far = 2.0 * width
+    img = _step_edge((80 + width // 8, width), (-20.0, 20.0),
+                     (-20.0 + far * math.cos(ang), 20.0 + far * math.sin(ang)), noise=0.5)
+    em = detect_edges(img)
+    ch = extract_chains(em.mask, em.labels)
+    i = int(np.argmax(ch.lengths))
+    pts = ch.chain(i)
+    pts = pts[np.argsort(pts[:, 0])]
+    end = pts[-1]
+    hook = np.array([end + [1, -3], end + [2, -3], end + [3, -4], end + [4, -4], end + [5, -5]])
+    allp = np.vstack([pts, hook]).astype(np.int32)
+    chains = Chains(allp[:, 0].copy(), allp[:, 1].copy(), np.array([0, len(allp)]),
+                    ch.codes[i:i + 1].copy())
+    seg = hough_segments(chains, em).segs
+    assert len(seg) == 1
+    da = abs(_angle_deg(seg.p1[0], seg.p2[0]) - math.degrees(ang))
+    assert min(da, 180 - da) < 0.5
+    assert seg.support[0] == len(pts)
+    assert max(seg.p1[0][0], seg.p2[0][0]) < end[0] + 1.0
