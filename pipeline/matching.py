@@ -104,7 +104,7 @@ class MatchParams:
     """Parameters of image-to-model matching (paper II.D)."""
 
     match_rank_fraction: float = param(
-        0.75, "rank of the partial Hausdorff distance as a fraction of the model-edge samples in "
+        0.7, "rank of the partial Hausdorff distance as a fraction of the model-edge samples in "
         "view (1 = the plain maximum); below 1 it tolerates occluded model edges and clutter",
         gt=0.0, le=1.0)
     match_max_distance_px: float = param(
