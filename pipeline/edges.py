@@ -346,11 +346,9 @@ def _thin_staircases(mask: np.ndarray, labels: np.ndarray) -> None:
     h, w = mask.shape
     m = mask.ravel()
     lab = labels.ravel()
+    # both NMS paths keep off the 1-px border, so every neighbour read below is in bounds
     idx = np.flatnonzero(m)
     idx = idx[(lab[idx] & 1) == 1]
-    # stay off the border so all reads are in bounds (edge pixels are never on it anyway)
-    r, c = np.divmod(idx, w)
-    idx = idx[(r > 0) & (r < h - 1) & (c > 0) & (c < w - 1)]
     for adx, ady, bdx, bdy, xdx, xdy in _STAIR_KINDS:
         a, b, x = adx + ady * w, bdx + bdy * w, xdx + xdy * w
         drop = m[idx + a] & m[idx + b] & ~m[idx + x]

@@ -162,11 +162,6 @@ for _m in range(1, 16):
 del _m, _cs
 
 
-def _cross(a, b):
-    """z component of the cross product of rows of two (N, 2) arrays."""
-    return a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-
-
 def _tls(cxx, cxy, cyy):
     """Direction (unit, (N, 2)) and residual variance (smallest eigenvalue) of 2-D moments."""
     ang = 0.5 * np.arctan2(2.0 * cxy, cxx - cyy)
@@ -427,14 +422,21 @@ def fuse_segments(fitted: _Fitted, line: LineParams = LineParams()) -> _Fitted:
         return fitted
     i, j = pairs[:, 0], pairs[:, 1]
     a, b = i % n, j % n
-    ok = a != b
+    # Tests from the most selective and cheapest on, keeping only the surviving pairs each time
+    # (most end points near each other belong to segments of other directions).
+    ux, uy = u[:, 0], u[:, 1]
     cos_tol = math.cos(math.radians(line.fuse_angle_deg))
-    ok &= np.abs(np.einsum("ij,ij->i", u[a], u[b])) >= cos_tol
-    ok &= np.einsum("ij,ij->i", s.normal[a].astype(np.float64), s.normal[b]) > 0  # same polarity
+    ok = (np.abs(ux[a] * ux[b] + uy[a] * uy[b]) >= cos_tol) & (a != b)
+    i, j, a, b = i[ok], j[ok], a[ok], b[ok]
+    nx, ny = s.normal[:, 0], s.normal[:, 1]
+    ok = nx[a] * nx[b] + ny[a] * ny[b] > 0  # same polarity
+    i, j, a, b = i[ok], j[ok], a[ok], b[ok]
     # perpendicular distance of each involved end point from the other segment's line
-    da = np.abs(_cross(u[a], ends[j] - fitted.mean[a]))
-    db = np.abs(_cross(u[b], ends[i] - fitted.mean[b]))
-    ok &= (da <= line.fuse_offset) & (db <= line.fuse_offset)
+    ex, ey = ends[:, 0], ends[:, 1]
+    mx, my = fitted.mean[:, 0], fitted.mean[:, 1]
+    da = np.abs(ux[a] * (ey[j] - my[a]) - uy[a] * (ex[j] - mx[a]))
+    db = np.abs(ux[b] * (ey[i] - my[b]) - uy[b] * (ex[i] - mx[b]))
+    ok = (da <= line.fuse_offset) & (db <= line.fuse_offset)
     a, b = a[ok], b[ok]
     if len(a) == 0:
         return fitted

@@ -156,12 +156,9 @@ def _grow(mask, labels, visited, sx, sy, prev, phase_tol, dirs, turn_order, star
 
 
 @numba.njit(cache=True, nogil=True)
-def _track_kernel(mask, labels, phase_tol, min_pixels, dirs, turn_order, start_order):
+def _track_kernel(mask, labels, seeds, phase_tol, min_pixels, dirs, turn_order, start_order):
     h, w = mask.shape
-    n_edge = 0
-    for y in range(h):
-        for x in range(w):
-            n_edge += mask[y, x]
+    n_edge = len(seeds)
     visited = np.zeros((h, w), np.bool_)
     xs = np.empty(n_edge, np.int32)
     ys = np.empty(n_edge, np.int32)
@@ -172,32 +169,33 @@ def _track_kernel(mask, labels, phase_tol, min_pixels, dirs, turn_order, start_o
     fy = np.empty(n_edge, np.int32)
     n_chain = 0
     pos = 0
-    for sy in range(h):
-        for sx in range(w):
-            if not mask[sy, sx] or visited[sy, sx]:
-                continue
-            visited[sy, sx] = True
-            nb, first = _grow(mask, labels, visited, sx, sy, -1, phase_tol, dirs, turn_order,
-                              start_order, bx, by)
-            nf = 0
-            if nb > 0:  # then the other way, starting opposite to the first step
-                nf, _ = _grow(mask, labels, visited, sx, sy, (first + 4) % 8, phase_tol, dirs,
-                              turn_order, start_order, fx, fy)
-            n = nb + 1 + nf
-            if n < min_pixels:
-                continue
-            for i in range(nb):
-                xs[pos + i] = bx[nb - 1 - i]
-                ys[pos + i] = by[nb - 1 - i]
-            xs[pos + nb] = sx
-            ys[pos + nb] = sy
-            for i in range(nf):
-                xs[pos + nb + 1 + i] = fx[i]
-                ys[pos + nb + 1 + i] = fy[i]
-            _rotate_closed(xs, ys, pos, n, bx, by)
-            pos += n
-            n_chain += 1
-            offsets[n_chain] = pos
+    for seed in seeds:  # the edge pixels in raster order
+        sy = seed // w
+        sx = seed - sy * w
+        if visited[sy, sx]:
+            continue
+        visited[sy, sx] = True
+        nb, first = _grow(mask, labels, visited, sx, sy, -1, phase_tol, dirs, turn_order,
+                          start_order, bx, by)
+        nf = 0
+        if nb > 0:  # then the other way, starting opposite to the first step
+            nf, _ = _grow(mask, labels, visited, sx, sy, (first + 4) % 8, phase_tol, dirs,
+                          turn_order, start_order, fx, fy)
+        n = nb + 1 + nf
+        if n < min_pixels:
+            continue
+        for i in range(nb):
+            xs[pos + i] = bx[nb - 1 - i]
+            ys[pos + i] = by[nb - 1 - i]
+        xs[pos + nb] = sx
+        ys[pos + nb] = sy
+        for i in range(nf):
+            xs[pos + nb + 1 + i] = fx[i]
+            ys[pos + nb + 1 + i] = fy[i]
+        _rotate_closed(xs, ys, pos, n, bx, by)
+        pos += n
+        n_chain += 1
+        offsets[n_chain] = pos
     return xs[:pos].copy(), ys[:pos].copy(), offsets[: n_chain + 1].copy()
 
 
@@ -275,7 +273,8 @@ def track_edges(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams =
     labels = np.ascontiguousarray(labels, dtype=np.uint8)
     if mask.shape != labels.shape or mask.ndim != 2:
         raise ValueError("mask and labels must be 2-D arrays of one shape")
-    xs, ys, offsets = _track_kernel(mask, labels, int(tracking.phase_tolerance),
+    seeds = np.flatnonzero(mask)  # raster order; the kernel then never scans empty pixels
+    xs, ys, offsets = _track_kernel(mask, labels, seeds, int(tracking.phase_tolerance),
                                     int(tracking.min_chain_pixels), DIRECTIONS, _TURN_ORDER,
                                     _START_ORDER)
     return Chains(xs, ys, offsets, np.zeros(len(offsets) - 1, np.uint8))
