@@ -81,29 +81,55 @@ class CityModel:
     buildings: list[Building]
     faces: list[Face]
     stats: dict = field(default_factory=dict)
+    _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    # The concatenated arrays are computed once per model (models are built once and not
+    # mutated; every consumer -- z-buffer, matching, texturing -- asks for them) and returned as
+    # read-only views so that a caller cannot corrupt the cache.
+
+    def _cached(self, key: str, build):
+        cache = self._cache
+        if key not in cache:
+            arrays = build()
+            for a in arrays if isinstance(arrays, tuple) else (arrays,):
+                a.flags.writeable = False
+            cache[key] = arrays
+        return cache[key]
 
     def triangles(self) -> tuple[np.ndarray, np.ndarray]:
-        """All triangles as ``(T, 3, 3)`` model coordinates and their face ids ``(T,)``."""
-        if not self.faces:
-            return np.zeros((0, 3, 3)), np.zeros(0, np.int32)
-        tris = [f.vertices[f.triangles] for f in self.faces]
-        ids = [np.full(len(f.triangles), f.id, np.int32) for f in self.faces]
-        return np.concatenate(tris), np.concatenate(ids)
+        """All triangles as ``(T, 3, 3)`` model coordinates and their face ids ``(T,)`` (read-only)."""
+
+        def build():
+            if not self.faces:
+                return np.zeros((0, 3, 3)), np.zeros(0, np.int32)
+            tris = [f.vertices[f.triangles] for f in self.faces]
+            ids = [np.full(len(f.triangles), f.id, np.int32) for f in self.faces]
+            return np.concatenate(tris), np.concatenate(ids)
+
+        return self._cached("triangles", build)
 
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
-        """All face boundary edges as ``(E, 2, 3)`` model coordinates and their face ids."""
-        if not self.faces:
-            return np.zeros((0, 2, 3)), np.zeros(0, np.int32)
-        segs = [f.vertices[f.boundary] for f in self.faces]
-        ids = [np.full(len(f.boundary), f.id, np.int32) for f in self.faces]
-        return np.concatenate(segs), np.concatenate(ids)
+        """All face boundary edges as ``(E, 2, 3)`` model coordinates and their face ids (read-only)."""
+
+        def build():
+            if not self.faces:
+                return np.zeros((0, 2, 3)), np.zeros(0, np.int32)
+            segs = [f.vertices[f.boundary] for f in self.faces]
+            ids = [np.full(len(f.boundary), f.id, np.int32) for f in self.faces]
+            return np.concatenate(segs), np.concatenate(ids)
+
+        return self._cached("edges", build)
 
     def bounds(self) -> np.ndarray:
-        """``[[xmin, ymin, zmin], [xmax, ymax, zmax]]`` of all vertices."""
-        if not self.faces:
-            return np.zeros((2, 3))
-        v = np.concatenate([f.vertices for f in self.faces])
-        return np.stack([v.min(axis=0), v.max(axis=0)])
+        """``[[xmin, ymin, zmin], [xmax, ymax, zmax]]`` of all vertices (read-only)."""
+
+        def build():
+            if not self.faces:
+                return np.zeros((2, 3))
+            v = np.concatenate([f.vertices for f in self.faces])
+            return np.stack([v.min(axis=0), v.max(axis=0)])
+
+        return self._cached("bounds", build)
 
     @property
     def triangle_count(self) -> int:
