@@ -45,7 +45,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .errors import LimitExceededError, ModelError, ParameterError, SideviewError
-from .model import CityModel, Face
+from .model import CityModel, Face, boundary_loops
 from .model_build import (
     GeometryParams,
     _weld,
@@ -86,48 +86,6 @@ def _table_names(names: Sequence[str]) -> list[str]:
             seen[key] = 1
         out.append(base)
     return out
-
-
-def boundary_loops(boundary: np.ndarray) -> list[np.ndarray]:
-    """Chain a face's directed boundary edges into closed vertex loops.
-
-    Parameters
-    ----------
-    boundary : (e, 2) int
-        Directed edges (start, end).
-
-    Returns
-    -------
-    list of (k,) int arrays
-        One per loop (outer ring and holes), in edge order. Edges that do not close a loop are
-        dropped (a face whose boundary is not a set of cycles is then written as triangles).
-    """
-    nxt: dict[int, list[int]] = {}
-    for a, b in boundary.tolist():
-        nxt.setdefault(a, []).append(b)
-    loops = []
-    while nxt:
-        start = next(iter(nxt))
-        loop = [start]
-        cur = start
-        while True:
-            outs = nxt.get(cur)
-            if not outs:
-                loop = None  # open chain
-                break
-            b = outs.pop()
-            if not outs:
-                del nxt[cur]
-            if b == start:
-                break
-            loop.append(b)
-            cur = b
-            if len(loop) > len(boundary):
-                loop = None
-                break
-        if loop is not None and len(loop) >= 3:
-            loops.append(np.asarray(loop, np.int64))
-    return loops
 
 
 def _single_ring(face: Face) -> np.ndarray | None:
@@ -342,6 +300,11 @@ def export_dxf(
                         dxfattribs=dict(attrs, elevation=z0, thickness=h),
                     )
 
+    return document_bytes(doc, binary=binary)
+
+
+def document_bytes(doc, *, binary: bool = False) -> bytes:
+    """Serialise an ezdxf document as ASCII DXF (in its header's encoding) or binary DXF."""
     if binary:
         out = io.BytesIO()
         doc.write(out, fmt="bin")

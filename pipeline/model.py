@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Face", "Building", "CityModel", "FACE_KINDS"]
+__all__ = ["Face", "Building", "CityModel", "FACE_KINDS", "boundary_loops"]
 
 FACE_KINDS = ("roof", "wall", "ground")
 
@@ -134,3 +134,45 @@ class CityModel:
     @property
     def triangle_count(self) -> int:
         return int(sum(len(f.triangles) for f in self.faces))
+
+
+def boundary_loops(boundary: np.ndarray) -> list[np.ndarray]:
+    """Chain a face's directed boundary edges into closed vertex loops.
+
+    Parameters
+    ----------
+    boundary : (e, 2) int
+        Directed edges (start, end).
+
+    Returns
+    -------
+    list of (k,) int arrays
+        One per loop (outer ring and holes), in edge order. Edges that do not close a loop are
+        dropped (a face whose boundary is not a set of cycles is then written as triangles).
+    """
+    nxt: dict[int, list[int]] = {}
+    for a, b in boundary.tolist():
+        nxt.setdefault(a, []).append(b)
+    loops = []
+    while nxt:
+        start = next(iter(nxt))
+        loop = [start]
+        cur = start
+        while True:
+            outs = nxt.get(cur)
+            if not outs:
+                loop = None  # open chain
+                break
+            b = outs.pop()
+            if not outs:
+                del nxt[cur]
+            if b == start:
+                break
+            loop.append(b)
+            cur = b
+            if len(loop) > len(boundary):
+                loop = None
+                break
+        if loop is not None and len(loop) >= 3:
+            loops.append(np.asarray(loop, np.int64))
+    return loops

@@ -65,7 +65,7 @@ import numpy as np
 
 from .camera import SimpleCamera
 from .errors import ModelError, ParameterError
-from .model import CityModel
+from .model import CityModel, boundary_loops
 from .params import effective_params, param, parse_params
 from .zbuffer import ZBuffer, coverage_counts, rasterize_triangles, render_zbuffer
 
@@ -349,35 +349,9 @@ def _rot(xy: np.ndarray, angle: float) -> np.ndarray:
     return np.stack([c * xy[..., 0] - s * xy[..., 1], s * xy[..., 0] + c * xy[..., 1]], axis=-1)
 
 
-def _loops(boundary: np.ndarray) -> list[list[int]]:
-    """Chain directed boundary edges into closed vertex loops (open chains are dropped)."""
-    nxt: dict[int, list[int]] = {}
-    for a, b in np.asarray(boundary).tolist():
-        nxt.setdefault(a, []).append(b)
-    loops = []
-    while nxt:
-        start = next(iter(nxt))
-        loop, cur = [start], start
-        while True:
-            outs = nxt.get(cur)
-            if not outs:
-                loop = None
-                break
-            b = outs.pop()
-            if not outs:
-                del nxt[cur]
-            if b == start:
-                break
-            loop.append(b)
-            cur = b
-        if loop is not None and len(loop) >= 3:
-            loops.append(loop)
-    return loops
-
-
 def _outer_ring(face) -> tuple[np.ndarray, int]:
     """The face's outer boundary ring ``(k, 3)`` (largest loop) and its number of loops."""
-    loops = _loops(face.boundary)
+    loops = boundary_loops(face.boundary)
     if not loops:
         return face.vertices[np.unique(face.triangles)], 0
     areas = []

@@ -4,23 +4,18 @@ Every builder returns the DXF as ``bytes`` (ASCII unless ``binary=True``).
 """
 from __future__ import annotations
 
-import io
 
 import ezdxf
 import numpy as np
+
+from pipeline.dxf import document_bytes
 
 BOX = (10.0, 20.0, 30.0)
 
 
 def to_bytes(doc, binary: bool = False) -> bytes:
     """Serialise an ezdxf document."""
-    if binary:
-        out = io.BytesIO()
-        doc.write(out, fmt="bin")
-        return out.getvalue()
-    s = io.StringIO()
-    doc.write(s)
-    return doc.encode(s.getvalue())
+    return document_bytes(doc, binary=binary)
 
 
 def new_doc(version: str = "R2010", insunits: int | None = 6):
