@@ -144,6 +144,25 @@ class _Fitted:
     mean: np.ndarray   # (N, 2) weighted mean of voter positions
     cov: np.ndarray    # (N, 3) weighted central moments cxx, cxy, cyy (divided by w)
 
+    @staticmethod
+    def empty() -> "_Fitted":
+        return _Fitted(LineSegments.empty(), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 3)))
+
+    def take(self, keep: np.ndarray) -> "_Fitted":
+        s = self.segs
+        return _Fitted(LineSegments(s.p1[keep], s.p2[keep], s.support[keep], s.contrast[keep],
+                                    s.normal[keep]), self.w[keep], self.mean[keep], self.cov[keep])
+
+    @staticmethod
+    def concat(parts: list) -> "_Fitted":
+        if len(parts) == 1:
+            return parts[0]
+        cat = np.concatenate
+        return _Fitted(
+            LineSegments(*(cat([getattr(p.segs, f) for p in parts])
+                           for f in ("p1", "p2", "support", "contrast", "normal"))),
+            cat([p.w for p in parts]), cat([p.mean for p in parts]), cat([p.cov for p in parts]))
+
 
 # 16-entry tables over the retained-code bit mask: centre angle of the line direction (deg, mod
 # 180) of the direction-code sector. A single code c spans its 45-degree sector; two adjacent
@@ -196,7 +215,7 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
     """
     n = len(chains)
     if n == 0:
-        return _Fitted(LineSegments.empty(), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 3)))
+        return _Fitted.empty()
     # batch boundaries (in chains) every ~_BATCH_PIXELS pixels
     cuts = np.searchsorted(chains.offsets, np.arange(_BATCH_PIXELS, chains.offsets[-1],
                                                      _BATCH_PIXELS))
@@ -206,14 +225,7 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
         o = chains.offsets[a:b + 1]
         sub = Chains(chains.xs[o[0]:o[-1]], chains.ys[o[0]:o[-1]], o - o[0], chains.codes[a:b])
         parts.append(_hough_batch(sub, edges, line))
-    if len(parts) == 1:
-        return parts[0]
-    cat = np.concatenate
-    return _Fitted(
-        LineSegments(cat([p.segs.p1 for p in parts]), cat([p.segs.p2 for p in parts]),
-                     cat([p.segs.support for p in parts]), cat([p.segs.contrast for p in parts]),
-                     cat([p.segs.normal for p in parts])),
-        cat([p.w for p in parts]), cat([p.mean for p in parts]), cat([p.cov for p in parts]))
+    return _Fitted.concat(parts)
 
 
 def _hough_maxima(chains: Chains, dx: np.ndarray, dy: np.ndarray, ls_angle: np.ndarray,
@@ -326,14 +338,7 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
     sub_cid = np.repeat(np.arange(len(sub)), sub.lengths)
     *_, fit2 = _fit_voters(sub, edges, sub_cid, cx[coarse], cy[coarse],
                            np.abs(d[px]) <= line.hough_voter_distance, line.subpixel)
-    own = ~coarse[keep]  # rows of fit that were not refit
-    cat = np.concatenate
-    s1, s2 = fit.segs, fit2.segs
-    return _Fitted(
-        LineSegments(cat([s1.p1[own], s2.p1]), cat([s1.p2[own], s2.p2]),
-                     cat([s1.support[own], s2.support]), cat([s1.contrast[own], s2.contrast]),
-                     cat([s1.normal[own], s2.normal])),
-        cat([fit.w[own], fit2.w]), cat([fit.mean[own], fit2.mean]), cat([fit.cov[own], fit2.cov]))
+    return _Fitted.concat([fit.take(~coarse[keep]), fit2])  # fit's rows are the kept chains
 
 
 def _fit_voters(chains, edges, cid, cx, cy, vote, subpixel):
@@ -345,9 +350,8 @@ def _fit_voters(chains, edges, cid, cx, cy, vote, subpixel):
     n = len(chains)
     vx, vy, vc = chains.xs[vote], chains.ys[vote], cid[vote]
     if len(vc) == 0:
-        empty = _Fitted(LineSegments.empty(), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 3)))
         return (np.tile([1.0, 0.0], (n, 1)), np.column_stack([cx, cy]), np.zeros(n, bool),
-                empty)
+                _Fitted.empty())
     if subpixel:
         pos = subpixel_positions(edges, vx, vy)
     else:
@@ -498,11 +502,6 @@ def _merge_groups(fitted: _Fitted, grp: np.ndarray, ng: int) -> _Fitted:
     return _Fitted(segs, gw, gm, cov)
 
 
-def _select(fitted: _Fitted, keep: np.ndarray) -> LineSegments:
-    s = fitted.segs
-    return LineSegments(s.p1[keep], s.p2[keep], s.support[keep], s.contrast[keep], s.normal[keep])
-
-
 def detect_lines(
     intensity: np.ndarray,
     edge: EdgeParams = EdgeParams(),
@@ -548,7 +547,7 @@ def detect_lines(
     fitted = hough_segments(chains, em, line)
     if line.fuse:
         fitted = fuse_segments(fitted, line)
-    segs = _select(fitted, fitted.segs.length >= line.min_length)
+    segs = fitted.take(fitted.segs.length >= line.min_length).segs
     t2 = time.perf_counter()
     if timings is not None:
         timings["edges"] = (t1 - t0) * 1e3
