@@ -305,7 +305,7 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
     dx = x - cx[cid]
     dy = y - cy[cid]
 
-    # Shortcut (not in the paper, same result): when every pixel of a chain lies within the voter
+    # Shortcut (not in the paper; the same voters): when every pixel of a chain lies within the voter
     # distance of the chain's own least-squares line, that line collects every vote, so it is the
     # Hough maximum (up to the accumulator's quantisation) and all pixels are its voters. Most
     # direction-filtered chains are such; only the others go through the accumulator.
@@ -318,10 +318,8 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
     coarse = np.zeros(n, bool)  # chains whose Hough angle step was capped
     if hough.any():
         px = hough[cid]
-        sub = Chains(chains.xs[px], chains.ys[px], np.concatenate([[0], np.cumsum(lens[hough])]),
-                     chains.codes[hough])
         phi_b[hough], rho_b[hough], coarse[hough] = _hough_maxima(
-            sub, dx[px], dy[px], phi_b[hough], res[hough], line)
+            chains.select(hough), dx[px], dy[px], phi_b[hough], res[hough], line)
 
     # Voters: pixels within hough_voter_distance of the winning line.
     d = dy * np.cos(phi_b[cid]) - dx * np.sin(phi_b[cid]) - rho_b[cid]
@@ -333,8 +331,7 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
     # off: those chains choose their voters again around the refit line, and are refit.
     d = (dx - (mean[cid, 0] - cx[cid])) * u[cid, 1] - (dy - (mean[cid, 1] - cy[cid])) * u[cid, 0]
     px = coarse[cid]
-    sub = Chains(chains.xs[px], chains.ys[px], np.concatenate([[0], np.cumsum(lens[coarse])]),
-                 chains.codes[coarse])
+    sub = chains.select(coarse)
     sub_cid = np.repeat(np.arange(len(sub)), sub.lengths)
     *_, fit2 = _fit_voters(sub, edges, sub_cid, cx[coarse], cy[coarse],
                            np.abs(d[px]) <= line.hough_voter_distance, line.subpixel)

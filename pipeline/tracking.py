@@ -109,6 +109,13 @@ class Chains:
     def lengths(self) -> np.ndarray:
         return np.diff(self.offsets)
 
+    def select(self, keep: np.ndarray) -> "Chains":
+        """The chains where the boolean ``keep`` (one per chain) is True, in order."""
+        px = np.repeat(keep, self.lengths)
+        offsets = np.zeros(int(np.count_nonzero(keep)) + 1, np.int64)
+        np.cumsum(self.lengths[keep], out=offsets[1:])
+        return Chains(self.xs[px], self.ys[px], offsets, self.codes[keep])
+
     def chain(self, i: int) -> np.ndarray:
         """(n, 2) int array of x, y of chain ``i``."""
         s, e = self.offsets[i], self.offsets[i + 1]
