@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 import pytest
 
@@ -25,7 +26,6 @@ def _step_edge(shape, p, q, lo=60.0, hi=160.0, blur=1.0, noise=0.0, seed=0, ss=8
     side = (xx - p[0]) * d[1] - (yy - p[1]) * d[0]
     img = np.where(side < 0, hi, lo).astype(np.float32)
     img = img.reshape(h, ss, w, ss).mean(axis=(1, 3))
-    import cv2
     img = cv2.GaussianBlur(img, (0, 0), blur)
     rng = np.random.default_rng(seed)
     return img + rng.normal(0, noise, img.shape).astype(np.float32)
@@ -215,7 +215,7 @@ def test_hough_accumulator_rejects_off_line_pixels(width):
     ang = math.radians(17.0 if width < 300 else 7.0)
     far = 2.0 * width
     img = _step_edge((80 + width // 8, width), (-20.0, 20.0),
-                     (-20.0 + far * math.cos(ang), 20.0 + far * math.sin(ang)), noise=0.5)
+                     (-20.0 + far * math.cos(ang), 20.0 + far * math.sin(ang)), noise=0.5, ss=4)
     em = detect_edges(img)
     ch = extract_chains(em.mask, em.labels)
     i = int(np.argmax(ch.lengths))
