@@ -78,40 +78,40 @@ def extract_features(
 
 def features_to_json(result: FeatureResult, tile: Tile) -> dict[str, Any]:
     """The JSON body of ``POST /features`` (CONVENTIONS.md)."""
+    # Columns via tolist() (one C call each) and then zipped: ~10x faster than indexing numpy
+    # scalars per line, which matters for the tens of thousands of lines of a 4096^2 tile.
     ln = result.lines
+    p1, p2 = np.asarray(ln.p1, float), np.asarray(ln.p2, float)
+    length = np.hypot(*(p2 - p1).T) if len(ln) else np.zeros(0)
     lines = [
-        {
-            "id": i,
-            "p1": [float(ln.p1[i, 0]), float(ln.p1[i, 1])],
-            "p2": [float(ln.p2[i, 0]), float(ln.p2[i, 1])],
-            "length": float(np.hypot(*(ln.p2[i] - ln.p1[i]))),
-            "support": int(ln.support[i]),
-            "contrast": float(ln.contrast[i]),
-        }
-        for i in range(len(ln))
+        {"id": i, "p1": a, "p2": b, "length": n, "support": s, "contrast": c}
+        for i, (a, b, n, s, c) in enumerate(zip(
+            p1.tolist(), p2.tolist(), length.tolist(),
+            np.asarray(ln.support).astype(int).tolist(), np.asarray(ln.contrast, float).tolist(),
+        ))
     ]
     c = result.shapes.corners
     corners = [
-        {
-            "id": i,
-            "vertex": [float(c.vertex[i, 0]), float(c.vertex[i, 1])],
-            "lines": [int(c.lines[i, 0]), int(c.lines[i, 1])],
-            "belief": float(c.belief[i]),
-        }
-        for i in range(len(c.belief))
+        {"id": i, "vertex": v, "lines": l, "belief": b}
+        for i, (v, l, b) in enumerate(zip(
+            np.asarray(c.vertex, float).reshape(-1, 2).tolist(),
+            np.asarray(c.lines).astype(int).reshape(-1, 2).tolist(),
+            np.asarray(c.belief, float).tolist(),
+        ))
     ]
     p = result.shapes.parallelograms
-    absorbed = getattr(p, "absorbed", np.zeros(len(p.belief), bool))
+    n_p = len(p.belief)
+    absorbed = getattr(p, "absorbed", np.zeros(n_p, bool))
     paras = [
-        {
-            "id": i,
-            "vertices": [[float(x), float(y)] for x, y in p.vertices[i]],
-            "belief": float(p.belief[i]),
-            "complemented": bool(p.complemented[i]),
-            "absorbed": bool(absorbed[i]),
-            "lines": [int(j) for j in p.lines[i]],
-        }
-        for i in range(len(p.belief))
+        {"id": i, "vertices": v, "belief": b, "complemented": cm, "absorbed": ab,
+         "lines": [int(j) for j in l]}
+        for i, (v, b, cm, ab, l) in enumerate(zip(
+            np.asarray(p.vertices, float).reshape(-1, 4, 2).tolist(),
+            np.asarray(p.belief, float).tolist(),
+            np.asarray(p.complemented, bool).tolist(),
+            np.asarray(absorbed, bool).tolist(),
+            p.lines,
+        ))
     ]
     return {
         "image": {"width": tile.width, "height": tile.height, "bands": tile.bands, "dtype": tile.dtype},

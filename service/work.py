@@ -11,12 +11,13 @@ inputs stored in Redis.
 """
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import time
+
+import orjson
 
 from pipeline.camera import SimpleCamera, parse_camera
 from pipeline.dxf import DxfLoadParams, load_dxf
@@ -177,7 +178,9 @@ def match_to_json(res: MatchResult, prep: Prepared, timings: dict[str, float]) -
 
 
 def _dump(obj: Any) -> bytes:
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    # orjson: ~10x faster than json for the tens of thousands of lines of a large tile; it
+    # writes a non-finite float as null, so a NaN can never turn a result into a 500.
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def run(kind: str, image: bytes | None, model: bytes | None, camera: Any, params: dict | None,

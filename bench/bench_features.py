@@ -1,0 +1,107 @@
+"""The whole /features pipeline on 4096 x 4096 aerial-like tiles, single thread.
+
+Command (from the repository root)::
+
+    .venv/bin/python -m bench.bench_features                # both tiles, best of 3
+    .venv/bin/python -m bench.bench_features --repeat 5 --no-simulated
+
+Two tiles: the synthetic aerial-like tile of ``bench/bench_lines.py`` (roofs, shadows, roads,
+noise) and a simulated ADS40-like 4096 x 4096 city tile (``pipeline/simulate.py``, seed 4096,
+3,000 px east of the nadir, 200 buildings; cached as PNG under ``.cache/bench_features``).
+For each: decode the PNG, the intensity, edges, tracking + Hough + fusing, perceptual
+organisation, and the JSON body -- everything ``POST /features`` does but the HTTP transport --
+with the stage split, and OpenCV's LSD timed on the same grey image for reference (LSD gives
+lines only, no corners or parallelograms).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import orjson  # noqa: E402
+
+from bench.bench_lines import aerial_tile, make_lsd  # noqa: E402
+from pipeline.features import extract_features, features_to_json  # noqa: E402
+from pipeline.imageio import load_image  # noqa: E402
+
+CACHE = Path(__file__).resolve().parents[1] / ".cache" / "bench_features"
+
+
+def _png(img: np.ndarray) -> bytes:
+    if img.ndim == 3:
+        img = img[:, :, ::-1]
+    ok, buf = cv2.imencode(".png", img)
+    return buf.tobytes()
+
+
+def tiles(simulated: bool) -> dict[str, bytes]:
+    out = {"synthetic 4096^2": _png(np.clip(aerial_tile(4096, 0), 0, 255).astype(np.uint8))}
+    if simulated:
+        CACHE.mkdir(parents=True, exist_ok=True)
+        path = CACHE / "simulated_4096_seed4096.png"
+        if not path.exists():
+            from pipeline.simulate import simulate_scene
+
+            sc = simulate_scene(4096, size=(4096, 4096), offset=(3000.0, 0.0), n_buildings=200)
+            path.write_bytes(_png(sc.image_rgb))
+        out["simulated 4096^2 (200 bldg)"] = path.read_bytes()
+    return out
+
+
+def run_once(data: bytes) -> tuple[dict[str, float], dict]:
+    t0 = time.perf_counter()
+    tile = load_image(data)
+    t_dec = (time.perf_counter() - t0) * 1e3
+    res = extract_features(tile)
+    t1 = time.perf_counter()
+    body = features_to_json(res, tile)
+    orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)  # what the service sends
+    t_json = (time.perf_counter() - t1) * 1e3
+    tm = dict(res.timings_ms)
+    tm["decode"] = t_dec
+    tm["json"] = t_json
+    tm["all"] = (time.perf_counter() - t0) * 1e3
+    return tm, body
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--no-simulated", action="store_true")
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    lsd = make_lsd()
+    print(f"/features single-thread, best of {args.repeat} (load average {os.getloadavg()[0]:.1f})")
+    hdr = (f"{'tile':<28} {'decode':>7} {'edges':>7} {'lines':>7} {'shapes':>7} {'json':>6} "
+           f"{'total':>7} {'w/o dec':>8} {'lines#':>7} {'paras':>6} | {'LSD ms':>7} {'LSD #':>6}")
+    print(hdr)
+    print("-" * len(hdr))
+    for name, data in tiles(not args.no_simulated).items():
+        run_once(data)  # warm-up: kernels loaded from the numba cache
+        best, body = None, None
+        for _ in range(args.repeat):
+            tm, body = run_once(data)
+            if best is None or tm["all"] < best["all"]:
+                best = tm
+        gray = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+        t_lsd = []
+        for _ in range(args.repeat):
+            t0 = time.perf_counter()
+            segs = lsd(gray)
+            t_lsd.append((time.perf_counter() - t0) * 1e3)
+        print(f"{name:<28} {best['decode']:>7.0f} {best['edges']:>7.0f} {best['lines']:>7.0f} "
+              f"{best['shapes']:>7.0f} {best['json']:>6.0f} {best['all']:>7.0f} "
+              f"{best['all'] - best['decode']:>8.0f} {len(body['lines']):>7} {len(body['parallelograms']):>6} | "
+              f"{min(t_lsd):>7.0f} {len(segs):>6}")
+    print("(ms; 'total' = decode + intensity + edges + lines + shapes + JSON; target: total <= 1000 ms)")
+
+
+if __name__ == "__main__":
+    main()
