@@ -6,18 +6,29 @@ pixel, labelled 0..7 without any inverse trigonometric function. This module doe
 1. Gaussian smoothing and a 3x3 Sobel derivative, composed into one separable filter
    (``cv2.sepFilter2D``), on a *float32* image: ``cv2.Canny`` on an image takes 8-bit input only,
    which would quantise a stretched 16-bit tile back to 256 grey levels.
-2. Non-maximum suppression and hysteresis, two interchangeable ways (``edge_nms``):
+2. Non-maximum suppression and hysteresis, three interchangeable ways (``edge_nms``):
 
-   * ``"opencv"`` (default): ``cv2.Canny``'s (dx, dy) overload, fed with the float gradients
-     scaled to int16 (1/16000 of the largest gradient: exact enough, see
-     :func:`_nms_hysteresis_opencv`);
+   * ``"numba"`` (default): one compiled pass over the rows (the magnitude kept for three rows
+     only, the phase label computed for the pixels above the low threshold, NMS along the
+     label's sector), then hysteresis by a flood fill from the strong pixels over the NMS
+     survivors. The same rules and the same float32 numbers as ``"numpy"``, so the same edges
+     (the tests check equality), and no full-size float temporaries: on a 16-Mpixel tile the
+     page faults of such temporaries cost as much as the arithmetic.
    * ``"numpy"`` (the reference): NMS vectorised over the candidate pixels (those above the low
      threshold) along the gradient sector given by the phase label itself (``label % 4``), and
      hysteresis through ``cv2.connectedComponents`` of the thinned mask: a component is kept
      when it holds at least one pixel above the high threshold.
+   * ``"opencv"``: ``cv2.Canny``'s (dx, dy) overload, fed with the float gradients scaled to
+     int16 (1/16000 of the largest gradient: exact enough, see :func:`_nms_hysteresis_opencv`);
+     its sector test differs from the label's at ties, so ~0.01% of the pixels differ.
 3. Not in the paper: the redundant pixel of each stair step of the 2-px thick diagonal edges that
    sector NMS leaves is removed (``edge_thin``), so a diagonal edge is an 8-connected 1-px line
    that the tracking can follow straight.
+
+The gradient magnitude is ``float32(sqrt(float64(gx)**2 + float64(gy)**2))`` everywhere (a
+correctly rounded hypot, so the compiled and the numpy paths agree bit for bit);
+:attr:`EdgeMap.magnitude` is computed only when first read, since the line extractor needs it at
+the edge pixels only.
 
 Gradients are Sobel / 8, i.e. grey levels per pixel: a step of height ``h`` blurred to a total
 sigma ``s`` peaks at ``h / 2 * erf(1 / (s sqrt 2))`` (about ``h / (sqrt(2 pi) s)`` for s > 1.5).
@@ -34,10 +45,12 @@ changed F by < 0.005.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from .errors import InputError, ParameterError
@@ -49,7 +62,9 @@ __all__ = [
     "detect_edges",
     "label_phase",
     "label_phase_reference",
+    "gradient_magnitude",
     "subpixel_positions",
+    "sample_edges",
     "validate_intensity",
     "SECTOR_STEPS",
 ]
@@ -99,10 +114,11 @@ class EdgeParams:
     edge_high_rel: float = param(2.2, "relative mode: high threshold as a multiple of the median "
                                       "gradient magnitude", gt=0.0)
     edge_nms: str = param(
-        "opencv",
-        "non-maximum suppression and hysteresis: 'opencv' (cv2.Canny fed with the float "
-        "gradients scaled to int16, fast) or 'numpy' (the vectorised reference implementation)",
-        choices=("opencv", "numpy"),
+        "numba",
+        "non-maximum suppression and hysteresis: 'numba' (compiled, fastest; the same edges as "
+        "'numpy'), 'numpy' (the vectorised reference implementation) or 'opencv' (cv2.Canny "
+        "fed with the float gradients scaled to int16)",
+        choices=("numba", "numpy", "opencv"),
     )
     edge_thin: bool = param(True, "remove the redundant pixel of each step of 2-px thick "
                                   "diagonal edges left by sector NMS")
@@ -131,25 +147,35 @@ class EdgeMap:
         Thin edge pixels after NMS and hysteresis.
     gx, gy : (H, W) float32 ndarray
         Smoothed Sobel derivatives along x (columns) and y (rows), grey levels per px.
-    magnitude : (H, W) float32 ndarray
-        ``hypot(gx, gy)``.
     labels : (H, W) uint8 ndarray
         Phase label 0..7 of each edge pixel (see :func:`label_phase`); 0 where ``mask`` is False.
     low, high : float
         The absolute thresholds actually applied (grey levels per px).
+    indices : (N,) int64 ndarray or None
+        Flat indices ``row * W + column`` of the ``mask`` pixels in raster order, if known
+        (:func:`detect_edges` always sets them; the tracking then needs no image scan).
+    magnitude : (H, W) float32 ndarray
+        :func:`gradient_magnitude` of ``gx, gy``; computed on first access and cached.
     """
 
     mask: np.ndarray
     gx: np.ndarray
     gy: np.ndarray
-    magnitude: np.ndarray
     labels: np.ndarray
     low: float
     high: float
+    indices: np.ndarray | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
         return self.mask.shape
+
+    # Lazy: a full-size float32 image costs ~25 ms on a 16-Mpixel tile and the line extractor
+    # reads it at the edge pixels only (it computes those values itself). cached_property writes
+    # the instance __dict__ directly, which a frozen dataclass allows.
+    @functools.cached_property
+    def magnitude(self) -> np.ndarray:
+        return gradient_magnitude(self.gx, self.gy)
 
 
 def validate_intensity(intensity: np.ndarray) -> np.ndarray:
@@ -210,14 +236,59 @@ def label_phase_reference(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
     return (np.floor(ang / (np.pi / 4) + 0.5).astype(np.int64) % 8).astype(np.uint8)
 
 
-def _noise_scale(img: np.ndarray, mag: np.ndarray, floor_frac: float) -> float:
+def gradient_magnitude(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Gradient magnitude ``float32(sqrt(float64(gx)**2 + float64(gy)**2))`` (compiled, one pass).
+
+    A correctly rounded hypot: :func:`_magnitude_numpy` gives the same bits, so the NMS of every
+    path compares the same numbers.
+
+    Parameters
+    ----------
+    gx, gy : (H, W) float32 ndarray
+
+    Returns
+    -------
+    (H, W) float32 ndarray
+    """
+    gx = np.ascontiguousarray(gx, np.float32)
+    gy = np.ascontiguousarray(gy, np.float32)
+    if gx.shape != gy.shape or gx.ndim != 2:
+        raise ValueError("gx and gy must be 2-D arrays of one shape")
+    out = np.empty(gx.shape, np.float32)
+    for y in range(0, gx.shape[0], 256):  # cache-sized row blocks, no f64 temporaries
+        _magnitude_rows(gx[y:y + 256], gy[y:y + 256], out[y:y + 256])
+    return out
+
+
+def _magnitude_numpy(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Reference of :func:`gradient_magnitude` (numpy, float64 temporaries)."""
+    a = np.asarray(gx, np.float64)
+    b = np.asarray(gy, np.float64)
+    return np.sqrt(a * a + b * b).astype(np.float32)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _hypot32(a, b):
+    fa = np.float64(a)
+    fb = np.float64(b)
+    return np.float32(math.sqrt(fa * fa + fb * fb))
+
+
+@numba.njit(cache=True, nogil=True)
+def _magnitude_rows(gx, gy, out):
+    for y in range(gx.shape[0]):
+        for x in range(gx.shape[1]):
+            out[y, x] = _hypot32(gx[y, x], gy[y, x])
+
+
+def _noise_scale(img: np.ndarray, gx: np.ndarray, gy: np.ndarray, floor_frac: float) -> float:
     """Robust gradient-noise scale: median magnitude on a subsample, floored by the range.
 
     Both terms scale linearly with an affine intensity change, so thresholds derived from it make
     the detector affine-invariant. Subsampled (every 4th row and column) because a median over a
     16-Mpixel tile would cost more than the whole NMS.
     """
-    sub = mag[::4, ::4]
+    sub = _magnitude_numpy(gx[::4, ::4], gy[::4, ::4])
     med = float(np.median(sub))
     lo, hi = np.percentile(img[::4, ::4], [1.0, 99.0])
     return max(med, floor_frac * float(hi - lo), np.finfo(np.float32).tiny)
@@ -261,24 +332,163 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
         On a non-2-D, empty or non-finite image.
     """
     img = validate_intensity(intensity)
-    h, w = img.shape
     gx, gy = _gradients(img, edge.edge_sigma)
-    mag = cv2.magnitude(gx, gy)
 
     if edge.edge_threshold_mode == "relative":
-        s = _noise_scale(img, mag, edge.edge_noise_floor)
+        s = _noise_scale(img, gx, gy, edge.edge_noise_floor)
         low, high = edge.edge_low_rel * s, edge.edge_high_rel * s
     else:
         low, high = edge.edge_low, edge.edge_high
 
-    if edge.edge_nms == "opencv":
-        mask, labels = _nms_hysteresis_opencv(gx, gy, low, high)
+    if edge.edge_nms == "numba":
+        mask, labels, idx = _nms_hysteresis_numba(gx, gy, low, high)
+    elif edge.edge_nms == "opencv":
+        mask, labels, idx = _nms_hysteresis_opencv(gx, gy, low, high)
     else:
-        mask, labels = _nms_hysteresis_numpy(gx, gy, mag, low, high)
+        mask, labels, idx = _nms_hysteresis_numpy(gx, gy, _magnitude_numpy(gx, gy), low, high)
     if edge.edge_thin:
-        _thin_staircases(mask, labels)
-    return EdgeMap(mask=mask, gx=gx, gy=gy, magnitude=mag, labels=labels, low=float(low),
-                   high=float(high))
+        if edge.edge_nms == "numpy":
+            _thin_staircases(mask, labels)  # the plain reference all the way
+            idx = idx[mask.ravel()[idx]]
+        else:
+            idx = _thin_list(mask.ravel(), labels.ravel(), idx, mask.shape[1])
+    return EdgeMap(mask=mask, gx=gx, gy=gy, labels=labels, low=float(low), high=float(high),
+                   indices=idx)
+
+
+# ------------------------------------------------------------------- compiled NMS + hysteresis
+
+
+@numba.njit(cache=True, nogil=True)
+def _nms_row(r0, rm, rp, ga, gb, low, high, tan8, out):
+    """NMS of one row, branch-free so that LLVM vectorises it (the ternaries become selects).
+
+    ``r0, rm, rp``: magnitudes of the row, the one above and the one below; ``ga, gb``: the
+    row's gradients. ``out[i]`` (pixel ``i + 1``) receives 0, or ``8 | 16 * strong | label``.
+    The same float32 operations as the numpy path: the label by label_phase's comparisons
+    (tan8 is float32, as numpy makes ``TAN_PI_8 * ax`` for a float32 ax), strict against the
+    minus neighbour along the label's sector and non-strict against the plus one.
+    """
+    for i in range(len(out)):
+        m0 = r0[i + 1]
+        a = ga[i + 1]
+        b = gb[i + 1]
+        ax = abs(a)
+        ay = abs(b)
+        hz = ay <= tan8 * ax  # sector 0 (wins at a = b = 0, as in _PHASE_LUT)
+        vt = ax <= tan8 * ay  # sector 2
+        sa = a < 0
+        sb = b < 0
+        same = sa == sb  # diagonal sector 1 (step (1, 1)) if the signs agree, else 3 ((-1, 1))
+        d1 = rm[i] if same else rm[i + 2]
+        d2 = rp[i + 2] if same else rp[i]
+        mm = r0[i] if hz else (rm[i + 1] if vt else d1)
+        mp = r0[i + 2] if hz else (rp[i + 1] if vt else d2)
+        keep = (m0 >= low) & (m0 > mm) & (m0 >= mp)
+        lh = np.uint8(4) if sa else np.uint8(0)
+        lv = np.uint8(6) if sb else np.uint8(2)
+        ld = (np.uint8(5) if sb else np.uint8(3)) if sa else (np.uint8(7) if sb else np.uint8(1))
+        lab = lh if hz else (lv if vt else ld)
+        code = lab | np.uint8(8) | (np.uint8(16) if m0 >= high else np.uint8(0))
+        out[i] = code if keep else np.uint8(0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _nms_kernel(gx, gy, low, high, tan8, state, labels):
+    """Sector NMS of the pixels >= low, off the 1-px border, over a rolling 3-row magnitude.
+
+    Writes ``state`` (1 = weak survivor, 2 = strong) and ``labels`` of the survivors; returns
+    their flat indices in raster order.
+    """
+    h, w = gx.shape
+    rows = np.empty((3, w), np.float32)
+    code = np.empty(max(w - 2, 0), np.uint8)
+    cap = max(4096, (h * w) >> 5)
+    surv = np.empty(cap, np.int64)
+    n = 0
+    for r in range(min(2, h)):
+        for x in range(w):
+            rows[r, x] = _hypot32(gx[r, x], gy[r, x])
+    for y in range(1, h - 1):
+        rp = rows[(y + 1) % 3]
+        ga = gx[y + 1]
+        gb = gy[y + 1]
+        for x in range(w):
+            rp[x] = _hypot32(ga[x], gb[x])
+        _nms_row(rows[y % 3], rows[(y - 1) % 3], rp, gx[y], gy[y], low, high, tan8, code)
+        if n + w > cap:
+            cap = 2 * cap + w
+            grown = np.empty(cap, np.int64)
+            grown[:n] = surv[:n]
+            surv = grown
+        # branch-free compaction of the row's survivors, then their state and label
+        n0 = n
+        for i in range(w - 2):
+            surv[n] = i
+            n += code[i] != 0
+        st = state[y]
+        lb = labels[y]
+        base = y * w + 1
+        for j in range(n0, n):
+            i = surv[j]
+            c = code[i]
+            st[i + 1] = 1 + (c >> 4)
+            lb[i + 1] = c & 7
+            surv[j] = base + i
+    return surv[:n]
+
+
+@numba.njit(cache=True, nogil=True)
+def _hysteresis_kernel(state, labels, surv, w):
+    """Keep the survivors 8-connected (through survivors) to a strong one; 0/1 state after.
+
+    A flood fill from the strong pixels: each survivor is pushed at most once, so the stack
+    never holds more than ``len(surv)`` entries. Survivors keep off the border, so every
+    neighbour index is in bounds. Returns the kept indices, still in raster order.
+    """
+    st = state.ravel()
+    lab = labels.ravel()
+    n = len(surv)
+    stack = np.empty(n, np.int64)
+    top = 0
+    for i in range(n):
+        if st[surv[i]] == 2:
+            stack[top] = surv[i]
+            top += 1
+    nb = np.array([-w - 1, -w, -w + 1, -1, 1, w - 1, w, w + 1])
+    while top > 0:
+        top -= 1
+        p = stack[top]
+        for k in range(8):
+            q = p + nb[k]
+            if st[q] == 1:
+                st[q] = 2
+                stack[top] = q
+                top += 1
+    kept = np.empty(n, np.int64)
+    m = 0
+    for i in range(n):
+        p = surv[i]
+        if st[p] == 2:
+            st[p] = 1
+            kept[m] = p
+            m += 1
+        else:
+            st[p] = 0
+            lab[p] = 0
+    return kept[:m].copy()
+
+
+def _nms_hysteresis_numba(gx, gy, low, high):
+    """Compiled NMS and hysteresis: the numpy path's rules, no full-size float temporaries."""
+    h, w = gx.shape
+    # np.zeros maps zero pages lazily: only the pages holding edges are ever written
+    state = np.zeros((h, w), np.uint8)
+    labels = np.zeros((h, w), np.uint8)
+    surv = _nms_kernel(np.ascontiguousarray(gx), np.ascontiguousarray(gy), np.float32(low),
+                       np.float32(high), np.float32(TAN_PI_8), state, labels)
+    idx = _hysteresis_kernel(state, labels, surv, w)
+    return state.view(bool), labels, idx
 
 
 def _nms_hysteresis_numpy(gx, gy, mag, low, high):
@@ -315,7 +525,7 @@ def _nms_hysteresis_numpy(gx, gy, mag, low, high):
     thin[nms[~sel]] = 0  # the thinned mask becomes the final one
     labels = np.zeros(h * w, np.uint8)
     labels[final] = labels_n[sel]
-    return thin.view(bool).reshape(h, w), labels.reshape(h, w)
+    return thin.view(bool).reshape(h, w), labels.reshape(h, w), final
 
 
 # The four kinds of redundant staircase pixel, as flat offsets (in units of (1, w)) of the two
@@ -357,6 +567,54 @@ def _thin_staircases(mask: np.ndarray, labels: np.ndarray) -> None:
         idx = idx[~drop]
 
 
+_STAIR_TABLE = np.array(_STAIR_KINDS, dtype=np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _thin_kernel(m, lab, idx, w, kinds):
+    """Compiled :func:`_thin_staircases` on the list ``idx`` of edge pixels; returns the kept.
+
+    ``m`` is the mask as 0/1 uint8. Each kind is decided for all candidates on the mask as it
+    was before that kind's pass and only then applied, exactly as the vectorised passes do.
+    Candidates must also have a horizontal and a vertical 4-neighbour: removals only ever take
+    neighbours away, so a pixel without both can never become removable (an exact pre-filter
+    that leaves a third of the diagonal-phase pixels).
+    """
+    cand = np.empty(len(idx), np.int64)
+    nc = 0
+    for p in idx:
+        cand[nc] = p
+        nc += lab[p] & 1 & (m[p - 1] | m[p + 1]) & (m[p - w] | m[p + w])
+    drop = np.empty(nc, np.uint8)
+    for k in range(kinds.shape[0]):
+        a = kinds[k, 0] + kinds[k, 1] * w
+        b = kinds[k, 2] + kinds[k, 3] * w
+        x = kinds[k, 4] + kinds[k, 5] * w
+        for i in range(nc):
+            p = cand[i]
+            drop[i] = m[p + a] & m[p + b] & (m[p + x] ^ 1)
+        j = 0
+        for i in range(nc):  # branch-free: clear the dropped, compact the others
+            p = cand[i]
+            d = drop[i]
+            m[p] &= d ^ 1
+            lab[p] &= d - np.uint8(1)
+            cand[j] = p
+            j += 1 - d
+        nc = j
+    out = np.empty(len(idx), np.int64)
+    n = 0
+    for p in idx:
+        out[n] = p
+        n += m[p]
+    return out[:n].copy()
+
+
+def _thin_list(m: np.ndarray, lab: np.ndarray, idx: np.ndarray, w: int) -> np.ndarray:
+    """:func:`_thin_staircases` on flat views ``m`` (bool), ``lab`` given the edge pixels."""
+    return _thin_kernel(m.view(np.uint8), lab, idx, w, _STAIR_TABLE)
+
+
 #: Largest gradient component handed to cv2.Canny as int16. Not 32767: OpenCV's L2 magnitude
 #: (dx^2 + dy^2 in int arithmetic) overflows from about 23000 on, which silently drops the
 #: strongest edge pixels; 16000 keeps a factor-2 margin and still quantises to 1/16000 of the
@@ -378,7 +636,7 @@ def _nms_hysteresis_opencv(gx, gy, low, high):
     lo_y, hi_y, _, _ = cv2.minMaxLoc(gy)
     gmax = max(-lo_x, hi_x, -lo_y, hi_y)
     if not gmax > 0 or high > math.sqrt(2.0) * gmax:  # no pixel can reach the high threshold
-        return np.zeros((h, w), bool), np.zeros((h, w), np.uint8)
+        return np.zeros((h, w), bool), np.zeros((h, w), np.uint8), np.zeros(0, np.int64)
     scale = _CANNY_INT16_MAX / gmax
     dx = cv2.multiply(gx, scale, dtype=cv2.CV_16S)  # one pass: scale, round, saturate
     dy = cv2.multiply(gy, scale, dtype=cv2.CV_16S)
@@ -393,7 +651,7 @@ def _nms_hysteresis_opencv(gx, gy, low, high):
     idx = np.flatnonzero(mask)
     labels = np.zeros(h * w, np.uint8)
     labels[idx] = label_phase(gx.ravel()[idx], gy.ravel()[idx])
-    return mask, labels.reshape(h, w)
+    return mask, labels.reshape(h, w), idx.astype(np.int64)
 
 
 def subpixel_positions(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
@@ -406,13 +664,81 @@ def subpixel_positions(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray) -> np.nda
     ----------
     edges : EdgeMap
     xs, ys : (N,) int ndarray
-        Column and row of edge pixels (not on the image border).
+        Column and row of edge pixels (pixels on the image border keep their centre).
 
     Returns
     -------
     (N, 2) float64 ndarray
         x, y positions.
     """
+    return sample_edges(edges, xs, ys)[0]
+
+
+def sample_edges(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray, subpixel: bool = True
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Positions, gradients and magnitudes of given pixels, in one compiled pass.
+
+    Parameters
+    ----------
+    edges : EdgeMap
+    xs, ys : (N,) int ndarray
+        Column and row of pixels (one outside the image gets zero gradient and its centre).
+    subpixel : bool
+        Positions by :func:`subpixel_positions`' parabola fit, else the pixel centres.
+
+    Returns
+    -------
+    pos : (N, 2) float64 ndarray
+    gx, gy, magnitude : (N,) float32 ndarray
+        As in :class:`EdgeMap`, at the pixels (the magnitude computed there, the full image's
+        :attr:`EdgeMap.magnitude` is not needed).
+    """
+    xs = np.ascontiguousarray(xs, np.int64)
+    ys = np.ascontiguousarray(ys, np.int64)
+    if xs.shape != ys.shape or xs.ndim != 1:
+        raise ValueError("xs and ys must be 1-D arrays of one length")
+    pos = np.empty((len(xs), 2))
+    g = np.empty((3, len(xs)), np.float32)
+    _sample_kernel(edges.gx, edges.gy, edges.labels, xs, ys, bool(subpixel), pos, g)
+    return pos, g[0], g[1], g[2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _sample_kernel(gx, gy, labels, xs, ys, subpixel, pos, g):
+    h, w = gx.shape
+    for i in range(len(xs)):
+        x = xs[i]
+        y = ys[i]
+        if x < 0 or y < 0 or x >= w or y >= h:
+            g[0, i] = 0.0
+            g[1, i] = 0.0
+            g[2, i] = 0.0
+            pos[i, 0] = x
+            pos[i, 1] = y
+            continue
+        a = gx[y, x]
+        b = gy[y, x]
+        m0 = _hypot32(a, b)
+        g[0, i] = a
+        g[1, i] = b
+        g[2, i] = m0
+        s = 0.0
+        sec = labels[y, x] & 3
+        ox = _SECTOR_OFFSET_X[sec]  # (global arrays: frozen into the kernel as constants)
+        oy = _SECTOR_OFFSET_Y[sec]
+        if subpixel and x > 0 and y > 0 and x < w - 1 and y < h - 1:
+            mm = np.float64(_hypot32(gx[y - oy, x - ox], gy[y - oy, x - ox]))
+            mp = np.float64(_hypot32(gx[y + oy, x + ox], gy[y + oy, x + ox]))
+            den = mm - 2.0 * np.float64(m0) + mp
+            # den < 0 at a strict maximum; elsewhere (flat top) stay on the pixel centre
+            if den < 0:
+                s = min(max(0.5 * (mm - mp) / den, -0.5), 0.5)
+        pos[i, 0] = x + s * ox
+        pos[i, 1] = y + s * oy
+
+
+def _subpixel_positions_numpy(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Reference of :func:`subpixel_positions` (vectorised numpy over the full magnitude)."""
     xs = np.asarray(xs, np.int64)
     ys = np.asarray(ys, np.int64)
     h, w = edges.shape

@@ -39,12 +39,13 @@ import math
 import time
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .edges import EdgeMap, EdgeParams, detect_edges, subpixel_positions
+from .edges import EdgeMap, EdgeParams, _subpixel_positions_numpy, detect_edges, sample_edges
 from .errors import InputError
 from .params import param
 from .tracking import CODE_ANGLE_DEG, Chains, TrackingParams, extract_chains
@@ -200,6 +201,10 @@ _BATCH_PIXELS = 1 << 14
 def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams()) -> _Fitted:
     """Local Hough transform of every chain, voters, sub-pixel TLS refit and end points.
 
+    One compiled pass over the chains (:func:`_hough_kernel`), after one pass that samples the
+    sub-pixel position, gradient and magnitude of every chain pixel (:func:`sample_edges`; the
+    chains' pixels are then read in order, not gathered from the full images again).
+
     Parameters
     ----------
     chains : Chains
@@ -211,7 +216,241 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
     Returns
     -------
     _Fitted
-        One segment per chain that keeps at least two voters.
+        One segment per chain that keeps at least two voters, in chain order.
+    """
+    n = len(chains)
+    if n == 0:
+        return _Fitted.empty()
+    pos, gxv, gyv, mag = sample_edges(edges, chains.xs, chains.ys, line.subpixel)
+    codes = np.asarray(chains.codes, np.int64) & 15
+    f = _hough_kernel(
+        chains.xs, chains.ys, np.asarray(chains.offsets, np.int64), codes, pos, gxv, gyv, mag,
+        np.deg2rad(_CODE_CENTRE), np.deg2rad(_CODE_HALF + line.hough_margin_deg),
+        float(line.hough_rho_step), float(np.deg2rad(line.hough_min_step_deg)),
+        float(line.hough_voter_distance))
+    p1, p2, support, contrast, normal, w, mean, cov, keep = f
+    segs = LineSegments(p1[keep], p2[keep], support[keep], contrast[keep], normal[keep])
+    return _Fitted(segs, w[keep], mean[keep], cov[keep])
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _tls_dir(cxx, cxy, cyy):
+    """Unit direction of the largest spread of 2-D central moments (as :func:`_tls`)."""
+    ang = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
+    return math.cos(ang), math.sin(ang)
+
+
+@numba.njit(cache=True, nogil=True)
+def _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c):
+    """Weighted TLS refit of chain ``c`` (pixels ``s .. s+n``) on its voters, into ``out``.
+
+    The same sums in the same order as the reference's ``bincount`` per chain. Returns the
+    direction and the mean (used to choose the voters again) and writes the row ``c`` of
+    every output; ``keep`` is at least two voters.
+    """
+    p1, p2, support, contrast, normal, wsum, mean, cov, keep = out
+    nv = 0
+    sw = 0.0
+    swx = 0.0
+    swy = 0.0
+    sxx = 0.0
+    sxy = 0.0
+    syy = 0.0
+    smag = 0.0
+    snx = 0.0
+    sny = 0.0
+    for i in range(n):
+        if vote[i]:
+            px = pos[s + i, 0] - cx
+            py = pos[s + i, 1] - cy
+            m = np.float64(mag[s + i])
+            wv = max(m, 1e-12)
+            sw += wv
+            swx += wv * px
+            swy += wv * py
+            sxx += wv * px * px
+            sxy += wv * px * py
+            syy += wv * py * py
+            smag += m
+            snx += np.float64(gxv[s + i]) / wv
+            sny += np.float64(gyv[s + i]) / wv
+            nv += 1
+    sws = sw if sw > 0 else 1.0
+    mx = swx / sws
+    my = swy / sws
+    cxx = sxx / sws - mx * mx
+    cxy = sxy / sws - mx * my
+    cyy = syy / sws - my * my
+    ux, uy = _tls_dir(cxx, cxy, cyy)
+    tmin = np.inf
+    tmax = -np.inf
+    for i in range(n):
+        if vote[i]:
+            t = (pos[s + i, 0] - cx - mx) * ux + (pos[s + i, 1] - cy - my) * uy
+            tmin = min(tmin, t)
+            tmax = max(tmax, t)
+    ex = cx + mx
+    ey = cy + my
+    p1[c, 0] = ex + tmin * ux
+    p1[c, 1] = ey + tmin * uy
+    p2[c, 0] = ex + tmax * ux
+    p2[c, 1] = ey + tmax * uy
+    support[c] = nv
+    contrast[c] = smag / max(nv, 1)
+    nn = max(math.hypot(snx, sny), 1e-12)
+    normal[c, 0] = snx / nn
+    normal[c, 1] = sny / nn
+    wsum[c] = sw
+    mean[c, 0] = ex
+    mean[c, 1] = ey
+    cov[c, 0] = cxx
+    cov[c, 1] = cxy
+    cov[c, 2] = cyy
+    keep[c] = nv >= 2
+    return ux, uy, ex, ey
+
+
+@numba.njit(cache=True, nogil=True)
+def _hough_max(dx, dy, n, centre, half, ls_angle, ls_res, rs, min_step, vd, cells, acc):
+    """Local Hough maximum of one chain (see :func:`_hough_maxima`); (phi, rho, coarse, bufs).
+
+    ``cells`` and ``acc`` are scratch buffers, grown (and returned) when too small.
+    """
+    r2 = 0.0
+    for i in range(n):
+        r2 = max(r2, dx[i] * dx[i] + dy[i] * dy[i])
+    radius = math.sqrt(r2) + 1.0
+    ls_half = math.atan2(4.0 * (ls_res + vd), 2.0 * radius)
+    rel = (ls_angle - centre + math.pi / 2) % math.pi - math.pi / 2  # relative to the sector
+    lo = max(-half, rel - ls_half)
+    hi = min(half, rel + ls_half)
+    if lo > hi:  # the faults made the chain leave its code sector: trust the pixels
+        lo = rel - ls_half
+        hi = rel + ls_half
+    lo += centre
+    hi += centre
+    fine = math.atan2(rs, radius)
+    step = max(fine, min_step)
+    nk = np.int64(math.floor((hi - lo) / step)) + 1
+    if len(cells) < nk * n:
+        cells = np.empty(2 * nk * n, np.int64)
+    inv = 1.0 / rs
+    cmin = np.int64(1) << 62
+    cmax = -cmin
+    for k in range(nk):
+        phi = lo + k * step
+        ct = math.cos(phi)
+        st = math.sin(phi)
+        for i in range(n):
+            cell = np.int64(math.floor((dy[i] * ct - dx[i] * st) * inv))
+            cells[k * n + i] = cell
+            cmin = min(cmin, cell)
+            cmax = max(cmax, cell)
+    # the rho range hit, with one empty bin on either side: the two-bin windows below then
+    # never reach into the next angle's row
+    o = cmin - 1
+    nr = cmax - o + 2
+    size = nk * nr
+    if len(acc) < size:
+        acc = np.empty(2 * size, np.int64)
+    acc[:size] = 0
+    for k in range(nk):
+        for i in range(n):
+            acc[k * nr + cells[k * n + i] - o] += 1
+    best = 0
+    best_v = -1
+    for j in range(size):  # window of two rho bins; the first largest wins
+        v = acc[j] + (acc[j + 1] if j + 1 < size else 0)
+        if v > best_v:
+            best_v = v
+            best = j
+    phi_b = lo + (best // nr) * step
+    rho_b = ((best % nr) + o + 1.0) * rs  # the boundary between the two bins of the window
+    return phi_b, rho_b, step > fine, cells, acc
+
+
+@numba.njit(cache=True, nogil=True)
+def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_rad, rs,
+                  min_step, vd):
+    """Every chain: centre, least-squares shortcut or local Hough maximum, voters, refit."""
+    nc = len(offsets) - 1
+    p1 = np.zeros((nc, 2))
+    p2 = np.zeros((nc, 2))
+    support = np.zeros(nc, np.int32)
+    contrast = np.zeros(nc, np.float32)
+    normal = np.zeros((nc, 2), np.float32)
+    wsum = np.zeros(nc)
+    mean = np.zeros((nc, 2))
+    cov = np.zeros((nc, 3))
+    keep = np.zeros(nc, np.bool_)
+    out = (p1, p2, support, contrast, normal, wsum, mean, cov, keep)
+    longest = 0
+    for c in range(nc):
+        longest = max(longest, offsets[c + 1] - offsets[c])
+    dx = np.empty(longest)
+    dy = np.empty(longest)
+    vote = np.empty(longest, np.bool_)
+    cells = np.empty(1024, np.int64)
+    acc = np.empty(1024, np.int64)
+    for c in range(nc):
+        s = offsets[c]
+        n = offsets[c + 1] - s
+        if n == 0:
+            continue
+        # 1. the chain centre as origin (paper step 1)
+        sx = 0.0
+        sy = 0.0
+        for i in range(n):
+            sx += xs[s + i]
+            sy += ys[s + i]
+        cx = sx / n
+        cy = sy / n
+        sxx = 0.0
+        sxy = 0.0
+        syy = 0.0
+        for i in range(n):
+            dx[i] = xs[s + i] - cx
+            dy[i] = ys[s + i] - cy
+            sxx += dx[i] * dx[i]
+            sxy += dx[i] * dy[i]
+            syy += dy[i] * dy[i]
+        ux, uy = _tls_dir(sxx / n, sxy / n, syy / n)
+        res = 0.0
+        for i in range(n):
+            res = max(res, abs(dx[i] * uy - dy[i] * ux))
+        # 2.-3. shortcut or local Hough maximum (see hough_segments' module notes)
+        phi = math.atan2(uy, ux)
+        rho = 0.0  # the least-squares line passes through the chain centre
+        coarse = False
+        if res > vd:
+            phi, rho, coarse, cells, acc = _hough_max(
+                dx, dy, n, centre_rad[codes[c]], half_rad[codes[c]], phi, res, rs, min_step,
+                vd, cells, acc)
+        ct = math.cos(phi)
+        st = math.sin(phi)
+        for i in range(n):
+            vote[i] = abs(dy[i] * ct - dx[i] * st - rho) <= vd
+        fx, fy, mx, my = _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c)
+        if coarse:
+            # a capped angle step (long chains) leaves the far voters of the Hough line up to a
+            # pixel off: choose the voters again around the refit line, and refit
+            ox = mx - cx
+            oy = my - cy
+            for i in range(n):
+                vote[i] = abs((dx[i] - ox) * fy - (dy[i] - oy) * fx) <= vd
+            _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c)
+    return out
+
+
+def _hough_segments_numpy(chains: Chains, edges: EdgeMap, line: LineParams = LineParams()
+                          ) -> _Fitted:
+    """Reference of :func:`hough_segments`: numpy, vectorised over batches of chains.
+
+    Chains are processed in batches of ~16k pixels (cache-sized temporaries), every chain of a
+    batch at once: their votes go into one concatenated accumulator (``bincount``), the
+    per-chain maxima are found with ``reduceat``. Same rules as the kernel; the results agree
+    to rounding (the trigonometric functions of numpy and of the compiled code may differ in
+    the last bit), in the same chain order.
     """
     n = len(chains)
     if n == 0:
@@ -220,12 +459,15 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
     cuts = np.searchsorted(chains.offsets, np.arange(_BATCH_PIXELS, chains.offsets[-1],
                                                      _BATCH_PIXELS))
     bounds = np.unique(np.concatenate([[0], cuts, [n]]))
-    parts = []
+    parts, ids = [], []
     for a, b in zip(bounds[:-1], bounds[1:]):
         o = chains.offsets[a:b + 1]
         sub = Chains(chains.xs[o[0]:o[-1]], chains.ys[o[0]:o[-1]], o - o[0], chains.codes[a:b])
-        parts.append(_hough_batch(sub, edges, line))
-    return _Fitted.concat(parts)
+        fit, which = _hough_batch(sub, edges, line)
+        parts.append(fit)
+        ids.append(which + a)
+    order = np.argsort(np.concatenate(ids), kind="stable")
+    return _Fitted.concat(parts).take(order)
 
 
 def _hough_maxima(chains: Chains, dx: np.ndarray, dy: np.ndarray, ls_angle: np.ndarray,
@@ -292,8 +534,8 @@ def _hough_maxima(chains: Chains, dx: np.ndarray, dy: np.ndarray, ls_angle: np.n
     return phi_b, rho_b, step > fine
 
 
-def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
-    """:func:`hough_segments` on one batch of (non-empty) chains, all at once."""
+def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams):
+    """The reference on one batch of (non-empty) chains, all at once; (fit, chain of each row)."""
     n = len(chains)
     lens = chains.lengths
     cid = np.repeat(np.arange(n), lens)
@@ -326,16 +568,17 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams) -> _Fitted:
     vote = np.abs(d) <= line.hough_voter_distance
     u, mean, keep, fit = _fit_voters(chains, edges, cid, cx, cy, vote, line.subpixel)
     if not coarse.any():
-        return fit
+        return fit, np.flatnonzero(keep)
     # A capped angle step (long chains) leaves the far voters of the Hough line up to a pixel
     # off: those chains choose their voters again around the refit line, and are refit.
     d = (dx - (mean[cid, 0] - cx[cid])) * u[cid, 1] - (dy - (mean[cid, 1] - cy[cid])) * u[cid, 0]
     px = coarse[cid]
     sub = chains.select(coarse)
     sub_cid = np.repeat(np.arange(len(sub)), sub.lengths)
-    *_, fit2 = _fit_voters(sub, edges, sub_cid, cx[coarse], cy[coarse],
-                           np.abs(d[px]) <= line.hough_voter_distance, line.subpixel)
-    return _Fitted.concat([fit.take(~coarse[keep]), fit2])  # fit's rows are the kept chains
+    _, _, keep2, fit2 = _fit_voters(sub, edges, sub_cid, cx[coarse], cy[coarse],
+                                    np.abs(d[px]) <= line.hough_voter_distance, line.subpixel)
+    ids = np.concatenate([np.flatnonzero(keep & ~coarse), np.flatnonzero(coarse)[keep2]])
+    return _Fitted.concat([fit.take(~coarse[keep]), fit2]), ids  # fit's rows: the kept chains
 
 
 def _fit_voters(chains, edges, cid, cx, cy, vote, subpixel):
@@ -350,7 +593,7 @@ def _fit_voters(chains, edges, cid, cx, cy, vote, subpixel):
         return (np.tile([1.0, 0.0], (n, 1)), np.column_stack([cx, cy]), np.zeros(n, bool),
                 _Fitted.empty())
     if subpixel:
-        pos = subpixel_positions(edges, vx, vy)
+        pos = _subpixel_positions_numpy(edges, vx, vy)
     else:
         pos = np.column_stack([vx, vy]).astype(np.float64)
     fidx = vy.astype(np.int64) * edges.shape[1] + vx  # flat gathers beat 2-D fancy indexing
@@ -410,42 +653,27 @@ def fuse_segments(fitted: _Fitted, line: LineParams = LineParams()) -> _Fitted:
     _Fitted
         One segment per accepted line set, plus the members of rejected sets unchanged.
     """
-    s = fitted.segs
-    n = len(s)
+    n = len(fitted.segs)
     if n < 2:
         return fitted
-    d = s.p2 - s.p1
-    ln = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-    u = d / ln[:, None]
-    ends = np.vstack([s.p1, s.p2])
-    pairs = cKDTree(ends).query_pairs(max(line.fuse_gap, 1e-9), output_type="ndarray")
-    if len(pairs) == 0:
-        return fitted
-    i, j = pairs[:, 0], pairs[:, 1]
-    a, b = i % n, j % n
-    # Tests from the most selective and cheapest on, keeping only the surviving pairs each time
-    # (most end points near each other belong to segments of other directions).
-    ux, uy = u[:, 0], u[:, 1]
-    cos_tol = math.cos(math.radians(line.fuse_angle_deg))
-    ok = (np.abs(ux[a] * ux[b] + uy[a] * uy[b]) >= cos_tol) & (a != b)
-    i, j, a, b = i[ok], j[ok], a[ok], b[ok]
-    nx, ny = s.normal[:, 0], s.normal[:, 1]
-    ok = nx[a] * nx[b] + ny[a] * ny[b] > 0  # same polarity
-    i, j, a, b = i[ok], j[ok], a[ok], b[ok]
-    # perpendicular distance of each involved end point from the other segment's line
-    ex, ey = ends[:, 0], ends[:, 1]
-    mx, my = fitted.mean[:, 0], fitted.mean[:, 1]
-    da = np.abs(ux[a] * (ey[j] - my[a]) - uy[a] * (ex[j] - mx[a]))
-    db = np.abs(ux[b] * (ey[i] - my[b]) - uy[b] * (ex[i] - mx[b]))
-    ok = (da <= line.fuse_offset) & (db <= line.fuse_offset)
-    a, b = a[ok], b[ok]
-    if len(a) == 0:
-        return fitted
-    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
-    ng, grp = connected_components(graph, directed=False)
+    ng, grp = _fusion_components(fitted, line)
     if ng == n:
         return fitted
+    s = fitted.segs
+    out = _fuse_kernel(s.p1, s.p2, s.support, s.contrast, s.normal, fitted.w, fitted.mean,
+                       fitted.cov, grp, ng, float(line.fuse_max_rms))
+    p1, p2, support, contrast, normal, gw, gm, gcov = out
+    return _Fitted(LineSegments(p1, p2, support, contrast, normal), gw, gm, gcov)
 
+
+def _fuse_segments_reference(fitted: _Fitted, line: LineParams = LineParams()) -> _Fitted:
+    """Reference of :func:`fuse_segments` (k-d tree, scipy components, numpy pooling)."""
+    n = len(fitted.segs)
+    if n < 2:
+        return fitted
+    ng, grp = _fusion_components_reference(fitted, line)
+    if ng == n:
+        return fitted
     gw, gm, gcov = _pool(fitted, grp, ng)
     _, lam = _tls(gcov[:, 0], gcov[:, 1], gcov[:, 2])
     size = np.bincount(grp, minlength=ng)
@@ -456,6 +684,286 @@ def fuse_segments(fitted: _Fitted, line: LineParams = LineParams()) -> _Fitted:
     grp = np.unique(grp, return_inverse=True)[1]
     ng = grp.max() + 1
     return _merge_groups(fitted, grp, ng)
+
+
+@numba.njit(cache=True, nogil=True)
+def _pool_kernel(w, mean, cov, grp, ng):
+    """Compiled :func:`_pool`: the same sums, in the same (member) order."""
+    gw = np.zeros(ng)
+    gm = np.zeros((ng, 2))
+    gc = np.zeros((ng, 3))
+    for i in range(len(grp)):
+        g = grp[i]
+        gw[g] += w[i]
+        gm[g, 0] += w[i] * mean[i, 0]
+        gm[g, 1] += w[i] * mean[i, 1]
+    for g in range(ng):
+        gm[g, 0] /= gw[g]
+        gm[g, 1] /= gw[g]
+    for i in range(len(grp)):
+        g = grp[i]
+        ox = mean[i, 0] - gm[g, 0]
+        oy = mean[i, 1] - gm[g, 1]
+        gc[g, 0] += w[i] * (cov[i, 0] + ox * ox)
+        gc[g, 1] += w[i] * (cov[i, 1] + ox * oy)
+        gc[g, 2] += w[i] * (cov[i, 2] + oy * oy)
+    for g in range(ng):
+        gc[g, 0] /= gw[g]
+        gc[g, 1] /= gw[g]
+        gc[g, 2] /= gw[g]
+    return gw, gm, gc
+
+
+@numba.njit(cache=True, nogil=True)
+def _fuse_kernel(p1, p2, support, contrast, normal, w, mean, cov, grp, ng, max_rms):
+    """Accept or reject each line set by its pooled RMS residual, then refit the sets.
+
+    The numbering of the result is the reference's ``np.unique`` of "set if accepted, else
+    ``ng`` + own index": the accepted sets in their order, then the members of rejected sets
+    (and nothing else changes) in segment order.
+    """
+    n = len(grp)
+    _, _, gc = _pool_kernel(w, mean, cov, grp, ng)
+    size = np.zeros(ng, np.int64)
+    for i in range(n):
+        size[grp[i]] += 1
+    rank = np.full(ng, -1, np.int64)
+    n_good = 0
+    for g in range(ng):
+        cxx = gc[g, 0]
+        cxy = gc[g, 1]
+        cyy = gc[g, 2]
+        disc = math.sqrt(max(0.25 * (cxx - cyy) ** 2 + cxy ** 2, 0.0))
+        lam = max(0.5 * (cxx + cyy) - disc, 0.0)
+        if math.sqrt(lam) <= max_rms or size[g] == 1:
+            rank[g] = n_good
+            n_good += 1
+    new = np.empty(n, np.int64)
+    m = n_good
+    for i in range(n):
+        if rank[grp[i]] >= 0:
+            new[i] = rank[grp[i]]
+        else:
+            new[i] = m
+            m += 1
+    gw, gm, gcov = _pool_kernel(w, mean, cov, new, m)
+    q1 = np.empty((m, 2))
+    q2 = np.empty((m, 2))
+    ux = np.empty(m)
+    uy = np.empty(m)
+    tmin = np.full(m, np.inf)
+    tmax = np.full(m, -np.inf)
+    sup = np.zeros(m)
+    con = np.zeros(m)
+    nrm = np.zeros((m, 2))
+    for g in range(m):
+        ang = 0.5 * math.atan2(2.0 * gcov[g, 1], gcov[g, 0] - gcov[g, 2])
+        ux[g] = math.cos(ang)
+        uy[g] = math.sin(ang)
+    for i in range(n):
+        g = new[i]
+        t1 = (p1[i, 0] - gm[g, 0]) * ux[g] + (p1[i, 1] - gm[g, 1]) * uy[g]
+        t2 = (p2[i, 0] - gm[g, 0]) * ux[g] + (p2[i, 1] - gm[g, 1]) * uy[g]
+        tmin[g] = min(tmin[g], min(t1, t2))
+        tmax[g] = max(tmax[g], max(t1, t2))
+        sp = np.float64(support[i])
+        sup[g] += sp
+        con[g] += np.float64(contrast[i]) * sp
+        nrm[g, 0] += np.float64(normal[i, 0]) * sp
+        nrm[g, 1] += np.float64(normal[i, 1]) * sp
+    out_sup = np.empty(m, np.int32)
+    out_con = np.empty(m, np.float32)
+    out_nrm = np.empty((m, 2), np.float32)
+    for g in range(m):
+        q1[g, 0] = gm[g, 0] + tmin[g] * ux[g]
+        q1[g, 1] = gm[g, 1] + tmin[g] * uy[g]
+        q2[g, 0] = gm[g, 0] + tmax[g] * ux[g]
+        q2[g, 1] = gm[g, 1] + tmax[g] * uy[g]
+        out_sup[g] = np.int32(sup[g])
+        out_con[g] = con[g] / sup[g]
+        nn = max(math.hypot(nrm[g, 0], nrm[g, 1]), 1e-12)
+        out_nrm[g, 0] = nrm[g, 0] / nn
+        out_nrm[g, 1] = nrm[g, 1] / nn
+    return q1, q2, out_sup, out_con, out_nrm, gw, gm, gcov
+
+
+def _fusion_components(fitted: _Fitted, line: LineParams) -> tuple[int, np.ndarray]:
+    """Line sets: connected components of the segment pairs that pass the fusion tests.
+
+    Returns the number of sets and the set of each segment, numbered in the order of their
+    first member (as ``scipy.sparse.csgraph.connected_components`` numbers them, which
+    :func:`_fusion_components_reference` uses).
+    """
+    s = fitted.segs
+    d = s.p2 - s.p1
+    ln = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+    u = d / ln[:, None]
+    ends = np.vstack([s.p1, s.p2])
+    grp = _fusion_kernel(
+        np.ascontiguousarray(ends[:, 0]), np.ascontiguousarray(ends[:, 1]),
+        np.ascontiguousarray(u[:, 0]), np.ascontiguousarray(u[:, 1]),
+        np.ascontiguousarray(s.normal[:, 0]), np.ascontiguousarray(s.normal[:, 1]),
+        np.ascontiguousarray(fitted.mean[:, 0]), np.ascontiguousarray(fitted.mean[:, 1]),
+        max(float(line.fuse_gap), 1e-9), math.cos(math.radians(line.fuse_angle_deg)),
+        float(line.fuse_offset))
+    return int(grp.max()) + 1, grp
+
+
+@numba.njit(cache=True, nogil=True)
+def _find(parent, i):
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]  # path halving
+        i = parent[i]
+    return i
+
+
+@numba.njit(cache=True, nogil=True)
+def _fusion_kernel(ex, ey, ux, uy, nx, ny, mx, my, r, cos_tol, max_off):
+    """End-point pairs within ``r``, the reference's fusion tests, union-find components.
+
+    The ends are sorted into a grid of cells no smaller than ``r``, so that an end's partners
+    lie in its own or one of the 8 neighbouring cells; each unordered pair is visited once
+    (its own cell forward, and 4 of the 8 neighbours). The tests are symmetric in the two
+    ends, so the visiting order does not matter; they are the reference's, with the same
+    arithmetic (the polarity product in float32, as numpy computes it for float32 normals).
+    """
+    m = len(ex)
+    n = m // 2
+    x0 = ex.min()
+    y0 = ey.min()
+    extent = max(ex.max() - x0, ey.max() - y0)
+    cell = max(r, extent / 2048.0)  # >= r; at most ~2049^2 cells even for a tiny r
+    ncx = np.int64(extent / cell) + 1
+    ncy = ncx
+    key = np.empty(m, np.int64)
+    start = np.zeros(ncx * ncy + 1, np.int64)
+    for i in range(m):
+        k = np.int64((ey[i] - y0) / cell) * ncx + np.int64((ex[i] - x0) / cell)
+        key[i] = k
+        start[k + 1] += 1
+    for k in range(ncx * ncy):
+        start[k + 1] += start[k]
+    # the ends in cell order, with their segment's data beside them (local reads below)
+    fill = start[:-1].copy()
+    sx = np.empty(m)
+    sy = np.empty(m)
+    seg = np.empty(m, np.int64)
+    for i in range(m):
+        q = fill[key[i]]
+        fill[key[i]] = q + 1
+        sx[q] = ex[i]
+        sy[q] = ey[i]
+        seg[q] = i if i < n else i - n
+    # a segment's data in one cache line: ux, uy, mx, my, nx, ny (the float32 normals exactly)
+    sd = np.empty((n, 6))
+    for i in range(n):
+        sd[i, 0] = ux[i]
+        sd[i, 1] = uy[i]
+        sd[i, 2] = mx[i]
+        sd[i, 3] = my[i]
+        sd[i, 4] = nx[i]
+        sd[i, 5] = ny[i]
+    parent = np.arange(n)
+    r2 = r * r
+    for cyy in range(ncy):
+        for cxx in range(ncx):
+            k0 = cyy * ncx + cxx
+            if start[k0] == start[k0 + 1]:
+                continue
+            # own cell (forward), east, south-west, south, south-east
+            for t in range(5):
+                if t == 0:
+                    k = k0
+                elif t == 1:
+                    if cxx + 1 >= ncx:
+                        continue
+                    k = k0 + 1
+                else:
+                    if cyy + 1 >= ncy:
+                        continue
+                    ddc = t - 3  # -1, 0, 1
+                    if cxx + ddc < 0 or cxx + ddc >= ncx:
+                        continue
+                    k = k0 + ncx + ddc
+                for qi in range(start[k0], start[k0 + 1]):
+                    xi = sx[qi]
+                    yi = sy[qi]
+                    a = seg[qi]
+                    q1 = qi + 1 if t == 0 else start[k]
+                    for qj in range(q1, start[k + 1]):
+                        ddx = xi - sx[qj]
+                        ddy = yi - sy[qj]
+                        if ddx * ddx + ddy * ddy > r2:
+                            continue
+                        b = seg[qj]
+                        if a == b:
+                            continue
+                        uxa = sd[a, 0]
+                        uya = sd[a, 1]
+                        uxb = sd[b, 0]
+                        uyb = sd[b, 1]
+                        if abs(uxa * uxb + uya * uyb) < cos_tol:
+                            continue
+                        pol = (np.float32(sd[a, 4]) * np.float32(sd[b, 4])
+                               + np.float32(sd[a, 5]) * np.float32(sd[b, 5]))
+                        if not pol > 0:  # same polarity
+                            continue
+                        # perpendicular distance of each end from the other segment's line
+                        da = abs(uxa * (sy[qj] - sd[a, 3]) - uya * (sx[qj] - sd[a, 2]))
+                        db = abs(uxb * (yi - sd[b, 3]) - uyb * (xi - sd[b, 2]))
+                        if da <= max_off and db <= max_off:
+                            ra = _find(parent, a)
+                            rb = _find(parent, b)
+                            if ra != rb:
+                                parent[max(ra, rb)] = min(ra, rb)
+    # number the components in the order of their first member
+    grp = np.empty(n, np.int64)
+    label = np.full(n, -1, np.int64)
+    ng = 0
+    for i in range(n):
+        root = _find(parent, i)
+        if label[root] < 0:
+            label[root] = ng
+            ng += 1
+        grp[i] = label[root]
+    return grp
+
+
+def _fusion_components_reference(fitted: _Fitted, line: LineParams) -> tuple[int, np.ndarray]:
+    """Reference of :func:`_fusion_components`: ``cKDTree.query_pairs`` and scipy components.
+
+    Pairs are tested from the most selective and cheapest test on, keeping only the surviving
+    pairs each time (most end points near each other belong to segments of other directions).
+    """
+    s = fitted.segs
+    n = len(s)
+    d = s.p2 - s.p1
+    ln = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
+    u = d / ln[:, None]
+    ends = np.vstack([s.p1, s.p2])
+    pairs = cKDTree(ends).query_pairs(max(line.fuse_gap, 1e-9), output_type="ndarray")
+    if len(pairs) == 0:
+        return n, np.arange(n)
+    i, j = pairs[:, 0], pairs[:, 1]
+    a, b = i % n, j % n
+    ux, uy = u[:, 0], u[:, 1]
+    cos_tol = math.cos(math.radians(line.fuse_angle_deg))
+    ok = (np.abs(ux[a] * ux[b] + uy[a] * uy[b]) >= cos_tol) & (a != b)
+    i, j, a, b = i[ok], j[ok], a[ok], b[ok]
+    nx, ny = s.normal[:, 0], s.normal[:, 1]
+    ok = nx[a] * nx[b] + ny[a] * ny[b] > 0  # same polarity
+    i, j, a, b = i[ok], j[ok], a[ok], b[ok]
+    ex, ey = ends[:, 0], ends[:, 1]
+    mx, my = fitted.mean[:, 0], fitted.mean[:, 1]
+    da = np.abs(ux[a] * (ey[j] - my[a]) - uy[a] * (ex[j] - mx[a]))
+    db = np.abs(ux[b] * (ey[i] - my[b]) - uy[b] * (ex[i] - mx[b]))
+    ok = (da <= line.fuse_offset) & (db <= line.fuse_offset)
+    a, b = a[ok], b[ok]
+    if len(a) == 0:
+        return n, np.arange(n)
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n))
+    ng, grp = connected_components(graph, directed=False)
+    return int(ng), grp
 
 
 def _pool(fitted: _Fitted, grp: np.ndarray, ng: int):
@@ -540,7 +1048,7 @@ def detect_lines(
             raise InputError(f"edge_map has shape {edge_map.shape}, the image {shape}")
         em = edge_map
     t1 = time.perf_counter()
-    chains = extract_chains(em.mask, em.labels, tracking)
+    chains = extract_chains(em.mask, em.labels, tracking, pixels=em.indices)
     fitted = hough_segments(chains, em, line)
     if line.fuse:
         fitted = fuse_segments(fitted, line)

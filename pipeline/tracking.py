@@ -125,17 +125,21 @@ class Chains:
 # --------------------------------------------------------------------------------- tracking
 
 
+#: Tracking state of a pixel (uint8): 0 = not an edge pixel, else ``_UNVISITED + label``, and
+#: ``_VISITED`` set once the pixel is in a chain: one byte read answers "edge, unvisited, label?"
+_UNVISITED = 1
+_VISITED = 0x80
+
+
 @numba.njit(cache=True, nogil=True)
-def _grow(mask, labels, visited, sx, sy, prev, phase_tol, dirs, turn_order, start_order, out_x,
-          out_y):
+def _grow(st, h, w, sx, sy, prev, phase_tol, dirs, turn_order, start_order, out_x, out_y):
     """Grow a chain from (sx, sy) into out_x/out_y; returns (count, direction of first step)."""
-    h, w = mask.shape
     cx = sx
     cy = sy
     n = 0
     first = -1
     while True:
-        lab = np.int64(labels[cy, cx])
+        lab = np.int64(st[cy * w + cx] & 0x0F) - _UNVISITED
         found = -1
         for j in range(8):
             k = start_order[j] if prev < 0 else (prev + turn_order[j]) % 8
@@ -143,9 +147,10 @@ def _grow(mask, labels, visited, sx, sy, prev, phase_tol, dirs, turn_order, star
             ny = cy + dirs[k, 1]
             if nx < 0 or ny < 0 or nx >= w or ny >= h:
                 continue
-            if not mask[ny, nx] or visited[ny, nx]:
+            s = st[ny * w + nx]
+            if s == 0 or s & _VISITED:
                 continue
-            d = abs(np.int64(labels[ny, nx]) - lab)
+            d = abs(np.int64(s) - _UNVISITED - lab)
             if min(d, 8 - d) <= phase_tol:
                 found = k
                 break
@@ -153,7 +158,7 @@ def _grow(mask, labels, visited, sx, sy, prev, phase_tol, dirs, turn_order, star
             return n, first
         cx += dirs[found, 0]
         cy += dirs[found, 1]
-        visited[cy, cx] = True
+        st[cy * w + cx] |= _VISITED
         if first < 0:
             first = found
         prev = found
@@ -163,10 +168,14 @@ def _grow(mask, labels, visited, sx, sy, prev, phase_tol, dirs, turn_order, star
 
 
 @numba.njit(cache=True, nogil=True)
-def _track_kernel(mask, labels, seeds, phase_tol, min_pixels, dirs, turn_order, start_order):
-    h, w = mask.shape
+def _track_kernel(labels, h, w, seeds, phase_tol, min_pixels, dirs, turn_order, start_order):
     n_edge = len(seeds)
-    visited = np.zeros((h, w), np.bool_)
+    # the state of the edge pixels only (np.zeros: the pages without edges are never touched)
+    st = np.zeros(h * w, np.uint8)
+    for p in seeds:
+        if labels[p] > 7:
+            raise ValueError("phase labels must be 0..7")
+        st[p] = _UNVISITED + labels[p]
     xs = np.empty(n_edge, np.int32)
     ys = np.empty(n_edge, np.int32)
     offsets = np.zeros(n_edge + 1, np.int64)
@@ -177,17 +186,16 @@ def _track_kernel(mask, labels, seeds, phase_tol, min_pixels, dirs, turn_order, 
     n_chain = 0
     pos = 0
     for seed in seeds:  # the edge pixels in raster order
+        if st[seed] & _VISITED:
+            continue
+        st[seed] |= _VISITED
         sy = seed // w
         sx = seed - sy * w
-        if visited[sy, sx]:
-            continue
-        visited[sy, sx] = True
-        nb, first = _grow(mask, labels, visited, sx, sy, -1, phase_tol, dirs, turn_order,
-                          start_order, bx, by)
+        nb, first = _grow(st, h, w, sx, sy, -1, phase_tol, dirs, turn_order, start_order, bx, by)
         nf = 0
         if nb > 0:  # then the other way, starting opposite to the first step
-            nf, _ = _grow(mask, labels, visited, sx, sy, (first + 4) % 8, phase_tol, dirs,
-                          turn_order, start_order, fx, fy)
+            nf, _ = _grow(st, h, w, sx, sy, (first + 4) % 8, phase_tol, dirs, turn_order,
+                          start_order, fx, fy)
         n = nb + 1 + nf
         if n < min_pixels:
             continue
@@ -253,8 +261,8 @@ def _rotate_closed(xs, ys, s, n, tmp_x, tmp_y):
         ys[s + i] = tmp_y[i]
 
 
-def track_edges(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams = TrackingParams()
-                ) -> Chains:
+def track_edges(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams = TrackingParams(),
+                *, pixels: np.ndarray | None = None) -> Chains:
     """Track 8-connected edge pixels of similar phase into ordered chains.
 
     Seeds are taken in raster order; from a seed the chain is grown in one direction and then in
@@ -270,18 +278,24 @@ def track_edges(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams =
         Phase labels 0..7.
     tracking : TrackingParams
         ``phase_tolerance`` and ``min_chain_pixels`` are used.
+    pixels : (N,) int ndarray, optional
+        ``np.flatnonzero(mask)`` if the caller has it (:attr:`pipeline.edges.EdgeMap.indices`):
+        saves a scan of the whole mask. Not checked against ``mask``.
 
     Returns
     -------
     Chains
         With ``codes`` all 0.
     """
-    mask = np.ascontiguousarray(mask, dtype=np.bool_)
+    mask = np.asarray(mask)
     labels = np.ascontiguousarray(labels, dtype=np.uint8)
     if mask.shape != labels.shape or mask.ndim != 2:
         raise ValueError("mask and labels must be 2-D arrays of one shape")
-    seeds = np.flatnonzero(mask)  # raster order; the kernel then never scans empty pixels
-    xs, ys, offsets = _track_kernel(mask, labels, seeds, int(tracking.phase_tolerance),
+    h, w = mask.shape
+    if pixels is None:
+        pixels = np.flatnonzero(mask)  # raster order; the kernel then never scans empty pixels
+    xs, ys, offsets = _track_kernel(labels.ravel(), h, w, np.asarray(pixels, np.int64),
+                                    int(tracking.phase_tolerance),
                                     int(tracking.min_chain_pixels), DIRECTIONS, _TURN_ORDER,
                                     _START_ORDER)
     return Chains(xs, ys, offsets, np.zeros(len(offsets) - 1, np.uint8))
@@ -474,12 +488,24 @@ def _direction_kernel(xs, ys, offsets, max_faults, max_dev, min_pixels, code_of)
 _CODE_OF_STEP = np.array([0, 1, 2, 3, 0, 3, 2, 1, 0], dtype=np.int64)
 
 
+@numba.njit(cache=True, nogil=True)
+def _gather_kernel(xs, ys, starts, ends):
+    offsets = np.zeros(len(starts) + 1, np.int64)
+    for i in range(len(starts)):
+        offsets[i + 1] = offsets[i] + ends[i] - starts[i]
+    ox = np.empty(offsets[-1], xs.dtype)
+    oy = np.empty(offsets[-1], ys.dtype)
+    for i in range(len(starts)):
+        o = offsets[i] - starts[i]
+        for j in range(starts[i], ends[i]):
+            ox[o + j] = xs[j]
+            oy[o + j] = ys[j]
+    return ox, oy, offsets
+
+
 def _gather(chains: Chains, starts, ends, codes) -> Chains:
-    lens = ends - starts
-    offsets = np.zeros(len(lens) + 1, np.int64)
-    np.cumsum(lens, out=offsets[1:])
-    idx = np.repeat(starts - offsets[:-1], lens) + np.arange(offsets[-1])
-    return Chains(chains.xs[idx], chains.ys[idx], offsets, np.asarray(codes, np.uint8))
+    xs, ys, offsets = _gather_kernel(chains.xs, chains.ys, starts, ends)
+    return Chains(xs, ys, offsets, np.asarray(codes, np.uint8))
 
 
 def direction_filter(chains: Chains, tracking: TrackingParams = TrackingParams()) -> Chains:
@@ -547,7 +573,10 @@ def direction_filter_reference(chains: Chains, tracking: TrackingParams = Tracki
     return _chains_from_lists(pieces, codes_out)
 
 
-def extract_chains(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams = TrackingParams()
-                   ) -> Chains:
-    """Tracking followed by the direction filter: the line-support chains of paper II.A."""
-    return direction_filter(track_edges(mask, labels, tracking), tracking)
+def extract_chains(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams = TrackingParams(),
+                   *, pixels: np.ndarray | None = None) -> Chains:
+    """Tracking followed by the direction filter: the line-support chains of paper II.A.
+
+    ``pixels`` as in :func:`track_edges`.
+    """
+    return direction_filter(track_edges(mask, labels, tracking, pixels=pixels), tracking)
