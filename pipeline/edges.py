@@ -186,6 +186,19 @@ def validate_intensity(intensity: np.ndarray) -> np.ndarray:
     InputError
         If it is not a non-empty 2-D real array of finite values.
     """
+    a = _as_intensity(intensity)
+    # A float64 sum of float32 values cannot overflow, so it is finite exactly when every value
+    # is: one pass and no 16-Mpixel boolean temporary.
+    if not math.isfinite(float(np.add.reduce(a, axis=None, dtype=np.float64))):
+        raise InputError(_NON_FINITE)
+    return a
+
+
+_NON_FINITE = "intensity image holds NaN or infinite values (or values beyond float32)"
+
+
+def _as_intensity(intensity: np.ndarray) -> np.ndarray:
+    """:func:`validate_intensity` without the finiteness pass (the gradient kernel checks)."""
     a = np.asarray(intensity)
     if a.ndim != 2:
         raise InputError(f"intensity image must be 2-D (one band), got shape {a.shape}")
@@ -194,12 +207,7 @@ def validate_intensity(intensity: np.ndarray) -> np.ndarray:
     real = np.issubdtype(a.dtype, np.integer) or np.issubdtype(a.dtype, np.floating)
     if a.dtype == bool or not real:
         raise InputError(f"intensity image must be of a real numeric dtype, got {a.dtype}")
-    a = np.ascontiguousarray(a, dtype=np.float32)
-    # A float64 sum of float32 values cannot overflow, so it is finite exactly when every value
-    # is: one pass and no 16-Mpixel boolean temporary.
-    if not math.isfinite(float(np.add.reduce(a, axis=None, dtype=np.float64))):
-        raise InputError("intensity image holds NaN or infinite values (or values beyond float32)")
-    return a
+    return np.ascontiguousarray(a, dtype=np.float32)
 
 
 def label_phase(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
@@ -294,21 +302,149 @@ def _noise_scale(img: np.ndarray, gx: np.ndarray, gy: np.ndarray, floor_frac: fl
     return max(med, floor_frac * float(hi - lo), np.finfo(np.float32).tiny)
 
 
-def _gradients(img: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """Sobel / 8 of the Gaussian-smoothed image: grey levels per pixel.
-
-    The Gaussian and the Sobel kernels are composed into one separable kernel pair (the same
-    numbers as ``cv2.Sobel(cv2.GaussianBlur(img))``, border handling included), which saves a
-    full pass and a full-size intermediate image on a 16-Mpixel tile.
-    """
+def _gradient_kernels(sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """The separable pair (smooth, diff), float64, correlation order: Gaussian composed with
+    the 3x3 Sobel / 8 (the same numbers as ``cv2.Sobel(cv2.GaussianBlur(img))``)."""
     diff = np.array([-0.5, 0.0, 0.5])  # central difference, correlation order
     smooth = np.array([0.25, 0.5, 0.25])
     if sigma > 0:
         g = cv2.getGaussianKernel(int(round(sigma * 8 + 1)) | 1, sigma, cv2.CV_64F).ravel()
         diff, smooth = np.convolve(g, diff), np.convolve(g, smooth)
-    gx = cv2.sepFilter2D(img, cv2.CV_32F, diff, smooth)
-    gy = cv2.sepFilter2D(img, cv2.CV_32F, smooth, diff)
+    return smooth, diff
+
+
+#: Compiled gradients take kernels of up to this many taps (zero-padded; sigma <= ~0.68, the
+#: default 0.65 gives 9); larger ones go to cv2.sepFilter2D.
+_FIR_TAPS = 9
+
+
+def _fir9(smooth: np.ndarray, diff: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """The kernels zero-padded to _FIR_TAPS as float32, or None when they are longer."""
+    n = len(smooth)
+    if n > _FIR_TAPS:
+        return None
+    pad = (_FIR_TAPS - n) // 2
+    s = np.zeros(_FIR_TAPS, np.float32)
+    d = np.zeros(_FIR_TAPS, np.float32)
+    s[pad:pad + n] = smooth
+    d[pad:pad + n] = diff
+    return s, d
+
+
+def _gradients(img: np.ndarray, sigma: float, checked: bool = True
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Sobel / 8 of the Gaussian-smoothed image: grey levels per pixel.
+
+    The Gaussian and the Sobel kernels are composed into one separable kernel pair, which saves
+    a full pass and a full-size intermediate image on a 16-Mpixel tile. Up to 9 taps (the
+    default sigma) a compiled kernel computes both derivatives from one pass of the row filters
+    (:func:`_gradient_rows`; float32 like OpenCV, to rounding the same numbers, borders
+    reflected as OpenCV's default), else ``cv2.sepFilter2D`` does, twice. ``checked=False``:
+    the image has not been checked for finite values yet (the compiled pass does it).
+    """
+    smooth, diff = _gradient_kernels(sigma)
+    fir = _fir9(smooth, diff)
+    if fir is None:
+        if not checked:
+            validate_intensity(img)
+        gx = cv2.sepFilter2D(img, cv2.CV_32F, diff, smooth)
+        gy = cv2.sepFilter2D(img, cv2.CV_32F, smooth, diff)
+        return gx, gy
+    gx = np.empty(img.shape, np.float32)
+    gy = np.empty(img.shape, np.float32)
+    if not _gradient_kernel(img, fir[0], fir[1], gx, gy):
+        raise InputError(_NON_FINITE)
     return gx, gy
+
+
+@numba.njit(cache=True, nogil=True)
+def _reflect101(p, n):
+    """OpenCV's BORDER_REFLECT_101 index (its default border), for any overshoot."""
+    if n == 1:
+        return 0
+    while p < 0 or p >= n:
+        if p < 0:
+            p = -p
+        if p >= n:
+            p = 2 * (n - 1) - p
+    return p
+
+
+@numba.njit(cache=True, nogil=True)
+def _row9(pad, s, d, a, b):
+    """Row filters (9 taps, symmetric smooth ``s`` and antisymmetric diff ``d``) of a padded
+    row; unrolled so that LLVM vectorises across the row."""
+    for x in range(len(a)):
+        p0 = pad[x]
+        p1 = pad[x + 1]
+        p2 = pad[x + 2]
+        p3 = pad[x + 3]
+        p4 = pad[x + 4]
+        p5 = pad[x + 5]
+        p6 = pad[x + 6]
+        p7 = pad[x + 7]
+        p8 = pad[x + 8]
+        a[x] = (s[4] * p4 + s[0] * (p0 + p8) + s[1] * (p1 + p7) + s[2] * (p2 + p6)
+                + s[3] * (p3 + p5))
+        b[x] = d[0] * (p0 - p8) + d[1] * (p1 - p7) + d[2] * (p2 - p6) + d[3] * (p3 - p5)
+
+
+@numba.njit(cache=True, nogil=True)
+def _col9(hs, hd, sl, s, d, ox, oy):
+    """Column filters over the 9 ring rows ``sl`` (top to bottom); False if a value is not
+    finite (a NaN or infinite input pixel, or an overflow, reaches its neighbours' gradients)."""
+    i0 = sl[0]
+    i1 = sl[1]
+    i2 = sl[2]
+    i3 = sl[3]
+    i4 = sl[4]
+    i5 = sl[5]
+    i6 = sl[6]
+    i7 = sl[7]
+    i8 = sl[8]
+    big = np.float32(3.4028234e38)
+    ok = True
+    for x in range(len(ox)):
+        vx = (s[4] * hd[i4, x] + s[0] * (hd[i0, x] + hd[i8, x]) + s[1] * (hd[i1, x] + hd[i7, x])
+              + s[2] * (hd[i2, x] + hd[i6, x]) + s[3] * (hd[i3, x] + hd[i5, x]))
+        vy = (d[0] * (hs[i0, x] - hs[i8, x]) + d[1] * (hs[i1, x] - hs[i7, x])
+              + d[2] * (hs[i2, x] - hs[i6, x]) + d[3] * (hs[i3, x] - hs[i5, x]))
+        ox[x] = vx
+        oy[x] = vy
+        ok &= (abs(vx) <= big) & (abs(vy) <= big)
+    return ok
+
+
+@numba.njit(cache=True, nogil=True)
+def _gradient_rows(img, v, pad, hs, hd, s, d):
+    """Row-filter virtual row ``v`` (-4 .. h + 3, reflected) into ring slot ``(v + 4) % 9``."""
+    h, w = img.shape
+    src = img[_reflect101(v, h)]
+    pad[4:4 + w] = src
+    for x in range(4):
+        pad[3 - x] = src[_reflect101(-1 - x, w)]
+        pad[4 + w + x] = src[_reflect101(w + x, w)]
+    slot = (v + 4) % 9
+    _row9(pad, s, d, hs[slot], hd[slot])
+
+
+@numba.njit(cache=True, nogil=True)
+def _gradient_kernel(img, s, d, gx, gy):
+    """gx, gy of the whole image; False if a value is not finite."""
+    h, w = img.shape
+    pad = np.empty(w + 8, np.float32)
+    hs = np.empty((9, w), np.float32)
+    hd = np.empty((9, w), np.float32)
+    sl = np.empty(9, np.int64)
+    ok = True
+    for v in range(-4, h + 4):
+        _gradient_rows(img, v, pad, hs, hd, s, d)
+        y = v - 4
+        if y >= 0:
+            for k in range(9):
+                sl[k] = (y + k) % 9
+            ok &= _col9(hs, hd, sl, s, d, gx[y], gy[y])
+    return ok
 
 
 def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> EdgeMap:
@@ -331,21 +467,27 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
     InputError
         On a non-2-D, empty or non-finite image.
     """
-    img = validate_intensity(intensity)
-    gx, gy = _gradients(img, edge.edge_sigma)
-
-    if edge.edge_threshold_mode == "relative":
-        s = _noise_scale(img, gx, gy, edge.edge_noise_floor)
-        low, high = edge.edge_low_rel * s, edge.edge_high_rel * s
-    else:
+    img = _as_intensity(intensity)
+    fir = _fir9(*_gradient_kernels(edge.edge_sigma))
+    if edge.edge_nms == "numba" and edge.edge_threshold_mode == "absolute" and fir is not None:
+        # the default: gradients and NMS in one pass over the rows (the NMS of a row runs
+        # while its gradients are still in cache), the same numbers as the separate passes
         low, high = edge.edge_low, edge.edge_high
-
-    if edge.edge_nms == "numba":
-        mask, labels, idx = _nms_hysteresis_numba(gx, gy, low, high)
-    elif edge.edge_nms == "opencv":
-        mask, labels, idx = _nms_hysteresis_opencv(gx, gy, low, high)
+        gx, gy, mask, labels, idx = _canny_fused(img, fir, low, high)
     else:
-        mask, labels, idx = _nms_hysteresis_numpy(gx, gy, _magnitude_numpy(gx, gy), low, high)
+        gx, gy = _gradients(img, edge.edge_sigma, checked=False)
+        if edge.edge_threshold_mode == "relative":
+            s = _noise_scale(img, gx, gy, edge.edge_noise_floor)
+            low, high = edge.edge_low_rel * s, edge.edge_high_rel * s
+        else:
+            low, high = edge.edge_low, edge.edge_high
+        if edge.edge_nms == "numba":
+            mask, labels, idx = _nms_hysteresis_numba(gx, gy, low, high)
+        elif edge.edge_nms == "opencv":
+            mask, labels, idx = _nms_hysteresis_opencv(gx, gy, low, high)
+        else:
+            mask, labels, idx = _nms_hysteresis_numpy(gx, gy, _magnitude_numpy(gx, gy), low,
+                                                      high)
     if edge.edge_thin:
         if edge.edge_nms == "numpy":
             _thin_staircases(mask, labels)  # the plain reference all the way
@@ -360,16 +502,16 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
 
 
 @numba.njit(cache=True, nogil=True)
-def _nms_row(r0, rm, rp, ga, gb, low, high, tan8, out):
+def _nms_row(r0, rm, rp, ga, gb, low, high, tan8, code):
     """NMS of one row, branch-free so that LLVM vectorises it (the ternaries become selects).
 
     ``r0, rm, rp``: magnitudes of the row, the one above and the one below; ``ga, gb``: the
-    row's gradients. ``out[i]`` (pixel ``i + 1``) receives 0, or ``8 | 16 * strong | label``.
+    row's gradients. ``code[i]`` (pixel ``i + 1``) receives 0, or ``8 | 16 * strong | label``.
     The same float32 operations as the numpy path: the label by label_phase's comparisons
     (tan8 is float32, as numpy makes ``TAN_PI_8 * ax`` for a float32 ax), strict against the
     minus neighbour along the label's sector and non-strict against the plus one.
     """
-    for i in range(len(out)):
+    for i in range(len(r0) - 2):
         m0 = r0[i + 1]
         a = ga[i + 1]
         b = gb[i + 1]
@@ -389,8 +531,53 @@ def _nms_row(r0, rm, rp, ga, gb, low, high, tan8, out):
         lv = np.uint8(6) if sb else np.uint8(2)
         ld = (np.uint8(5) if sb else np.uint8(3)) if sa else (np.uint8(7) if sb else np.uint8(1))
         lab = lh if hz else (lv if vt else ld)
-        code = lab | np.uint8(8) | (np.uint8(16) if m0 >= high else np.uint8(0))
-        out[i] = code if keep else np.uint8(0)
+        c = lab | np.uint8(8) | (np.uint8(16) if m0 >= high else np.uint8(0))
+        code[i] = c if keep else np.uint8(0)
+
+
+# Compaction tables over an 8-bit mask (bit i: byte i of a word holds a survivor): the count
+# and the positions of the set bits (unused entries 0).
+_BYTE_COUNT = np.array([bin(m).count("1") for m in range(256)], np.int64)
+_BYTE_POS = np.zeros((256, 8), np.int64)
+for _m in range(256):
+    _p = [i for i in range(8) if _m >> i & 1]
+    _BYTE_POS[_m, :len(_p)] = _p
+del _m, _p
+
+
+@numba.njit(cache=True, nogil=True)
+def _nms_emit(y, w, code, surv, n, state, labels):
+    """Write row ``y``'s state (0, 1 weak, 2 strong) and label from ``code`` (see
+    :func:`_nms_row`; ``len(code)`` a multiple of 8, zero past ``w - 2``), and append its
+    survivors' flat indices to ``surv[:n]`` (grown when full). Returns (surv, n).
+
+    Branch-free where the survivors are dense: the row is written whole (vectorised), and the
+    survivors are found 8 bytes at a time, through the tables above.
+    """
+    st = state[y, 1:w - 1]
+    lb = labels[y, 1:w - 1]
+    for i in range(w - 2):
+        c = code[i]
+        st[i] = ((c >> 3) & 1) + (c >> 4)
+        lb[i] = c & 7
+    if n + w + 8 > len(surv):
+        grown = np.empty(2 * len(surv) + w + 8, np.int64)
+        grown[:n] = surv[:n]
+        surv = grown
+    words = code.view(np.uint64)
+    base = y * w + 1
+    for k in range(len(words)):
+        wd = words[k]
+        if wd == 0:
+            continue
+        # every survivor's code has bit 3 set: gather those 8 bits into one byte
+        m8 = (((wd >> np.uint64(3)) & np.uint64(0x0101010101010101))
+              * np.uint64(0x0102040810204080)) >> np.uint64(56)
+        b = base + 8 * k
+        for j in range(8):  # unconditional stores; the count moves n
+            surv[n + j] = b + _BYTE_POS[m8, j]
+        n += _BYTE_COUNT[m8]
+    return surv, n
 
 
 @numba.njit(cache=True, nogil=True)
@@ -402,80 +589,116 @@ def _nms_kernel(gx, gy, low, high, tan8, state, labels):
     """
     h, w = gx.shape
     rows = np.empty((3, w), np.float32)
-    code = np.empty(max(w - 2, 0), np.uint8)
-    cap = max(4096, (h * w) >> 5)
-    surv = np.empty(cap, np.int64)
+    code = np.zeros((w - 2 + 7) // 8 * 8, np.uint8)  # _nms_row writes the first w - 2
+    surv = np.empty(max(4096, (h * w) >> 5), np.int64)
     n = 0
     for r in range(min(2, h)):
-        for x in range(w):
-            rows[r, x] = _hypot32(gx[r, x], gy[r, x])
+        _magnitude_row(gx[r], gy[r], rows[r])
     for y in range(1, h - 1):
-        rp = rows[(y + 1) % 3]
-        ga = gx[y + 1]
-        gb = gy[y + 1]
-        for x in range(w):
-            rp[x] = _hypot32(ga[x], gb[x])
-        _nms_row(rows[y % 3], rows[(y - 1) % 3], rp, gx[y], gy[y], low, high, tan8, code)
-        if n + w > cap:
-            cap = 2 * cap + w
-            grown = np.empty(cap, np.int64)
-            grown[:n] = surv[:n]
-            surv = grown
-        # branch-free compaction of the row's survivors, then their state and label
-        n0 = n
-        for i in range(w - 2):
-            surv[n] = i
-            n += code[i] != 0
-        st = state[y]
-        lb = labels[y]
-        base = y * w + 1
-        for j in range(n0, n):
-            i = surv[j]
-            c = code[i]
-            st[i + 1] = 1 + (c >> 4)
-            lb[i + 1] = c & 7
-            surv[j] = base + i
+        _magnitude_row(gx[y + 1], gy[y + 1], rows[(y + 1) % 3])
+        _nms_row(rows[y % 3], rows[(y - 1) % 3], rows[(y + 1) % 3], gx[y], gy[y], low, high,
+                 tan8, code)
+        surv, n = _nms_emit(y, w, code, surv, n, state, labels)
     return surv[:n]
+
+
+@numba.njit(cache=True, nogil=True)
+def _magnitude_row(ga, gb, out):
+    for x in range(len(out)):
+        out[x] = _hypot32(ga[x], gb[x])
+
+
+@numba.njit(cache=True, nogil=True)
+def _canny_fused_kernel(img, s, d, low, high, tan8, gx, gy, state, labels):
+    """:func:`_gradient_kernel` and :func:`_nms_kernel` in one pass: row ``y - 1`` is
+    suppressed as soon as the gradients of row ``y`` exist. Returns (survivors, finite)."""
+    h, w = img.shape
+    pad = np.empty(w + 8, np.float32)
+    hs = np.empty((9, w), np.float32)
+    hd = np.empty((9, w), np.float32)
+    sl = np.empty(9, np.int64)
+    rows = np.empty((3, w), np.float32)
+    code = np.zeros((w - 2 + 7) // 8 * 8, np.uint8)  # _nms_row writes the first w - 2
+    surv = np.empty(max(4096, (h * w) >> 5), np.int64)
+    n = 0
+    ok = True
+    for v in range(-4, h + 4):
+        _gradient_rows(img, v, pad, hs, hd, s, d)
+        y = v - 4
+        if y < 0:
+            continue
+        for k in range(9):
+            sl[k] = (y + k) % 9
+        ok &= _col9(hs, hd, sl, s, d, gx[y], gy[y])
+        _magnitude_row(gx[y], gy[y], rows[y % 3])
+        if y >= 2:
+            c = y - 1
+            _nms_row(rows[c % 3], rows[(c - 1) % 3], rows[y % 3], gx[c], gy[c], low, high,
+                     tan8, code)
+            surv, n = _nms_emit(c, w, code, surv, n, state, labels)
+    return surv[:n], ok
+
+
+def _canny_fused(img, fir, low, high):
+    """Gradients, NMS and hysteresis of the default path; (gx, gy, mask, labels, indices)."""
+    h, w = img.shape
+    gx = np.empty((h, w), np.float32)
+    gy = np.empty((h, w), np.float32)
+    state = np.zeros((h, w), np.uint8)
+    labels = np.zeros((h, w), np.uint8)
+    surv, ok = _canny_fused_kernel(img, fir[0], fir[1], np.float32(low), np.float32(high),
+                                   np.float32(TAN_PI_8), gx, gy, state, labels)
+    if not ok:
+        raise InputError(_NON_FINITE)
+    idx = _hysteresis_kernel(state, labels, surv, w)
+    return gx, gy, state.view(bool), labels, idx
 
 
 @numba.njit(cache=True, nogil=True)
 def _hysteresis_kernel(state, labels, surv, w):
     """Keep the survivors 8-connected (through survivors) to a strong one; 0/1 state after.
 
-    A flood fill from the strong pixels: each survivor is pushed at most once, so the stack
-    never holds more than ``len(surv)`` entries. Survivors keep off the border, so every
-    neighbour index is in bounds. Returns the kept indices, still in raster order.
+    Only the weak survivors need a decision (most are strong): a weak one next to a strong
+    (or already promoted) one is promoted and floods its weak neighbours, so that a whole
+    weak run touching a strong pixel anywhere is kept, as the connected components of the
+    reference keep it. Each pixel is pushed at most once; survivors keep off the border, so
+    every neighbour index is in bounds. Returns the kept indices, still in raster order.
     """
     st = state.ravel()
     lab = labels.ravel()
     n = len(surv)
     stack = np.empty(n, np.int64)
-    top = 0
-    for i in range(n):
-        if st[surv[i]] == 2:
-            stack[top] = surv[i]
-            top += 1
     nb = np.array([-w - 1, -w, -w + 1, -1, 1, w - 1, w, w + 1])
-    while top > 0:
-        top -= 1
-        p = stack[top]
-        for k in range(8):
-            q = p + nb[k]
-            if st[q] == 1:
-                st[q] = 2
-                stack[top] = q
-                top += 1
-    kept = np.empty(n, np.int64)
-    m = 0
     for i in range(n):
         p = surv[i]
-        if st[p] == 2:
-            st[p] = 1
-            kept[m] = p
-            m += 1
-        else:
-            st[p] = 0
-            lab[p] = 0
+        if st[p] != 1:
+            continue
+        touch = False
+        for k in range(8):
+            touch |= st[p + nb[k]] == 2
+        if not touch:
+            continue
+        st[p] = 2
+        stack[0] = p
+        top = 1
+        while top > 0:
+            top -= 1
+            q = stack[top]
+            for k in range(8):
+                r = q + nb[k]
+                if st[r] == 1:
+                    st[r] = 2
+                    stack[top] = r
+                    top += 1
+    kept = np.empty(n, np.int64)
+    m = 0
+    for i in range(n):  # branch-free: 2 -> 1 and kept, 1 -> 0
+        p = surv[i]
+        s = st[p] >> 1
+        st[p] = s
+        lab[p] *= s
+        kept[m] = p
+        m += s
     return kept[:m].copy()
 
 
