@@ -192,6 +192,12 @@ def _tls(cxx, cxy, cyy):
     return u, lam_min
 
 
+#: Pixels are on the integer lattice, so a pixel lies at exactly the voter distance from an
+#: axis-aligned (or 45-degree) line quite often; rounding in the last bit (numpy's and the
+#: compiled trigonometry differ there) would then decide whether it votes. Distances within
+#: this slack (px) of the voter distance count as within it, in both implementations.
+_LATTICE_SLACK = 1e-9
+
 #: Chains are processed in batches of about this many pixels: every temporary array then stays
 #: cache-sized (a 16-Mpixel tile has ~0.5 M chain pixels, x ~7 angles, in ~20 such arrays), which
 #: on a loaded machine is several times faster than one pass over all chains at once.
@@ -227,7 +233,7 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
         chains.xs, chains.ys, np.asarray(chains.offsets, np.int64), codes, pos, gxv, gyv, mag,
         np.deg2rad(_CODE_CENTRE), np.deg2rad(_CODE_HALF + line.hough_margin_deg),
         float(line.hough_rho_step), float(np.deg2rad(line.hough_min_step_deg)),
-        float(line.hough_voter_distance))
+        float(line.hough_voter_distance) + _LATTICE_SLACK)
     p1, p2, support, contrast, normal, w, mean, cov, keep = f
     segs = LineSegments(p1[keep], p2[keep], support[keep], contrast[keep], normal[keep])
     return _Fitted(segs, w[keep], mean[keep], cov[keep])
@@ -235,9 +241,23 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _tls_dir(cxx, cxy, cyy):
-    """Unit direction of the largest spread of 2-D central moments (as :func:`_tls`)."""
-    ang = 0.5 * math.atan2(2.0 * cxy, cxx - cyy)
-    return math.cos(ang), math.sin(ang)
+    """Unit direction of the largest spread of 2-D central moments, as :func:`_tls`.
+
+    ``theta = atan2(2 cxy, cxx - cyy) / 2`` by the half-angle formulas (square roots, no
+    trigonometric call: this runs ~3 times per chain), each branch free of cancellation; the
+    same (cos, sin) to a few ulp, signed zeros included (theta in (-pi/2, pi/2]).
+    """
+    c = cxx - cyy
+    s2 = 2.0 * cxy
+    r = math.sqrt(c * c + s2 * s2)
+    if not r > 0:
+        return 1.0, 0.0
+    cc = c / r
+    if cc >= 0:
+        ct = math.sqrt(0.5 * (1.0 + cc))
+        return ct, (s2 / r) / (2.0 * ct)
+    st = math.copysign(math.sqrt(0.5 * (1.0 - cc)), s2)
+    return (s2 / r) / (2.0 * st), st
 
 
 @numba.njit(cache=True, nogil=True)
@@ -419,17 +439,18 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
         for i in range(n):
             res = max(res, abs(dx[i] * uy - dy[i] * ux))
         # 2.-3. shortcut or local Hough maximum (see hough_segments' module notes)
-        phi = math.atan2(uy, ux)
-        rho = 0.0  # the least-squares line passes through the chain centre
         coarse = False
         if res > vd:
             phi, rho, coarse, cells, acc = _hough_max(
-                dx, dy, n, centre_rad[codes[c]], half_rad[codes[c]], phi, res, rs, min_step,
-                vd, cells, acc)
-        ct = math.cos(phi)
-        st = math.sin(phi)
-        for i in range(n):
-            vote[i] = abs(dy[i] * ct - dx[i] * st - rho) <= vd
+                dx, dy, n, centre_rad[codes[c]], half_rad[codes[c]], math.atan2(uy, ux), res,
+                rs, min_step, vd, cells, acc)
+            ct = math.cos(phi)
+            st = math.sin(phi)
+            for i in range(n):
+                vote[i] = abs(dy[i] * ct - dx[i] * st - rho) <= vd
+        else:
+            # the least-squares line (through the centre) holds every pixel within vd: all vote
+            vote[:n] = True
         fx, fy, mx, my = _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c)
         if coarse:
             # a capped angle step (long chains) leaves the far voters of the Hough line up to a
@@ -490,7 +511,8 @@ def _hough_maxima(chains: Chains, dx: np.ndarray, dy: np.ndarray, ls_angle: np.n
     rs = line.hough_rho_step
     centre = np.deg2rad(_CODE_CENTRE[chains.codes])
     half = np.deg2rad(_CODE_HALF[chains.codes] + line.hough_margin_deg)
-    ls_half = np.arctan2(4.0 * (ls_res + line.hough_voter_distance), 2.0 * radius)
+    ls_half = np.arctan2(4.0 * (ls_res + line.hough_voter_distance + _LATTICE_SLACK),
+                         2.0 * radius)
     rel = (ls_angle - centre + np.pi / 2) % np.pi - np.pi / 2  # relative to the sector, mod pi
     lo = np.maximum(-half, rel - ls_half)
     hi = np.minimum(half, rel + ls_half)
@@ -554,7 +576,8 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams):
     u0, _ = _tls(np.bincount(cid, dx * dx, n) / lens, np.bincount(cid, dx * dy, n) / lens,
                  np.bincount(cid, dy * dy, n) / lens)
     res = np.maximum.reduceat(np.abs(dx * u0[cid, 1] - dy * u0[cid, 0]), starts)
-    hough = res > line.hough_voter_distance
+    vd = line.hough_voter_distance + _LATTICE_SLACK
+    hough = res > vd
     phi_b = np.arctan2(u0[:, 1], u0[:, 0])
     rho_b = np.zeros(n)  # the least-squares line passes through the chain centre
     coarse = np.zeros(n, bool)  # chains whose Hough angle step was capped
@@ -565,7 +588,7 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams):
 
     # Voters: pixels within hough_voter_distance of the winning line.
     d = dy * np.cos(phi_b[cid]) - dx * np.sin(phi_b[cid]) - rho_b[cid]
-    vote = np.abs(d) <= line.hough_voter_distance
+    vote = np.abs(d) <= vd
     u, mean, keep, fit = _fit_voters(chains, edges, cid, cx, cy, vote, line.subpixel)
     if not coarse.any():
         return fit, np.flatnonzero(keep)
@@ -576,7 +599,7 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams):
     sub = chains.select(coarse)
     sub_cid = np.repeat(np.arange(len(sub)), sub.lengths)
     _, _, keep2, fit2 = _fit_voters(sub, edges, sub_cid, cx[coarse], cy[coarse],
-                                    np.abs(d[px]) <= line.hough_voter_distance, line.subpixel)
+                                    np.abs(d[px]) <= vd, line.subpixel)
     ids = np.concatenate([np.flatnonzero(keep & ~coarse), np.flatnonzero(coarse)[keep2]])
     return _Fitted.concat([fit.take(~coarse[keep]), fit2]), ids  # fit's rows: the kept chains
 
@@ -757,9 +780,7 @@ def _fuse_kernel(p1, p2, support, contrast, normal, w, mean, cov, grp, ng, max_r
     con = np.zeros(m)
     nrm = np.zeros((m, 2))
     for g in range(m):
-        ang = 0.5 * math.atan2(2.0 * gcov[g, 1], gcov[g, 0] - gcov[g, 2])
-        ux[g] = math.cos(ang)
-        uy[g] = math.sin(ang)
+        ux[g], uy[g] = _tls_dir(gcov[g, 0], gcov[g, 1], gcov[g, 2])
     for i in range(n):
         g = new[i]
         t1 = (p1[i, 0] - gm[g, 0]) * ux[g] + (p1[i, 1] - gm[g, 1]) * uy[g]
@@ -847,22 +868,22 @@ def _fusion_kernel(ex, ey, ux, uy, nx, ny, mx, my, r, cos_tol, max_off):
     fill = start[:-1].copy()
     sx = np.empty(m)
     sy = np.empty(m)
+    # each end's segment data beside it, in cell order: the tests read memory in order
+    sd = np.empty((m, 6))  # ux, uy, mx, my, nx, ny (the float32 normals exactly)
     seg = np.empty(m, np.int64)
     for i in range(m):
         q = fill[key[i]]
         fill[key[i]] = q + 1
+        a = i if i < n else i - n
         sx[q] = ex[i]
         sy[q] = ey[i]
-        seg[q] = i if i < n else i - n
-    # a segment's data in one cache line: ux, uy, mx, my, nx, ny (the float32 normals exactly)
-    sd = np.empty((n, 6))
-    for i in range(n):
-        sd[i, 0] = ux[i]
-        sd[i, 1] = uy[i]
-        sd[i, 2] = mx[i]
-        sd[i, 3] = my[i]
-        sd[i, 4] = nx[i]
-        sd[i, 5] = ny[i]
+        sd[q, 0] = ux[a]
+        sd[q, 1] = uy[a]
+        sd[q, 2] = mx[a]
+        sd[q, 3] = my[a]
+        sd[q, 4] = nx[a]
+        sd[q, 5] = ny[a]
+        seg[q] = a
     parent = np.arange(n)
     r2 = r * r
     for cyy in range(ncy):
@@ -888,29 +909,30 @@ def _fusion_kernel(ex, ey, ux, uy, nx, ny, mx, my, r, cos_tol, max_off):
                 for qi in range(start[k0], start[k0 + 1]):
                     xi = sx[qi]
                     yi = sy[qi]
+                    uxa = sd[qi, 0]
+                    uya = sd[qi, 1]
                     a = seg[qi]
                     q1 = qi + 1 if t == 0 else start[k]
                     for qj in range(q1, start[k + 1]):
                         ddx = xi - sx[qj]
                         ddy = yi - sy[qj]
-                        if ddx * ddx + ddy * ddy > r2:
+                        # near and parallel, in one (rarely taken, so well predicted) branch
+                        near = ddx * ddx + ddy * ddy <= r2
+                        para = abs(uxa * sd[qj, 0] + uya * sd[qj, 1]) >= cos_tol
+                        if not (near & para):
                             continue
                         b = seg[qj]
                         if a == b:
                             continue
-                        uxa = sd[a, 0]
-                        uya = sd[a, 1]
-                        uxb = sd[b, 0]
-                        uyb = sd[b, 1]
-                        if abs(uxa * uxb + uya * uyb) < cos_tol:
-                            continue
-                        pol = (np.float32(sd[a, 4]) * np.float32(sd[b, 4])
-                               + np.float32(sd[a, 5]) * np.float32(sd[b, 5]))
+                        uxb = sd[qj, 0]
+                        uyb = sd[qj, 1]
+                        pol = (np.float32(sd[qi, 4]) * np.float32(sd[qj, 4])
+                               + np.float32(sd[qi, 5]) * np.float32(sd[qj, 5]))
                         if not pol > 0:  # same polarity
                             continue
                         # perpendicular distance of each end from the other segment's line
-                        da = abs(uxa * (sy[qj] - sd[a, 3]) - uya * (sx[qj] - sd[a, 2]))
-                        db = abs(uxb * (yi - sd[b, 3]) - uyb * (xi - sd[b, 2]))
+                        da = abs(uxa * (sy[qj] - sd[qi, 3]) - uya * (sx[qj] - sd[qi, 2]))
+                        db = abs(uxb * (yi - sd[qj, 3]) - uyb * (xi - sd[qj, 2]))
                         if da <= max_off and db <= max_off:
                             ra = _find(parent, a)
                             rb = _find(parent, b)
