@@ -38,8 +38,9 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipeline.imageio import Tile, intensity_image  # noqa: E402
+from pipeline.edges import detect_edges  # noqa: E402
 from pipeline.lines import detect_lines  # noqa: E402
-from pipeline.shapes import ShapeParams, organise  # noqa: E402
+from pipeline.shapes import SOURCE_FACADE, ShapeParams, organise  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = ROOT / "artifacts" / "bench_shapes"
@@ -123,21 +124,26 @@ def match(det: np.ndarray, truth: np.ndarray, thr: float, shape=None):
     return dm, tm
 
 
-def evaluate(scenes, params: ShapeParams, thr: float) -> dict:
+def evaluate(scenes, params: ShapeParams, thr: float, evidence: bool = True,
+             vp: str = "estimate") -> dict:
     tot = {"det": 0, "det_ok": 0, "truth": 0, "truth_ok": 0, "roof": [0, 0], "wall": [0, 0],
-           "complemented": 0, "complemented_ok": 0, "ms": 0.0}
-    for gray, lines, quads, kinds in scenes:
+           "complemented": 0, "complemented_ok": 0, "facade": 0, "facade_ok": 0, "ms": 0.0}
+    for gray, lines, quads, kinds, em, nadir in scenes:
         t0 = time.perf_counter()
-        sh = organise(lines, params, image_shape=gray.shape)
+        sh = organise(lines, params, image_shape=gray.shape, edges=em if evidence else None,
+                      vanishing_point=nadir if vp == "truth" else None)
         tot["ms"] += (time.perf_counter() - t0) * 1e3
         P = sh.parallelograms
         dm, tm = match(P.vertices, quads, thr, gray.shape)
+        fac = P.source == SOURCE_FACADE
         tot["det"] += len(P)
         tot["det_ok"] += int(dm.sum())
         tot["truth"] += len(quads)
         tot["truth_ok"] += int(tm.sum())
-        tot["complemented"] += int(P.complemented.sum())
-        tot["complemented_ok"] += int((dm & P.complemented).sum())
+        tot["complemented"] += int((P.complemented & ~fac).sum())
+        tot["complemented_ok"] += int((dm & P.complemented & ~fac).sum())
+        tot["facade"] += int(fac.sum())
+        tot["facade_ok"] += int((dm & fac).sum())
         for k in ("roof", "wall"):
             m = kinds == k
             tot[k][0] += int(m.sum())
@@ -150,11 +156,13 @@ def fmt(tot: dict) -> str:
     prec = tot["det_ok"] / max(tot["det"], 1)
     r_roof = tot["roof"][1] / max(tot["roof"][0], 1)
     r_wall = tot["wall"][1] / max(tot["wall"][0], 1)
+    n_closed = tot["det"] - tot["complemented"] - tot["facade"]
+    ok_closed = tot["det_ok"] - tot["complemented_ok"] - tot["facade_ok"]
     return (f"recall {rec:.3f} ({tot['truth_ok']}/{tot['truth']}; roof {r_roof:.3f} of "
             f"{tot['roof'][0]}, wall {r_wall:.3f} of {tot['wall'][0]})  precision {prec:.3f} "
-            f"({tot['det_ok']}/{tot['det']}; closed {tot['det_ok'] - tot['complemented_ok']}/"
-            f"{tot['det'] - tot['complemented']}, complemented {tot['complemented_ok']}/"
-            f"{tot['complemented']})  organise {tot['ms']:.0f} ms")
+            f"({tot['det_ok']}/{tot['det']}; closed {ok_closed}/{n_closed}, complemented "
+            f"{tot['complemented_ok']}/{tot['complemented']}, facade {tot['facade_ok']}/"
+            f"{tot['facade']})  organise {tot['ms']:.0f} ms")
 
 
 def random_segments(n: int, size: int, seed: int = 0):
@@ -168,40 +176,72 @@ def random_segments(n: int, size: int, seed: int = 0):
     return SimpleNamespace(p1=c - d, p2=c + d)
 
 
+def _load(seeds, size, offsets):
+    scenes = []
+    for offset in offsets:
+        nadir = ((size - 1) / 2.0 - offset[0], (size - 1) / 2.0 - offset[1])
+        for s in seeds:
+            gray, quads, kinds = load_scene(s, size, offset)
+            em = detect_edges(gray)
+            lines = detect_lines(gray, edge_map=em)
+            scenes.append((gray, lines, quads, kinds, em, nadir))
+    return scenes
+
+
+def _value(base, name: str, text: str):
+    kind = type(getattr(base, name))
+    if kind is bool:
+        return text.lower() in ("1", "true", "yes")
+    return kind(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4],
+                    help="scenes to tune on (train)")
+    ap.add_argument("--heldout", type=int, nargs="*", default=[],
+                    help="held-out scenes, reported beside the train ones (never tuned on)")
     ap.add_argument("--size", type=int, default=1024)
     ap.add_argument("--offset", nargs="+", default=["3000,0"],
                     help="tile centre offset(s) from the nadir, px (every seed at every offset)")
     ap.add_argument("--iou", type=float, default=0.5)
+    ap.add_argument("--mode", nargs="+", default=["paper", "evidence"],
+                    choices=["paper", "evidence", "evidence-truevp"],
+                    help="paper: organise(lines) alone; evidence: with the edge map (vanishing "
+                         "point estimated); evidence-truevp: with the true nadir as vanishing "
+                         "point (diagnostic)")
     ap.add_argument("--sweep", nargs="+", metavar="NAME=V1,V2",
-                    help="evaluate every combination of these ShapeParams values")
+                    help="evaluate every combination of these ShapeParams values (evidence "
+                         "mode, train and held-out)")
     ap.add_argument("--timing", type=int, default=20000, help="random segments to time (0: skip)")
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
     offsets = [tuple(float(v) for v in o.split(",")) for o in args.offset]
 
-    scenes = []
-    for offset in offsets:
-        for s in args.seeds:
-            gray, quads, kinds = load_scene(s, args.size, offset)
-            lines = detect_lines(gray)
-            scenes.append((gray, lines, quads, kinds))
-    n_lines = sum(len(sc[1]) for sc in scenes)
+    sets = [("train", _load(args.seeds, args.size, offsets))]
+    if args.heldout:
+        sets.append(("held-out", _load(args.heldout, args.size, offsets)))
     print(f"code: {_git_state()}")
-    print(f"{len(scenes)} scenes {args.size}^2 (seeds {args.seeds} at offsets {offsets}): "
-          f"{n_lines} lines, {sum(len(sc[2]) for sc in scenes)} true quads")
+    for name, scenes in sets:
+        print(f"{name}: {len(scenes)} scenes {args.size}^2 (seeds "
+              f"{args.seeds if name == 'train' else args.heldout} at offsets {offsets}): "
+              f"{sum(len(sc[1]) for sc in scenes)} lines, "
+              f"{sum(len(sc[2]) for sc in scenes)} true quads")
     base = ShapeParams()
-    organise(scenes[0][1], base)  # warm the numba kernels
-    print("default:", fmt(evaluate(scenes, base, args.iou)))
+    organise(sets[0][1][0][1], base, edges=sets[0][1][0][4])  # warm the numba kernels
+    modes = {"paper": (False, "estimate"), "evidence": (True, "estimate"),
+             "evidence-truevp": (True, "truth")}
+    for mode in args.mode:
+        for name, scenes in sets:
+            print(f"{mode:>15} {name:>8}:", fmt(evaluate(scenes, base, args.iou, *modes[mode])))
     if args.sweep:
-        grid = [(k, [type(getattr(base, k))(v) for v in vals.split(",")])
+        grid = [(k, [_value(base, k, v) for v in vals.split(",")])
                 for k, vals in (a.split("=") for a in args.sweep)]
         for combo in itertools.product(*(vals for _, vals in grid)):
             p = replace(base, **{k: v for (k, _), v in zip(grid, combo)})
-            label = " ".join(f"{k}={v:g}" for (k, _), v in zip(grid, combo))
-            print(f"{label}:", fmt(evaluate(scenes, p, args.iou)))
+            label = " ".join(f"{k}={v}" for (k, _), v in zip(grid, combo))
+            for name, scenes in sets:
+                print(f"{label} {name}:", fmt(evaluate(scenes, p, args.iou)))
     if args.timing:
         segs = random_segments(args.timing, 4096)
         organise(segs, base)

@@ -91,6 +91,7 @@ parallelograms alone: 0.08 / 0.54).
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -109,6 +110,10 @@ __all__ = [
     "Shapes",
     "organise",
     "part_sides",
+    "vertical_vanishing_point",
+    "SOURCE_CLOSED",
+    "SOURCE_COMPLEMENTED",
+    "SOURCE_FACADE",
     "quad_intersection_areas",
 ]
 
@@ -121,6 +126,12 @@ _MAX_GRID_PAIRS = 4_000_000
 #: Work bound of the conflict rules (pairs of parallelograms with overlapping x-extents). Beyond
 #: it only the most believed candidates enter conflict resolution (pathological clutter only).
 _MAX_CONFLICT_PAIRS = 2_000_000
+#: Vanishing point estimation: hypotheses (pairs of lines) and lines scored against each.
+_VP_HYPOTHESES = 512
+_VP_MAX_LINES = 2000
+
+#: Where a parallelogram comes from (``Parallelograms.source``).
+SOURCE_CLOSED, SOURCE_COMPLEMENTED, SOURCE_FACADE = 0, 1, 2
 
 
 @dataclass(frozen=True)
@@ -180,6 +191,90 @@ class ShapeParams:
         0.5, "higher belief rule: parallelograms whose IoU exceeds this conflict, and only the "
              "one with the higher belief is kept", gt=0.0, le=1.0)
 
+    # --- evidence stage (used only when organise() gets the gradient images, ``edges``) ---
+    evidence_gradient_min: float = param(
+        4.0, "evidence: an edge crosses a side at a sample if a pixel within evidence_band_px "
+             "of it has a gradient component across the side of at least this (grey levels "
+             "per px, Sobel/8 as in pipeline.edges)", gt=0.0)
+    evidence_max_angle_deg: float = param(
+        15.0, "evidence: ... and a gradient direction within this of the side's normal, "
+              "degrees", gt=0.0, le=90.0)
+    evidence_band_px: int = param(
+        1, "evidence: how far (px) across a side an edge pixel may lie", ge=0, le=4)
+    evidence_sides: str = param(
+        "synthetic", "evidence: which sides' edge support (fraction of the side's length "
+                     "crossed by an edge) caps the belief: 'synthetic' (complemented sides) or "
+                     "'all'", choices=("synthetic", "all"))
+    evidence_belief_min: float = param(
+        0.5, "with edges: a parallelogram is accepted if its combined belief (geometry, edge "
+             "support, facade / roof semantics) is greater than this", ge=0.0, lt=1.0)
+    vp_estimate: bool = param(
+        True, "with edges and no vanishing_point given: estimate the vanishing point of vertical "
+              "edges from the lines")
+    vp_min_line_px: float = param(
+        15.0, "vanishing point: lines shorter than this (px) do not vote", ge=2.0)
+    vp_grid_exclusion_deg: float = param(
+        1.0, "vanishing point: lines within this of the street grid's directions do not vote "
+             "(horizontal edges, degrees)", ge=0.0, lt=45.0)
+    vp_tolerance_deg: float = param(
+        0.5, "vanishing point: a line votes if its extension passes within this angle of the "
+             "point, degrees", gt=0.0, le=10.0)
+    vp_max_distance_px: float = param(
+        10000.0, "vanishing point: farthest distance from the tile centre (px); the nadir of a "
+                 "12,000 px ADS40 strip is never farther than ~6,000 px from a tile in it",
+        gt=0.0)
+    vp_min_support: float = param(
+        0.09, "vanishing point: accepted if the lines through it make up at least this "
+              "fraction of the voting lines' length (below it, e.g. at the nadir, no facades)",
+        ge=0.0, le=1.0)
+    facades: bool = param(
+        True, "with a vanishing point: add facades hanging from horizontal lines")
+    facade_min_top_px: float = param(
+        15.0, "facades: shortest top line (px)", ge=2.0)
+    facade_horizontal_min_deg: float = param(
+        6.0, "facades: a top line makes at least this angle with the ray to the vanishing "
+             "point, degrees", ge=0.0, lt=90.0)
+    facade_min_lean_px: float = param(
+        8.0, "facades: smallest height of a facade in the image (px; thinner walls are not "
+             "resolved and their outlines are mostly noise)", ge=1.0)
+    facade_max_lean_px: float = param(
+        300.0, "facades: largest height in the image (px; a 150 m tower 4,000 px from the "
+               "nadir leans ~310 px)", ge=2.0)
+    facade_start_px: int = param(
+        6, "facades: a vertical edge must be supported over 60 % of its first this many px",
+        ge=1)
+    facade_gap_px: int = param(
+        10, "facades: a vertical edge ends at a gap in its edge support longer than this (px; "
+            "cars, trees and window jambs interrupt it)", ge=0)
+    facade_search_px: int = param(
+        3, "facades: the bottom side is searched within +-this (px) of where the vertical "
+           "edges end", ge=0, le=32)
+    facade_vertical_weight: float = param(
+        1.0, "facades: the belief uses w * better + (1 - w) * worse vertical edge support "
+             "(1: one vertical edge suffices, the other is often against a same-coloured "
+             "neighbour)", ge=0.0, le=1.0)
+    facade_ray_tolerance_deg: float = param(
+        1.5, "semantics: a side is vertical if it lies within this angle of the ray to the "
+             "vanishing point, degrees", gt=0.0, le=10.0)
+    unattached_belief: float = param(
+        0.5, "semantics: belief cap of a horizontal parallelogram (no vertical side) with no "
+             "facade hanging from it (ground, not a roof)", ge=0.0, le=1.0)
+    unattached_facade_belief: float = param(
+        0.5, "semantics: belief cap of a facade that hangs from no horizontal parallelogram and "
+             "whose top line forms no corner with a line reaching away from the vanishing point "
+             "(no roof above it: a window row, a kerb)", ge=0.0, le=1.0)
+    mixed_belief: float = param(
+        0.0, "semantics: belief cap of a parallelogram with one vertical side, or adjacent "
+             "vertical sides (neither a facade nor a horizontal face)", ge=0.0, le=1.0)
+    attach_distance_px: float = param(
+        3.0, "semantics: a facade hangs from a side if its top side lies within this (px)",
+        ge=0.0)
+    attach_max_angle_deg: float = param(
+        3.0, "semantics: ... at most this angle from it, degrees", ge=0.0, le=45.0)
+    attach_min_overlap: float = param(
+        0.5, "semantics: ... and overlaps this fraction of the shorter of the two",
+        gt=0.0, le=1.0)
+
 
 SHAPE_PARAM_CLASSES = (ShapeParams,)
 
@@ -227,7 +322,13 @@ class Parallelograms:
         rule); its ``lines`` then holds 4 ids, the absorbing line last.
     lines : list of tuple of int
         Ids of the supporting lines, side by side: 4 ids, or 3 for a complemented parallelogram
-        whose fourth side (vertex 3 -> vertex 0) is synthetic.
+        whose fourth side (vertex 3 -> vertex 0) is synthetic, or 1 for a facade (its top side,
+        vertex 0 -> vertex 1).
+    source : (P,) int8
+        :data:`SOURCE_CLOSED`, :data:`SOURCE_COMPLEMENTED` (absorbed or not) or
+        :data:`SOURCE_FACADE` (a facade hanging from a line, evidence stage only).
+    sides : (P, 4) int64
+        Line id of each side k (vertex k -> k+1), -1 for a synthetic side.
     """
 
     vertices: np.ndarray
@@ -235,6 +336,20 @@ class Parallelograms:
     complemented: np.ndarray
     absorbed: np.ndarray
     lines: list
+    source: np.ndarray = None
+    sides: np.ndarray = None
+
+    def __post_init__(self):
+        n = len(self.belief)
+        if self.source is None:
+            object.__setattr__(self, "source", np.where(
+                np.asarray(self.complemented, bool), SOURCE_COMPLEMENTED,
+                SOURCE_CLOSED).astype(np.int8).reshape(n))
+        if self.sides is None:
+            sides = np.full((n, 4), -1, np.int64)
+            for k, ids in enumerate(self.lines):
+                sides[k, : len(ids)] = ids
+            object.__setattr__(self, "sides", sides)
 
     def __len__(self) -> int:
         return len(self.belief)
@@ -246,6 +361,8 @@ class Shapes:
 
     corners: Corners
     parallelograms: Parallelograms
+    #: The vanishing point of vertical edges used (given or estimated), or None.
+    vanishing_point: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -948,6 +1065,497 @@ def _absorb(L: _Lines, V: np.ndarray, bel: np.ndarray, lines: np.ndarray, U: _US
 
 
 # --------------------------------------------------------------------------------------------
+# Image evidence: oriented edge support along segments (numba kernel + numpy reference)
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _segment_hits_nb(gx, gy, A, B, counts, trim, band, tau, cos_min):  # pragma: no cover
+    h, w = gx.shape
+    total = 0
+    for i in range(len(counts)):
+        total += counts[i]
+    hit = np.zeros(total, np.bool_)
+    inside = np.zeros(total, np.bool_)
+    k = 0
+    c2 = cos_min * cos_min
+    for i in range(len(counts)):
+        dx = B[i, 0] - A[i, 0]
+        dy = B[i, 1] - A[i, 1]
+        ln = math.sqrt(dx * dx + dy * dy)
+        if ln <= 0.0:
+            k += counts[i]
+            continue
+        ux = dx / ln
+        uy = dy / ln
+        nx = -uy
+        ny = ux
+        span = max(ln - 2.0 * trim, 0.0)
+        n = counts[i]
+        for s in range(n):
+            t = trim + (s + 0.5) * span / n
+            px = A[i, 0] + t * ux
+            py = A[i, 1] + t * uy
+            if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+                inside[k] = True
+                for o in range(-band, band + 1):
+                    qx = int(math.floor(px + o * nx + 0.5))
+                    qy = int(math.floor(py + o * ny + 0.5))
+                    if qx < 0 or qy < 0 or qx >= w or qy >= h:
+                        continue
+                    g0 = gx[qy, qx]
+                    g1 = gy[qy, qx]
+                    c = abs(g0 * nx + g1 * ny)
+                    if c >= tau and c * c >= c2 * (g0 * g0 + g1 * g1):
+                        hit[k] = True
+                        break
+            k += 1
+    return hit, inside
+
+
+def _segment_hits_py(gx, gy, A, B, counts, trim, band, tau, cos_min):
+    """Reference for :func:`_segment_hits_nb` (vectorised numpy, same sample positions)."""
+    h, w = gx.shape
+    A = np.asarray(A, np.float64)
+    B = np.asarray(B, np.float64)
+    counts = np.asarray(counts, np.int64)
+    d = B - A
+    ln = np.hypot(d[:, 0], d[:, 1])
+    u = d / np.where(ln > 0, ln, 1.0)[:, None]
+    nrm = np.column_stack([-u[:, 1], u[:, 0]])
+    owner, pos = _expand_ranges(np.zeros(len(counts), np.int64), counts)
+    span = np.maximum(ln - 2.0 * trim, 0.0)
+    t = trim + (pos + 0.5) * span[owner] / np.maximum(counts[owner], 1)
+    p = A[owner] + t[:, None] * u[owner]
+    inside = (p[:, 0] >= -0.5) & (p[:, 0] < w - 0.5) & (p[:, 1] >= -0.5) & (p[:, 1] < h - 0.5)
+    inside &= ln[owner] > 0
+    hit = np.zeros(len(p), bool)
+    n = nrm[owner]
+    for o in range(-band, band + 1):
+        q = np.floor(p + o * n + 0.5).astype(np.int64)
+        ok = (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < w) & (q[:, 1] < h)
+        qx, qy = np.clip(q[:, 0], 0, w - 1), np.clip(q[:, 1], 0, h - 1)
+        g0, g1 = gx[qy, qx].astype(np.float64), gy[qy, qx].astype(np.float64)
+        c = np.abs(g0 * n[:, 0] + g1 * n[:, 1])
+        hit |= ok & (c >= tau) & (c * c >= cos_min * cos_min * (g0 * g0 + g1 * g1))
+    return hit & inside, inside
+
+
+@dataclass(frozen=True)
+class _Evidence:
+    """The gradient images and the edge-support test of the evidence stage."""
+
+    gx: np.ndarray
+    gy: np.ndarray
+    tau: float
+    cos_min: float
+    band: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.gx.shape
+
+    def hits(self, A, B, counts, trim=0.0):
+        A = np.ascontiguousarray(A, np.float64).reshape(-1, 2)
+        B = np.ascontiguousarray(B, np.float64).reshape(-1, 2)
+        counts = np.ascontiguousarray(counts, np.int64).reshape(-1)
+        return _segment_hits_nb(self.gx, self.gy, A, B, counts, float(trim), int(self.band),
+                                float(self.tau), float(self.cos_min))
+
+    def support(self, A, B, trim: float = 2.0) -> np.ndarray:
+        """Fraction of each segment A -> B (1 sample per px, ``trim`` px left out at both ends,
+        where the neighbouring sides' edges would count) with an edge across it; NaN where the
+        segment lies outside the image (no evidence either way)."""
+        A = np.asarray(A, np.float64).reshape(-1, 2)
+        B = np.asarray(B, np.float64).reshape(-1, 2)
+        if len(A) == 0:
+            return np.zeros(0)
+        ln = np.hypot(*(B - A).T)
+        counts = np.maximum(np.ceil(ln - 2.0 * trim), 1).astype(np.int64)
+        hit, inside = self.hits(A, B, counts, trim)
+        owner = np.repeat(np.arange(len(A)), counts)
+        nh = np.bincount(owner, weights=hit, minlength=len(A))
+        ni = np.bincount(owner, weights=inside, minlength=len(A))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(ni > 0, nh / ni, np.nan)
+
+    def quad_support(self, V: np.ndarray) -> np.ndarray:
+        """(P, 4) support of the sides of quads (P, 4, 2); side k runs from vertex k to k+1."""
+        V = np.asarray(V, np.float64).reshape(-1, 4, 2)
+        return self.support(V, np.roll(V, -1, axis=1)).reshape(-1, 4)
+
+
+def _make_evidence(edges: Any, prm: "ShapeParams") -> _Evidence:
+    try:
+        gx = np.ascontiguousarray(edges.gx, dtype=np.float32)
+        gy = np.ascontiguousarray(edges.gy, dtype=np.float32)
+    except AttributeError as exc:
+        raise InputError("edges must have gx and gy gradient images (e.g. an EdgeMap)") from exc
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"edges.gx / edges.gy must be numeric images: {exc}") from exc
+    if gx.ndim != 2 or gx.shape != gy.shape or min(gx.shape) < 1:
+        raise InputError(f"edges.gx and edges.gy must be two equal 2-D images, got {gx.shape} "
+                         f"and {gy.shape}")
+    if not (np.isfinite(gx).all() and np.isfinite(gy).all()):
+        raise InputError("edges.gx / edges.gy must be finite")
+    return _Evidence(gx, gy, prm.evidence_gradient_min,
+                     math.cos(math.radians(prm.evidence_max_angle_deg)), prm.evidence_band_px)
+
+
+# --------------------------------------------------------------------------------------------
+# The vanishing point of vertical edges
+# --------------------------------------------------------------------------------------------
+
+
+def _grid_angle(u: np.ndarray, w: np.ndarray, bin_deg: float = 0.5) -> float:
+    """Dominant direction (degrees, mod 90) of length-weighted line directions: the street
+    grid, along which roofs, footprints and ground markings run (a right angle stays a right
+    angle under the camera of CONVENTIONS.md, so both grid axes fall in one mod-90 bin)."""
+    a = np.degrees(np.arctan2(u[:, 1], u[:, 0])) % 90.0
+    nb = int(round(90.0 / bin_deg))
+    hist = np.bincount((a / bin_deg).astype(np.int64) % nb, weights=w, minlength=nb)
+    hist = hist + np.roll(hist, 1) + np.roll(hist, -1)
+    return (int(np.argmax(hist)) + 0.5) * bin_deg
+
+
+def _ray_deviation_deg(p: np.ndarray, u: np.ndarray, vp: np.ndarray) -> np.ndarray:
+    """Angle (degrees, 0..90) between direction u at point p and the ray from p to vp."""
+    r = vp - p
+    rn = np.hypot(r[..., 0], r[..., 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.abs(_dot(r, u)) / (rn * np.hypot(u[..., 0], u[..., 1]))
+    return np.degrees(np.arccos(np.clip(np.nan_to_num(c, nan=1.0), 0.0, 1.0)))
+
+
+def vertical_vanishing_point(
+    lines: Any,
+    image_shape: tuple[int, int],
+    params: "ShapeParams" = None,
+) -> tuple[np.ndarray | None, float]:
+    """Vanishing point of vertical edges (the nadir), estimated from line segments.
+
+    Under the camera of CONVENTIONS.md a horizontal edge keeps its direction (each height is a
+    similarity of the ground), so horizontal edges come in the street grid's two parallel
+    families, while vertical edges (building corners, window jambs) all point to the nadir
+    ``(u0, v0)``. Lines in the grid's directions are set aside; among the rest, intersections of
+    random pairs (seeded, deterministic) are scored by the length of lines whose extension
+    passes through them within ``vp_tolerance_deg``, and the best one is refined by weighted
+    least squares on its inliers.
+
+    Parameters
+    ----------
+    lines : object with ``p1``, ``p2``
+        Line segments (image frame).
+    image_shape : (H, W)
+    params : ShapeParams, optional
+
+    Returns
+    -------
+    vp : (2,) float64 or None
+        The vanishing point (x, y) in the image frame, or None when the lines do not support one
+        (support below ``vp_min_support``, e.g. a tile at the nadir where no facade shows).
+    support : float
+        Length fraction of the non-grid lines passing through ``vp``.
+    """
+    prm = ShapeParams() if params is None else params
+    L = _prepare(lines)
+    h, w = (int(v) for v in tuple(image_shape)[:2])
+    keep = L.valid & (L.length >= prm.vp_min_line_px)
+    if keep.sum() < 8:
+        return None, 0.0
+    idx = np.flatnonzero(keep)
+    g = _grid_angle(L.u[idx], L.length[idx])
+    a = np.degrees(np.arctan2(L.u[idx, 1], L.u[idx, 0])) % 90.0
+    dev = np.abs((a - g + 45.0) % 90.0 - 45.0)
+    idx = idx[dev > prm.vp_grid_exclusion_deg]
+    if len(idx) < 8:
+        return None, 0.0
+    # Score against the longest lines only (bounded work on 16-Mpixel tiles).
+    idx = idx[np.argsort(-L.length[idx], kind="stable")[:_VP_MAX_LINES]]
+    p1, p2, u, ln, mid = L.p1[idx], L.p2[idx], L.u[idx], L.length[idx], L.mid[idx]
+    hom = np.cross(np.column_stack([p1, np.ones(len(p1))]), np.column_stack([p2, np.ones(len(p2))]))
+    rng = np.random.default_rng(0)
+    pw = ln / ln.sum()
+    i = rng.choice(len(idx), _VP_HYPOTHESES, p=pw)
+    j = rng.choice(len(idx), _VP_HYPOTHESES, p=pw)
+    v = np.cross(hom[i], hom[j])
+    ok = (i != j) & (np.abs(v[:, 2]) > 1e-12)
+    v = v[ok, :2] / v[ok, 2:3]
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+    v = v[np.hypot(*(v - centre).T) <= prm.vp_max_distance_px]
+    if len(v) == 0:
+        return None, 0.0
+    cos_tol = math.cos(math.radians(prm.vp_tolerance_deg))
+    best, best_score = None, -1.0
+    for s in range(0, len(v), 64):  # blocks of hypotheses x lines
+        T = v[s:s + 64, None, :] - mid[None]
+        tn = np.hypot(T[..., 0], T[..., 1])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            c = np.abs(_dot(T, u[None])) / tn
+        score = ((c >= cos_tol) * ln[None]).sum(axis=1)
+        k = int(np.argmax(score))
+        if score[k] > best_score:
+            best, best_score = v[s + k], float(score[k])
+    # Least-squares refinement on the inliers: minimise sum w (n . x - c)^2 over the lines.
+    for _ in range(2):
+        inl = _ray_deviation_deg(mid, u, best) <= prm.vp_tolerance_deg
+        if inl.sum() < 2:
+            break
+        n = np.column_stack([-u[inl, 1], u[inl, 0]])
+        c = _dot(n, mid[inl])
+        wt = ln[inl]
+        M = (n * wt[:, None]).T @ n
+        if abs(np.linalg.det(M)) < 1e-9 * max(float(np.trace(M)) ** 2, 1e-300):
+            break
+        best = np.linalg.solve(M, (n * (wt * c)[:, None]).sum(axis=0))
+    support = float(ln[_ray_deviation_deg(mid, u, best) <= prm.vp_tolerance_deg].sum() / ln.sum())
+    if support < prm.vp_min_support:
+        return None, support
+    return np.asarray(best, np.float64), support
+
+
+# --------------------------------------------------------------------------------------------
+# Facades hanging from horizontal lines (vertical edges on rays to the vanishing point)
+# --------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, nogil=True)
+def _run_end_nb(hit, counts, start, start_min, max_gap):  # pragma: no cover - compiled
+    out = np.full(len(counts), -1, np.int64)
+    k0 = 0
+    for i in range(len(counts)):
+        n = counts[i]
+        m = min(start, n)
+        s = 0
+        for k in range(m):
+            if hit[k0 + k]:
+                s += 1
+        if m > 0 and s >= start_min * m:
+            last = -1
+            gap = 0
+            for k in range(n):
+                if hit[k0 + k]:
+                    last = k
+                    gap = 0
+                else:
+                    gap += 1
+                    if gap > max_gap:
+                        break
+            out[i] = last + 1
+        k0 += n
+    return out
+
+
+def _run_end_py(hit, counts, start, start_min, max_gap):
+    """Reference for :func:`_run_end_nb`: where a supported run from a ray's start ends."""
+    out = np.full(len(counts), -1, np.int64)
+    k0 = 0
+    for i, n in enumerate(counts):
+        hh = list(hit[k0:k0 + n])
+        m = min(start, n)
+        if m > 0 and sum(hh[:m]) >= start_min * m:
+            last, gap = -1, 0
+            for k, x in enumerate(hh):
+                if x:
+                    last, gap = k, 0
+                else:
+                    gap += 1
+                    if gap > max_gap:
+                        break
+            out[i] = last + 1
+        k0 += n
+    return out
+
+
+def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
+    """Facade quads hanging from horizontal lines (departure from the paper, see the module
+    docstring): top side a line, vertical sides on the rays from its ends to the vanishing
+    point, bottom side parallel to the top where the vertical edges end.
+
+    Returns ``(V, belief, line_id)``: V (F, 4, 2) ordered top (vertex 0 -> 1, the line), right
+    vertical, bottom, left vertical; the belief is the evidence of the synthetic sides.
+    """
+    e = np.zeros(0, np.int64)
+    empty = np.zeros((0, 4, 2)), np.zeros(0), e
+    dev = _ray_deviation_deg(L.mid, L.u, vp)
+    ids = np.flatnonzero(L.valid & (L.length >= prm.facade_min_top_px)
+                         & (dev >= prm.facade_horizontal_min_deg))
+    if len(ids) == 0:
+        return empty
+    e1, e2 = L.p1[ids], L.p2[ids]
+    d1, d2 = np.hypot(*(vp - e1).T), np.hypot(*(vp - e2).T)
+    # A facade's lean never reaches the nadir; near it facades do not show.
+    lmax = np.floor(np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(d1, d2))).astype(np.int64)
+    ok = lmax >= prm.facade_min_lean_px
+    ids, e1, e2, d1, d2, lmax = ids[ok], e1[ok], e2[ok], d1[ok], d2[ok], lmax[ok]
+    if len(ids) == 0:
+        return empty
+    r1 = (vp - e1) / d1[:, None]
+    r2 = (vp - e2) / d2[:, None]
+    # Edge evidence along both rays, 1 sample per px from the line's end (the kernel samples at
+    # (k + 0.5) px: a ray of lmax samples is the segment of length lmax).
+    S = np.concatenate([e1, e2])
+    R = np.concatenate([r1, r2])
+    n_ray = np.concatenate([lmax, lmax])
+    hit, _ = ev.hits(S, S + n_ray[:, None] * R, n_ray, 0.0)
+    end = _run_end_nb(hit, n_ray, int(prm.facade_start_px), 0.6, int(prm.facade_gap_px))
+    end1, end2 = end[: len(ids)], end[len(ids):]
+    # The bottom is the homothety of the top about the vanishing point (both vertical edges
+    # end at the same height): a lean l at e1 is l * d2 / d1 at e2. Candidate leans at e1 from
+    # either ray's end, each refined by +-facade_search_px (1 px steps) on the bottom's support.
+    est = np.stack([end1.astype(np.float64), end2 * d1 / d2], axis=1)
+    est = np.where(est >= prm.facade_min_lean_px, est, np.nan)
+    steps = np.arange(-prm.facade_search_px, prm.facade_search_px + 1, dtype=np.float64)
+    lean = (est[:, :, None] + steps[None, None, :]).reshape(len(ids), -1)
+    owner = np.repeat(np.arange(len(ids)), lean.shape[1])
+    lean = lean.ravel()
+    ok = np.isfinite(lean) & (lean >= prm.facade_min_lean_px) & (lean <= lmax[owner])
+    owner, lean = owner[ok], lean[ok]
+    if len(owner) == 0:
+        return empty
+    k = 1.0 - lean / d1[owner]
+    b1 = vp + k[:, None] * (e1[owner] - vp)
+    b2 = vp + k[:, None] * (e2[owner] - vp)
+    s_bot = np.nan_to_num(ev.support(b2, b1), nan=0.0)
+    # Vertical support up to the bottom: the hit fraction over the ray's first l samples.
+    off = np.r_[0, np.cumsum(n_ray)]
+    cum = np.r_[0, np.cumsum(hit)]
+    l1 = np.clip(np.rint(lean), 1, lmax[owner]).astype(np.int64)
+    l2 = np.clip(np.rint(lean * d2[owner] / d1[owner]), 1, lmax[owner]).astype(np.int64)
+    s_v1 = (cum[off[owner] + l1] - cum[off[owner]]) / l1
+    j = owner + len(ids)
+    s_v2 = (cum[off[j] + l2] - cum[off[j]]) / l2
+    bel = np.minimum(s_bot, prm.facade_vertical_weight * np.maximum(s_v1, s_v2)
+                     + (1 - prm.facade_vertical_weight) * np.minimum(s_v1, s_v2))
+    # Best lean per line (on ties the longer one: a facade ends at the ground, not at a
+    # window row).
+    o = np.lexsort((-lean, -bel, owner))
+    o = o[np.r_[True, owner[o][1:] != owner[o][:-1]]]
+    V = np.stack([e1[owner[o]], e2[owner[o]], b2[o], b1[o]], axis=1)
+    return V, bel[o], ids[owner[o]]
+
+
+def _quad_classes(V: np.ndarray, vp: np.ndarray, tol_deg: float):
+    """Facade-like (two opposite sides on rays to the vanishing point, the other two not) and
+    horizontal (no side on a ray) quads; the index (0 or 1) of a facade's first vertical side."""
+    B = np.roll(V, -1, axis=1)
+    vert = _ray_deviation_deg(0.5 * (V + B), B - V, vp) <= tol_deg
+    w02 = vert[:, 0] & vert[:, 2] & ~vert[:, 1] & ~vert[:, 3]
+    w13 = vert[:, 1] & vert[:, 3] & ~vert[:, 0] & ~vert[:, 2]
+    return w02 | w13, ~vert.any(axis=1), np.where(w13, 1, 0)
+
+
+def _facade_top_side(V: np.ndarray, vp: np.ndarray, first_vertical: np.ndarray) -> np.ndarray:
+    """Index of a facade's top side: of its two horizontal sides, the one farther from the
+    vanishing point (the roof line; the bottom is nearer the nadir)."""
+    h1 = first_vertical + 1
+    h2 = (h1 + 2) % 4
+    mid = 0.5 * (V + np.roll(V, -1, axis=1))
+    dist = np.hypot(*(mid - vp).transpose(2, 0, 1))
+    r = np.arange(len(V))
+    return np.where(dist[r, h1] >= dist[r, h2], h1, h2)
+
+
+def _roof_corner_lines(L: "_Lines", C: "_CornerSet", vp: np.ndarray, prm: "ShapeParams"):
+    """True for lines that form a corner with a horizontal line (not on a ray to the vanishing
+    point) reaching away from the vanishing point: the line could be a roof's edge, with the
+    roof beyond it. A window row or a kerb inside a facade or on the ground has no such corner
+    as often."""
+    out = np.zeros(len(L), bool)
+    if len(C.belief) == 0:
+        return out
+    dev = _ray_deviation_deg(L.mid, L.u, vp)
+    for x, y, ey in ((C.a, C.b, C.end_b), (C.b, C.a, C.end_a)):
+        far = np.where((ey == 0)[:, None], L.p2[y], L.p1[y])
+        sf = np.sign(_dot(far - C.vertex, L.n[x]))
+        sv = np.sign(_dot(vp - C.vertex, L.n[x]))
+        m = (dev[y] > prm.facade_ray_tolerance_deg) & (sf != sv) & (sf != 0)
+        out[x[m]] = True
+    return out
+
+
+def _hanging_verticals(V: np.ndarray, vp: np.ndarray, ev: "_Evidence", prm: "ShapeParams"):
+    """True for quads with a vertical edge hanging from one of their vertices: along the ray
+    from the vertex towards the vanishing point, outside the quad, the first facade_min_lean_px
+    are supported by edges over 60 %. A roof's nadir-facing corners are the tops of its
+    building's vertical edges; the corners of a piece of ground have none going that way (a
+    building standing on it rises away from the nadir)."""
+    P = len(V)
+    if P == 0:
+        return np.zeros(0, bool)
+    S = V.reshape(-1, 2)
+    r = vp - S
+    rn = np.hypot(r[:, 0], r[:, 1])
+    r = r / np.maximum(rn, 1e-12)[:, None]
+    n = max(int(round(prm.facade_min_lean_px)), 1)
+    # Start 1 px out of the vertex so that the quad's own sides do not count.
+    A = S + r
+    hit, inside = ev.hits(A, A + n * r, np.full(len(S), n, np.int64), 0.0)
+    frac = hit.reshape(-1, n).mean(axis=1)
+    # The ray must leave the quad there: the vertex's two sides both face away from it.
+    nxt = np.roll(V, -1, axis=1).reshape(-1, 2)
+    prv = np.roll(V, 1, axis=1).reshape(-1, 2)
+    centre = np.repeat(V.mean(axis=1), 4, axis=0)
+    out_dir = _dot(r, S - centre) > 0
+    ok = (frac >= 0.6) & out_dir & (rn > 2 * n)
+    del nxt, prv
+    return ok.reshape(P, 4).any(axis=1)
+
+
+def _attached(V: np.ndarray, vp: np.ndarray, facade: np.ndarray, first_vertical: np.ndarray,
+              horizontal: np.ndarray, prm: "ShapeParams") -> tuple[np.ndarray, np.ndarray]:
+    """Roof-facade pairs. True for horizontal quads with a facade hanging from one of their
+    sides: the facade's top side (its horizontal side farther from the vanishing point) lies
+    along the side, and the facade lies on the vanishing point's side of it, the quad on the
+    other (a roof; a piece of ground meets facades at their bottom, on the far side); and True
+    for the facades hanging from such a quad."""
+    P = len(V)
+    out = np.zeros(P, bool)
+    out_f = np.zeros(P, bool)
+    W = np.flatnonzero(facade)
+    R = np.flatnonzero(horizontal)
+    if len(W) == 0 or len(R) == 0:
+        return out, out_f
+    top = _facade_top_side(V[W], vp, first_vertical[W])
+    TA, TB = V[W, top], V[W, (top + 1) % 4]
+    tol = prm.attach_distance_px
+    lo = np.minimum(TA, TB) - tol
+    hi = np.maximum(TA, TB) + tol
+    boxes = np.concatenate([V[R], np.stack([lo, np.c_[hi[:, 0], lo[:, 1]], hi,
+                                            np.c_[lo[:, 0], hi[:, 1]]], axis=1)])
+    i, j = _bbox_pairs(boxes)
+    nR = len(R)
+    m1 = (i < nR) & (j >= nR)
+    m2 = (j < nR) & (i >= nR)
+    r = np.r_[i[m1], j[m2]]
+    w = np.r_[j[m1], i[m2]] - nR
+    if len(r) == 0:
+        return out, out_f
+    td = TB[w] - TA[w]
+    tl = np.hypot(td[:, 0], td[:, 1])
+    tu = td / np.maximum(tl, 1e-12)[:, None]
+    cw = V[W[w]].mean(axis=1)
+    cr = V[R[r]].mean(axis=1)
+    sin_max = math.sin(math.radians(prm.attach_max_angle_deg))
+    for k in range(4):
+        a, b = V[R[r], k], V[R[r], (k + 1) % 4]
+        d = b - a
+        ln = np.hypot(d[:, 0], d[:, 1])
+        u = d / np.maximum(ln, 1e-12)[:, None]
+        n = np.column_stack([-u[:, 1], u[:, 0]])
+        ok = np.abs(_cross(u, tu)) <= sin_max
+        ok &= (np.abs(_dot(TA[w] - a, n)) <= tol) & (np.abs(_dot(TB[w] - a, n)) <= tol)
+        t1, t2 = _dot(TA[w] - a, u), _dot(TB[w] - a, u)
+        ov = np.minimum(np.maximum(t1, t2), ln) - np.maximum(np.minimum(t1, t2), 0.0)
+        ok &= ov >= prm.attach_min_overlap * np.minimum(ln, tl)
+        side_w = np.sign(_dot(cw - a, n))
+        ok &= (side_w != np.sign(_dot(cr - a, n))) & (side_w == np.sign(_dot(vp - a, n)))
+        out[R[r[ok]]] = True
+        out_f[W[w[ok]]] = True
+    return out, out_f
+
+
+# --------------------------------------------------------------------------------------------
 # Conflict rules on parallelograms
 # --------------------------------------------------------------------------------------------
 
@@ -1060,6 +1668,9 @@ def organise(
     lines: Any,
     params: ShapeParams = ShapeParams(),
     image_shape: tuple[int, int] | None = None,
+    *,
+    edges: Any = None,
+    vanishing_point: Any = None,
 ) -> Shapes:
     """Group line segments into corners and parallelograms (paper II.C).
 
@@ -1073,7 +1684,15 @@ def organise(
         Thresholds (see :class:`ShapeParams`).
     image_shape : (H, W), optional
         When given, corners and parallelograms with a vertex farther than ``corner_gap_px``
-        outside the image are dropped.
+        outside the image are dropped. Defaults to the shape of ``edges``.
+    edges : object with ``gx``, ``gy`` (H, W) gradient images, optional
+        E.g. the :class:`pipeline.edges.EdgeMap` the lines came from. Enables the evidence
+        stage (module docstring): edge support of every side, facades hanging from lines, and
+        the facade / roof semantics. Without it the result is the paper's grouping alone.
+    vanishing_point : (x, y), optional
+        Vanishing point of vertical edges in the image frame (the nadir ``(u0, v0)`` of the
+        camera, when known). Without it, and with ``vp_estimate``, it is estimated from the
+        lines (:func:`vertical_vanishing_point`). Used only with ``edges``.
 
     Returns
     -------
@@ -1083,7 +1702,8 @@ def organise(
     Raises
     ------
     InputError
-        If ``lines`` has no ``p1``/``p2`` or they are not finite (N, 2) arrays of equal shape.
+        If ``lines`` has no ``p1``/``p2`` or they are not finite (N, 2) arrays of equal shape,
+        or ``edges`` / ``vanishing_point`` / ``image_shape`` are malformed or disagree.
     """
     if not isinstance(params, ShapeParams):
         raise TypeError(f"params must be a ShapeParams, got {type(params).__name__}")
@@ -1096,6 +1716,21 @@ def organise(
         if len(hw) != 2 or min(hw) <= 0:
             raise InputError(f"image_shape must be (H, W) with H, W > 0, got {image_shape!r}")
         image_shape = hw
+    ev = None
+    if edges is not None:
+        ev = _make_evidence(edges, params)
+        if image_shape is None:
+            image_shape = ev.shape
+        elif tuple(image_shape) != tuple(ev.shape):
+            raise InputError(f"edges have shape {ev.shape}, image_shape is {image_shape}")
+    vp = None
+    if vanishing_point is not None:
+        try:
+            vp = np.asarray(vanishing_point, dtype=np.float64).reshape(2)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"vanishing_point must be (x, y), got {vanishing_point!r}") from exc
+        if not np.isfinite(vp).all():
+            raise InputError("vanishing_point must be finite")
     if len(L) < 2:
         return _empty_shapes()
 
@@ -1130,8 +1765,20 @@ def organise(
     lines4 = np.concatenate([lc.reshape(-1, 4),
                              np.column_stack([ls.reshape(-1, 3), absorber])]).astype(np.int64)
     comp = np.r_[np.zeros(len(bc), bool), np.ones(len(bs), bool)]
-    absorbed = lines4[:, 3] >= 0
-    absorbed[: len(bc)] = False
+    source = np.r_[np.full(len(bc), SOURCE_CLOSED, np.int8),
+                   np.full(len(bs), SOURCE_COMPLEMENTED, np.int8)]
+
+    # Evidence stage: facades hanging from lines when the vertical vanishing point is known.
+    if ev is not None and vp is None and params.vp_estimate:
+        vp, _ = vertical_vanishing_point(lines, image_shape, params)
+    if ev is not None and vp is not None and params.facades:
+        Vf, bf, lf = _facades(L, vp, ev, params)
+        V = np.concatenate([V, Vf])
+        bel = np.concatenate([bel, bf.astype(np.float32)])
+        lines4 = np.concatenate([lines4, np.column_stack([lf, np.full((len(lf), 3), -1)])])
+        comp = np.r_[comp, np.ones(len(lf), bool)]
+        source = np.r_[source, np.full(len(lf), SOURCE_FACADE, np.int8)]
+    absorbed = (source == SOURCE_COMPLEMENTED) & (lines4[:, 3] >= 0)
 
     # Clockwise order (reversing keeps side k on lines[k] after a shift) and convexity.
     area, rev, convex = _orient(V)
@@ -1140,6 +1787,11 @@ def organise(
     lines4[rev] = lines4[rev][:, [2, 1, 0, 3]]
     area = np.abs(area)
     alive = convex & inside(V).all(axis=1) & (area > 0)
+    if ev is not None:
+        rc = None if vp is None else _roof_corner_lines(L, C, vp, params)
+        bel, facade = _evidence_beliefs(V, bel, lines4, source, alive, ev, vp, params, rc)
+        alive &= bel > params.evidence_belief_min
+        alive &= ~_facade_contour(V, area, bel, facade & alive, params)
 
     # Conflict rules on parallelograms: outer contour, then higher belief.
     alive = _within_pair_budget(V, bel, alive)
@@ -1147,11 +1799,14 @@ def organise(
     keep = _higher_belief(V, area, bel, comp, alive, params) if alive.any() else alive
     k = np.flatnonzero(keep)
     k = k[np.lexsort((k, -bel[k]))]
-    V, bel, comp, absorbed, lines4 = V[k], bel[k], comp[k], absorbed[k], lines4[k]
+    V, bel, comp, absorbed, lines4, source = (V[k], bel[k], comp[k], absorbed[k], lines4[k],
+                                              source[k])
 
-    # Closed ones start at their top-most vertex (complemented keep the synthetic side last).
+    # Closed ones start at their top-most vertex, complemented ones keep the synthetic side
+    # last, facades start with their top side (the line).
     start = np.argmin(V[:, :, 1] + 1e-6 * V[:, :, 0], axis=1)
     start = np.where(comp, 0, start)
+    start = np.where(source == SOURCE_FACADE, np.argmax(lines4 >= 0, axis=1), start)
     roll = (np.arange(4)[None, :] + start[:, None]) % 4
     V = np.take_along_axis(V, roll[:, :, None], axis=1)
     lines4 = np.take_along_axis(lines4, roll, axis=1)
@@ -1164,5 +1819,64 @@ def organise(
     pair = np.column_stack([pkey[o] // len(L), pkey[o] % len(L)]).astype(np.int32)
     return Shapes(
         Corners(C.vertex[o].astype(np.float64), pair, C.belief[o].astype(np.float32)),
-        Parallelograms(V.astype(np.float64), bel, comp, absorbed, out_lines),
+        Parallelograms(V.astype(np.float64), bel, comp, absorbed, out_lines, source,
+                       lines4.astype(np.int64)),
+        None if vp is None else np.asarray(vp, np.float64),
     )
+
+
+def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: ShapeParams,
+                      roof_corner: np.ndarray | None = None):
+    """Combined belief with image evidence: min of the geometric belief, the edge support of
+    the sides (all of them, or only the synthetic ones) and, with a vanishing point, the
+    facade / roof semantics."""
+    out = bel.astype(np.float64).copy()
+    facade_all = np.zeros(len(bel), bool)
+    idx = np.flatnonzero(alive)
+    if len(idx) == 0:
+        return out.astype(np.float32), facade_all
+    s = ev.quad_support(V[idx])
+    if prm.evidence_sides == "synthetic":
+        s = np.where(lines4[idx] >= 0, np.nan, s)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: no evidence needed
+        edge = np.nan_to_num(np.nanmin(s, axis=1), nan=1.0)
+    # A facade's belief is already the evidence of its synthetic sides.
+    edge = np.where(source[idx] == SOURCE_FACADE, 1.0, edge)
+    out[idx] = np.minimum(out[idx], edge)
+    if vp is not None:
+        facade, horizontal, first = _quad_classes(V[idx], vp, prm.facade_ray_tolerance_deg)
+        facade |= source[idx] == SOURCE_FACADE
+        good = out[idx] > prm.evidence_belief_min
+        att, att_f = _attached(V[idx], vp, facade & good, first, horizontal & good, prm)
+        if roof_corner is not None:  # the top side's line forms a roof corner
+            top_line = np.take_along_axis(lines4[idx], _facade_top_side(V[idx], vp, first)[:, None],
+                                          axis=1)[:, 0]
+            att_f |= facade & (top_line >= 0) & roof_corner[np.maximum(top_line, 0)]
+        att |= horizontal & _hanging_verticals(V[idx], vp, ev, prm)
+        sem = np.where(facade, np.where(att_f, 1.0, prm.unattached_facade_belief),
+                       np.where(horizontal, np.where(att, 1.0, prm.unattached_belief),
+                                prm.mixed_belief))
+        out[idx] = np.minimum(out[idx], sem)
+        facade_all[idx] = facade
+    return out.astype(np.float32), facade_all
+
+
+def _facade_contour(V, area, bel, facade, prm: ShapeParams) -> np.ndarray:
+    """Outer contour rule for facades: True for facades lying (contain_min_fraction of their
+    area) inside a larger accepted facade. The paper's rule needs a shared line; a facade
+    hanging from a window row shares none with the whole facade (its vertical sides are the
+    same rays, not lines), so the test here is geometric."""
+    P = len(V)
+    inner = np.zeros(P, bool)
+    idx = np.flatnonzero(facade & (bel > prm.evidence_belief_min))
+    if len(idx) < 2:
+        return inner
+    i, j = _bbox_pairs(V[idx])
+    i, j = idx[i], idx[j]
+    small_i = (area[i] < area[j]) | ((area[i] == area[j]) & (bel[i] < bel[j]))
+    s = np.where(small_i, i, j)
+    big = np.where(small_i, j, i)
+    inter = quad_intersection_areas(V[s], V[big])
+    inner[s[inter >= prm.contain_min_fraction * area[s]]] = True
+    return inner
