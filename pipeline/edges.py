@@ -916,8 +916,11 @@ def sample_edges(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray, subpixel: bool 
         As in :class:`EdgeMap`, at the pixels (the magnitude computed there, the full image's
         :attr:`EdgeMap.magnitude` is not needed).
     """
-    xs = np.ascontiguousarray(xs, np.int64)
-    ys = np.ascontiguousarray(ys, np.int64)
+    xs = np.asarray(xs)
+    ys = np.asarray(ys)
+    if xs.dtype != np.int32 or ys.dtype != np.int32:  # (chains' int32 are taken as they are)
+        xs = xs.astype(np.int64)
+        ys = ys.astype(np.int64)
     if xs.shape != ys.shape or xs.ndim != 1:
         raise ValueError("xs and ys must be 1-D arrays of one length")
     pos = np.empty((len(xs), 2))
@@ -930,8 +933,8 @@ def sample_edges(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray, subpixel: bool 
 def _sample_kernel(gx, gy, labels, xs, ys, subpixel, pos, g):
     h, w = gx.shape
     for i in range(len(xs)):
-        x = xs[i]
-        y = ys[i]
+        x = np.int64(xs[i])
+        y = np.int64(ys[i])
         if x < 0 or y < 0 or x >= w or y >= h:
             g[0, i] = 0.0
             g[1, i] = 0.0

@@ -6,9 +6,14 @@ the maximum vote, its voters, and the end points from the extreme voters, expres
 coordinates. Neighbouring collinear segments are then fused into line sets, and short isolated
 lines dropped (paper Figure 2): whatever is still shorter than ``min_length`` after fusion.
 
-Chains are processed in batches of ~16k pixels (cache-sized temporaries), every chain of a batch
-at once: their votes go into one concatenated accumulator (``bincount``), the per-chain maxima are
-found with ``reduceat``; nothing loops over chains or pixels in Python.
+Implementation: the work per chain is small and sequential (a dense 4096^2 tile has ~100k
+chains of ~10 pixels), so it runs in compiled kernels, one pass over the chains each:
+:func:`_hough_kernel` (centre, shortcut or accumulator, voters, refit) after one pass that
+samples every chain pixel's sub-pixel position and gradient (:func:`pipeline.edges.sample_edges`),
+and :func:`_fusion_kernel` / :func:`_fuse_kernel` for the fusion. The earlier numpy versions,
+vectorised over batches of chains (``bincount`` accumulators, ``reduceat`` maxima, a k-d tree),
+are kept as the references the tests compare against (``_hough_segments_numpy``,
+``_fuse_segments_reference``); the results agree to rounding, in the same order.
 
 Departures from the paper, and why:
 
@@ -26,9 +31,13 @@ Departures from the paper, and why:
 * Sub-pixel refit (not in the paper): the Hough line is quantised to its bins; the segment is refit
   by total least squares on the voters at their sub-pixel edge positions (parabola fit of the
   gradient magnitude across the edge), weighted by gradient magnitude.
-* Fusion: end points are found with a k-d tree (``cKDTree.query_pairs``), pairs are tested for
-  direction, polarity (mean gradient direction), perpendicular offset and gap, and line sets are the
-  connected components of the accepted pairs (the paper's "a line set can be combined"). A set is
+* Voter distance: pixels sit on the integer lattice, so one often lies at exactly the voter
+  distance from an axis-aligned line; such ties count as within it (``_LATTICE_SLACK``), rather
+  than being left to last-bit rounding.
+* Fusion: end points within ``fuse_gap`` of each other are found on a grid of cells (the
+  reference: a k-d tree), pairs are tested for direction, polarity (mean gradient direction),
+  perpendicular offset and gap, and line sets are the connected components of the accepted pairs
+  (union-find; the paper's "a line set can be combined"). A set is
   refit from the pooled second moments of all its voters (exact TLS of the union), and accepted
   only if its RMS residual stays small; otherwise its members stay separate, which stops chains of
   slightly bent pieces from fusing into a wrong long line.
@@ -198,9 +207,9 @@ def _tls(cxx, cxy, cyy):
 #: this slack (px) of the voter distance count as within it, in both implementations.
 _LATTICE_SLACK = 1e-9
 
-#: Chains are processed in batches of about this many pixels: every temporary array then stays
-#: cache-sized (a 16-Mpixel tile has ~0.5 M chain pixels, x ~7 angles, in ~20 such arrays), which
-#: on a loaded machine is several times faster than one pass over all chains at once.
+#: The numpy reference processes chains in batches of about this many pixels: every temporary
+#: array then stays cache-sized (a 16-Mpixel tile has ~1 M chain pixels, x ~7 angles, in ~20
+#: such arrays), several times faster than one pass over all chains at once.
 _BATCH_PIXELS = 1 << 14
 
 
@@ -234,9 +243,9 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
         np.deg2rad(_CODE_CENTRE), np.deg2rad(_CODE_HALF + line.hough_margin_deg),
         float(line.hough_rho_step), float(np.deg2rad(line.hough_min_step_deg)),
         float(line.hough_voter_distance) + _LATTICE_SLACK)
-    p1, p2, support, contrast, normal, w, mean, cov, keep = f
-    segs = LineSegments(p1[keep], p2[keep], support[keep], contrast[keep], normal[keep])
-    return _Fitted(segs, w[keep], mean[keep], cov[keep])
+    p1, p2, support, contrast, normal, w, mean, cov, m = f  # the first m rows: kept chains
+    segs = LineSegments(p1[:m], p2[:m], support[:m], contrast[:m], normal[:m])
+    return _Fitted(segs, w[:m], mean[:m], cov[:m])
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -262,13 +271,13 @@ def _tls_dir(cxx, cxy, cyy):
 
 @numba.njit(cache=True, nogil=True)
 def _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c):
-    """Weighted TLS refit of chain ``c`` (pixels ``s .. s+n``) on its voters, into ``out``.
+    """Weighted TLS refit of a chain (pixels ``s .. s+n``) on its voters, into row ``c``.
 
     The same sums in the same order as the reference's ``bincount`` per chain. Returns the
-    direction and the mean (used to choose the voters again) and writes the row ``c`` of
-    every output; ``keep`` is at least two voters.
+    direction, the mean (used to choose the voters again) and whether the chain is kept (at
+    least two voters).
     """
-    p1, p2, support, contrast, normal, wsum, mean, cov, keep = out
+    p1, p2, support, contrast, normal, wsum, mean, cov = out
     nv = 0
     sw = 0.0
     swx = 0.0
@@ -326,8 +335,7 @@ def _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c):
     cov[c, 0] = cxx
     cov[c, 1] = cxy
     cov[c, 2] = cyy
-    keep[c] = nv >= 2
-    return ux, uy, ex, ey
+    return ux, uy, ex, ey, nv >= 2
 
 
 @numba.njit(cache=True, nogil=True)
@@ -392,7 +400,11 @@ def _hough_max(dx, dy, n, centre, half, ls_angle, ls_res, rs, min_step, vd, cell
 @numba.njit(cache=True, nogil=True)
 def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_rad, rs,
                   min_step, vd):
-    """Every chain: centre, least-squares shortcut or local Hough maximum, voters, refit."""
+    """Every chain: centre, least-squares shortcut or local Hough maximum, voters, refit.
+
+    The kept chains' rows are written in order at the front of the outputs; returns them and
+    their number.
+    """
     nc = len(offsets) - 1
     p1 = np.zeros((nc, 2))
     p2 = np.zeros((nc, 2))
@@ -402,8 +414,8 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
     wsum = np.zeros(nc)
     mean = np.zeros((nc, 2))
     cov = np.zeros((nc, 3))
-    keep = np.zeros(nc, np.bool_)
-    out = (p1, p2, support, contrast, normal, wsum, mean, cov, keep)
+    out = (p1, p2, support, contrast, normal, wsum, mean, cov)
+    m = 0  # rows written (kept chains)
     longest = 0
     for c in range(nc):
         longest = max(longest, offsets[c + 1] - offsets[c])
@@ -451,7 +463,7 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
         else:
             # the least-squares line (through the centre) holds every pixel within vd: all vote
             vote[:n] = True
-        fx, fy, mx, my = _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c)
+        fx, fy, mx, my, keep = _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)
         if coarse:
             # a capped angle step (long chains) leaves the far voters of the Hough line up to a
             # pixel off: choose the voters again around the refit line, and refit
@@ -459,8 +471,9 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
             oy = my - cy
             for i in range(n):
                 vote[i] = abs((dx[i] - ox) * fy - (dy[i] - oy) * fx) <= vd
-            _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c)
-    return out
+            keep = _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)[4]
+        m += keep
+    return p1, p2, support, contrast, normal, wsum, mean, cov, m
 
 
 def _hough_segments_numpy(chains: Chains, edges: EdgeMap, line: LineParams = LineParams()

@@ -132,22 +132,30 @@ _VISITED = 0x80
 
 
 @numba.njit(cache=True, nogil=True)
-def _grow(st, h, w, sx, sy, prev, phase_tol, dirs, turn_order, start_order, out_x, out_y):
-    """Grow a chain from (sx, sy) into out_x/out_y; returns (count, direction of first step)."""
+def _grow(st, h, w, sx, sy, prev, phase_tol, dirs, doff, turn_order, start_order, out_x, out_y):
+    """Grow a chain from (sx, sy) into out_x/out_y; returns (count, direction of first step).
+
+    Off the 1-px border the neighbours are read by flat offsets ``doff``, without bounds checks.
+    """
     cx = sx
     cy = sy
+    p = cy * w + cx
     n = 0
     first = -1
     while True:
-        lab = np.int64(st[cy * w + cx] & 0x0F) - _UNVISITED
+        lab = np.int64(st[p] & 0x0F) - _UNVISITED
+        interior = cx > 0 and cy > 0 and cx < w - 1 and cy < h - 1
         found = -1
         for j in range(8):
-            k = start_order[j] if prev < 0 else (prev + turn_order[j]) % 8
-            nx = cx + dirs[k, 0]
-            ny = cy + dirs[k, 1]
-            if nx < 0 or ny < 0 or nx >= w or ny >= h:
-                continue
-            s = st[ny * w + nx]
+            k = start_order[j] if prev < 0 else (prev + turn_order[j]) & 7
+            if interior:
+                s = st[p + doff[k]]
+            else:
+                nx = cx + dirs[k, 0]
+                ny = cy + dirs[k, 1]
+                if nx < 0 or ny < 0 or nx >= w or ny >= h:
+                    continue
+                s = st[ny * w + nx]
             if s == 0 or s & _VISITED:
                 continue
             d = abs(np.int64(s) - _UNVISITED - lab)
@@ -158,7 +166,8 @@ def _grow(st, h, w, sx, sy, prev, phase_tol, dirs, turn_order, start_order, out_
             return n, first
         cx += dirs[found, 0]
         cy += dirs[found, 1]
-        st[cy * w + cx] |= _VISITED
+        p += doff[found]
+        st[p] |= _VISITED
         if first < 0:
             first = found
         prev = found
@@ -170,6 +179,7 @@ def _grow(st, h, w, sx, sy, prev, phase_tol, dirs, turn_order, start_order, out_
 @numba.njit(cache=True, nogil=True)
 def _track_kernel(labels, h, w, seeds, phase_tol, min_pixels, dirs, turn_order, start_order):
     n_edge = len(seeds)
+    doff = dirs[:, 0] + dirs[:, 1] * w
     # the state of the edge pixels only (np.zeros: the pages without edges are never touched)
     st = np.zeros(h * w, np.uint8)
     for p in seeds:
@@ -191,10 +201,11 @@ def _track_kernel(labels, h, w, seeds, phase_tol, min_pixels, dirs, turn_order, 
         st[seed] |= _VISITED
         sy = seed // w
         sx = seed - sy * w
-        nb, first = _grow(st, h, w, sx, sy, -1, phase_tol, dirs, turn_order, start_order, bx, by)
+        nb, first = _grow(st, h, w, sx, sy, -1, phase_tol, dirs, doff, turn_order, start_order,
+                          bx, by)
         nf = 0
         if nb > 0:  # then the other way, starting opposite to the first step
-            nf, _ = _grow(st, h, w, sx, sy, (first + 4) % 8, phase_tol, dirs, turn_order,
+            nf, _ = _grow(st, h, w, sx, sy, (first + 4) % 8, phase_tol, dirs, doff, turn_order,
                           start_order, fx, fy)
         n = nb + 1 + nf
         if n < min_pixels:

@@ -160,3 +160,99 @@ def test_diagonal_edges_thinned_to_one_pixel(nms):
     # and the outline is still one 8-connected component
     n, _ = cv2.connectedComponents(m.astype(np.uint8), connectivity=8)
     assert n - 1 == 1
+
+
+# ------------------------------------------------------------------ compiled paths vs references
+
+from pipeline.edges import (_gradient_kernels, _gradients, _magnitude_numpy,  # noqa: E402
+                            _subpixel_positions_numpy, _thin_list, _thin_staircases,
+                            gradient_magnitude, sample_edges)
+
+
+def _noisy_scene(seed, shape=(150, 190)):
+    img, _ = _rotated_rectangle(shape=shape, centre=(95.3, 71.6), size=(90, 50),
+                                angle=float(seed * 17 % 90))
+    rng = np.random.default_rng(seed)
+    return img + rng.normal(0, 2.0, img.shape).astype(np.float32)
+
+
+@pytest.mark.parametrize("params", [
+    dict(), dict(edge_sigma=0.0), dict(edge_sigma=1.7), dict(edge_threshold_mode="relative"),
+    dict(edge_thin=False), dict(edge_low=0.5, edge_high=1.0),  # dense: survivor buffers grow
+])
+def test_numba_nms_equals_numpy_reference(params):
+    img = _noisy_scene(4)
+    a = detect_edges(img, EdgeParams(edge_nms="numpy", **params))
+    b = detect_edges(img, EdgeParams(edge_nms="numba", **params))
+    assert a.mask.sum() > 200
+    assert np.array_equal(a.gx, b.gx) and np.array_equal(a.gy, b.gy)
+    assert np.array_equal(a.mask, b.mask)
+    assert np.array_equal(a.labels, b.labels)
+    for em in (a, b, detect_edges(img, EdgeParams(edge_nms="opencv", **params))):
+        assert np.array_equal(em.indices, np.flatnonzero(em.mask))
+        assert not em.labels[~em.mask].any()
+
+
+@pytest.mark.parametrize("shape", [(3, 3), (3, 8), (5, 4), (9, 13), (64, 80)])
+@pytest.mark.parametrize("sigma", [0.0, 0.3, 0.65])
+def test_compiled_gradients_match_opencv(shape, sigma):
+    # the 9-tap compiled filter (kernels zero-padded) against cv2.sepFilter2D, borders included
+    img = np.random.default_rng(7).uniform(0, 255, shape).astype(np.float32)
+    smooth, diff = _gradient_kernels(sigma)
+    gx, gy = _gradients(img, sigma)
+    assert np.allclose(gx, cv2.sepFilter2D(img, cv2.CV_32F, diff, smooth), atol=2e-4)
+    assert np.allclose(gy, cv2.sepFilter2D(img, cv2.CV_32F, smooth, diff), atol=2e-4)
+
+
+@pytest.mark.parametrize("sigma", [0.65, 2.0])  # compiled and OpenCV gradients
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_pixel_raises(sigma, bad):
+    img = _noisy_scene(1)
+    img[77, 150] = bad
+    for nms in ("numba", "numpy"):
+        with pytest.raises(InputError):
+            detect_edges(img, EdgeParams(edge_sigma=sigma, edge_nms=nms))
+
+
+def test_gradient_magnitude_is_correctly_rounded_hypot():
+    rng = np.random.default_rng(8)
+    gx = (rng.normal(size=(300, 200)) * rng.choice([1e-3, 1.0, 1e3], (300, 200))).astype(np.float32)
+    gy = (rng.normal(size=(300, 200)) * rng.choice([1e-3, 1.0, 1e3], (300, 200))).astype(np.float32)
+    m = gradient_magnitude(gx, gy)
+    assert m.dtype == np.float32 and np.array_equal(m, _magnitude_numpy(gx, gy))
+    assert np.allclose(m, np.hypot(gx.astype(float), gy.astype(float)), rtol=1e-7)
+    em = detect_edges(_noisy_scene(2))
+    assert np.array_equal(em.magnitude, _magnitude_numpy(em.gx, em.gy))  # the lazy attribute
+
+
+@pytest.mark.parametrize("angle", [41.0, 45.0, 12.0])
+def test_compiled_thinning_equals_numpy(angle):
+    img, _ = _rotated_rectangle(angle=angle)
+    img = img + np.random.default_rng(3).normal(0, 2.0, img.shape).astype(np.float32)
+    em = detect_edges(img, EdgeParams(edge_thin=False))
+    m1, l1 = em.mask.copy(), em.labels.copy()
+    _thin_staircases(m1, l1)
+    m2, l2 = em.mask.copy(), em.labels.copy()
+    kept = _thin_list(m2.ravel(), l2.ravel(), em.indices, em.shape[1])
+    assert m1.sum() < em.mask.sum()
+    assert np.array_equal(m1, m2) and np.array_equal(l1, l2)
+    assert np.array_equal(kept, np.flatnonzero(m1))
+
+
+def test_sample_edges_equals_reference():
+    em = detect_edges(_noisy_scene(5))
+    ys, xs = np.nonzero(em.mask)
+    pos, gx, gy, mag = sample_edges(em, xs, ys)
+    assert np.array_equal(pos, _subpixel_positions_numpy(em, xs, ys))
+    assert np.array_equal(subpixel_positions(em, xs.astype(np.int32), ys.astype(np.int32)), pos)
+    assert np.array_equal(gx, em.gx[ys, xs]) and np.array_equal(gy, em.gy[ys, xs])
+    assert np.array_equal(mag, em.magnitude[ys, xs])
+    centres, *_ = sample_edges(em, xs, ys, subpixel=False)
+    assert np.array_equal(centres, np.column_stack([xs, ys]).astype(float))
+    # pixels on the border keep their centre; outside the image they get zero gradient
+    h, w = em.shape
+    bx, by = np.array([0, w - 1, 5, -1, w]), np.array([3, 7, h - 1, 2, 4])
+    p, g1, g2, m = sample_edges(em, bx, by)
+    assert np.array_equal(p, np.column_stack([bx, by]).astype(float))
+    assert np.array_equal(p[:3], _subpixel_positions_numpy(em, bx[:3], by[:3]))
+    assert not g1[3:].any() and not g2[3:].any() and not m[3:].any()

@@ -232,3 +232,126 @@ def test_hough_accumulator_rejects_off_line_pixels(width):
     assert min(da, 180 - da) < 0.5
     assert seg.support[0] == len(pts)
     assert max(seg.p1[0][0], seg.p2[0][0]) < end[0] + 1.0
+
+
+# ------------------------------------------------------------------ compiled paths vs references
+
+from pipeline.lines import (_fuse_segments_reference, _fusion_components,  # noqa: E402
+                            _fusion_components_reference, _hough_segments_numpy, _tls, _tls_dir,
+                            hough_segments)
+from pipeline.tracking import Chains  # noqa: E402
+
+from .test_tracking import _scene  # noqa: E402
+
+
+def _same_fitted(a: _Fitted, b: _Fitted, atol=1e-9):
+    assert len(a.segs) == len(b.segs)
+    assert np.array_equal(a.segs.support, b.segs.support)
+    for f in ("p1", "p2", "contrast", "normal"):
+        assert np.allclose(getattr(a.segs, f), getattr(b.segs, f), rtol=0, atol=atol), f
+    assert np.allclose(a.w, b.w, rtol=1e-12)
+    assert np.allclose(a.mean, b.mean, rtol=0, atol=atol)
+    assert np.allclose(a.cov, b.cov, rtol=1e-9, atol=atol)
+
+
+def _long_chains(seed):
+    """Long straight edges (capped Hough angle step, voters chosen again) plus clutter."""
+    img = _step_edge((160, 700), (-20.0, 30.0), (720.0, 101.0), noise=1.5, seed=seed, ss=2)
+    img = np.minimum(img, _step_edge((160, 700), (-20.0, 140.0), (720.0, 60.0), noise=0.0,
+                                     ss=2) + 30)
+    return img
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("subpixel", [True, False])
+def test_hough_kernel_equals_numpy_reference(seed, subpixel):
+    line = LineParams(subpixel=subpixel)
+    for img in (_scene(seed, shape=(160, 200)), _long_chains(seed)):
+        em = detect_edges(img)
+        ch = extract_chains(em.mask, em.labels)
+        a = hough_segments(ch, em, line)
+        b = _hough_segments_numpy(ch, em, line)
+        assert len(a.segs) >= 3
+        _same_fitted(a, b)
+
+
+def test_hough_kernel_takes_every_path():
+    # chains through the accumulator (a hook), with a capped step (long), with fewer than two
+    # voters (dropped), and of one pixel: the kernel and the reference agree on all
+    em = detect_edges(_long_chains(3))
+    ch = extract_chains(em.mask, em.labels)
+    i = int(np.argmax(ch.lengths))
+    pts = ch.chain(i)
+    hook = pts[-1] + np.array([[1, -3], [2, -3], [3, -4], [4, -4], [5, -5]])
+    parts = [np.vstack([pts, hook]), pts[:40], np.array([[50, 50], [58, 52]]), pts[:1]]
+    codes = [ch.codes[i]] * 2 + [np.uint8(8), ch.codes[i]]
+    allp = np.vstack(parts).astype(np.int32)
+    offsets = np.concatenate([[0], np.cumsum([len(p) for p in parts])])
+    chains = Chains(allp[:, 0].copy(), allp[:, 1].copy(), offsets, np.array(codes, np.uint8))
+    a, b = hough_segments(chains, em), _hough_segments_numpy(chains, em)
+    _same_fitted(a, b)
+    assert 2 <= len(a.segs) <= 3
+
+
+def test_lattice_ties_vote():
+    # a vertical chain with pixels exactly 1 px (the voter distance) off its least-squares line
+    # x = 20 on both sides (balanced, so that the line is exactly vertical): every pixel votes,
+    # although the computed distances come out a few ulp above 1 (cos(pi / 2) is not 0)
+    ys = np.arange(10, 40, dtype=np.int32)
+    xs = np.full(30, 20, np.int32)
+    xs[[5, 24]] = 21
+    xs[[10, 19]] = 19
+    em = detect_edges(_step_edge((50, 40), (20.3, -10.0), (20.3, 60.0)))
+    chains = Chains(xs, ys, np.array([0, 30]), np.array([1 << 1], np.uint8))
+    for fn in (hough_segments, _hough_segments_numpy):
+        assert fn(chains, em, LineParams(subpixel=False)).segs.support.tolist() == [30]
+
+
+def test_tls_direction_without_trigonometry():
+    rng = np.random.default_rng(11)
+    c = rng.normal(size=(20000, 3)) * rng.choice([1e-6, 1.0, 1e4], (20000, 1))
+    c[:, [0, 2]] = np.abs(c[:, [0, 2]])
+    c[:500, 1] = 0.0  # axis-aligned: theta 0 or pi/2
+    c[500:1000, 1] = -0.0
+    c[1000:1500, 2] = c[1000:1500, 0]  # theta +-pi/4
+    u, _ = _tls(c[:, 0], c[:, 1], c[:, 2])
+    v = np.array([_tls_dir(*row) for row in c])
+    assert np.allclose(u, v, rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fusion_kernels_equal_reference(seed):
+    rng = np.random.default_rng(seed)
+    # many short pieces of a few long lines (fusable), and clutter around them
+    segs = []
+    for _ in range(12):
+        p = rng.uniform(0, 400, 2)
+        ang = rng.uniform(0, np.pi)
+        u = np.array([np.cos(ang), np.sin(ang)])
+        nrm = (-u[1], u[0]) if rng.random() < 0.8 else (u[1], -u[0])
+        t = 0.0
+        for _ in range(int(rng.integers(3, 9))):
+            ln = rng.uniform(5, 40)
+            off = rng.normal(0, 0.6, 2)
+            segs.append((p + t * u + off, p + (t + ln) * u + off, nrm))
+            t += ln + rng.uniform(0.5, 12)
+    for _ in range(150):
+        p = rng.uniform(0, 400, 2)
+        q = p + rng.normal(0, 15, 2)
+        segs.append((p, q, tuple(rng.normal(size=2))))
+    f = _fitted_from(segs)
+    for line in (LineParams(), LineParams(fuse_gap=3.0, fuse_angle_deg=10.0),
+                 LineParams(fuse_gap=0.0), LineParams(fuse_max_rms=0.2)):
+        ng, grp = _fusion_components(f, line)
+        ng2, grp2 = _fusion_components_reference(f, line)
+        assert ng == ng2 and np.array_equal(grp, grp2)
+        _same_fitted(fuse_segments(f, line), _fuse_segments_reference(f, line))
+    assert _fusion_components(f, LineParams())[0] < len(f.segs) - 20  # many pieces fused
+
+
+def test_fusion_of_detected_lines_equals_reference():
+    em = detect_edges(_scene(4, shape=(200, 260)))
+    f = hough_segments(extract_chains(em.mask, em.labels), em)
+    a, b = fuse_segments(f), _fuse_segments_reference(f)
+    assert len(a.segs) < len(f.segs)
+    _same_fitted(a, b)

@@ -136,3 +136,31 @@ def test_phase_similarity_separates_opposite_polarity():
     assert sorted(ch.lengths.tolist()) == [18, 18]
     labels[10, 20:] = 3  # adjacent label: similar with phase_tolerance=1
     assert track_edges(mask, labels, TrackingParams(min_chain_pixels=5)).lengths.tolist() == [36]
+
+
+def test_given_pixels_equal_a_mask_scan():
+    em = detect_edges(_scene(3))
+    assert np.array_equal(em.indices, np.flatnonzero(em.mask))
+    _same(track_edges(em.mask, em.labels, pixels=em.indices), track_edges(em.mask, em.labels))
+    _same(extract_chains(em.mask, em.labels, pixels=em.indices),
+          extract_chains(em.mask, em.labels))
+
+
+def test_edge_pixels_on_the_border_are_tracked():
+    # the compiled tracking reads neighbours without bounds checks off the border only
+    mask = np.zeros((12, 15), bool)
+    mask[0, :] = mask[:, -1] = True  # along the top row, then down the right column
+    labels = np.zeros(mask.shape, np.uint8)
+    p = TrackingParams(min_chain_pixels=2, phase_tolerance=3)
+    fast = track_edges(mask, labels, p)
+    _same(fast, track_reference(mask, labels, p))
+    assert fast.lengths.tolist() == [15 + 11]
+
+
+def test_labels_out_of_range_raise():
+    mask = np.zeros((8, 8), bool)
+    mask[4, 1:7] = True
+    labels = np.zeros(mask.shape, np.uint8)
+    labels[4, 3] = 9
+    with pytest.raises(ValueError):
+        track_edges(mask, labels)
