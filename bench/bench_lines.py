@@ -2,8 +2,8 @@
 
 Command (from the repository root)::
 
-    .venv/bin/python -m bench.bench_lines                 # YorkUrban table + 4096^2 tile
-    .venv/bin/python -m bench.bench_lines --tile 0        # YorkUrban only
+    .venv/bin/python -m bench.bench_lines                 # YorkUrban table + 4096^2 tiles
+    .venv/bin/python -m bench.bench_lines --tile 0 --no-simulated   # YorkUrban only
     .venv/bin/python -m bench.bench_lines --repeat 5 --tile-repeat 3
 
 1. On ``../shared/data/yorkurban-dev`` (skipped with a message when absent) both detectors run
@@ -12,8 +12,12 @@ Command (from the repository root)::
    Sideview's float conversion included), then are timed again image by image, interleaved, in
    CPU time of the calling thread ("cpu" columns: robust on a loaded machine).
 2. A synthetic aerial-like tile (``--tile`` px square, seeded): rotated rectangular roofs with
-   shadows, roads, low-frequency ground texture and sensor noise; both detectors timed on it
-   (minimum of ``--tile-repeat`` runs, wall and CPU time), with Sideview's edges/lines split.
+   shadows, roads, low-frequency ground texture and sensor noise; and the simulated ADS40-like
+   4096^2 city tile of ``bench/bench_features.py`` (dense: ~33k lines; its intensity as
+   ``/features`` computes it). Both detectors timed on each (minimum of ``--tile-repeat`` runs,
+   wall and CPU time of the calling thread), with Sideview's edges/lines split in CPU time
+   (``detect_edges``, then ``detect_lines`` given that edge map). The load average is printed:
+   on a shared machine wall time mostly measures the wait for a core.
 """
 from __future__ import annotations
 
@@ -29,6 +33,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
+from pipeline.edges import detect_edges  # noqa: E402
 from pipeline.lines import detect_lines  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -123,23 +128,34 @@ def bench_york(repeat: int) -> None:
               f"{r['seg_mean']:>9.1f}")
 
 
-def bench_tile(size: int, repeat: int) -> None:
-    img = aerial_tile(size)
-    gray = np.round(img).astype(np.uint8)
+def simulated_tile() -> np.ndarray:
+    """The simulated 4096^2 city tile of bench_features (its PNG cache), as /features sees it."""
+    from bench.bench_features import tiles  # noqa: E402  (imports this module: not at the top)
+    from pipeline.imageio import intensity_image, load_image  # noqa: E402
+
+    data = tiles(simulated=True)["simulated 4096^2 (200 bldg)"]
+    return intensity_image(load_image(data))
+
+
+def bench_tile(name: str, img: np.ndarray, repeat: int) -> None:
+    gray = np.clip(np.round(img), 0, 255).astype(np.uint8)
     lsd = make_lsd()
     detect_lines(img[:256, :256])  # warm-up (numba cache load)
-    timings: dict = {}
     rows = []
-    for name, fn in (("sideview", lambda: detect_lines(img, timings=timings)),
-                     ("opencv_lsd", lambda: lsd(gray))):
+    for det, fn in (("sideview", lambda: detect_lines(img)), ("opencv_lsd", lambda: lsd(gray))):
         wall = _best_ms(fn, repeat)
         cpu = _best_ms(fn, repeat, time.thread_time)
-        rows.append((name, wall, cpu, len(fn())))
-    print(f"aerial-like tile {size}x{size} (seed 0), best of {repeat}:")
+        rows.append((det, wall, cpu, len(fn())))
+    holder: dict = {}
+    cpu_edges = _best_ms(lambda: holder.update(em=detect_edges(img)), repeat, time.thread_time)
+    cpu_lines = _best_ms(lambda: detect_lines(img, edge_map=holder["em"]), repeat,
+                         time.thread_time)
+    print(f"{name}, best of {repeat} (load average {os.getloadavg()[0]:.1f}):")
     print(f"{'detector':<12}{'ms':>9}{'cpu ms':>9}{'segments':>10}")
-    for name, wall, cpu, n in rows:
-        print(f"{name:<12}{wall:>9.1f}{cpu:>9.1f}{n:>10d}")
-    print(f"(sideview last run: edges {timings['edges']:.1f} ms, lines {timings['lines']:.1f} ms)")
+    for det, wall, cpu, n in rows:
+        print(f"{det:<12}{wall:>9.1f}{cpu:>9.1f}{n:>10d}")
+    print(f"(sideview cpu: edges {cpu_edges:.1f} ms + lines {cpu_lines:.1f} ms "
+          f"= {cpu_edges + cpu_lines:.1f} ms)")
 
 
 def main(argv=None) -> None:
@@ -147,12 +163,18 @@ def main(argv=None) -> None:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3, help="timing repeats per YorkUrban image")
     ap.add_argument("--tile", type=int, default=4096, help="synthetic tile size (0: skip)")
-    ap.add_argument("--tile-repeat", type=int, default=3, help="timing repeats on the tile")
+    ap.add_argument("--tile-repeat", type=int, default=3, help="timing repeats on the tiles")
+    ap.add_argument("--no-simulated", action="store_true",
+                    help="skip the simulated ADS40-like 4096^2 tile")
     a = ap.parse_args(argv)
     cv2.setNumThreads(1)
     bench_york(a.repeat)
     if a.tile:
-        bench_tile(a.tile, a.tile_repeat)
+        bench_tile(f"aerial-like tile {a.tile}x{a.tile} (seed 0)", aerial_tile(a.tile),
+                   a.tile_repeat)
+    if not a.no_simulated:
+        bench_tile("simulated ADS40-like tile 4096x4096 (bench_features)", simulated_tile(),
+                   a.tile_repeat)
 
 
 if __name__ == "__main__":

@@ -3,17 +3,21 @@
 The paper runs a Canny detector and keeps, besides the edge mask, the gradient phase of every edge
 pixel, labelled 0..7 without any inverse trigonometric function. This module does exactly that:
 
-1. Gaussian smoothing and a 3x3 Sobel derivative, composed into one separable filter
-   (``cv2.sepFilter2D``), on a *float32* image: ``cv2.Canny`` on an image takes 8-bit input only,
-   which would quantise a stretched 16-bit tile back to 256 grey levels.
+1. Gaussian smoothing and a 3x3 Sobel derivative, composed into one separable filter, on a
+   *float32* image: ``cv2.Canny`` on an image takes 8-bit input only, which would quantise a
+   stretched 16-bit tile back to 256 grey levels. Up to 9 taps (sigma <= ~0.68, the default
+   included) a compiled filter computes both derivatives from one pass of the row filters
+   (the numbers of ``cv2.sepFilter2D`` to float32 rounding); longer kernels use
+   ``cv2.sepFilter2D``.
 2. Non-maximum suppression and hysteresis, three interchangeable ways (``edge_nms``):
 
-   * ``"numba"`` (default): one compiled pass over the rows (the magnitude kept for three rows
-     only, the phase label computed for the pixels above the low threshold, NMS along the
-     label's sector), then hysteresis by a flood fill from the strong pixels over the NMS
-     survivors. The same rules and the same float32 numbers as ``"numpy"``, so the same edges
-     (the tests check equality), and no full-size float temporaries: on a 16-Mpixel tile the
-     page faults of such temporaries cost as much as the arithmetic.
+   * ``"numba"`` (default): a compiled pass over the rows, fused with the gradient pass (the
+     magnitude kept for three rows only, the phase label from the same comparisons as
+     :func:`label_phase`, NMS along the label's sector, vectorised within a row), then
+     hysteresis by a flood fill from the weak pixels that touch strong ones. The same rules
+     and the same float32 numbers as ``"numpy"``, so the same edges (the tests check
+     equality), and no full-size float temporaries: on a 16-Mpixel tile the page faults of
+     such temporaries cost as much as the arithmetic.
    * ``"numpy"`` (the reference): NMS vectorised over the candidate pixels (those above the low
      threshold) along the gradient sector given by the phase label itself (``label % 4``), and
      hysteresis through ``cv2.connectedComponents`` of the thinned mask: a component is kept

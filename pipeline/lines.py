@@ -582,10 +582,10 @@ def _hough_batch(chains: Chains, edges: EdgeMap, line: LineParams):
     dx = x - cx[cid]
     dy = y - cy[cid]
 
-    # Shortcut (not in the paper; the same voters): when every pixel of a chain lies within the voter
-    # distance of the chain's own least-squares line, that line collects every vote, so it is the
-    # Hough maximum (up to the accumulator's quantisation) and all pixels are its voters. Most
-    # direction-filtered chains are such; only the others go through the accumulator.
+    # Shortcut (not in the paper; the same voters): when every pixel of a chain lies within the
+    # voter distance of the chain's own least-squares line, that line collects every vote, so it
+    # is the Hough maximum (up to the accumulator's quantisation) and all pixels are its voters.
+    # Most direction-filtered chains are such; only the others go through the accumulator.
     u0, _ = _tls(np.bincount(cid, dx * dx, n) / lens, np.bincount(cid, dx * dy, n) / lens,
                  np.bincount(cid, dy * dy, n) / lens)
     res = np.maximum.reduceat(np.abs(dx * u0[cid, 1] - dy * u0[cid, 0]), starts)

@@ -584,8 +584,9 @@ def direction_filter_reference(chains: Chains, tracking: TrackingParams = Tracki
     return _chains_from_lists(pieces, codes_out)
 
 
-def extract_chains(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams = TrackingParams(),
-                   *, pixels: np.ndarray | None = None) -> Chains:
+def extract_chains(mask: np.ndarray, labels: np.ndarray,
+                   tracking: TrackingParams = TrackingParams(), *,
+                   pixels: np.ndarray | None = None) -> Chains:
     """Tracking followed by the direction filter: the line-support chains of paper II.A.
 
     ``pixels`` as in :func:`track_edges`.
