@@ -193,14 +193,14 @@ class ShapeParams:
 
     # --- evidence stage (used only when organise() gets the gradient images, ``edges``) ---
     evidence_gradient_min: float = param(
-        4.0, "evidence: an edge crosses a side at a sample if a pixel within evidence_band_px "
+        2.0, "evidence: an edge crosses a side at a sample if a pixel within evidence_band_px "
              "of it has a gradient component across the side of at least this (grey levels "
              "per px, Sobel/8 as in pipeline.edges)", gt=0.0)
     evidence_max_angle_deg: float = param(
-        15.0, "evidence: ... and a gradient direction within this of the side's normal, "
+        10.0, "evidence: ... and a gradient direction within this of the side's normal, "
               "degrees", gt=0.0, le=90.0)
     evidence_band_px: int = param(
-        1, "evidence: how far (px) across a side an edge pixel may lie", ge=0, le=4)
+        2, "evidence: how far (px) across a side an edge pixel may lie", ge=0, le=4)
     evidence_sides: str = param(
         "synthetic", "evidence: which sides' edge support (fraction of the side's length "
                      "crossed by an edge) caps the belief: 'synthetic' (complemented sides) or "
@@ -234,15 +234,21 @@ class ShapeParams:
     facade_horizontal_min_deg: float = param(
         6.0, "facades: a top line makes at least this angle with the ray to the vanishing "
              "point, degrees", ge=0.0, lt=90.0)
+    facade_top_gap_px: float = param(
+        24.0, "facades: collinear fragments of a top line whose ends are this close (px) also "
+              "make one top spanning them (0: off)", ge=0.0)
     facade_min_lean_px: float = param(
-        8.0, "facades: smallest height of a facade in the image (px; thinner walls are not "
+        12.0, "facades: smallest height of a facade in the image (px; thinner walls are not "
              "resolved and their outlines are mostly noise)", ge=1.0)
     facade_max_lean_px: float = param(
         300.0, "facades: largest height in the image (px; a 150 m tower 4,000 px from the "
                "nadir leans ~310 px)", ge=2.0)
     facade_start_px: int = param(
-        6, "facades: a vertical edge must be supported over 60 % of its first this many px",
-        ge=1)
+        6, "facades: a vertical edge must start within this many px of the top line's end and "
+           "be supported over 60 % of the next this many px", ge=1)
+    facade_end_search_px: int = param(
+        3, "facades: the vertical edge is looked for at the top line's ends shifted by up to "
+           "+-this (px) along the line (lines stop short of corners)", ge=0, le=16)
     facade_gap_px: int = param(
         10, "facades: a vertical edge ends at a gap in its edge support longer than this (px; "
             "cars, trees and window jambs interrupt it)", ge=0)
@@ -1196,8 +1202,7 @@ def _make_evidence(edges: Any, prm: "ShapeParams") -> _Evidence:
     if gx.ndim != 2 or gx.shape != gy.shape or min(gx.shape) < 1:
         raise InputError(f"edges.gx and edges.gy must be two equal 2-D images, got {gx.shape} "
                          f"and {gy.shape}")
-    if not (np.isfinite(gx).all() and np.isfinite(gy).all()):
-        raise InputError("edges.gx / edges.gy must be finite")
+    # Non-finite gradients need no check: every comparison with NaN fails, no support there.
     return _Evidence(gx, gy, prm.evidence_gradient_min,
                      math.cos(math.radians(prm.evidence_max_angle_deg)), prm.evidence_band_px)
 
@@ -1320,51 +1325,148 @@ def vertical_vanishing_point(
 
 
 @numba.njit(cache=True, nogil=True)
-def _run_end_nb(hit, counts, start, start_min, max_gap):  # pragma: no cover - compiled
-    out = np.full(len(counts), -1, np.int64)
-    k0 = 0
-    for i in range(len(counts)):
-        n = counts[i]
-        m = min(start, n)
-        s = 0
-        for k in range(m):
-            if hit[k0 + k]:
-                s += 1
-        if m > 0 and s >= start_min * m:
-            last = -1
-            gap = 0
-            for k in range(n):
-                if hit[k0 + k]:
-                    last = k
-                    gap = 0
-                else:
-                    gap += 1
-                    if gap > max_gap:
+def _ray_runs_nb(gx, gy, S, R, lmax, band, tau, cos_min, start, start_min, max_gap):
+    # pragma: no cover - compiled; checked against _ray_runs_py
+    h, w = gx.shape
+    n = len(lmax)
+    end = np.full(n, -1, np.int64)
+    nhit = np.zeros(n, np.int64)
+    c2 = cos_min * cos_min
+    for i in range(n):
+        rx = R[i, 0]
+        ry = R[i, 1]
+        nx = -ry
+        ny = rx
+        k0 = -1
+        ok_start = False
+        win = 0
+        last = -1
+        gap = 0
+        cnt = 0
+        for k in range(lmax[i]):
+            px = S[i, 0] + (k + 0.5) * rx
+            py = S[i, 1] + (k + 0.5) * ry
+            hit = False
+            if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+                for o in range(-band, band + 1):
+                    qx = int(math.floor(px + o * nx + 0.5))
+                    qy = int(math.floor(py + o * ny + 0.5))
+                    if qx < 0 or qy < 0 or qx >= w or qy >= h:
+                        continue
+                    g0 = gx[qy, qx]
+                    g1 = gy[qy, qx]
+                    c = abs(g0 * nx + g1 * ny)
+                    if c >= tau and c * c >= c2 * (g0 * g0 + g1 * g1):
+                        hit = True
                         break
-            out[i] = last + 1
-        k0 += n
-    return out
+            if k0 < 0:
+                if hit:
+                    k0 = k
+                elif k >= start - 1:
+                    break  # no vertical edge starts within the first `start` px
+            if k0 >= 0 and not ok_start:
+                if hit:
+                    win += 1
+                if k == k0 + start - 1 or k == lmax[i] - 1:
+                    if win >= start_min * min(start, lmax[i] - k0):
+                        ok_start = True
+                    else:
+                        break
+            if hit:
+                last = k
+                gap = 0
+                cnt += 1
+            else:
+                gap += 1
+                if gap > max_gap:
+                    break
+        if ok_start:
+            end[i] = last + 1
+            nhit[i] = cnt
+    return end, nhit
 
 
-def _run_end_py(hit, counts, start, start_min, max_gap):
-    """Reference for :func:`_run_end_nb`: where a supported run from a ray's start ends."""
-    out = np.full(len(counts), -1, np.int64)
+def _ray_runs_py(gx, gy, S, R, lmax, band, tau, cos_min, start, start_min, max_gap):
+    """Reference for :func:`_ray_runs_nb`: along each ray S + t R (1 sample per px, up to
+    lmax), where the supported run ends: it must begin within the first ``start`` samples and
+    be supported over ``start_min`` of the ``start`` samples from its beginning, and a gap longer
+    than ``max_gap`` ends it (-1: no run); and the number of supported samples in it."""
+    S = np.asarray(S, np.float64)
+    R = np.asarray(R, np.float64)
+    lmax = np.asarray(lmax, np.int64)
+    hit, _ = _segment_hits_py(gx, gy, S, S + lmax[:, None] * R, lmax, 0.0, band, tau, cos_min)
+    end = np.full(len(lmax), -1, np.int64)
+    nhit = np.zeros(len(lmax), np.int64)
     k0 = 0
-    for i, n in enumerate(counts):
-        hh = list(hit[k0:k0 + n])
-        m = min(start, n)
-        if m > 0 and sum(hh[:m]) >= start_min * m:
-            last, gap = -1, 0
-            for k, x in enumerate(hh):
-                if x:
-                    last, gap = k, 0
-                else:
-                    gap += 1
-                    if gap > max_gap:
-                        break
-            out[i] = last + 1
+    for i, n in enumerate(lmax):
+        hh = [bool(x) for x in hit[k0:k0 + n]]
         k0 += n
-    return out
+        first = next((k for k, x in enumerate(hh) if x), None)
+        if first is None or first >= start:
+            continue
+        m = min(start, n - first)
+        if sum(hh[first:first + m]) < start_min * m:
+            continue
+        last, gap, cnt = -1, 0, 0
+        for k, x in enumerate(hh):
+            if x:
+                last, gap, cnt = k, 0, cnt + 1
+            else:
+                gap += 1
+                if gap > max_gap:
+                    break
+        end[i], nhit[i] = last + 1, cnt
+    return end, nhit
+
+
+def _collinear_chains(L: _Lines, ids: np.ndarray, prm: "ShapeParams"):
+    """Tops made of collinear fragments: lines among ``ids`` whose ends are within
+    facade_top_gap_px, at most 2 degrees and 2 px apart, are chained (connected components);
+    each chain of two or more gives one segment spanning it, on the line of its longest piece.
+    A roof edge is often cut by shadows, trees or parapets into pieces that the line fusion of
+    paper II.B leaves apart."""
+    e2 = np.zeros((0, 2))
+    if len(ids) < 2 or prm.facade_top_gap_px <= 0:
+        return e2, e2, np.zeros(0, np.int64)
+    sub = _Lines(*(getattr(L, f)[ids] for f in L.__dataclass_fields__))
+    a, b = _endpoint_line_pairs(sub, prm.facade_top_gap_px, 8)
+    if len(a) == 0:
+        return e2, e2, np.zeros(0, np.int64)
+    cos_ok = np.abs(_dot(sub.u[a], sub.u[b])) >= math.cos(math.radians(2.0))
+    off = np.maximum(np.maximum(np.abs(_dot(sub.p1[b] - sub.p1[a], sub.n[a])),
+                                np.abs(_dot(sub.p2[b] - sub.p1[a], sub.n[a]))),
+                     np.maximum(np.abs(_dot(sub.p1[a] - sub.p1[b], sub.n[b])),
+                                np.abs(_dot(sub.p2[a] - sub.p1[b], sub.n[b]))))
+    ok = cos_ok & (off <= 2.0)
+    a, b = a[ok], b[ok]
+    if len(a) == 0:
+        return e2, e2, np.zeros(0, np.int64)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(ids)
+    _, comp = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)),
+                                   directed=False)
+    size = np.bincount(comp, minlength=comp.max() + 1)
+    m = np.flatnonzero(size[comp] >= 2)
+    comp_m = comp[m]
+    # The longest piece of each chain carries it; the others' ends project onto its line.
+    o = np.lexsort((-sub.length[m], comp_m))
+    first = np.r_[True, comp_m[o][1:] != comp_m[o][:-1]]
+    lead = np.full(comp.max() + 1, -1, np.int64)
+    lead[comp_m[o][first]] = m[o][first]
+    ld = lead[comp_m]
+    t1 = _dot(sub.p1[m] - sub.p1[ld], sub.u[ld])
+    t2 = _dot(sub.p2[m] - sub.p1[ld], sub.u[ld])
+    c = np.flatnonzero(lead >= 0)
+    tmin = np.full(comp.max() + 1, np.inf)
+    tmax = np.full(comp.max() + 1, -np.inf)
+    np.minimum.at(tmin, comp_m, np.minimum(t1, t2))
+    np.maximum.at(tmax, comp_m, np.maximum(t1, t2))
+    l0 = lead[c]
+    A = sub.p1[l0] + tmin[c][:, None] * sub.u[l0]
+    B = sub.p1[l0] + tmax[c][:, None] * sub.u[l0]
+    return A, B, ids[l0]
 
 
 def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
@@ -1382,7 +1484,11 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
                          & (dev >= prm.facade_horizontal_min_deg))
     if len(ids) == 0:
         return empty
-    e1, e2 = L.p1[ids], L.p2[ids]
+    # Tops: every line, and every chain of collinear fragments (reported by its longest line).
+    cA, cB, cid = _collinear_chains(L, ids, prm)
+    e1 = np.concatenate([L.p1[ids], cA])
+    e2 = np.concatenate([L.p2[ids], cB])
+    ids = np.concatenate([ids, cid])
     d1, d2 = np.hypot(*(vp - e1).T), np.hypot(*(vp - e2).T)
     # A facade's lean never reaches the nadir; near it facades do not show.
     lmax = np.floor(np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(d1, d2))).astype(np.int64)
@@ -1390,16 +1496,31 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
     ids, e1, e2, d1, d2, lmax = ids[ok], e1[ok], e2[ok], d1[ok], d2[ok], lmax[ok]
     if len(ids) == 0:
         return empty
-    r1 = (vp - e1) / d1[:, None]
-    r2 = (vp - e2) / d2[:, None]
-    # Edge evidence along both rays, 1 sample per px from the line's end (the kernel samples at
-    # (k + 0.5) px: a ray of lmax samples is the segment of length lmax).
-    S = np.concatenate([e1, e2])
-    R = np.concatenate([r1, r2])
-    n_ray = np.concatenate([lmax, lmax])
-    hit, _ = ev.hits(S, S + n_ray[:, None] * R, n_ray, 0.0)
-    end = _run_end_nb(hit, n_ray, int(prm.facade_start_px), 0.6, int(prm.facade_gap_px))
-    end1, end2 = end[: len(ids)], end[len(ids):]
+    # Edge evidence along rays towards the vanishing point, 1 sample per px, until the vertical
+    # edge ends (the kernel stops there: most rays end within a few px). A line often stops a
+    # few px short of the corner (or overshoots it), so each end is also tried shifted by up to
+    # +-facade_end_search_px along the line; the longest run wins (on ties the smaller shift).
+    u = (e2 - e1) / np.maximum(np.hypot(*(e2 - e1).T), 1e-12)[:, None]
+    shifts = np.arange(-prm.facade_end_search_px, prm.facade_end_search_px + 1, dtype=np.float64)
+    shifts = shifts[np.argsort(np.abs(shifts), kind="stable")]
+    ns = len(shifts)
+    E = np.concatenate([e1[:, None, :] - shifts[None, :, None] * u[:, None, :],
+                        e2[:, None, :] + shifts[None, :, None] * u[:, None, :]]).reshape(-1, 2)
+    R = vp - E
+    dR = np.hypot(R[:, 0], R[:, 1])
+    R = R / np.maximum(dR, 1e-12)[:, None]
+    end, nhit = _ray_runs_nb(ev.gx, ev.gy, np.ascontiguousarray(E), np.ascontiguousarray(R),
+                             np.repeat(np.concatenate([lmax, lmax]), ns), int(ev.band),
+                             float(ev.tau), float(ev.cos_min), int(prm.facade_start_px), 0.6,
+                             int(prm.facade_gap_px))
+    best = np.argmax(end.reshape(-1, ns), axis=1)  # first maximum: the smallest shift
+    pick = np.arange(len(best)) * ns + best
+    end, nhit, E = end[pick], nhit[pick], E[pick]
+    n_top = len(ids)
+    e1, e2 = E[:n_top], E[n_top:]
+    d1, d2 = np.hypot(*(vp - e1).T), np.hypot(*(vp - e2).T)
+    end1, end2 = end[:n_top], end[n_top:]
+    nh1, nh2 = nhit[:n_top], nhit[n_top:]
     # The bottom is the homothety of the top about the vanishing point (both vertical edges
     # end at the same height): a lean l at e1 is l * d2 / d1 at e2. Candidate leans at e1 from
     # either ray's end, each refined by +-facade_search_px (1 px steps) on the bottom's support.
@@ -1417,14 +1538,11 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
     b1 = vp + k[:, None] * (e1[owner] - vp)
     b2 = vp + k[:, None] * (e2[owner] - vp)
     s_bot = np.nan_to_num(ev.support(b2, b1), nan=0.0)
-    # Vertical support up to the bottom: the hit fraction over the ray's first l samples.
-    off = np.r_[0, np.cumsum(n_ray)]
-    cum = np.r_[0, np.cumsum(hit)]
-    l1 = np.clip(np.rint(lean), 1, lmax[owner]).astype(np.int64)
-    l2 = np.clip(np.rint(lean * d2[owner] / d1[owner]), 1, lmax[owner]).astype(np.int64)
-    s_v1 = (cum[off[owner] + l1] - cum[off[owner]]) / l1
-    j = owner + len(ids)
-    s_v2 = (cum[off[j] + l2] - cum[off[j]]) / l2
+    # Vertical support up to the bottom: the run's hit fraction, diluted beyond its end.
+    l1 = np.maximum(lean, 1.0)
+    l2 = np.maximum(lean * d2[owner] / d1[owner], 1.0)
+    s_v1 = np.where(end1[owner] > 0, nh1[owner] / np.maximum(l1, end1[owner]), 0.0)
+    s_v2 = np.where(end2[owner] > 0, nh2[owner] / np.maximum(l2, end2[owner]), 0.0)
     bel = np.minimum(s_bot, prm.facade_vertical_weight * np.maximum(s_v1, s_v2)
                      + (1 - prm.facade_vertical_weight) * np.minimum(s_v1, s_v2))
     # Best lean per line (on ties the longer one: a facade ends at the ground, not at a

@@ -509,3 +509,233 @@ def test_outputs_are_well_formed(make):
         assert len(ids) == (3 if P.complemented[k] and not P.absorbed[k] else 4)
         assert not P.absorbed[k] or P.complemented[k]
         check_side_convention(P, lines, k)
+
+
+# ---------------------------------------------------------------------------------------------
+# Evidence stage (edges=): edge support, vanishing point, facades, roof / facade semantics
+# ---------------------------------------------------------------------------------------------
+
+from pipeline.shapes import (  # noqa: E402
+    SOURCE_CLOSED,
+    SOURCE_COMPLEMENTED,
+    SOURCE_FACADE,
+    _Evidence,
+    _ray_runs_nb,
+    _ray_runs_py,
+    _segment_hits_nb,
+    _segment_hits_py,
+    vertical_vanishing_point,
+)
+
+VP = np.array([-3000.0, 260.0])  # vanishing point of verticals, far left of the tiles below
+
+
+def gradients(img: np.ndarray, sigma: float = 0.7) -> SimpleNamespace:
+    """Sobel / 8 of the smoothed image (grey levels per px, the convention of pipeline.edges),
+    computed here so that these tests do not depend on the edge detector."""
+    b = cv2.GaussianBlur(np.float32(img), (0, 0), sigma)
+    return SimpleNamespace(gx=cv2.Sobel(b, cv2.CV_32F, 1, 0, ksize=3) / 8,
+                           gy=cv2.Sobel(b, cv2.CV_32F, 0, 1, ksize=3) / 8)
+
+
+def render(shape, faces, bg=60.0, noise=1.5, seed=0) -> np.ndarray:
+    """Flat-shaded polygons (later ones on top) with anti-aliased edges and Gaussian noise."""
+    img = np.full(shape, bg, np.uint8)
+    for poly, value in faces:
+        cv2.fillPoly(img, [np.round(np.asarray(poly) * 16).astype(np.int32)], int(value),
+                     lineType=cv2.LINE_AA, shift=4)
+    rng = np.random.default_rng(seed)
+    return img.astype(np.float32) + rng.normal(0, noise, shape).astype(np.float32)
+
+
+def rotated_rect(c, w, h, deg) -> np.ndarray:
+    a = math.radians(deg)
+    u, v = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+    q = np.array([c - w / 2 * u - h / 2 * v, c + w / 2 * u - h / 2 * v,
+                  c + w / 2 * u + h / 2 * v, c - w / 2 * u + h / 2 * v])
+    return q if shoelace(q) > 0 else q[::-1]
+
+
+def hanging_facade(top_a, top_b, lean, vp=VP) -> np.ndarray:
+    """The facade under a roof edge: bottom = homothety of the top about the vanishing point,
+    ``lean`` px down at top_a."""
+    k = 1 - lean / np.linalg.norm(vp - top_a)
+    q = np.array([top_a, top_b, vp + k * (top_b - vp), vp + k * (top_a - vp)])
+    return q if shoelace(q) > 0 else q[::-1]
+
+
+def building(c=(300.0, 260.0), w=110.0, h=80.0, deg=30.0, lean=45.0):
+    """A box building: its roof and the facades under the roof sides facing the nadir."""
+    roof = rotated_rect(np.asarray(c), w, h, deg)
+    facades = []
+    for k in range(4):
+        a, b = roof[k], roof[(k + 1) % 4]
+        n = np.array([b[1] - a[1], -(b[0] - a[0])])  # outward normal of a clockwise quad
+        if np.dot(n, VP - 0.5 * (a + b)) > 0:      # the side faces the nadir
+            facades.append(hanging_facade(a, b, lean))
+    return roof, facades
+
+
+def best_iou(P, q) -> float:
+    return max((iou(v, q) for v in P.vertices), default=0.0)
+
+
+def test_segment_hits_kernel_matches_reference():
+    rng = np.random.default_rng(3)
+    gx = rng.normal(0, 4, (120, 150)).astype(np.float32)
+    gy = rng.normal(0, 4, (120, 150)).astype(np.float32)
+    A = rng.uniform(-20, 170, (300, 2))
+    B = A + rng.normal(0, 40, (300, 2))
+    counts = rng.integers(1, 60, 300).astype(np.int64)
+    for trim, band in ((0.0, 0), (2.0, 1), (1.0, 2)):
+        got = _segment_hits_nb(gx, gy, A, B, counts, trim, band, 3.0, 0.9)
+        ref = _segment_hits_py(gx, gy, A, B, counts, trim, band, 3.0, 0.9)
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_array_equal(got[1], ref[1])
+        assert 0.05 < got[0].mean() < 0.95  # the sample exercises both outcomes
+
+
+def test_ray_runs_kernel_matches_reference():
+    rng = np.random.default_rng(4)
+    img = render((160, 160), [(rotated_rect(np.array([80.0, 80.0]), 90, 60, 20), 190)])
+    g = gradients(img)
+    S = rng.uniform(0, 160, (400, 2))
+    ang = rng.uniform(0, 2 * math.pi, 400)
+    R = np.column_stack([np.cos(ang), np.sin(ang)])
+    lmax = rng.integers(0, 80, 400).astype(np.int64)
+    args = (2, 3.0, 0.95, 6, 0.6, 5)
+    got = _ray_runs_nb(g.gx, g.gy, S, R, lmax, *args)
+    ref = _ray_runs_py(g.gx, g.gy, S, R, lmax, *args)
+    np.testing.assert_array_equal(got[0], ref[0])
+    np.testing.assert_array_equal(got[1], ref[1])
+    assert (got[0] > 0).sum() >= 5  # some rays start on the rectangle's edges
+
+
+def test_edge_support_is_the_fraction_of_a_side_crossed_by_an_edge():
+    rect = np.array([[40, 30], [160, 30], [160, 110], [40, 110]], float)
+    g = gradients(render((150, 200), [(rect, 200)]))
+    ev = _Evidence(g.gx, g.gy, tau=4.0, cos_min=math.cos(math.radians(10)), band=1)
+    s = ev.quad_support(rect)[0]
+    np.testing.assert_array_less(0.97, s)                      # all four sides are edges
+    inner = ev.support(np.array([[60.0, 70.0]]), np.array([[140.0, 70.0]]))
+    assert inner[0] < 0.05                                     # flat inside: no edge
+    half = ev.support(np.array([[100.0, 30.0]]), np.array([[220.0, 30.0]]))  # half outside
+    assert half[0] == pytest.approx((160 - 100 - 2) / (199.5 - 100 - 2), abs=0.05)
+    tilted = ev.support(np.array([[40.0, 30.0]]), np.array([[160.0, 30.0 + 120 * 0.36]]))
+    assert tilted[0] < 0.1                                     # 20 degrees off the edge
+    out = ev.support(np.array([[300.0, 30.0]]), np.array([[400.0, 30.0]]))
+    assert np.isnan(out[0])                                    # no evidence either way
+
+
+def test_vanishing_point_of_converging_verticals():
+    rng = np.random.default_rng(5)
+    rows = []
+    for _ in range(60):  # street-grid edges in two perpendicular families (25 and 115 deg)
+        a = math.radians(25 + 90 * rng.integers(0, 2))
+        c = rng.uniform(0, 1024, 2)
+        d = rng.uniform(20, 150) / 2 * np.array([math.cos(a), math.sin(a)])
+        rows.append((*(c - d), *(c + d)))
+    vp = np.array([-2500.0, 300.0])
+    for _ in range(25):  # vertical edges: on rays to the vanishing point
+        c = rng.uniform(0, 1024, 2)
+        r = (vp - c) / np.linalg.norm(vp - c)
+        rows.append((*c, *(c + rng.uniform(20, 90) * r)))
+    lines = segs(*rows)
+    got, support = vertical_vanishing_point(lines, (1024, 1024))
+    assert got is not None and support > 0.9
+    assert np.linalg.norm(got - vp) < 0.01 * np.linalg.norm(vp - 512)
+    grid_only = SimpleNamespace(p1=lines.p1[:60], p2=lines.p2[:60])
+    assert vertical_vanishing_point(grid_only, (1024, 1024))[0] is None
+
+
+def test_facades_hang_from_the_roof_with_image_evidence():
+    roof, facades = building()
+    assert len(facades) == 2
+    img = render((520, 600), [(facades[0], 125), (facades[1], 95), (roof, 205)])
+    g = gradients(img)
+    lines = polygon_lines(roof, shrink=2.0)  # only the roof outline was extracted as lines
+    paper = organise(lines, image_shape=img.shape).parallelograms
+    assert len(paper) == 1 and best_iou(paper, roof) > 0.98
+    sh = organise(lines, edges=g, vanishing_point=VP)
+    P = sh.parallelograms
+    np.testing.assert_allclose(sh.vanishing_point, VP)
+    assert best_iou(P, roof) > 0.98
+    for f in facades:
+        k = int(np.argmax([iou(v, f) for v in P.vertices]))
+        assert iou(P.vertices[k], f) > 0.9
+        assert P.source[k] == SOURCE_FACADE and P.complemented[k] and not P.absorbed[k]
+        # a facade reports its top line (a roof side), as side 0
+        assert len(P.lines[k]) == 1 and P.sides[k, 0] == P.lines[k][0] and (P.sides[k, 1:] < 0).all()
+        check_side_convention(P, lines, k)
+    roof_k = int(np.argmax([iou(v, roof) for v in P.vertices]))
+    assert P.source[roof_k] == SOURCE_CLOSED and sorted(P.lines[roof_k]) == [0, 1, 2, 3]
+
+
+def test_horizontal_parallelogram_without_facade_is_ground():
+    roof, facades = building()
+    lot = rotated_rect(np.array([320.0, 90.0]), 120, 60, 30)  # a lot on the ground, no walls
+    img = render((520, 600), [(lot, 100), (facades[0], 125), (facades[1], 95), (roof, 205)])
+    g = gradients(img)
+    lines = join(polygon_lines(roof, shrink=2.0), polygon_lines(lot, shrink=2.0))
+    assert best_iou(organise(lines).parallelograms, lot) > 0.98  # the paper keeps it
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, roof) > 0.98 and best_iou(P, lot) < 0.5
+    P = organise(lines, replace(P0, unattached_belief=1.0), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, lot) > 0.98
+
+
+def test_complemented_side_needs_edge_evidence():
+    left, base, right = (20, 110, 20, 30), (20, 30, 140, 30), (140, 30, 140, 110)
+    lines = segs(left, base, right)
+    closed = render((160, 200), [(RECT, 180)])
+    open_u = closed.copy()
+    open_u[100:, :] = 60.0 + np.random.default_rng(1).normal(0, 1.5, open_u[100:].shape)
+    for img, kept in ((closed, True), (open_u, False)):
+        P = organise(lines, edges=gradients(img)).parallelograms
+        assert (len(P) == 1 and same_quad(P.vertices[0], RECT)) == kept
+    # closed parallelograms need no evidence for their real sides by default ...
+    four = polygon_lines(RECT)
+    flat = np.full((160, 200), 60.0, np.float32)
+    assert len(organise(four, edges=gradients(flat)).parallelograms) == 1
+    # ... and all four with evidence_sides = "all"
+    assert len(organise(four, replace(P0, evidence_sides="all"),
+                        edges=gradients(flat)).parallelograms) == 0
+
+
+def test_evidence_inputs_are_checked():
+    lines = polygon_lines(RECT)
+    g = gradients(np.zeros((160, 200), np.float32))
+    with pytest.raises(InputError):
+        organise(lines, edges=SimpleNamespace(gx=g.gx))
+    with pytest.raises(InputError):
+        organise(lines, edges=SimpleNamespace(gx=g.gx, gy=g.gy[:10]))
+    with pytest.raises(InputError):
+        organise(lines, image_shape=(100, 100), edges=g)
+    with pytest.raises(InputError):
+        organise(lines, edges=g, vanishing_point=(1.0, np.nan))
+    with pytest.raises(InputError):
+        organise(lines, edges=g, vanishing_point="left")
+    sh = organise(lines, edges=g)  # image_shape defaults to the gradients' shape
+    assert len(sh.parallelograms) == 1
+
+
+def test_evidence_stage_outputs_are_well_formed_and_bounded():
+    rng = np.random.default_rng(6)
+    roof, facades = building()
+    img = render((520, 600), [(facades[0], 125), (facades[1], 95), (roof, 205)])
+    img += rng.normal(0, 6, img.shape).astype(np.float32)
+    lines = join(polygon_lines(roof, shrink=2.0), random_segments(rng, 3000, 600, lmax=60))
+    t0 = time.perf_counter()
+    sh = organise(lines, edges=gradients(img), vanishing_point=VP)
+    assert time.perf_counter() - t0 < 5.0
+    P = sh.parallelograms
+    n = len(lines.p1)
+    assert np.all((P.belief > P0.evidence_belief_min) & (P.belief <= 1))
+    assert np.all(np.diff(P.belief) <= 1e-7)
+    assert set(np.unique(P.source)) <= {SOURCE_CLOSED, SOURCE_COMPLEMENTED, SOURCE_FACADE}
+    for k in range(len(P)):
+        assert shoelace(P.vertices[k]) > 0
+        assert [i for i in P.sides[k] if i >= 0] == list(P.lines[k])
+        assert all(0 <= i < n for i in P.lines[k])
+        check_side_convention(P, lines, k)
