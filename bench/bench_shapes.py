@@ -3,24 +3,34 @@
 Command (from the repository root)::
 
     .venv/bin/python -m bench.bench_shapes                    # 4 simulated tiles, default params
-    .venv/bin/python -m bench.bench_shapes --seeds 1 2 3 4 5 6 7 8 --offset 3000,0 4500,1500
-    .venv/bin/python -m bench.bench_shapes --sweep corner_gap_px=12,24 corner_t_belief=0,0.7
+    .venv/bin/python -m bench.bench_shapes --seeds 1 2 3 4 5 6 7 8 --heldout $(seq 101 116) \
+        --offset 3000,0 4500,1500                             # train and held-out, the issue's set
+    .venv/bin/python -m bench.bench_shapes --sweep facade_start_px=10,14 evidence_band_px=1,2
+    .venv/bin/python -m bench.bench_shapes --mode evidence-truevp   # the true nadir as the VP
     .venv/bin/python -m bench.bench_shapes --timing 0         # skip the 20,000-segment timing
 
 1. Scenes come from :func:`pipeline.simulate.simulate_scene` (procedural city, ADS40 camera,
    shadows, clutter, sensor noise; 1024 x 1024 px by default, ``--offset`` px from the nadir so
-   facades show). Its ``quads`` are the truth: roofs and walls with enough visible pixels.
-   Rendered scenes are cached in ``artifacts/bench_shapes/`` (git-ignored).
-2. Lines: :func:`pipeline.lines.detect_lines` on the service's intensity image (Rec. 601 luma),
-   default line parameters. Shapes: :func:`pipeline.shapes.organise`.
+   facades show). Its ``quads`` are the truth: roofs and walls whose outline is a quadrilateral
+   with at least 150 visible px and 60 % of the projected face visible (``TruthParams``).
+   Rendered scenes are cached in ``artifacts/bench_shapes/`` (git-ignored). ``--seeds`` are the
+   scenes to tune on; ``--heldout`` scenes are reported beside them and must not be tuned on.
+2. Lines: :func:`pipeline.edges.detect_edges` then :func:`pipeline.lines.detect_lines` on the
+   service's intensity image (Rec. 601 luma), default parameters. Shapes:
+   :func:`pipeline.shapes.organise` in the modes of ``--mode``: ``paper`` (lines only, the
+   paper's grouping), ``evidence`` (with the edge map: edge support, estimated vanishing point,
+   facades, roof / facade semantics), ``evidence-truevp`` (the true nadir given as the vanishing
+   point: the estimate's cost). ``--sweep`` runs the evidence mode.
 3. Matching: one-to-one, greedy by IoU, a detection matches a truth quad at IoU >= ``--iou``
    (0.5), both clipped to the tile (a face the tile shows in part counts with its visible part).
    Recall = matched truth / truth (also per kind: roof, wall); precision = matched detections /
    detections (clutter the truth does not list -- roof fixtures, parked cars, shadows, lane
-   markings -- counts against precision, as it would in matching), also split into closed and
-   complemented parallelograms.
+   markings, but also L-shaped roofs and faces less than 60 % visible -- counts against
+   precision, as it would in matching), split into closed, complemented and facade
+   parallelograms.
 4. Timing: ``organise`` on 20,000 random segments (10-120 px) in a 4096^2 tile, single thread,
-   minimum of ``--repeat`` runs, wall and CPU time (numba kernels warmed up first).
+   minimum of ``--repeat`` runs, wall and CPU time (numba kernels warmed up first). No image:
+   the paper's grouping (the evidence stage's cost is in the ``organise ... ms`` of each line).
 """
 from __future__ import annotations
 

@@ -43,8 +43,8 @@ clipping) are numba kernels, each with a plain-Python reference the tests compar
 
 Departures from the paper, and why. Numbers are from ``bench/bench_shapes.py`` (16 simulated
 1024^2 tiles, 583 true roof and wall outlines, recall / precision at IoU 0.5) at the time of
-tuning; they move with the line extractor. Defaults: recall 0.41, precision 0.23 (closed
-parallelograms alone: 0.08 / 0.54).
+tuning; they move with the line extractor. The paper's grouping alone (no ``edges``): recall
+0.40, precision 0.23 (closed parallelograms alone: 0.08 / 0.54).
 
 * **Absolute gap.** The paper's ``Bel_a1`` is relative only, so a 1000 px line could "meet" a
   partner 300 px away with belief 0.7. The gap is also measured against ``corner_gap_px``:
@@ -87,6 +87,46 @@ parallelograms alone: 0.08 / 0.54).
   ground, so its sides' polarities are not predictable. On the bench, 37 % of the correct
   complemented parallelograms have all sides of one polarity, against 41 % of the false ones:
   no cue.
+
+Evidence stage (``organise(..., edges=EdgeMap)``; beyond the paper, which uses lines only). On
+the simulated bench the paper's grouping is capped by the lines, not by the grouping: only 43 %
+of the true outlines have a candidate at IoU 0.5 at all, because a facade's bottom (the ground
+line) is covered by a line on 33 % of the facades (its vertical edges on 62 %, its top, the roof
+edge, on 91 %), while the gradient shows the bottom on 80 % of them. And most complemented
+parallelograms are false (79 %). The evidence stage therefore looks at the image:
+
+* **Edge support.** A side is supported at a sample (1 per px) when a pixel within
+  ``evidence_band_px`` across it has a gradient component across the side of at least
+  ``evidence_gradient_min`` and a direction within ``evidence_max_angle_deg`` of the side's
+  normal; the support is the supported fraction of the side's length (a numba kernel, with a
+  numpy reference). A complemented side's support caps the belief (``evidence_sides``).
+* **Vanishing point of verticals.** Under the camera of CONVENTIONS.md horizontal edges keep
+  their direction (the street grid's two families) while vertical edges converge to the nadir
+  ``(u0, v0)`` -- which is why "parallel within Angle" is a poor test of a facade's vertical
+  sides. The point is estimated from the lines (:func:`vertical_vanishing_point`; or given as
+  ``vanishing_point``); on the bench it is found within 0.5 degree in 44 of 48 off-nadir tiles,
+  never wrong there, and is left out (None) in the other 4.
+* **Facades hanging from lines** (the paper has no such step): every horizontal line (and chain
+  of collinear fragments) is taken as a roof edge; its vertical sides are the rays from its ends
+  to the vanishing point, followed by a kernel along the edge evidence until the vertical edge
+  ends; the bottom is the top's homothety about the vanishing point (both vertical edges end at
+  the ground), placed there and refined by its own support. This is the main gain in recall:
+  facades are 0.30 -> 0.59 of the walls.
+* **Facade / roof semantics.** With a vanishing point, a parallelogram with two opposite sides
+  on rays is a facade, one with none is horizontal (roof or ground), others are neither
+  (``mixed_belief``). A horizontal one is believed a roof only if a facade hangs from one of its
+  sides or a vertical edge hangs from one of its nadir-facing corners (``unattached_belief``
+  otherwise: a piece of ground meets facades at their bottom, never at their top). A facade is
+  believed only if its top is a roof's side or its top line forms a corner with a line reaching
+  away from the nadir (``unattached_facade_belief``; window rows and kerbs rarely do: on tuning
+  this kept 90 % of the correct facades and removed 61 % of the false ones). These are the
+  roof-facade pairs reinforcing each other, as caps of the belief by min.
+* **Outer contour for facades.** A facade inside a larger accepted facade is deleted even
+  without a shared line (facades hanging from window rows share only the rays).
+
+With the defaults, on the 16 training tiles: recall 0.60 (roofs 0.66, walls 0.59), precision
+0.42; on 32 held-out tiles (seeds 101-116): recall 0.55, precision 0.36. The roofs lose against
+the paper alone (0.78) because an unattached horizontal parallelogram is taken for ground.
 """
 from __future__ import annotations
 
@@ -220,13 +260,18 @@ class ShapeParams:
         0.5, "vanishing point: a line votes if its extension passes within this angle of the "
              "point, degrees", gt=0.0, le=10.0)
     vp_max_distance_px: float = param(
-        10000.0, "vanishing point: farthest distance from the tile centre (px); the nadir of a "
-                 "12,000 px ADS40 strip is never farther than ~6,000 px from a tile in it",
+        7000.0, "vanishing point: farthest distance from the tile centre (px). The nadir of a "
+                "12,000 px ADS40 strip is at most ~6,000 px across the track from any tile "
+                "centre in it; farther 'vanishing points' are nearly parallel street-grid "
+                "edges, not verticals (on tuning, 10,000 px let 2 of 48 tiles pick one)",
         gt=0.0)
     vp_min_support: float = param(
         0.09, "vanishing point: accepted if the lines through it make up at least this "
               "fraction of the voting lines' length (below it, e.g. at the nadir, no facades)",
         ge=0.0, le=1.0)
+    vp_min_lines: int = param(
+        20, "vanishing point: ... and at least this many lines pass through it (on tuning, a "
+            "tile at the nadir found a chance point of 15 lines with 11 % support)", ge=2)
     facades: bool = param(
         True, "with a vanishing point: add facades hanging from horizontal lines")
     facade_min_top_px: float = param(
@@ -244,7 +289,7 @@ class ShapeParams:
         300.0, "facades: largest height in the image (px; a 150 m tower 4,000 px from the "
                "nadir leans ~310 px)", ge=2.0)
     facade_start_px: int = param(
-        6, "facades: a vertical edge must start within this many px of the top line's end and "
+        14, "facades: a vertical edge must start within this many px of the top line's end and "
            "be supported over 60 % of the next this many px", ge=1)
     facade_end_search_px: int = param(
         3, "facades: the vertical edge is looked for at the top line's ends shifted by up to "
@@ -1235,7 +1280,7 @@ def _ray_deviation_deg(p: np.ndarray, u: np.ndarray, vp: np.ndarray) -> np.ndarr
 def vertical_vanishing_point(
     lines: Any,
     image_shape: tuple[int, int],
-    params: "ShapeParams" = None,
+    params: "ShapeParams | None" = None,
 ) -> tuple[np.ndarray | None, float]:
     """Vanishing point of vertical edges (the nadir), estimated from line segments.
 
@@ -1258,7 +1303,8 @@ def vertical_vanishing_point(
     -------
     vp : (2,) float64 or None
         The vanishing point (x, y) in the image frame, or None when the lines do not support one
-        (support below ``vp_min_support``, e.g. a tile at the nadir where no facade shows).
+        (support below ``vp_min_support`` or fewer than ``vp_min_lines`` lines through it,
+        e.g. a tile at the nadir where no facade shows).
     support : float
         Length fraction of the non-grid lines passing through ``vp``.
     """
@@ -1313,8 +1359,9 @@ def vertical_vanishing_point(
         if abs(np.linalg.det(M)) < 1e-9 * max(float(np.trace(M)) ** 2, 1e-300):
             break
         best = np.linalg.solve(M, (n * (wt * c)[:, None]).sum(axis=0))
-    support = float(ln[_ray_deviation_deg(mid, u, best) <= prm.vp_tolerance_deg].sum() / ln.sum())
-    if support < prm.vp_min_support:
+    inl = _ray_deviation_deg(mid, u, best) <= prm.vp_tolerance_deg
+    support = float(ln[inl].sum() / ln.sum())
+    if support < prm.vp_min_support or inl.sum() < prm.vp_min_lines:
         return None, support
     return np.asarray(best, np.float64), support
 
@@ -1608,15 +1655,11 @@ def _hanging_verticals(V: np.ndarray, vp: np.ndarray, ev: "_Evidence", prm: "Sha
     n = max(int(round(prm.facade_min_lean_px)), 1)
     # Start 1 px out of the vertex so that the quad's own sides do not count.
     A = S + r
-    hit, inside = ev.hits(A, A + n * r, np.full(len(S), n, np.int64), 0.0)
+    hit, _ = ev.hits(A, A + n * r, np.full(len(S), n, np.int64), 0.0)
     frac = hit.reshape(-1, n).mean(axis=1)
-    # The ray must leave the quad there: the vertex's two sides both face away from it.
-    nxt = np.roll(V, -1, axis=1).reshape(-1, 2)
-    prv = np.roll(V, 1, axis=1).reshape(-1, 2)
+    # The ray must leave the quad there (a corner facing the nadir), and not end at the point.
     centre = np.repeat(V.mean(axis=1), 4, axis=0)
-    out_dir = _dot(r, S - centre) > 0
-    ok = (frac >= 0.6) & out_dir & (rn > 2 * n)
-    del nxt, prv
+    ok = (frac >= 0.6) & (_dot(r, S - centre) > 0) & (rn > 2 * n)
     return ok.reshape(P, 4).any(axis=1)
 
 

@@ -1,7 +1,9 @@
 """Tests of pipeline.shapes: corners, U-shapes, parallelograms and the conflict rules (paper II.C).
 
 Inputs are plain arrays of segments (known geometry) wrapped in a SimpleNamespace, so the tests do
-not depend on the line extractor.
+not depend on the line extractor; the evidence stage gets gradients of small rendered scenes
+(flat-shaded polygons, Sobel / 8 computed here), so they do not depend on the edge detector
+either.
 """
 from __future__ import annotations
 
@@ -19,13 +21,22 @@ from pipeline.errors import InputError, ParameterError
 from pipeline.params import parse_params
 from pipeline.shapes import (
     SHAPE_PARAM_CLASSES,
+    SOURCE_CLOSED,
+    SOURCE_COMPLEMENTED,
+    SOURCE_FACADE,
     ShapeParams,
+    _Evidence,
     _greedy_keep_nb,
     _greedy_keep_py,
     _quad_inter_py,
+    _ray_runs_nb,
+    _ray_runs_py,
+    _segment_hits_nb,
+    _segment_hits_py,
     organise,
     part_sides,
     quad_intersection_areas,
+    vertical_vanishing_point,
 )
 
 P0 = ShapeParams()
@@ -515,18 +526,6 @@ def test_outputs_are_well_formed(make):
 # Evidence stage (edges=): edge support, vanishing point, facades, roof / facade semantics
 # ---------------------------------------------------------------------------------------------
 
-from pipeline.shapes import (  # noqa: E402
-    SOURCE_CLOSED,
-    SOURCE_COMPLEMENTED,
-    SOURCE_FACADE,
-    _Evidence,
-    _ray_runs_nb,
-    _ray_runs_py,
-    _segment_hits_nb,
-    _segment_hits_py,
-    vertical_vanishing_point,
-)
-
 VP = np.array([-3000.0, 260.0])  # vanishing point of verticals, far left of the tiles below
 
 
@@ -665,7 +664,8 @@ def test_facades_hang_from_the_roof_with_image_evidence():
         assert iou(P.vertices[k], f) > 0.9
         assert P.source[k] == SOURCE_FACADE and P.complemented[k] and not P.absorbed[k]
         # a facade reports its top line (a roof side), as side 0
-        assert len(P.lines[k]) == 1 and P.sides[k, 0] == P.lines[k][0] and (P.sides[k, 1:] < 0).all()
+        assert len(P.lines[k]) == 1 and P.sides[k, 0] == P.lines[k][0]
+        assert (P.sides[k, 1:] < 0).all()
         check_side_convention(P, lines, k)
     roof_k = int(np.argmax([iou(v, roof) for v in P.vertices]))
     assert P.source[roof_k] == SOURCE_CLOSED and sorted(P.lines[roof_k]) == [0, 1, 2, 3]
@@ -739,3 +739,24 @@ def test_evidence_stage_outputs_are_well_formed_and_bounded():
         assert [i for i in P.sides[k] if i >= 0] == list(P.lines[k])
         assert all(0 <= i < n for i in P.lines[k])
         check_side_convention(P, lines, k)
+
+
+def test_facade_under_a_fragmented_roof_edge():
+    roof, facades = building()
+    img = render((520, 600), [(facades[0], 125), (facades[1], 95), (roof, 205)])
+    g = gradients(img)
+    sides = polygon_lines(roof, shrink=2.0)
+    # the roof side above facade 0 is cut into two pieces with a 12 px gap
+    k = int(np.argmin([np.linalg.norm(0.5 * (sides.p1[i] + sides.p2[i]) - facades[0].mean(0))
+                       for i in range(4)]))
+    a, b = sides.p1[k], sides.p2[k]
+    u = (b - a) / np.linalg.norm(b - a)
+    m = 0.5 * (a + b)
+    keep = [i for i in range(4) if i != k]
+    lines = join(SimpleNamespace(p1=sides.p1[keep], p2=sides.p2[keep]),
+                 segs((*a, *(m - 6 * u)), (*(m + 6 * u), *b)))
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, facades[0]) > 0.9
+    P = organise(lines, replace(P0, facade_top_gap_px=0.0), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, facades[0]) < 0.75  # each piece alone gives a narrower facade
