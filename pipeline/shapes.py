@@ -1466,19 +1466,27 @@ def _ray_runs_py(gx, gy, S, R, lmax, band, tau, cos_min, start, start_min, max_g
     return end, nhit
 
 
-def _collinear_chains(L: _Lines, ids: np.ndarray, prm: "ShapeParams"):
+def _symmetric_steps(reach: int, step: int) -> np.ndarray:
+    """0, +-step, +-2 step ... within +-reach (px), smallest first. Steps of the evidence band's
+    half-width: a side shifted by less is still seen by the same edge pixels."""
+    k = np.arange(0, int(reach) // step + 1) * step
+    return np.r_[0.0, np.column_stack([k[1:], -k[1:]]).ravel()].astype(np.float64)
+
+
+def _collinear_chains(L: _Lines, ids: np.ndarray, prm: "ShapeParams", flag: np.ndarray):
     """Tops made of collinear fragments: lines among ``ids`` whose ends are within
     facade_top_gap_px, at most 2 degrees and 2 px apart, are chained (connected components);
     each chain of two or more gives one segment spanning it, on the line of its longest piece.
     A roof edge is often cut by shadows, trees or parapets into pieces that the line fusion of
-    paper II.B leaves apart."""
+    paper II.B leaves apart. Also returns, per chain, whether ``flag`` holds for a member."""
     e2 = np.zeros((0, 2))
+    none = e2, e2, np.zeros(0, np.int64), np.zeros(0, bool)
     if len(ids) < 2 or prm.facade_top_gap_px <= 0:
-        return e2, e2, np.zeros(0, np.int64)
+        return none
     sub = _Lines(*(getattr(L, f)[ids] for f in L.__dataclass_fields__))
     a, b = _endpoint_line_pairs(sub, prm.facade_top_gap_px, 8)
     if len(a) == 0:
-        return e2, e2, np.zeros(0, np.int64)
+        return none
     cos_ok = np.abs(_dot(sub.u[a], sub.u[b])) >= math.cos(math.radians(2.0))
     off = np.maximum(np.maximum(np.abs(_dot(sub.p1[b] - sub.p1[a], sub.n[a])),
                                 np.abs(_dot(sub.p2[b] - sub.p1[a], sub.n[a]))),
@@ -1487,7 +1495,7 @@ def _collinear_chains(L: _Lines, ids: np.ndarray, prm: "ShapeParams"):
     ok = cos_ok & (off <= 2.0)
     a, b = a[ok], b[ok]
     if len(a) == 0:
-        return e2, e2, np.zeros(0, np.int64)
+        return none
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
 
@@ -1513,13 +1521,21 @@ def _collinear_chains(L: _Lines, ids: np.ndarray, prm: "ShapeParams"):
     l0 = lead[c]
     A = sub.p1[l0] + tmin[c][:, None] * sub.u[l0]
     B = sub.p1[l0] + tmax[c][:, None] * sub.u[l0]
-    return A, B, ids[l0]
+    has = np.zeros(comp.max() + 1, bool)
+    np.logical_or.at(has, comp, np.asarray(flag, bool)[ids])
+    return A, B, ids[l0], has[c]
 
 
-def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
+def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
+             top_ok: np.ndarray | None = None):
     """Facade quads hanging from horizontal lines (departure from the paper, see the module
     docstring): top side a line, vertical sides on the rays from its ends to the vanishing
     point, bottom side parallel to the top where the vertical edges end.
+
+    ``top_ok`` (per line) restricts the tops to lines that can be a roof's edge (a chain of
+    fragments qualifies if one of them does): a facade under any other line would be capped by
+    ``unattached_facade_belief`` anyway, and on a 16-Mpixel tile most horizontal lines are
+    road markings and kerbs.
 
     Returns ``(V, belief, line_id)``: V (F, 4, 2) ordered top (vertex 0 -> 1, the line), right
     vertical, bottom, left vertical; the belief is the evidence of the synthetic sides.
@@ -1532,10 +1548,14 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
     if len(ids) == 0:
         return empty
     # Tops: every line, and every chain of collinear fragments (reported by its longest line).
-    cA, cB, cid = _collinear_chains(L, ids, prm)
-    e1 = np.concatenate([L.p1[ids], cA])
-    e2 = np.concatenate([L.p2[ids], cB])
-    ids = np.concatenate([ids, cid])
+    ok = np.ones(len(L), bool) if top_ok is None else np.asarray(top_ok, bool)
+    cA, cB, cid, cok = _collinear_chains(L, ids, prm, ok)
+    keep = ok[ids]
+    e1 = np.concatenate([L.p1[ids[keep]], cA[cok]])
+    e2 = np.concatenate([L.p2[ids[keep]], cB[cok]])
+    ids = np.concatenate([ids[keep], cid[cok]])
+    if len(ids) == 0:
+        return empty
     d1, d2 = np.hypot(*(vp - e1).T), np.hypot(*(vp - e2).T)
     # A facade's lean never reaches the nadir; near it facades do not show.
     lmax = np.floor(np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(d1, d2))).astype(np.int64)
@@ -1548,8 +1568,7 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
     # few px short of the corner (or overshoots it), so each end is also tried shifted by up to
     # +-facade_end_search_px along the line; the longest run wins (on ties the smaller shift).
     u = (e2 - e1) / np.maximum(np.hypot(*(e2 - e1).T), 1e-12)[:, None]
-    shifts = np.arange(-prm.facade_end_search_px, prm.facade_end_search_px + 1, dtype=np.float64)
-    shifts = shifts[np.argsort(np.abs(shifts), kind="stable")]
+    shifts = _symmetric_steps(prm.facade_end_search_px, max(int(ev.band), 1))
     ns = len(shifts)
     E = np.concatenate([e1[:, None, :] - shifts[None, :, None] * u[:, None, :],
                         e2[:, None, :] + shifts[None, :, None] * u[:, None, :]]).reshape(-1, 2)
@@ -1573,7 +1592,7 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
     # either ray's end, each refined by +-facade_search_px (1 px steps) on the bottom's support.
     est = np.stack([end1.astype(np.float64), end2 * d1 / d2], axis=1)
     est = np.where(est >= prm.facade_min_lean_px, est, np.nan)
-    steps = np.arange(-prm.facade_search_px, prm.facade_search_px + 1, dtype=np.float64)
+    steps = _symmetric_steps(prm.facade_search_px, 1)
     lean = (est[:, :, None] + steps[None, None, :]).reshape(len(ids), -1)
     owner = np.repeat(np.arange(len(ids)), lean.shape[1])
     lean = lean.ravel()
@@ -1932,8 +1951,14 @@ def organise(
     # Evidence stage: facades hanging from lines when the vertical vanishing point is known.
     if ev is not None and vp is None and params.vp_estimate:
         vp, _ = vertical_vanishing_point(lines, image_shape, params)
+    rc = None
+    if ev is not None and vp is not None:
+        rc = _roof_corner_lines(L, C, vp, params)
     if ev is not None and vp is not None and params.facades:
-        Vf, bf, lf = _facades(L, vp, ev, params)
+        # Tops: lines forming a roof corner, or sides of the paper's parallelograms (roofs).
+        top_ok = rc.copy()
+        top_ok[lines4[lines4 >= 0]] = True
+        Vf, bf, lf = _facades(L, vp, ev, params, top_ok)
         V = np.concatenate([V, Vf])
         bel = np.concatenate([bel, bf.astype(np.float32)])
         lines4 = np.concatenate([lines4, np.column_stack([lf, np.full((len(lf), 3), -1)])])
@@ -1949,7 +1974,6 @@ def organise(
     area = np.abs(area)
     alive = convex & inside(V).all(axis=1) & (area > 0)
     if ev is not None:
-        rc = None if vp is None else _roof_corner_lines(L, C, vp, params)
         bel, facade = _evidence_beliefs(V, bel, lines4, source, alive, ev, vp, params, rc)
         alive &= bel > params.evidence_belief_min
         alive &= ~_facade_contour(V, area, bel, facade & alive, params)
