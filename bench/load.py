@@ -155,7 +155,9 @@ def run(workers: int, clients: int, seconds: float, inputs) -> dict:
     q = max(1, len(rss) // 4)
     first = np.mean([r for _, r in rss[:q]]) if rss else 0
     last = np.mean([r for _, r in rss[-q:]]) if rss else 0
+    quarters = [round(float(np.mean([r for _, r in rss[i * q:(i + 1) * q]])) / 2**20) for i in range(4)] if len(rss) >= 4 else []
     out = {"workers": workers, "clients": clients, "seconds": round(wall, 1), "errors": errors,
+           "rss_quarters_mb": quarters,
            "peak_rss_mb": round(max((r for _, r in rss), default=0) / 2**20, 1),
            "rss_growth_mb": round((last - first) / 2**20, 1)}
     n = 0
@@ -187,6 +189,8 @@ def main(argv=None) -> int:
         print(f"{r['workers']:>7} {r['throughput_rps']:>7.2f} {sum(r['errors'].values()):>6} "
               f"{f['p50_ms'] or 0:>9.0f} {f['p99_ms'] or 0:>9.0f} {m['p50_ms'] or 0:>9.0f} {m['p99_ms'] or 0:>9.0f} "
               f"{r['peak_rss_mb']:>8.0f} {r['rss_growth_mb']:>9.1f}")
+    for r in rows:
+        print(f"RSS by quarter of the run, {r['workers']} worker(s): {r['rss_quarters_mb']} MB")
     for r in rows:
         if r["errors"]:
             print(f"errors with {r['workers']} workers: {r['errors']}")

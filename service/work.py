@@ -15,7 +15,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
+import hashlib
+import threading
 import time
+from collections import OrderedDict
 
 import orjson
 
@@ -104,8 +107,7 @@ def prepare(
         if model is None:
             raise ParameterError("the multipart part 'model' (a DXF file) is required")
         t1 = time.perf_counter()
-        city = load_dxf(model, max_faces=settings.max_faces, params=inst[DxfLoadParams],
-                        geometry=inst[GeometryParams])
+        city = load_model(model, settings.max_faces, inst[DxfLoadParams], inst[GeometryParams])
         prep.timings_ms["model"] = (time.perf_counter() - t1) * 1e3
         top = float(city.bounds()[1, 2])
         if cam.center[2] <= top:
@@ -115,6 +117,33 @@ def prepare(
             )
         prep.model, prep.camera, prep.has_offset, prep.search_radius_px = city, cam, has_offset, radius
     return prep
+
+
+_MODEL_CACHE: OrderedDict[tuple, CityModel] = OrderedDict()
+_MODEL_CACHE_LOCK = threading.Lock()
+MODEL_CACHE_SIZE = 16
+
+
+def load_model(data: bytes, max_faces: int, dxf_params: DxfLoadParams,
+               geometry: GeometryParams) -> CityModel:
+    """:func:`pipeline.dxf.load_dxf` behind a small LRU cache keyed by the file's SHA-256.
+
+    A GIS backend posts the same city block with every tile of a strip; parsing a DXF is pure
+    Python (ezdxf) and holds the GIL, so re-parsing it per request costs ~100 ms of a core and
+    serialises concurrent requests. Loaded models are never mutated downstream.
+    """
+    key = (hashlib.sha256(data).digest(), max_faces, dxf_params, geometry)
+    with _MODEL_CACHE_LOCK:
+        hit = _MODEL_CACHE.get(key)
+        if hit is not None:
+            _MODEL_CACHE.move_to_end(key)
+            return hit
+    city = load_dxf(data, max_faces=max_faces, params=dxf_params, geometry=geometry)
+    with _MODEL_CACHE_LOCK:
+        _MODEL_CACHE[key] = city
+        while len(_MODEL_CACHE) > MODEL_CACHE_SIZE:
+            _MODEL_CACHE.popitem(last=False)
+    return city
 
 
 def execute(prep: Prepared, progress: Progress | None = None) -> tuple[bytes, str]:

@@ -65,3 +65,19 @@ def test_metrics_and_request_ids(client):
     assert 'sideview_requests_total{endpoint="/features",method="POST",status="200"}' in text
     assert "sideview_request_duration_seconds_bucket" in text
     assert "sideview_jobs" in text and "sideview_queue_depth" in text
+
+
+def test_model_cache_reuses_parsed_models():
+    from pipeline.dxf import DxfLoadParams
+    from pipeline.model_build import GeometryParams
+    from service import work
+
+    from .dxf_fixtures import box_3dfaces
+
+    data = box_3dfaces()
+    a = work.load_model(data, 1000, DxfLoadParams(), GeometryParams())
+    b = work.load_model(bytes(data), 1000, DxfLoadParams(), GeometryParams())
+    c = work.load_model(data, 1000, DxfLoadParams(circle_segments=16), GeometryParams())
+    d = work.load_model(box_3dfaces(size=(5.0, 5.0, 5.0)), 1000, DxfLoadParams(), GeometryParams())
+    assert a is b and a is not c and a is not d
+    assert len(a.faces) == 6 and d.bounds()[1, 2] == 5.0
