@@ -124,9 +124,11 @@ parallelograms are false (79 %). The evidence stage therefore looks at the image
 * **Outer contour for facades.** A facade inside a larger accepted facade is deleted even
   without a shared line (facades hanging from window rows share only the rays).
 
-With the defaults, on the 16 training tiles: recall 0.60 (roofs 0.66, walls 0.59), precision
-0.42; on 32 held-out tiles (seeds 101-116): recall 0.55, precision 0.36. The roofs lose against
-the paper alone (0.78) because an unattached horizontal parallelogram is taken for ground.
+With the defaults, on the 16 training tiles: recall 0.61 (roofs 0.65, walls 0.60), precision
+0.42; on 32 held-out tiles (seeds 101-116): recall 0.54, precision 0.36 (the paper alone: 0.39 /
+0.20). The roofs lose against the paper alone (0.78) because an unattached horizontal
+parallelogram is taken for ground. The stage roughly triples the grouping's time (16 tiles:
+~0.8 s against ~0.25 s of CPU; a 4096^2 tile: ~0.4 s against ~0.2 s).
 """
 from __future__ import annotations
 
