@@ -13,9 +13,13 @@ from typing import Any
 import numpy as np
 
 from .imageio import ImageParams, Tile, intensity_image
+from .edges import detect_edges
 from .lines import LINE_PARAM_CLASSES, LineSegments, detect_lines
 from .params import effective_params, parse_params
 from .shapes import SHAPE_PARAM_CLASSES, Shapes, organise
+
+#: ``Parallelograms.source`` codes as written in the JSON.
+SOURCE_NAMES = ("closed", "complemented", "facade")
 
 __all__ = ["FEATURE_PARAM_CLASSES", "FeatureResult", "parse_feature_params", "extract_features"]
 
@@ -66,11 +70,18 @@ def extract_features(
     gray = intensity_image(tile, image_p)
     timings["intensity"] = (time.perf_counter() - t0) * 1e3
     report("edges", 0.05)
-    lines = detect_lines(gray, *line_p, timings=timings)
-    report("shapes", 0.7)
+    # One edge map serves the lines (II.A-B) and the shapes' edge-support evidence (II.C).
     t1 = time.perf_counter()
-    shapes = organise(lines, *shape_p, image_shape=gray.shape)
-    timings["shapes"] = (time.perf_counter() - t1) * 1e3
+    edge_map = detect_edges(gray, line_p[0])
+    timings["edges"] = (time.perf_counter() - t1) * 1e3
+    report("lines", 0.3)
+    t2 = time.perf_counter()
+    lines = detect_lines(gray, *line_p, edge_map=edge_map)
+    timings["lines"] = (time.perf_counter() - t2) * 1e3
+    report("shapes", 0.7)
+    t3 = time.perf_counter()
+    shapes = organise(lines, *shape_p, image_shape=gray.shape, edges=edge_map)
+    timings["shapes"] = (time.perf_counter() - t3) * 1e3
     timings["total"] = (time.perf_counter() - t0) * 1e3
     report("done", 1.0)
     return FeatureResult(lines, shapes, effective_params(inst), timings)
@@ -102,22 +113,28 @@ def features_to_json(result: FeatureResult, tile: Tile) -> dict[str, Any]:
     p = result.shapes.parallelograms
     n_p = len(p.belief)
     absorbed = getattr(p, "absorbed", np.zeros(n_p, bool))
+    source = getattr(p, "source", None)
+    source = np.zeros(n_p, int) if source is None else np.asarray(source)
+    names = np.array(SOURCE_NAMES)[source].tolist() if n_p else []
     paras = [
-        {"id": i, "vertices": v, "belief": b, "complemented": cm, "absorbed": ab,
+        {"id": i, "vertices": v, "belief": b, "complemented": cm, "absorbed": ab, "source": sn,
          "lines": [int(j) for j in l]}
-        for i, (v, b, cm, ab, l) in enumerate(zip(
+        for i, (v, b, cm, ab, sn, l) in enumerate(zip(
             np.asarray(p.vertices, float).reshape(-1, 4, 2).tolist(),
             np.asarray(p.belief, float).tolist(),
             np.asarray(p.complemented, bool).tolist(),
             np.asarray(absorbed, bool).tolist(),
+            names,
             p.lines,
         ))
     ]
+    vp = getattr(result.shapes, "vanishing_point", None)
     return {
         "image": {"width": tile.width, "height": tile.height, "bands": tile.bands, "dtype": tile.dtype},
         "lines": lines,
         "corners": corners,
         "parallelograms": paras,
+        "vertical_vanishing_point": None if vp is None else [float(vp[0]), float(vp[1])],
         "params": result.params,
         "timings_ms": {k: round(v, 3) for k, v in result.timings_ms.items()},
     }

@@ -51,6 +51,9 @@ class Parallelogram(BaseModel):
     belief: float = Field(ge=0, le=1)
     complemented: bool = Field(description="The fourth side was added by complementation of a U-shape")
     absorbed: bool = Field(False, description="The added side was replaced by a real nearby line (neighbour-absorb rule)")
+    source: Literal["closed", "complemented", "facade"] = Field(
+        "closed", description="closed: four extracted sides; complemented: a U-shape closed by a 4th side; "
+                              "facade: a wall hung from a roof-edge line towards the vertical vanishing point")
     lines: list[int] = Field(description="Supporting line ids; side k (vertex k -> k+1) lies on lines[k]. "
                                          "3 ids when complemented and not absorbed: the 4th side (vertex 3 -> 0) is synthetic")
 
@@ -60,6 +63,8 @@ class FeaturesResponse(BaseModel):
     lines: list[Line]
     corners: list[Corner]
     parallelograms: list[Parallelogram]
+    vertical_vanishing_point: Point | None = Field(
+        None, description="Where the building verticals converge (the nadir point), when estimated")
     params: dict[str, Any]
     timings_ms: dict[str, float]
 
