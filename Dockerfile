@@ -2,13 +2,15 @@
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1 NUMBA_CACHE_DIR=/app/.numba-cache
+    PIP_NO_CACHE_DIR=1 NUMBA_CACHE_DIR=/app/.numba-cache \
+    MALLOC_ARENA_MAX=2
 
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY pipeline ./pipeline
 COPY service ./service
 RUN python -m pip install --upgrade pip && python -m pip install .
+# MALLOC_ARENA_MAX: bounded glibc arenas keep RSS flat under many worker threads (bench/load.py).
 # Compile the numba kernels at build time (~15 s) so that containers start warm.
 RUN python -c "from service.warmup import warm_up; warm_up()" && chmod -R a+rX /app/.numba-cache
 
