@@ -81,6 +81,11 @@ __all__ = [
     "DistanceField",
     "model_edge_samples",
     "distance_field",
+    "capped_squared_edt",
+    "edge_directions",
+    "edge_directions_from_mask",
+    "orientation_planes",
+    "plane_of_direction",
     "search_window",
     "score_offsets",
     "score_offsets_reference",
@@ -88,6 +93,7 @@ __all__ = [
     "search_exhaustive",
     "cursory_offsets",
     "refine_subpixel",
+    "match_problem",
     "match_edges",
     "match_image",
 ]
@@ -114,6 +120,16 @@ class MatchParams:
         ge=2.0, le=100.0)
     match_sample_spacing_px: float = param(
         1.0, "spacing of the samples along each projected model edge, px", ge=0.25, le=16.0)
+    match_orientation_planes: int = param(
+        4, "edge-orientation planes of the distance transform: a model-edge sample is matched "
+        "only to image edges of about its own direction (the nearest of this many directions "
+        "0, 180/n, ... deg, widened by match_orientation_tolerance_deg), which keeps clutter of "
+        "other directions from passing for a match; 1 = the plain distance to any edge (the "
+        "paper's Hausdorff distance)", choices=(1, 2, 4, 8))
+    match_orientation_tolerance_deg: float = param(
+        11.25, "with several orientation planes, an image edge within this many degrees of a "
+        "model edge's direction always counts for it (the planes overlap by twice this)",
+        ge=0.0, le=45.0)
     match_candidates: int = param(
         3, "number of basins reported (the optimum first); the search for a runner-up stops at "
         "match_confidence_margin_px above the optimum", ge=1, le=16)
@@ -237,6 +253,8 @@ class ModelEdges:
         Resolution of the hidden-line z-buffer relative to the image (1 = full).
     quads : (Q, 4, 2) float64
         Projected vertices of the visible quadrilateral faces (cursory matching).
+    angle : (E,) float64
+        Direction of each projected edge, radians in ``[0, pi)`` (image x = column, y = row).
     """
 
     uv: np.ndarray
@@ -248,6 +266,7 @@ class ModelEdges:
     n_dropped_coplanar: int = 0
     zbuffer_scale: float = 1.0
     quads: np.ndarray = field(default_factory=lambda: np.zeros((0, 4, 2)))
+    angle: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def _unique_edges(model: CityModel, coplanar_deg: float):
@@ -408,7 +427,9 @@ def model_edge_samples(
             frac = np.where(full[qids] > 0, seen[qids] / np.maximum(full[qids], 1), 0.0)
         ok = (area >= params.match_cursory_min_area_px) & (frac >= params.match_cursory_min_visible)
         quads = qa[ok]
-    return ModelEdges(uv, depth, edge, visible, segs, efaces, n_cop, scale, quads)
+    dvec = ends[:, 1] - ends[:, 0]
+    angle = np.mod(np.arctan2(dvec[:, 1], dvec[:, 0]), np.pi)
+    return ModelEdges(uv, depth, edge, visible, segs, efaces, n_cop, scale, quads, angle)
 
 
 def _visible(face_id, zdepth, p, depth, edge, efaces, tol):
@@ -437,66 +458,310 @@ def _visible(face_id, zdepth, p, depth, edge, efaces, tol):
 
 
 # =============================================================================================
-# Distance transform and search window
+# Oriented distance transform and search window
 # =============================================================================================
+
+def edge_directions(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Direction of the edge (radians in ``[0, pi)``) at each pixel from the image gradient.
+
+    The edge runs perpendicular to the gradient; its direction is taken modulo pi because a model
+    edge does not know which of its sides is the brighter one.
+    """
+    return np.mod(np.arctan2(np.asarray(gy, np.float64), np.asarray(gx, np.float64)) + np.pi / 2,
+                  np.pi)
+
+
+def edge_directions_from_mask(edge_mask: np.ndarray, sigma: float = 1.0) -> np.ndarray:
+    """Edge directions (radians in ``[0, pi)``) of a bare binary edge map (no gradients known).
+
+    The dominant orientation of the smoothed structure tensor of the mask: on a one-pixel line
+    the mask's own gradient vanishes on the line, the tensor gathers it from both sides.
+    Returns the directions at the edge pixels, in ``np.nonzero(edge_mask)`` order.
+    """
+    mask = np.asarray(edge_mask, bool)
+    m = mask.astype(np.float32)
+    gx = cv2.Sobel(m, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(m, cv2.CV_32F, 0, 1, ksize=3)
+    jxx = cv2.GaussianBlur(gx * gx, (0, 0), sigma)
+    jyy = cv2.GaussianBlur(gy * gy, (0, 0), sigma)
+    jxy = cv2.GaussianBlur(gx * gy, (0, 0), sigma)
+    ys, xs = np.nonzero(mask)
+    grad = 0.5 * np.arctan2(2.0 * jxy[ys, xs], jxx[ys, xs] - jyy[ys, xs])
+    return np.mod(grad.astype(np.float64) + np.pi / 2, np.pi)
+
+
+def plane_of_direction(theta: np.ndarray, planes: int) -> np.ndarray:
+    """Orientation plane of directions ``theta`` (radians): the nearest of ``planes`` centres.
+
+    Plane ``j`` is centred on the direction ``j pi / planes`` (so horizontal and vertical edges
+    fall on centres when ``planes`` is even).
+    """
+    if planes <= 1:
+        return np.zeros(np.shape(theta), np.int64)
+    return np.rint(np.mod(theta, np.pi) / (np.pi / planes)).astype(np.int64) % planes
+
+
+def orientation_planes(
+    edge_mask: np.ndarray, directions: np.ndarray | None, planes: int, tolerance_deg: float
+) -> np.ndarray:
+    """(P, H, W) bool: the edge pixels each orientation plane holds.
+
+    Plane ``j`` holds the edge pixels whose direction is within ``pi / (2 P) + tolerance`` of its
+    centre ``j pi / P`` (modulo pi), so the planes overlap by twice the tolerance: a model sample
+    looks up the plane nearest to its own direction and always sees every image edge within
+    ``tolerance`` of that direction. ``planes = 1`` is the plain (orientation-free) edge map.
+    ``directions`` are radians, either (H, W) or one per edge pixel in ``np.nonzero`` order.
+    """
+    mask = np.asarray(edge_mask, bool)
+    if planes <= 1:
+        return mask[None]
+    if directions is None:
+        raise ParameterError("oriented planes need the edge directions")
+    ys, xs = np.nonzero(mask)
+    phi = np.asarray(directions, np.float64)
+    phi = phi[ys, xs] if phi.ndim == 2 else phi
+    if phi.shape != ys.shape:
+        raise ParameterError("directions must be (H, W) or one per edge pixel")
+    half = np.pi / (2 * planes) + math.radians(tolerance_deg)
+    out = np.zeros((planes,) + mask.shape, bool)
+    for j in range(planes):
+        d = np.abs(np.mod(phi - j * np.pi / planes + np.pi / 2, np.pi) - np.pi / 2)
+        sel = d <= half + 1e-12
+        out[j, ys[sel], xs[sel]] = True
+    return out
+
+
+# The numba kernels below work on row views indexed by loop counters: with a computed (signed)
+# index numba checks for negative indices on every access, which keeps LLVM from vectorising.
+
+@numba.njit(cache=True, nogil=True)
+def _edt_columns(edge, far, g):
+    """g[y, x] = min(far, distance along the column to the nearest edge pixel)."""
+    hp, wp = edge.shape
+    e0 = edge[0]
+    g0 = g[0]
+    for x in range(wp):
+        g0[x] = 0 if e0[x] else far
+    for y in range(1, hp):
+        prev = g[y - 1]
+        cur = g[y]
+        e = edge[y]
+        for x in range(wp):
+            v = prev[x] + 1
+            v = v if v < far else far
+            cur[x] = 0 if e[x] else v
+    for y in range(hp - 2, -1, -1):
+        nxt = g[y + 1]
+        cur = g[y]
+        for x in range(wp):
+            v = nxt[x] + 1
+            cur[x] = v if v < cur[x] else cur[x]
+
+
+@numba.njit(cache=True, nogil=True)
+def _edt_rows(g, R, cap2, out):
+    """out[y, x] = min(cap2, min over |dx| <= R of dx^2 + g[y, x + dx]^2) (exact squared EDT).
+
+    Brute force over the 2 R + 1 columns of the capped disc, vectorised along the row: for a cap
+    of 15 px that is cheaper than a lower-envelope pass, whose branches do not vectorise.
+    """
+    hp, wp = g.shape
+    # int16 lanes (twice as many per vector as int32): (R + 1)^2 + R^2 <= 20201 for R <= 100.
+    g2 = np.empty(wp + 2 * R, np.int16)
+    best = np.empty(wp, np.int16)
+    big = np.int16((R + 1) * (R + 1))
+    g2[:R] = big
+    g2[wp + R:] = big
+    mid = g2[R:R + wp]
+    for y in range(hp):
+        row = g[y]
+        for x in range(wp):
+            t = np.int16(row[x])
+            mid[x] = t * t
+        for x in range(wp):
+            best[x] = mid[x]
+        for dx in range(1, R + 1):
+            dd = np.int16(dx * dx)
+            a = g2[R + dx:R + dx + wp]
+            b = g2[R - dx:R - dx + wp]
+            for x in range(wp):
+                m = a[x] if a[x] < b[x] else b[x]
+                m = np.int16(m + dd)
+                best[x] = m if m < best[x] else best[x]
+        o = out[y]
+        for x in range(wp):
+            v = best[x]
+            o[x] = v if v < cap2 else cap2
+
+
+def capped_squared_edt(edge: np.ndarray, cap2: int, out: np.ndarray | None = None) -> np.ndarray:
+    """Exact squared Euclidean distance to the nearest True pixel, capped at ``cap2`` (numba).
+
+    Separable (Saito-Toriwaki): column distances capped at ``isqrt(cap2) + 1``, then the exact
+    minimum over the columns of the capped disc. No True pixel: ``cap2`` everywhere.
+    """
+    edge = np.ascontiguousarray(edge, bool)
+    R = math.isqrt(int(cap2))
+    if R > 100:
+        raise ParameterError(f"cap2 = {cap2} exceeds the supported 100 px cap")
+    g = np.empty(edge.shape, np.int32)
+    _edt_columns(edge, np.int32(R + 1), g)
+    if out is None:
+        out = np.empty(edge.shape, np.uint8 if cap2 <= 255 else np.uint16)
+    _edt_rows(g, R, np.int16(cap2), out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _plane_bits(phi, P, half):
+    """Bit j set when the direction ``phi`` (radians, [0, pi)) is within ``half`` of plane j."""
+    bits = 0
+    for j in range(P):
+        d = phi - j * (np.pi / P)  # in (-pi, pi): fold to (-pi/2, pi/2] (directions mod pi)
+        if d > 0.5 * np.pi:
+            d -= np.pi
+        elif d <= -0.5 * np.pi:
+            d += np.pi
+        if abs(d) <= half:
+            bits |= 1 << j
+    return bits
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_planes(ys, xs, phi, half, pad, src):
+    """src[j, y + pad, x + pad] = True for each edge pixel within ``half`` of plane j's centre."""
+    P = src.shape[0]
+    for i in range(ys.shape[0]):
+        bits = _plane_bits(phi[i], P, half)
+        for j in range(P):
+            if bits & (1 << j):
+                src[j, ys[i] + pad, xs[i] + pad] = True
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_planes_grad(mask, gx, gy, half, pad, src):
+    """As :func:`_fill_planes`, the directions from the gradients (one pass over the mask)."""
+    P = src.shape[0]
+    hgt, wid = mask.shape
+    for y in range(hgt):
+        for x in range(wid):
+            if mask[y, x]:
+                phi = np.arctan2(np.float64(gy[y, x]), np.float64(gx[y, x])) + 0.5 * np.pi
+                if phi >= np.pi:
+                    phi -= np.pi
+                if phi < 0.0:
+                    phi += np.pi
+                bits = _plane_bits(phi, P, half)
+                for j in range(P):
+                    if bits & (1 << j):
+                        src[j, y + pad, x + pad] = True
+
 
 @dataclass(frozen=True)
 class DistanceField:
-    """Capped distance transform of the image edges on the tile padded by ``pad`` px.
+    """Capped squared distance transforms of the image edges, one per orientation plane.
 
     Attributes
     ----------
-    d2 : (H + 2 pad, W + 2 pad) uint8 (cap2 <= 255) or uint16
-        ``min(round(d^2), cap2)``: the exact squared Euclidean distance from each pixel centre to
-        the nearest edge pixel (integers), capped. Index ``[y + pad, x + pad]`` is tile pixel
+    d2 : (P, H + 2 pad, W + 2 pad) uint8 (cap2 <= 255) or uint16
+        ``d2[p]`` = ``min(d^2, cap2)``, the exact squared Euclidean distance from each pixel centre
+        to the nearest edge pixel of orientation plane ``p`` (:func:`orientation_planes`);
+        ``P = 1`` is the plain edge map. Index ``[p, y + pad, x + pad]`` is tile pixel
         ``(x, y)``; outside the array the value is ``cap2``.
-    d : same shape, float32
-        ``min(d, cap)``, for bilinear sub-pixel evaluation.
     pad : int
     cap : float
     cap2 : int
+    tolerance_deg : float
+        The planes' angular tolerance (0 with one plane).
     """
 
     d2: np.ndarray
-    d: np.ndarray
     pad: int
     cap: float
     cap2: int
+    tolerance_deg: float = 0.0
+
+    @property
+    def planes(self) -> int:
+        return int(self.d2.shape[0])
 
     @property
     def tile_shape(self) -> tuple[int, int]:
-        return self.d2.shape[0] - 2 * self.pad, self.d2.shape[1] - 2 * self.pad
+        return self.d2.shape[1] - 2 * self.pad, self.d2.shape[2] - 2 * self.pad
+
+    def sqrt_table(self) -> np.ndarray:
+        """``t[v] = sqrt(v)`` for ``v < cap2`` and ``t[cap2] = cap`` (float32)."""
+        t = np.sqrt(np.arange(self.cap2 + 1, dtype=np.float64))
+        t[self.cap2] = self.cap
+        return t.astype(np.float32)
+
+    @property
+    def d(self) -> np.ndarray:
+        """``min(d, cap)`` (float32, same shape as ``d2``), for bilinear sub-pixel evaluation."""
+        return self.sqrt_table()[self.d2]
 
 
-def distance_field(edge_mask: np.ndarray, max_distance_px: float) -> DistanceField:
-    """Exact capped Euclidean DT of an edge mask on the padded tile.
+def distance_field(
+    edge_mask: np.ndarray,
+    max_distance_px: float,
+    *,
+    directions: np.ndarray | None = None,
+    planes: int = 1,
+    tolerance_deg: float = 11.25,
+    gradients: tuple[np.ndarray, np.ndarray] | None = None,
+) -> DistanceField:
+    """Exact capped Euclidean DT of an edge mask on the padded tile, per orientation plane.
 
     The tile is padded by ``ceil(cap) + 1`` px of non-edge so that the DT there is the true
     distance to the tile's edges (1-Lipschitz across the tile border); beyond the padding every
     point is farther than the cap from any edge, so the capped value is constant ``cap2``.
+
+    Parameters
+    ----------
+    edge_mask : (H, W) bool
+    max_distance_px : float
+        The cap.
+    directions : (H, W) float, optional
+        Edge directions in radians (:func:`edge_directions`), or one per edge pixel in
+        ``np.nonzero`` order. With ``planes > 1`` and no directions they come from
+        ``gradients`` when given, else from the mask (:func:`edge_directions_from_mask`).
+    planes : int
+        Number of orientation planes (1 = the plain distance to any edge).
+    tolerance_deg : float
+        Angular tolerance of the planes (:func:`orientation_planes`).
+    gradients : (gx, gy), optional
+        Image gradients (e.g. of :class:`pipeline.edges.EdgeMap`).
     """
+    edge_mask = np.asarray(edge_mask, bool)
+    use_grad = planes > 1 and directions is None and gradients is not None
+    if use_grad:
+        gx, gy = (np.ascontiguousarray(g, np.float32) for g in gradients)
+        if gx.shape != edge_mask.shape or gy.shape != edge_mask.shape:
+            raise ParameterError(f"gradients must have the edge map's shape {edge_mask.shape}")
+    elif planes > 1 and directions is None:
+        directions = edge_directions_from_mask(edge_mask)
     cap = float(max_distance_px)
     pad = int(math.ceil(cap)) + 1
     cap2 = int(math.floor(cap * cap))
-    src = np.ones((edge_mask.shape[0] + 2 * pad, edge_mask.shape[1] + 2 * pad), np.uint8)
-    src[pad:-pad, pad:-pad][edge_mask] = 0
-    d = cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # exact EDT (Felzenszwalb)
-    d2 = np.empty(d.shape, np.uint8 if cap2 <= 255 else np.uint16)
-    _square_cap(d, cap2, np.float32(cap), d2)
-    return DistanceField(d2, d, pad, cap, cap2)
-
-
-@numba.njit(cache=True, nogil=True)
-def _square_cap(d, cap2, cap, d2):
-    """d2 = min(round(d^2), cap2) (exact: d is the sqrt of an integer); d = min(d, cap) in place."""
-    hp, wp = d.shape
-    for y in range(hp):
-        for x in range(wp):
-            v = np.float64(d[y, x])
-            q = np.floor(v * v + 0.5)
-            d2[y, x] = cap2 if q > cap2 else q
-            if d[y, x] > cap:
-                d[y, x] = cap
+    planes = int(planes)
+    hgt, wid = edge_mask.shape
+    src = np.zeros((max(1, planes), hgt + 2 * pad, wid + 2 * pad), bool)
+    half = np.pi / (2 * planes) + math.radians(tolerance_deg) + 1e-12
+    if planes <= 1:
+        src[0, pad:-pad, pad:-pad] = edge_mask
+    elif use_grad:
+        _fill_planes_grad(np.ascontiguousarray(edge_mask), gx, gy, half, pad, src)
+    else:
+        ys, xs = np.nonzero(edge_mask)
+        phi = np.asarray(directions, np.float64)
+        phi = phi[ys, xs] if phi.ndim == 2 else phi
+        if phi.shape != ys.shape:
+            raise ParameterError("directions must be (H, W) or one per edge pixel")
+        _fill_planes(ys, xs, phi, half, pad, src)
+    d2 = np.empty(src.shape, np.uint8 if cap2 <= 255 else np.uint16)
+    for p in range(len(src)):
+        capped_squared_edt(src[p], cap2, d2[p])
+    return DistanceField(d2, pad, cap, cap2, float(tolerance_deg) if planes > 1 else 0.0)
 
 
 @dataclass(frozen=True)
@@ -617,61 +882,399 @@ def _view_count(samples: np.ndarray, tile_shape, win: SearchWindow) -> int:
 # 3. Scoring and the exact search
 # =============================================================================================
 
-@numba.njit(cache=True, nogil=True)
-def _box_min_level(prev, h, cap2, out):
-    """out[y, x] = min(prev[y, x], prev[y, x + h], prev[y + h, x], prev[y + h, x + h]).
+def _as_samples(samples: np.ndarray, planes: int = 1) -> np.ndarray:
+    """(S, 3) int64 ``[x, y, plane]`` from (S, 2) (plane 0) or (S, 3) samples."""
+    s = np.asarray(samples)
+    if s.ndim != 2 or s.shape[1] not in (2, 3):
+        raise ParameterError(f"samples must be (S, 2) or (S, 3), got shape {s.shape}")
+    s = s.astype(np.int64, copy=False)
+    if s.shape[1] == 2:
+        s = np.column_stack([s, np.zeros(len(s), np.int64)])
+    if len(s) and (s[:, 2].min() < 0 or s[:, 2].max() >= planes):
+        raise ParameterError(f"sample planes must be in 0..{planes - 1}")
+    return np.ascontiguousarray(s)
 
-    With ``prev`` the box-min of side ``a >= h`` this is the box-min of side ``a + h``.
+
+@numba.njit(cache=True, nogil=True)
+def _and_level(prev, h, outside, out):
+    """out[y, x] = prev[y, x] & prev[y, x + h] & prev[y + h, x] & prev[y + h, x + h].
+
+    On thermometer codes (bit set = value above a threshold) the AND over a box is the code of the
+    box's minimum: with ``prev`` the codes of box-min side ``a >= h`` this is side ``a + h``.
+    Outside the array the code is ``outside`` (the code of ``cap2``).
     """
     hp, wp = prev.shape
-    row = np.empty(wp, prev.dtype)
+    lim = max(0, wp - h)
     for y in range(hp):
-        # row pass: min(prev[y], prev[y + h]) (outside = cap2), then the column shift by h
+        yb = y + h if y + h < hp else y
+        a0 = prev[y, :lim]
+        a1 = prev[y, h:h + lim]
+        b0 = prev[yb, :lim]
+        b1 = prev[yb, h:h + lim]
+        o = out[y, :lim]
         if y + h < hp:
-            for x in range(wp):
-                row[x] = min(prev[y, x], prev[y + h, x])
+            for x in range(lim):
+                o[x] = a0[x] & a1[x] & b0[x] & b1[x]
         else:
-            for x in range(wp):
-                row[x] = min(prev[y, x], cap2)
-        lim = max(0, wp - h)
-        for x in range(lim):
-            out[y, x] = min(row[x], row[x + h])
+            for x in range(lim):
+                o[x] = a0[x] & a1[x] & outside
         for x in range(lim, wp):
-            out[y, x] = min(row[x], cap2)
+            out[y, x] = prev[y, x] & prev[yb, x] & outside
+
+
+@numba.njit(cache=True, nogil=True)
+def _code_level0(d2, taus, out):
+    """out[y, x] bit (p nb + j) = d2[p, y, x] > taus[j] (thermometer codes of all planes).
+
+    ``taus`` has ``d2``'s dtype (the comparison then vectorises).
+    """
+    P = d2.shape[0]
+    nb = taus.shape[0]
+    hp, wp = d2.shape[1], d2.shape[2]
+    zero = out.dtype.type(0)
+    for y in range(hp):  # row by row: the rows of all planes stay in the L1 cache
+        o = out[y]
+        for x in range(wp):
+            o[x] = zero
+        for p in range(P):
+            r = d2[p, y]
+            for j in range(nb):
+                t = taus[j]
+                bit = out.dtype.type(1 << (p * nb + j))
+                for x in range(wp):
+                    o[x] = o[x] | (bit if r[x] > t else zero)
+
+
+def _sizes_with_steps(sizes) -> list[int]:
+    """The box sides asked for, 1, and the powers of two below the largest (stepping stones)."""
+    need = sorted({int(z) for z in np.atleast_1d(sizes)} | {1})
+    return sorted(set(need) | {1 << i for i in range(int(need[-1]).bit_length()) if 1 << i <= need[-1]})
+
+
+def _build_levels(base: np.ndarray, sizes, combine, out: np.ndarray | None = None) -> np.ndarray:
+    """Stack of box reductions of ``base`` for the sides ``sizes`` (see :func:`_sizes_with_steps`).
+
+    A side ``a + b`` (``b <= a``) combines four side-``a`` boxes shifted by ``{0, b}^2``: one pass
+    per size, built from the largest smaller box with ``2 a >= n``.
+    """
+    allz = list(sizes)
+    shape = (len(allz),) + base.shape
+    E = out if out is not None and out.shape == shape and out.dtype == base.dtype else np.empty(
+        shape, base.dtype)
+    E[0] = base
+    for j in range(1, len(allz)):
+        n = allz[j]
+        a = max(i for i in range(j) if 2 * allz[i] >= n)
+        combine(E[a], n - allz[a], E[j])
+    return E
 
 
 def _pyramid(d2: np.ndarray, sizes, cap2: int) -> tuple[np.ndarray, np.ndarray]:
-    """Box-min pyramid of ``d2`` holding (at least) the box sides ``sizes``.
+    """Box-min pyramid of one plane ``d2`` holding (at least) the box sides ``sizes``.
 
     ``E[j][y, x]`` = min of ``d2`` over ``[y, y + s_j) x [x, x + s_j)`` (outside the array:
-    ``cap2``). A side ``a + b`` (``b <= a``) is the min of four side-``a`` boxes shifted by
-    ``{0, b}^2``: one pass per size; the powers of two up to the largest size are built as
-    stepping stones.
-
-    Returns ``(E, sizes)`` with the sizes actually held, ascending.
+    ``cap2``). Returns ``(E, sizes)`` with the sizes actually held, ascending. (Reference for the
+    code pyramid, which the search uses.)
     """
-    need = sorted({int(z) for z in np.atleast_1d(sizes)} | {1})
-    allz = sorted(set(need) | {1 << i for i in range(int(need[-1]).bit_length()) if 1 << i <= need[-1]})
-    E = np.empty((len(allz),) + d2.shape, d2.dtype)
-    E[0] = d2
-    for j in range(1, len(allz)):
-        n = allz[j]
-        a = max(i for i in range(j) if 2 * allz[i] >= n)  # the largest smaller box to build from
-        _box_min_level(E[a], n - allz[a], d2.dtype.type(cap2), E[j])
+    allz = _sizes_with_steps(sizes)
+    c = d2.dtype.type(cap2)
+    E = _build_levels(d2, allz, lambda prev, h, out: _box_min_level(prev, h, c, out))
     return E, np.asarray(allz, np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
-def _score_list(E, PX, PY, PW, PWC, SP, xmin, n, us, vs, pad, cap2, k):
-    """Exact (h2, T) at a list of offsets (level-0 point set)."""
+def _box_min_level(prev, h, cap2, out):
+    """out[y, x] = min(prev[y, x], prev[y, x + h], prev[y + h, x], prev[y + h, x + h])."""
+    hp, wp = prev.shape
+    lim = max(0, wp - h)
+    for y in range(hp):
+        yb = y + h if y + h < hp else y
+        a0 = prev[y, :lim]
+        a1 = prev[y, h:h + lim]
+        b0 = prev[yb, :lim]
+        b1 = prev[yb, h:h + lim]
+        o = out[y, :lim]
+        if y + h < hp:
+            for x in range(lim):
+                o[x] = min(min(a0[x], a1[x]), min(b0[x], b1[x]))
+        else:
+            for x in range(lim):
+                o[x] = min(min(a0[x], a1[x]), cap2)
+        for x in range(lim, wp):
+            out[y, x] = min(min(prev[y, x], prev[yb, x]), cap2)
+
+
+def _representable(cap2: int) -> np.ndarray:
+    """Sorted squared distances that pixel pairs can have (sums of two squares) up to ``cap2``."""
+    r = math.isqrt(cap2)
+    a = np.arange(r + 1)
+    v = np.unique((a[:, None] ** 2 + a[None, :] ** 2).ravel())
+    return v[v <= cap2]
+
+
+def _taus(start: int, t2: int, nb: int, cap2: int, spread: bool = False) -> np.ndarray:
+    """``nb`` non-decreasing code thresholds, the last one ``t2`` (the pruning threshold).
+
+    The others grade the bound below ``t2``: the representable squared distances from ``start``
+    on, consecutive (the finest grading where the best-first search is) or, with ``spread``,
+    spread evenly up to ``t2``.
+    """
+    t2 = int(min(t2, cap2))
+    if nb <= 1:
+        return np.array([t2], np.int64)
+    rep = _representable(cap2)
+    cand = rep[(rep >= start) & (rep < t2)]
+    if len(cand) == 0:
+        cand = rep[rep < t2][-1:]
+    if len(cand) == 0:
+        cand = np.array([max(0, t2 - 1)])
+    if spread:
+        cand = cand[np.unique(np.rint(np.linspace(0, len(cand) - 1, nb - 1)).astype(np.int64))]
+    tau = list(cand[: nb - 1]) + [t2]
+    while len(tau) < nb:  # too few distinct values: repeat the lowest (its class stays empty)
+        tau.insert(0, tau[0])
+    return np.asarray(tau, np.int64)
+
+
+@dataclass(frozen=True)
+class _Codes:
+    """Thermometer-coded box-min pyramid of all orientation planes (one code per pixel).
+
+    ``C[j][y, x]`` bit ``p nb + i`` is set when the box-min of side ``sizes[j]`` of plane ``p``
+    at ``(x, y)`` exceeds ``taus[i]``. A sample of plane ``p`` reads one code; its class, the
+    number of its plane's thresholds exceeded, is ``POP[(code >> (p nb)) & (2^nb - 1)]``, and
+    lower-bounds its squared distance by ``LB[class]``. ``P nb`` bits fit the code (a byte, or 16
+    bits); the last threshold is the pruning threshold the codes were built for. ``C`` has
+    margins (:func:`_code_margins`): index ``[y + pad + my, x + pad + mx]`` is tile pixel
+    ``(x, y)``.
+    """
+
+    C: np.ndarray
+    sizes: np.ndarray
+    taus: np.ndarray
+    POP: np.ndarray
+    LB: np.ndarray
+    cls_out: int
+
+    @property
+    def nb(self) -> int:
+        return len(self.taus)
+
+
+def _code_bits(planes: int) -> tuple[int, type]:
+    """(thresholds per plane, code dtype): two thresholds per plane, a byte up to 4 planes."""
+    return 2, (np.uint8 if planes <= 4 else np.uint16)
+
+
+def _code_margins(sizes) -> tuple[int, int]:
+    """Margins (rows, columns) of the code frame around the padded tile.
+
+    Wide enough that no lookup needs a bounds check: a box straddling the top or left border is
+    at most ``max(sizes) - 1`` out, and a point of a strip that touches the tile at most
+    ``STRIP_PX`` more to either side.
+    """
+    m = int(max(sizes))
+    return m, m + STRIP_PX
+
+
+def _codes(d2: np.ndarray, sizes, taus: np.ndarray, cap2: int, dtype=np.uint8,
+           out: np.ndarray | None = None, frame: tuple[int, int, int, int] | None = None
+           ) -> _Codes:
+    """Code pyramid of the planes ``d2`` for the box sides ``sizes`` (see :class:`_Codes`).
+
+    The codes live in ``frame = (y0, x0, rows, cols)`` of the padded tile's coordinates (default:
+    the padded tile with margins, :func:`_code_margins`); outside the tile they hold the code of
+    ``cap2``, so that the box reductions need no special border case either.
+    """
+    P = d2.shape[0]
+    nb = len(taus)
+    if P * nb > 8 * np.dtype(dtype).itemsize:
+        raise ParameterError("planes x thresholds must fit the code")
+    outside = 0
+    for j, t in enumerate(taus):
+        if cap2 > t:
+            outside |= sum(1 << (p * nb + j) for p in range(P))
+    o = np.dtype(dtype).type(outside)
+    allz = _sizes_with_steps(sizes)
+    hp, wp = d2.shape[1:]
+    if frame is None:
+        my, mx = _code_margins(allz)
+        frame = (-my, -mx, hp + 2 * my, wp + 2 * mx)
+    fy, fx, fh, fw = frame
+    base = np.full((fh, fw), o, dtype)
+    ty0, ty1 = max(0, fy), min(hp, fy + fh)
+    tx0, tx1 = max(0, fx), min(wp, fx + fw)
+    if ty1 > ty0 and tx1 > tx0:
+        inner = np.empty((ty1 - ty0, tx1 - tx0), dtype)
+        _code_level0(np.ascontiguousarray(d2[:, ty0:ty1, tx0:tx1]),
+                     np.asarray(taus).astype(d2.dtype), inner)
+        base[ty0 - fy:ty1 - fy, tx0 - fx:tx1 - fx] = inner
+    C = _build_levels(base, allz, lambda prev, h, dst: _and_level(prev, h, o, dst), out)
+    POP = np.array([bin(c).count("1") for c in range(1 << nb)], np.int64)
+    LB = np.concatenate([[0], np.asarray(taus, np.int64) + 1])
+    cls_out = int((cap2 > np.asarray(taus)).sum())
+    return _Codes(C, np.asarray(allz, np.int64), np.asarray(taus, np.int64), POP, LB, cls_out)
+
+
+@numba.njit(cache=True, nogil=True)
+def _kth(hist, t2, k):
+    """(k-th smallest value, sum of the k smallest) from a histogram of values <= t2."""
+    c = 0
+    tot = 0
+    for b in range(t2 + 1):
+        cnt = hist[b]
+        if c + cnt >= k:
+            tot += (k - c) * b
+            return b, tot
+        c += cnt
+        tot += cnt * b
+    return -1, 0
+
+
+#: Width of the column strips the point sets are bucketed in (px).
+STRIP_PX = 64
+
+def _strip_order(x, y):
+    """Order by (64-px column strip, row, column) and the strip pointers."""
+    x0 = int(x.min()) if len(x) else 0
+    y0 = int(y.min()) if len(y) else 0
+    strip = (x - x0) // STRIP_PX
+    wx = int(x.max()) - x0 + 1 if len(x) else 1
+    hy = int(y.max()) - y0 + 1 if len(y) else 1
+    order = np.argsort((strip * hy + (y - y0)) * wx + (x - x0))  # one key: ~3x faster than lexsort
+    st = strip[order]
+    ns = int(st[-1]) + 1 if len(x) else 1
+    return order, np.searchsorted(st, np.arange(ns + 1)), ns, x0
+
+
+@dataclass(frozen=True)
+class _PointSets:
+    """Point sets (the samples; sample blocks of the coarse levels) bucketed for scoring.
+
+    Set ``j``'s points are sorted by (64-px column strip, row, column); its strip ``t`` holds
+    ``PX[SP[sp0[j] + t] : SP[sp0[j] + t + 1]]``. ``PW`` are the points' weights (samples per
+    block), ``PWC`` their exclusive prefix sums, ``PP`` their orientation planes. A score then
+    visits only the strips and the row ranges (binary search) that can land on the padded tile
+    and counts the rest as capped up front, so its cost follows the samples in view, not the
+    model's size, and the early exit starts with everything out of view already counted.
+    """
+
+    PX: np.ndarray
+    PY: np.ndarray
+    PP: np.ndarray
+    PW: np.ndarray
+    PWC: np.ndarray
+    SP: np.ndarray
+    sp0: np.ndarray
+    nstrips: np.ndarray
+    xmin: np.ndarray
+
+    @staticmethod
+    def build(sets) -> "_PointSets":
+        """From ``[(x, y, plane, w), ...]``."""
+        PX, PY, PP, PW, SP, sp0, nst, xmin = [], [], [], [], [], [], [], []
+        base, spbase = 0, 0
+        for x, y, p, w in sets:
+            x, y, p, w = (np.asarray(a, np.int64) for a in (x, y, p, w))
+            order, ptr, ns, x0 = _strip_order(x, y)
+            PX.append(x[order])
+            PY.append(y[order])
+            PP.append(p[order])
+            PW.append(w[order])
+            SP.append(base + ptr)
+            sp0.append(spbase)
+            nst.append(ns)
+            xmin.append(x0)
+            base += len(x)
+            spbase += ns + 1
+        PW_ = np.concatenate(PW)
+        return _PointSets(np.concatenate(PX).astype(np.int32), np.concatenate(PY).astype(np.int32),
+                          np.concatenate(PP).astype(np.int32), PW_.astype(np.int32),
+                          np.concatenate([[0], np.cumsum(PW_)]).astype(np.int64),
+                          np.concatenate(SP).astype(np.int64), np.asarray(sp0, np.int64),
+                          np.asarray(nst, np.int64), np.asarray(xmin, np.int64))
+
+    def flat(self, width: int) -> np.ndarray:
+        """Flat index of each point in a frame of ``width`` columns (int64)."""
+        return self.PY.astype(np.int64) * width + self.PX
+
+
+@numba.njit(cache=True, nogil=True)
+def _ranges(PY, SP, sp0, nstrips, xmin, xa, xb, ya, yb, lo, hi):
+    """Index ranges of the points with x in [xa, xb) (strip granularity) and y in [ya, yb)."""
+    s0 = (xa - xmin) // STRIP_PX
+    s1 = (xb - 1 - xmin) // STRIP_PX
+    if s0 < 0:
+        s0 = 0
+    if s1 > nstrips - 1:
+        s1 = nstrips - 1
+    m = 0
+    for st in range(s0, s1 + 1):
+        a = SP[sp0 + st]
+        b = SP[sp0 + st + 1]
+        if a == b:
+            continue
+        i0 = a + np.searchsorted(PY[a:b], ya)
+        i1 = a + np.searchsorted(PY[a:b], yb)
+        if i1 > i0:
+            lo[m] = i0
+            hi[m] = i1
+            m += 1
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def _exact_one(D, PX, PY, PP, SP, nstrips, xmin, n, cu, cv, pad, cap2, k, t2, hist, lo, hi):
+    """Exact (h2, T) at offset (cu, cv) from the samples (set 0); (-1, 0) when h2 > t2.
+
+    ``h2`` is the k-th smallest capped squared distance of the shifted samples (each looked up in
+    its orientation plane), ``T`` the sum of the k smallest. The score stops as soon as more than
+    ``n - k`` samples are known to exceed ``t2``.
+    """
+    hp = D.shape[1]
+    wp = D.shape[2]
+    ox = cu + pad
+    oy = cv + pad
+    m = _ranges(PY, SP, 0, nstrips, xmin, -ox, wp - ox, -oy, hp - oy, lo, hi)
+    inview = 0
+    for j in range(m):
+        inview += hi[j] - lo[j]
+    allow = n - k
+    for b in range(t2 + 1):
+        hist[b] = 0
+    bad = 0
+    if cap2 > t2:
+        bad = n - inview
+        if bad > allow:
+            return -1, 0
+    else:
+        hist[cap2] += n - inview
+    for j in range(m):
+        for i in range(lo[j], hi[j]):
+            x = PX[i] + ox
+            if x < 0 or x >= wp:
+                val = cap2
+            else:
+                val = np.int64(D[PP[i], PY[i] + oy, x])
+            if val > t2:
+                bad += 1
+                if bad > allow:
+                    return -1, 0
+            else:
+                hist[val] += 1
+    return _kth(hist, t2, k)
+
+
+@numba.njit(cache=True, nogil=True)
+def _exact_list(D, PX, PY, PP, SP, nstrips, xmin, n, us, vs, pad, cap2, k):
     hist = np.zeros(cap2 + 1, np.int64)
     lo = np.empty(SP.shape[0], np.int64)
     hi = np.empty(SP.shape[0], np.int64)
     h2 = np.empty(us.shape[0], np.int64)
     tt = np.empty(us.shape[0], np.int64)
     for j in range(us.shape[0]):
-        a, b = _score_set(E, 0, 1, PX, PY, PW, PWC, SP, 0, SP.shape[0] - 1, xmin, n, us[j],
-                          vs[j], pad, cap2, k, cap2, hist, lo, hi)
+        a, b = _exact_one(D, PX, PY, PP, SP, nstrips, xmin, n, us[j], vs[j], pad, cap2, k, cap2,
+                          hist, lo, hi)
         h2[j] = a
         tt[j] = b
     return h2, tt
@@ -683,8 +1286,9 @@ def score_offsets(df: DistanceField, samples: np.ndarray, offsets: np.ndarray, k
     Parameters
     ----------
     df : DistanceField
-    samples : (S, 2) int
-        Integer sample positions (projection frame).
+    samples : (S, 2) or (S, 3) int
+        Integer sample positions (projection frame), optionally with each sample's orientation
+        plane in the third column (plane 0 otherwise).
     offsets : (N, 2) int
         Offsets ``(u, v)``.
     k : int
@@ -697,30 +1301,30 @@ def score_offsets(df: DistanceField, samples: np.ndarray, offsets: np.ndarray, k
     T : (N,) int64
         Sum of the k smallest.
     """
-    s = np.ascontiguousarray(samples, np.int64).reshape(-1, 2)
+    s = _as_samples(samples, df.planes)
     o = np.ascontiguousarray(offsets, np.int64).reshape(-1, 2)
     if not 1 <= k <= len(s):
         raise ParameterError(f"k must be in 1..{len(s)}, got {k}")
-    ps = _PointSets.build([(s[:, 0], s[:, 1], np.ones(len(s), np.int64), 0, 1)])
-    return _score_list(df.d2.reshape((1,) + df.d2.shape), ps.PX, ps.PY, ps.PW, ps.PWC, ps.SP,
-                       int(ps.xmin[0]), len(s), o[:, 0].copy(), o[:, 1].copy(), df.pad,
-                       df.cap2, int(k))
+    ps = _PointSets.build([(s[:, 0], s[:, 1], s[:, 2], np.ones(len(s), np.int64))])
+    return _exact_list(df.d2, ps.PX, ps.PY, ps.PP, ps.SP, int(ps.nstrips[0]), int(ps.xmin[0]),
+                       len(s), o[:, 0].copy(), o[:, 1].copy(), df.pad, df.cap2, int(k))
 
 
 def _gather(df: DistanceField, samples: np.ndarray, offsets: np.ndarray) -> np.ndarray:
     """(N, S) capped squared distances at integer positions (numpy)."""
-    hp, wp = df.d2.shape
+    _, hp, wp = df.d2.shape
     x = samples[None, :, 0] + offsets[:, None, 0] + df.pad
     y = samples[None, :, 1] + offsets[:, None, 1] + df.pad
+    p = np.broadcast_to(samples[None, :, 2], x.shape)
     inb = (x >= 0) & (x < wp) & (y >= 0) & (y < hp)
     val = np.full(x.shape, df.cap2, np.int64)
-    val[inb] = df.d2[y[inb], x[inb]]
+    val[inb] = df.d2[p[inb], y[inb], x[inb]]
     return val
 
 
 def score_offsets_reference(df: DistanceField, samples: np.ndarray, offsets: np.ndarray, k: int):
     """Plain numpy twin of :func:`score_offsets` (np.partition per offset), for tests."""
-    samples = np.asarray(samples, np.int64)
+    samples = _as_samples(samples, df.planes)
     offsets = np.asarray(offsets, np.int64).reshape(-1, 2)
     h2 = np.empty(len(offsets), np.int64)
     tt = np.empty(len(offsets), np.int64)
@@ -751,17 +1355,19 @@ def _key_less(K, i, j):
 
 
 @numba.njit(cache=True, nogil=True)
-def _heap_push(K, size, h2, tt, v, u, negl):
+def _heap_push(K, size, h2, tt, v, u, negl, gen):
+    """Push ``(h2, T, v, u, -level)`` (the key, compared in that order) with payload ``gen``."""
     i = size
     K[i, 0] = h2
     K[i, 1] = tt
     K[i, 2] = v
     K[i, 3] = u
     K[i, 4] = negl
+    K[i, 5] = gen
     while i > 0:
         p = (i - 1) >> 1
         if _key_less(K, i, p):
-            for c in range(5):
+            for c in range(6):
                 K[i, c], K[p, c] = K[p, c], K[i, c]
             i = p
         else:
@@ -771,11 +1377,11 @@ def _heap_push(K, size, h2, tt, v, u, negl):
 
 @numba.njit(cache=True, nogil=True)
 def _heap_pop(K, size, out):
-    for c in range(5):
+    for c in range(6):
         out[c] = K[0, c]
     size -= 1
     if size > 0:
-        for c in range(5):
+        for c in range(6):
             K[0, c] = K[size, c]
         i = 0
         while True:
@@ -786,7 +1392,7 @@ def _heap_pop(K, size, out):
             if a + 1 < size and _key_less(K, a + 1, a):
                 m = a + 1
             if _key_less(K, m, i):
-                for c in range(5):
+                for c in range(6):
                     K[i, c], K[m, c] = K[m, c], K[i, c]
                 i = m
             else:
@@ -795,177 +1401,168 @@ def _heap_pop(K, size, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _kth(hist, t2, k):
-    """(k-th smallest value, sum of the k smallest) from a histogram of values <= t2."""
-    c = 0
+def _finish(hist, LB, cbad, k):
+    """(k-th smallest lower bound, sum of the k smallest) from the class histogram."""
+    cnt = 0
     tot = 0
-    for b in range(t2 + 1):
-        cnt = hist[b]
-        if c + cnt >= k:
-            tot += (k - c) * b
-            return b, tot
-        c += cnt
-        tot += cnt * b
+    for c in range(cbad):
+        h = hist[c]
+        if cnt + h >= k:
+            tot += (k - cnt) * LB[c]
+            return LB[c], tot
+        cnt += h
+        tot += h * LB[c]
     return -1, 0
 
 
-#: Width of the column strips the point sets are bucketed in (px).
-STRIP_PX = 64
-
-
-@dataclass(frozen=True)
-class _PointSets:
-    """Point sets (samples, or sample blocks per level) bucketed for range-restricted scoring.
-
-    Set ``j``'s points are sorted by (64-px column strip, row, column); its strip ``t`` holds
-    ``PX[SP[sp0[j] + t] : SP[sp0[j] + t + 1]]``. ``PW`` are the points' weights (samples per
-    block), ``PWC`` their exclusive prefix sums. A score then visits only the strips and the row
-    ranges (binary search) that can land on the padded tile and counts the rest as capped up
-    front, so its cost follows the samples in view, not the model's size, and the early exit
-    starts with everything out of view already counted.
-    """
-
-    PX: np.ndarray
-    PY: np.ndarray
-    PW: np.ndarray
-    PWC: np.ndarray
-    SP: np.ndarray
-    sp0: np.ndarray
-    nstrips: np.ndarray
-    xmin: np.ndarray
-    look: np.ndarray
-    side: np.ndarray
-
-    @staticmethod
-    def build(sets) -> "_PointSets":
-        """From ``[(x, y, w, look, side), ...]``; ``x = None`` reuses set 0's points."""
-        PX, PY, PW, SP, sp0, nst, xmin, look, side = [], [], [], [], [], [], [], [], []
-        base, spbase = 0, 0
-        for x, y, w, lk, sd in sets:
-            if x is None:  # the same points as set 0, another box
-                sp0.append(sp0[0])
-                nst.append(nst[0])
-                xmin.append(xmin[0])
-                look.append(lk)
-                side.append(sd)
-                continue
-            x, y, w = (np.asarray(a, np.int64) for a in (x, y, w))
-            x0 = int(x.min()) if len(x) else 0
-            y0 = int(y.min()) if len(y) else 0
-            strip = (x - x0) // STRIP_PX
-            wx = int(x.max() - x0 + 1) if len(x) else 1
-            hy = int(y.max() - y0 + 1) if len(y) else 1
-            order = np.argsort((strip * hy + (y - y0)) * wx + (x - x0), kind="stable")
-            x, y, w, strip = x[order], y[order], w[order], strip[order]
-            ns = int(strip[-1]) + 1 if len(x) else 1
-            ptr = base + np.searchsorted(strip, np.arange(ns + 1))
-            PX.append(x)
-            PY.append(y)
-            PW.append(w)
-            SP.append(ptr)
-            sp0.append(spbase)
-            nst.append(ns)
-            xmin.append(x0)
-            look.append(lk)
-            side.append(sd)
-            base += len(x)
-            spbase += ns + 1
-        PW_ = np.concatenate(PW)
-        return _PointSets(np.concatenate(PX).astype(np.int32), np.concatenate(PY).astype(np.int32),
-                          PW_.astype(np.int32),
-                          np.concatenate([[0], np.cumsum(PW_)]).astype(np.int64),
-                          np.concatenate(SP).astype(np.int64), np.asarray(sp0, np.int64),
-                          np.asarray(nst, np.int64), np.asarray(xmin, np.int64),
-                          np.asarray(look, np.int64), np.asarray(side, np.int64))
-
-
 @numba.njit(cache=True, nogil=True)
-def _ranges(PY, SP, sp0, nstrips, xmin, xa, xb, ya, yb, lo, hi):
-    """Index ranges of the points with x in [xa, xb) (strip granularity) and y in [ya, yb)."""
-    s0 = (xa - xmin) // STRIP_PX
-    s1 = (xb - 1 - xmin) // STRIP_PX
-    if s0 < 0:
-        s0 = 0
-    if s1 > nstrips - 1:
-        s1 = nstrips - 1
-    m = 0
-    for st in range(s0, s1 + 1):
-        a = SP[sp0 + st]
-        b = SP[sp0 + st + 1]
-        if a == b:
-            continue
-        i0 = a + np.searchsorted(PY[a:b], ya)
-        i1 = a + np.searchsorted(PY[a:b], yb)
-        if i1 > i0:
-            lo[m] = i0
-            hi[m] = i1
-            m += 1
-    return m
+def _bound(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, pad, my, mx, wc, hp,
+           wp, side, k, LB, cbad, cls_out, lo, hi):
+    """(h2, T) lower bound of the cell with corner (cu, cv) from one point set; (-1, 0) if pruned.
 
+    Each point (weight ``w``) reads its code in ``Cl`` (the flat codes of box side ``side``) at
+    ``point + (cu, cv)``; ``PIP = 16 * flat index + bit offset of its plane's field``. Its class
+    (0: box-min <= taus[0], 1: <= taus[1], 2: above) lower-bounds, by ``LB[class]``, the squared
+    distance of every sample the point stands for at every offset of the cell. The bound is the
+    k-th smallest of those (``T``: the sum of the k smallest); the score stops as soon as more
+    than ``n - k`` samples are in a class ``>= cbad`` (bound above the current threshold).
 
-@numba.njit(cache=True, nogil=True)
-def _score_set(E, lk, side, PX, PY, PW, PWC, SP, sp0, nstrips, xmin, n, cu, cv, pad, cap2, k,
-               t2, hist, lo, hi):
-    """(h2, T) bound of the cell with corner (cu, cv) from one point set; (-1, 0) if h2 > t2.
-
-    Each point (weight ``w``) is looked up at ``point + (cu, cv)`` in ``E[lk]``, the box-min of
-    side ``side`` (for level 0: the exact capped squared distance). ``h2`` is the k-th smallest
-    value, ``T`` the sum of the k smallest. The score stops as soon as more than ``n - k``
-    samples are known to exceed ``t2``.
+    The inner loop is where the search spends its time, so it is lean: the code frame's margins
+    make every lookup of a visited strip valid (outside the tile the code is that of the cap:
+    no bounds check), and the two thermometer bits are counted in the two 32-bit halves of one
+    register (no histogram in memory, no branch on the data-dependent badness).
     """
-    hp = E.shape[1]
-    wp = E.shape[2]
     ox = cu + pad
     oy = cv + pad
-    # A box at p = point + offset touches the array iff -side < p < size.
+    # A box at q = point + offset touches the array iff -side < q < size.
     m = _ranges(PY, SP, sp0, nstrips, xmin, 1 - side - ox, wp - ox, 1 - side - oy, hp - oy,
                 lo, hi)
     inview = 0
     for j in range(m):
         inview += PWC[hi[j]] - PWC[lo[j]]
+    nout = n - inview
     allow = n - k
-    for b in range(t2 + 1):
-        hist[b] = 0
-    bad = 0
-    if cap2 > t2:
-        bad = n - inview
-        if bad > allow:
+    if cls_out >= cbad:
+        allow -= nout
+        if allow < 0:
             return -1, 0
-    else:
-        hist[cap2] += n - inview
+    lane = np.int64(32 * (cbad - 1))  # the half counting "above the bad threshold"
+    low = np.int64(0xFFFFFFFF)
+    base = (oy + my) * wc + (ox + mx)
+    acc = np.int64(0)
     for j in range(m):
         for i in range(lo[j], hi[j]):
-            x = PX[i] + ox
-            if x <= -side or x >= wp:
-                val = cap2
-            else:
-                y = PY[i] + oy
-                # A box straddling the top/left border: the box-min at the clamped corner covers
-                # a superset of the box's in-array part, so it is still a lower bound.
-                if x < 0:
-                    x = 0
-                if y < 0:
-                    y = 0
-                val = np.int64(E[lk, y, x])
-            w = PW[i]
-            if val > t2:
-                bad += w
-                if bad > allow:
-                    return -1, 0
-            else:
-                hist[val] += w
-    return _kth(hist, t2, k)
+            v = PIP[i]
+            # unsigned index: numba then skips its negative-index check
+            code = np.int64(Cl[np.uint64((v >> 4) + base)])
+            bits = (code >> (v & 15)) & 3
+            inc = (bits & 1) | ((bits >> 1) << 32)
+            acc += PW[i] * inc if weighted else inc
+            if ((acc >> lane) & low) > allow:
+                return -1, 0
+    # acc & low: box-min > taus[0] (in view); acc >> 32: > taus[1]
+    return _class_bound(acc & low, acc >> 32, inview, nout, cls_out, k, LB, cbad)
 
 
 @numba.njit(cache=True, nogil=True)
-def _score_leaves4(E, PX, PY, SP, nstrips, xmin, n, cu, cv, pad, cap2, k, t2, hist4, valid,
-                   out, lo, hi):
-    """Exact (h2, T) of the 2 x 2 offsets (cu + q % 2, cv + q // 2) in one pass (level-0 set).
+def _class_bound(above0, above1, inview, nout, cls_out, k, LB, cbad):
+    """(k-th smallest class bound, sum of the k smallest) from the thermometer counts."""
+    h0 = inview - above0
+    h1 = above0 - above1
+    h2 = above1
+    if cls_out == 0:
+        h0 += nout
+    elif cls_out == 1:
+        h1 += nout
+    else:
+        h2 += nout
+    if h0 >= k:
+        return LB[0], k * LB[0]
+    if cbad >= 2 and h0 + h1 >= k:
+        return LB[1], h0 * LB[0] + (k - h0) * LB[1]
+    if cbad >= 3 and h0 + h1 + h2 >= k:
+        return LB[2], h0 * LB[0] + h1 * LB[1] + (k - h0 - h1) * LB[2]
+    return -1, 0
 
-    ``valid[q]`` False skips an offset; ``out[q] = (h2, T)`` or ``(-1, 0)`` when h2 > t2.
+
+@numba.njit(cache=True, nogil=True)
+def _bound4(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, h, pad, my, mx,
+            wc, hp, wp, side, k, LB, cbad, cls_out, valid, out, lo, hi):
+    """:func:`_bound` of the four cells with corners (cu, cv) + h (q % 2, q // 2), in one pass.
+
+    The four codes of a point are close in memory (the same or neighbouring cache lines for
+    small ``h``): one pass costs well under four. It ends when all four are pruned (each is
+    counted exactly as on its own). ``out[q] = (h2, T)`` or ``(-1, 0)``.
     """
-    hp = E.shape[1]
-    wp = E.shape[2]
+    ox = cu + pad
+    oy = cv + pad
+    # the union of the four cells' ranges; a point out of one cell's range but in the union
+    # reads the cap's code from the frame's margin, as it should
+    m = _ranges(PY, SP, sp0, nstrips, xmin, 1 - side - ox - h, wp - ox, 1 - side - oy - h,
+                hp - oy, lo, hi)
+    inview = 0
+    for j in range(m):
+        inview += PWC[hi[j]] - PWC[lo[j]]
+    nout = n - inview
+    allow = n - k
+    if cls_out >= cbad:
+        allow -= nout
+    for q in range(4):
+        out[q, 0] = -1
+        out[q, 1] = 0
+    if allow < 0:
+        return
+    lane = np.int64(32 * (cbad - 1))
+    low = np.int64(0xFFFFFFFF)
+    dead = np.int64(allow + 1) << lane  # preset for an invalid cell: counted bad from the start
+    a0 = np.int64(0) if valid[0] else dead
+    a1 = np.int64(0) if valid[1] else dead
+    a2 = np.int64(0) if valid[2] else dead
+    a3 = np.int64(0) if valid[3] else dead
+    base = (oy + my) * wc + (ox + mx)
+    d1 = np.uint64(h)
+    d2 = np.uint64(h * wc)
+    d3 = np.uint64(h * wc + h)
+    for j in range(m):
+        for i in range(lo[j], hi[j]):
+            v = PIP[i]
+            idx = np.uint64((v >> 4) + base)
+            sh = v & 15
+            c0 = (np.int64(Cl[idx]) >> sh) & 3
+            c1 = (np.int64(Cl[idx + d1]) >> sh) & 3
+            c2 = (np.int64(Cl[idx + d2]) >> sh) & 3
+            c3 = (np.int64(Cl[idx + d3]) >> sh) & 3
+            w = PW[i] if weighted else 1
+            a0 += w * ((c0 & 1) | ((c0 >> 1) << 32))
+            a1 += w * ((c1 & 1) | ((c1 >> 1) << 32))
+            a2 += w * ((c2 & 1) | ((c2 >> 1) << 32))
+            a3 += w * ((c3 & 1) | ((c3 >> 1) << 32))
+            if min(min((a0 >> lane) & low, (a1 >> lane) & low),
+                   min((a2 >> lane) & low, (a3 >> lane) & low)) > allow:
+                return
+    for q in range(4):
+        if not valid[q]:
+            continue
+        a = a0 if q == 0 else (a1 if q == 1 else (a2 if q == 2 else a3))
+        if ((a >> lane) & low) > allow:
+            continue
+        r0, r1 = _class_bound(a & low, a >> 32, inview, nout, cls_out, k, LB, cbad)
+        out[q, 0] = r0
+        out[q, 1] = r1
+
+
+@numba.njit(cache=True, nogil=True)
+def _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips, xmin, n, cu, cv, pad, my, mx, cap2, k,
+             cbad, cls_out, t2, hist4, valid, out, lo, hi):
+    """Exact (h2, T) of the 2 x 2 offsets (cu + q % 2, cv + q // 2) (the samples, set 0).
+
+    A first pass over the level-0 codes ``C0`` (flat, one code per pixel for all planes:
+    cache-friendly, no bounds checks) drops the offsets whose lower bound already exceeds
+    ``t2``; a second pass reads the exact distances of the survivors. ``valid[q]`` False skips
+    an offset; ``out[q] = (h2, T)`` or ``(-1, 0)`` when h2 > t2.
+    """
+    hp = D.shape[1]
+    wp = D.shape[2]
     ox = cu + pad
     oy = cv + pad
     m = _ranges(PY, SP, 0, nstrips, xmin, -1 - ox, wp - ox, -1 - oy, hp - oy, lo, hi)
@@ -977,9 +1574,47 @@ def _score_leaves4(E, PX, PY, SP, nstrips, xmin, n, cu, cv, pad, cap2, k, t2, hi
     live = valid.copy()
     bad = np.zeros(4, np.int64)
     alive = 0
+    dead = allow + n + 1  # a count that can never come back under allow
     for q in range(4):
         out[q, 0] = -1
         out[q, 1] = 0
+        if live[q] and cls_out >= cbad:
+            bad[q] = nout
+            if nout > allow:
+                live[q] = False
+        if live[q]:
+            alive += 1
+        else:
+            bad[q] = dead
+    if alive == 0:
+        return
+    base = (oy + my) * wc + (ox + mx)
+    jb = cbad - 1  # the thermometer bit of the bad threshold
+    b0 = bad[0]
+    b1 = bad[1]
+    b2 = bad[2]
+    b3 = bad[3]
+    uwc = np.uint64(wc)
+    for j in range(m):
+        for i in range(lo[j], hi[j]):
+            v = PIP[i]
+            idx = np.uint64((v >> 4) + base)
+            sh = (v & 15) + jb
+            b0 += (np.int64(C0[idx]) >> sh) & 1
+            b1 += (np.int64(C0[idx + 1]) >> sh) & 1
+            b2 += (np.int64(C0[idx + uwc]) >> sh) & 1
+            b3 += (np.int64(C0[idx + uwc + 1]) >> sh) & 1
+            if min(min(b0, b1), min(b2, b3)) > allow:
+                return
+    bad[0] = b0
+    bad[1] = b1
+    bad[2] = b2
+    bad[3] = b3
+    alive = 0
+    for q in range(4):
+        if live[q] and bad[q] > allow:
+            live[q] = False
+        bad[q] = 0
         for b in range(t2 + 1):
             hist4[q, b] = 0
         if live[q]:
@@ -993,22 +1628,24 @@ def _score_leaves4(E, PX, PY, SP, nstrips, xmin, n, cu, cv, pad, cap2, k, t2, hi
             alive += 1
     if alive == 0:
         return
+    # pass 2: exact values of the survivors
     vals = np.empty(4, np.int64)
     for j in range(m):
         for i in range(lo[j], hi[j]):
             x = PX[i] + ox
             y = PY[i] + oy
+            p = PP[i]
             if x >= 0 and y >= 0 and x + 1 < wp and y + 1 < hp:
-                vals[0] = E[0, y, x]
-                vals[1] = E[0, y, x + 1]
-                vals[2] = E[0, y + 1, x]
-                vals[3] = E[0, y + 1, x + 1]
+                vals[0] = D[p, y, x]
+                vals[1] = D[p, y, x + 1]
+                vals[2] = D[p, y + 1, x]
+                vals[3] = D[p, y + 1, x + 1]
             else:
                 for q in range(4):
                     xx = x + (q & 1)
                     yy = y + (q >> 1)
                     if xx >= 0 and yy >= 0 and xx < wp and yy < hp:
-                        vals[q] = E[0, yy, xx]
+                        vals[q] = D[p, yy, xx]
                     else:
                         vals[q] = cap2
             for q in range(4):
@@ -1031,93 +1668,167 @@ def _score_leaves4(E, PX, PY, SP, nstrips, xmin, n, cu, cv, pad, cap2, k, t2, hi
 
 
 @numba.njit(cache=True, nogil=True)
-def _bnb_kernel(E, levels, PX, PY, PW, PWC, SP, sp0, nstrips, xmin, look, side, n, pad, cap2, k,
-                umin, vmin, nu, nv, use_disc, gu, gv, r2, seeds_u, seeds_v, margin, rho2,
-                max_cands, max_evals):
-    hist = np.zeros(cap2 + 1, np.int64)
+def _cell_ok(cu, cv, half, u_end, v_end, use_disc, gu, gv, r2):
+    """Does the cell (corner cu, cv; side half) hold an offset of the window?"""
+    if cu >= u_end or cv >= v_end:
+        return False
+    if use_disc:
+        cu1 = min(cu + half, u_end) - 1
+        cv1 = min(cv + half, v_end) - 1
+        dx = max(cu - gu, 0.0, gu - cu1)
+        dy = max(cv - gv, 0.0, gv - cv1)
+        if dx * dx + dy * dy > r2:
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _cbad(LB, t2):
+    """The first class whose lower bound exceeds t2 (LB is increasing)."""
+    for c in range(LB.shape[0]):
+        if LB[c] > t2:
+            return c
+    return LB.shape[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _level_bound(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips, xmin, n, cu, cv,
+                 pad, my, mx, hp, wp, k, LB, cbad, cls_out, lo, hi):
+    """Bound of a cell of level ``lev`` (its point set ``GSET[lev]``, codes ``C[LK[lev]]``)."""
+    g = GSET[lev]
+    return _bound(C[LK[lev]].ravel(), PIP, PW, PWC, PY, SP, sp0[g], nstrips[g], xmin[g], g > 0,
+                  n, cu, cv, pad, my, mx, wc, hp, wp, SIDE[lev], k, LB, cbad, cls_out, lo, hi)
+
+
+@numba.njit(cache=True, nogil=True)
+def _defer(DEF, ndef, lev, u, v):
+    """Append the cell (lev, u, v) to the deferred cells (growing the array)."""
+    if ndef >= DEF.shape[0]:
+        D2 = np.empty((DEF.shape[0] * 2, 3), np.int64)
+        D2[:ndef] = DEF[:ndef]
+        DEF = D2
+    DEF[ndef, 0] = lev
+    DEF[ndef, 1] = u
+    DEF[ndef, 2] = v
+    return DEF, ndef + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _level_bound4(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips, xmin, n, cu, cv,
+                  h, pad, my, mx, hp, wp, k, LB, cbad, cls_out, valid, out, lo, hi):
+    """:func:`_bound4` of four cells of level ``lev``."""
+    g = GSET[lev]
+    _bound4(C[LK[lev]].ravel(), PIP, PW, PWC, PY, SP, sp0[g], nstrips[g], xmin[g], g > 0, n, cu,
+            cv, h, pad, my, mx, wc, hp, wp, SIDE[lev], k, LB, cbad, cls_out, valid, out, lo, hi)
+
+
+@numba.njit(cache=True, nogil=True)
+def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, SP, sp0, nstrips,
+             xmin, n, pad, my, mx, cap2, k, LB, cls_out, gen, grade_limit, assume,
+             umin, vmin, nu, nv, use_disc, gu, gv, r2, margin, rho2, K, size, cands, nc, inc, t2,
+             evals, max_evals, per_level, DEF, ndef):
+    """One stretch of the best-first branch and bound with one set of codes (state carried).
+
+    Cells are keyed ``(h2, T, v, u, -level)``: inner cells by their class lower bounds, leaves by
+    their exact score, so the first leaf popped is the optimum and the following ones outside
+    the basins found are the runner-up basins, in the objective's total order.
+
+    Before the optimum is found, the search works under the assumption ``h2* <= assume`` (so it
+    may prune at the margin above ``assume``): cells pruned then are deferred (``DEF[:ndef]``,
+    rows ``(level, u, v)``), and as soon as the smallest key left exceeds ``assume`` it returns
+    for a larger assumption (status 4); the next stretch first re-bounds the deferred cells. After the optimum it returns for
+    new codes (status 3) once, and then whenever the cell on top is graded no finer than
+    ``grade_limit`` (every key left is at least that). A cell bounded with older codes (``gen``
+    payload below the current one) is re-bounded with the current ones when it comes on top,
+    and pushed back if the bound rose.
+
+    Returns ``(K, size, nc, t2, evals, status, top_h2, DEF, ndef)``; status 0 = finished,
+    2 = work bound reached (inexact), 3 = new codes wanted, 4 = larger assumption wanted
+    (``top_h2`` = the smallest key left).
+    """
+    nb1 = LB.shape[0]
+    cbad = _cbad(LB, t2)
+    hist = np.zeros(max(nb1, cap2 + 1), np.int64)
     hist4 = np.zeros((4, cap2 + 1), np.int64)
     lo = np.empty(SP.shape[0], np.int64)
     hi = np.empty(SP.shape[0], np.int64)
-    per_level = np.zeros(levels + 1, np.int64)
+    hp = D.shape[1]
+    wp = D.shape[2]
+    wc = C.shape[2]
+    C0 = C[0].ravel()
     valid = np.zeros(4, np.bool_)
     out4 = np.zeros((4, 2), np.int64)
-    # Cells above the top scored level are not scored: their bound is ~0 anyway (a box much
-    # wider than the cap contains an edge for nearly every sample), so they inherit the parent's
-    # (valid) bound and are split straight away.
-    top_eval = look.shape[0] - 1
     u_end = umin + nu
     v_end = vmin + nv
-    evals = 0
-    # Incumbent from the seeds (exact scores): it fixes the pruning threshold from the start.
-    inc = cap2
-    inc_t = np.int64(1) << 62
-    inc_u = seeds_u[0]
-    inc_v = seeds_v[0]
-    for j in range(seeds_u.shape[0]):
-        a, b = _score_set(E, 0, 1, PX, PY, PW, PWC, SP, sp0[0], nstrips[0], xmin[0], n,
-                          seeds_u[j], seeds_v[j], pad, cap2, k, cap2, hist, lo, hi)
-        evals += 1
-        if a < inc or (a == inc and b < inc_t):
-            inc, inc_t, inc_u, inc_v = a, b, seeds_u[j], seeds_v[j]
-    # Greedy dive: from the root, always into the child with the best bound, down to a leaf.
-    # Its exact score is a good incumbent early, so the early exits of the best-first search below
-    # fire from its first cells instead of only once it has descended on its own.
-    du_, dv_ = umin, vmin
-    dl = levels
-    while dl > 0 and evals + 4 <= max_evals:
-        half = (1 << dl) >> 1
-        best_a = np.int64(-1)
-        best_b = np.int64(0)
-        bu, bv = du_, dv_
-        for q in range(4):
-            cu = du_ + (q & 1) * half
-            cv = dv_ + (q >> 1) * half
-            if cu >= u_end or cv >= v_end:
-                continue
-            if use_disc:
-                cu1 = min(cu + half, u_end) - 1
-                cv1 = min(cv + half, v_end) - 1
-                dx = max(cu - gu, 0.0, gu - cu1)
-                dy = max(cv - gv, 0.0, gv - cv1)
-                if dx * dx + dy * dy > r2:
-                    continue
-            if dl - 1 > top_eval:
+    max_cands = cands.shape[0]
+    top = np.empty(6, np.int64)
+
+    if size == 0 and nc == 0 and ndef == 0:
+        if levels > top_eval:
+            a, b = 0, 0
+        else:
+            a, b = _level_bound(levels, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips,
+                                xmin, n, umin, vmin, pad, my, mx, hp, wp, k, LB, cbad, cls_out,
+                                lo, hi)
+            evals += 1
+        if a >= 0:
+            size = _heap_push(K, size, a, b, vmin, umin, -levels, gen)
+        else:
+            DEF[0, 0] = levels
+            DEF[0, 1] = umin
+            DEF[0, 2] = vmin
+            ndef = 1
+    defer = nc == 0 and assume <= cap2  # prunes are provisional
+    if nc == 0 and ndef > 0:
+        # Re-bound the cells deferred under the previous assumption; keep the still pruned.
+        keep = 0
+        for d in range(ndef):
+            lev = DEF[d, 0]
+            u = DEF[d, 1]
+            v = DEF[d, 2]
+            if size + 4 > K.shape[0]:
+                K2 = np.empty((K.shape[0] * 2, 6), np.int64)
+                K2[:size] = K[:size]
+                K = K2
+            if lev == 0:
+                valid[0] = True
+                valid[1] = False
+                valid[2] = False
+                valid[3] = False
+                _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips[0], xmin[0], n, u, v, pad, my,
+                         mx, cap2, k, cbad, cls_out, t2, hist4, valid, out4, lo, hi)
+                a = out4[0, 0]
+                b = out4[0, 1]
+                if a >= 0 and (a < inc[0] or (a == inc[0] and b < inc[1])):
+                    inc[0] = a
+                    inc[1] = b
+                    inc[2] = u
+                    inc[3] = v
+            elif lev > top_eval:
                 a, b = 0, 0
             else:
-                a, b = _score_set(E, look[dl - 1], side[dl - 1], PX, PY, PW, PWC, SP, sp0[dl - 1],
-                                  nstrips[dl - 1], xmin[dl - 1], n, cu, cv, pad, cap2, k, cap2,
-                                  hist, lo, hi)
-                evals += 1
-            if best_a < 0 or a < best_a or (a == best_a and b < best_b):
-                best_a, best_b, bu, bv = a, b, cu, cv
-        if best_a < 0:
-            break
-        du_, dv_ = bu, bv
-        dl -= 1
-        if dl == 0 and (best_a < inc or (best_a == inc and best_b < inc_t)):
-            inc, inc_t, inc_u, inc_v = best_a, best_b, bu, bv
-    t2 = _thr2_nb(inc, margin, cap2)
-
-    cap = 1024
-    K = np.empty((cap, 5), np.int64)
-    size = 0
-    if levels > top_eval:
-        a, b = 0, 0
-    else:
-        a, b = _score_set(E, look[levels], side[levels], PX, PY, PW, PWC, SP, sp0[levels],
-                          nstrips[levels], xmin[levels], n, umin, vmin, pad, cap2, k, t2, hist,
-                          lo, hi)
-        evals += 1
-    if a >= 0:
-        size = _heap_push(K, size, a, b, vmin, umin, -levels)
-    cands = np.zeros((max_cands, 4), np.int64)
-    nc = 0
-    exact = True
-    top = np.empty(5, np.int64)
+                a, b = _level_bound(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0,
+                                    nstrips, xmin, n, u, v, pad, my, mx, hp, wp, k, LB, cbad,
+                                    cls_out, lo, hi)
+            evals += 1
+            per_level[lev] += 1
+            if a >= 0:
+                size = _heap_push(K, size, a, b, v, u, -lev, gen)
+            else:
+                DEF[keep, 0] = lev
+                DEF[keep, 1] = u
+                DEF[keep, 2] = v
+                keep += 1
+        ndef = keep
+    status = 0
     while size > 0:
         size = _heap_pop(K, size, top)
         h2 = top[0]
+        if nc == 0 and h2 > assume:
+            size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
+            return K, size, nc, t2, evals, 4, h2, DEF, ndef
         if h2 > t2:
+            size = 0  # the heap is ordered: nothing left can be within the threshold
             break
         v = top[2]
         u = top[3]
@@ -1137,10 +1848,12 @@ def _bnb_kernel(E, levels, PX, PY, PW, PWC, SP, sp0, nstrips, xmin, look, side, 
             cands[nc, 2] = h2
             cands[nc, 3] = top[1]
             nc += 1
-            if nc == 1:
-                t2 = _thr2_nb(h2, margin, cap2)
             if nc >= max_cands:
                 break
+            if nc == 1:
+                t2 = _thr2_nb(h2, margin, cap2)
+                cbad = _cbad(LB, t2)
+                return K, size, nc, t2, evals, 3, h2, DEF, 0
             continue
         cside = 1 << lev
         u1 = min(u + cside, u_end) - 1
@@ -1154,105 +1867,133 @@ def _bnb_kernel(E, levels, PX, PY, PW, PWC, SP, sp0, nstrips, xmin, look, side, 
                 break
         if inside_basin:
             continue
-        if size + 4 > cap:
-            K2 = np.empty((cap * 2, 5), np.int64)
+        if size + 4 > K.shape[0]:
+            K2 = np.empty((K.shape[0] * 2, 6), np.int64)
             K2[:size] = K[:size]
             K = K2
-            cap *= 2
+        if top[5] < gen and lev <= top_eval:
+            # Bounded with older codes: re-bound with the current ones (finer where it matters).
+            if evals + 1 > max_evals:
+                size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
+                status = 2
+                break
+            a, b = _level_bound(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips,
+                                xmin, n, u, v, pad, my, mx, hp, wp, k, LB, cbad, cls_out, lo,
+                                hi)
+            evals += 1
+            per_level[lev] += 1
+            if a < 0:
+                if defer:
+                    DEF, ndef = _defer(DEF, ndef, lev, u, v)
+                continue
+            if a > h2 or (a == h2 and b > top[1]):
+                size = _heap_push(K, size, a, b, v, u, -lev, gen)
+                continue
+        elif nc > 0 and h2 >= grade_limit and lev <= top_eval:
+            # Every key left is at least what the current codes can tell apart: new codes.
+            size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
+            return K, size, nc, t2, evals, 3, h2, DEF, ndef
         half = cside >> 1
         clev = lev - 1
         nvalid = 0
         for q in range(4):
-            cu = u + (q & 1) * half
-            cv = v + (q >> 1) * half
-            ok = cu < u_end and cv < v_end
-            if ok and use_disc:
-                cu1 = min(cu + half, u_end) - 1
-                cv1 = min(cv + half, v_end) - 1
-                dx = max(cu - gu, 0.0, gu - cu1)
-                dy = max(cv - gv, 0.0, gv - cv1)
-                ok = dx * dx + dy * dy <= r2
+            ok = _cell_ok(u + (q & 1) * half, v + (q >> 1) * half, half, u_end, v_end, use_disc,
+                          gu, gv, r2)
             valid[q] = ok
             if ok:
                 nvalid += 1
         if evals + nvalid > max_evals:
-            exact = False
+            status = 2
+            size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
             break
         if clev == 0:
-            _score_leaves4(E, PX, PY, SP, nstrips[0], xmin[0], n, u, v, pad, cap2, k, t2, hist4,
-                           valid, out4, lo, hi)
+            _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips[0], xmin[0], n, u, v, pad, my, mx,
+                     cap2, k, cbad, cls_out, t2, hist4, valid, out4, lo, hi)
             evals += nvalid
             per_level[0] += nvalid
             for q in range(4):
                 a = out4[q, 0]
-                if not valid[q] or a < 0:
+                if not valid[q]:
                     continue
-                b = out4[q, 1]
                 cu = u + (q & 1)
                 cv = v + (q >> 1)
-                if a < inc or (a == inc and b < inc_t):
-                    inc, inc_t, inc_u, inc_v = a, b, cu, cv
-                t2 = min(t2, _thr2_nb(a, margin, cap2))
+                if a < 0:
+                    if defer:
+                        DEF, ndef = _defer(DEF, ndef, 0, cu, cv)
+                    continue
+                b = out4[q, 1]
+                if a < inc[0] or (a == inc[0] and b < inc[1]):
+                    inc[0] = a
+                    inc[1] = b
+                    inc[2] = cu
+                    inc[3] = cv
+                nt = _thr2_nb(a, margin, cap2)
+                if nt < t2:
+                    t2 = nt
+                    cbad = _cbad(LB, t2)
                 if a <= t2:
-                    size = _heap_push(K, size, a, b, cv, cu, 0)
+                    size = _heap_push(K, size, a, b, cv, cu, 0, gen)
             continue
+        if clev > top_eval:
+            for q in range(4):
+                if valid[q]:
+                    size = _heap_push(K, size, h2, top[1], v + (q >> 1) * half,
+                                      u + (q & 1) * half, -clev, gen)
+            continue
+        _level_bound4(clev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips, xmin, n,
+                      u, v, half, pad, my, mx, hp, wp, k, LB, cbad, cls_out, valid, out4, lo, hi)
+        evals += nvalid
+        per_level[clev] += nvalid
         for q in range(4):
+            a = out4[q, 0]
             if not valid[q]:
                 continue
-            cu = u + (q & 1) * half
-            cv = v + (q >> 1) * half
-            if clev > top_eval:
-                size = _heap_push(K, size, h2, top[1], cv, cu, -clev)
-                continue
-            a, b = _score_set(E, look[clev], side[clev], PX, PY, PW, PWC, SP, sp0[clev],
-                              nstrips[clev], xmin[clev], n, cu, cv, pad, cap2, k, t2, hist, lo, hi)
-            evals += 1
-            per_level[clev] += 1
             if a >= 0:
-                size = _heap_push(K, size, a, b, cv, cu, -clev)
-    if nc == 0:
-        cands[0, 0] = inc_u
-        cands[0, 1] = inc_v
-        cands[0, 2] = inc
-        cands[0, 3] = inc_t
-        nc = 1
-    return cands[:nc].copy(), evals, exact, per_level
+                size = _heap_push(K, size, a, out4[q, 1], v + (q >> 1) * half,
+                                  u + (q & 1) * half, -clev, gen)
+            elif defer:
+                DEF, ndef = _defer(DEF, ndef, clev, u + (q & 1) * half, v + (q >> 1) * half)
+    if nc == 0 and defer and status == 0 and ndef > 0:
+        # Nothing within the threshold under the assumption: h2* is above it, the deferred
+        # cells are all that is left.
+        return K, 0, nc, t2, evals, 4, t2 + 1, DEF, ndef
+    return K, size, nc, t2, evals, status, 0, DEF, ndef
 
 
-def _level_boxes(levels: int, group_from: int) -> list[int]:
-    """Box side each cell level 0..levels is bounded with (see :func:`_level_sets`)."""
-    out = []
-    for lev in range(levels + 1):
-        bl = lev - 1 if lev >= max(2, group_from) else 0
-        out.append((1 << lev) + (1 << bl) - 1 if bl else 1 << lev)
-    return out
+def _level_plan(levels: int, group_from: int) -> list[tuple[int, int]]:
+    """Per cell level 0..levels: (box side, block shift) of its bound.
 
-
-def _level_sets(s: np.ndarray, levels: int, group_from: int, sizes: np.ndarray) -> _PointSets:
-    """The point set each cell level l = 0..levels is scored with.
-
-    Below level ``group_from`` every sample is looked up on its own in the box-min of side
-    ``2^l`` (the tightest bound). From ``group_from`` up, where the bound prunes little and a full
-    pass over the samples is the cost, samples are grouped in aligned blocks of side
-    ``2^(l-1)``, each looked up once (weighted by its count) in the box-min of side
-    ``2^l + 2^(l-1) - 1``: still a valid bound, at 2^(l-1) times fewer lookups.
+    Below ``group_from`` every sample is looked up on its own in the box-min of side ``2^l`` (the
+    tightest bound; block shift 0). From ``group_from`` up, where the bound prunes little and a
+    full pass over the samples is the cost, samples are grouped in aligned blocks of side
+    ``2^(l-1)`` (per orientation plane), each looked up once (weighted by its count) in the
+    box-min of side ``2^l + 2^(l-1) - 1``: still a valid bound, at up to 2^(l-1) times fewer
+    lookups.
     """
-    index = {int(sz): j for j, sz in enumerate(sizes)}
-    ones = np.ones(len(s), np.int64)
-    sets = [(s[:, 0], s[:, 1], ones, 0, 1)]
-    for lev, sz in enumerate(_level_boxes(levels, group_from)):
-        if lev == 0:
+    plan = []
+    for lev in range(levels + 1):
+        if lev >= max(2, group_from):
+            plan.append(((1 << lev) + (1 << (lev - 1)) - 1, lev - 1))
+        else:
+            plan.append((1 << lev, 0))
+    return plan
+
+
+def _level_sets(s: np.ndarray, plan) -> _PointSets:
+    """Set 0: the samples; then one weighted block set per grouped level of ``plan``."""
+    sets = [(s[:, 0], s[:, 1], s[:, 2], np.ones(len(s), np.int64))]
+    for _, bl in plan:
+        if not bl:
             continue
-        bl = lev - 1 if lev >= max(2, group_from) else 0
-        if bl == 0:
-            sets.append((None, None, None, index[sz], sz))  # the samples themselves (set 0)
-            continue
-        b = (s >> bl) << bl  # floor to the block corner (arithmetic shift: also for negatives)
+        b = (s[:, :2] >> bl) << bl  # floor to the block corner (arithmetic shift: negatives too)
         lo = b.min(axis=0)
         span = int((b[:, 0].max() - lo[0]) >> bl) + 1
-        key = ((b[:, 1] - lo[1]) >> bl) * span + ((b[:, 0] - lo[0]) >> bl)
+        rows = int((b[:, 1].max() - lo[1]) >> bl) + 1
+        key = ((s[:, 2] * rows + ((b[:, 1] - lo[1]) >> bl)) * span + ((b[:, 0] - lo[0]) >> bl))
         uk, cnt = np.unique(key, return_counts=True)
-        sets.append(((uk % span << bl) + lo[0], (uk // span << bl) + lo[1], cnt, index[sz], sz))
+        cell = uk % (rows * span)
+        sets.append((((cell % span) << bl) + lo[0], ((cell // span) << bl) + lo[1],
+                     uk // (rows * span), cnt))
     return _PointSets.build(sets)
 
 
@@ -1277,22 +2018,25 @@ def search_bnb(
     basin_radius: float = 8.0,
     max_candidates: int = 3,
     max_evaluations: int = 2_000_000,
-    pyramid: tuple[np.ndarray, np.ndarray] | None = None,
     group_from: int = 4,
     max_work: float = 4e9,
+    top_level: int | None = None,
+    max_regrades: int = 0,
+    first_assume: int = 2,
+    rebuild_slack: int = 0,
 ):
     """Exact best-first branch and bound over the window's integer offsets (numba kernel).
 
     Parameters
     ----------
     df : DistanceField
-    samples : (S, 2) int
-        Integer sample positions (projection frame).
+    samples : (S, 2) or (S, 3) int
+        Integer sample positions (projection frame), optionally with orientation planes.
     win : SearchWindow
     k : int
         Rank of the partial Hausdorff distance.
     seeds : (M, 2) int, optional
-        Offsets scored first; the best sets the initial pruning threshold.
+        Offsets scored first; the best one bounds the pruning threshold.
     margin : float
         Runner-up basins are searched up to this many px above the optimum.
     basin_radius : float
@@ -1303,10 +2047,13 @@ def search_bnb(
     max_work : float
         Second work bound on evaluations times samples (each evaluation visits at most all
         samples), so the worst case stays bounded however large the model.
-    pyramid : (E, sizes), optional
-        A precomputed box-min pyramid of ``df.d2`` (:func:`_pyramid`) with large enough boxes.
     group_from : int
         Cell level from which samples are grouped in blocks for cheaper, looser bounds.
+    top_level : int, optional
+        Highest cell level scored (default from the cap: :func:`_top_level`); larger cells
+        inherit their parent's bound.
+    max_regrades : int
+        New code sets the search may ask for after the optimum is found.
 
     Returns
     -------
@@ -1314,18 +2061,45 @@ def search_bnb(
         ``(u, v, h2, T)`` of each basin's best offset, in the total order of the objective.
     evaluations : int
     exact : bool
+
+    Notes
+    -----
+    Bounds come from thermometer codes (:class:`_Codes`): one code per pixel and box size holds,
+    for every orientation plane, which of ``code_bits // P`` thresholds the box-min exceeds. The
+    last threshold is the pruning threshold, the others grade the bound for the best-first
+    order. An exact byte per plane and box would be ``P`` times the memory: with four planes the
+    box-min pyramid no longer fits the cache and every lookup costs several times more, which
+    eats the pruning that orientation buys. Leaves are scored exactly.
     """
-    s = np.ascontiguousarray(samples, np.int64)
+    s = _as_samples(samples, df.planes)
     if not 1 <= k <= len(s):
         raise ParameterError(f"k must be in 1..{len(s)}, got {k}")
+    cap2 = df.cap2
+    P = df.planes
+    nb, cdtype = _code_bits(P)
     levels = _levels_for(win)
-    top = min(levels, _top_level(df.cap))  # highest scored cell level
-    need = _level_boxes(top, group_from)
-    if pyramid is not None and all(int(z) in set(pyramid[1].tolist()) for z in need):
-        E, sizes = pyramid
-    else:
-        E, sizes = _pyramid(df.d2, need, df.cap2)
-    ps = _level_sets(s, top, group_from, sizes)
+    top = min(levels, _top_level(df.cap) if top_level is None else int(top_level))
+    plan = _level_plan(top, group_from)
+    sizes = np.asarray(_sizes_with_steps([z for z, _ in plan]), np.int64)
+    index = {int(z): j for j, z in enumerate(sizes)}
+    LK = np.array([index[z] for z, _ in plan], np.int64)
+    SIDE = np.array([z for z, _ in plan], np.int64)
+    GSET = np.zeros(len(plan), np.int64)
+    GSET[[i for i, (_, bl) in enumerate(plan) if bl]] = 1 + np.arange(sum(1 for p in plan if p[1]))
+    ps = _level_sets(s, plan)
+    # The code frame: where a lookup can land (samples + window + box, margins), in the padded
+    # tile's coordinates -- for a small model much less than the tile, so codes build faster.
+    my, mx = _code_margins(sizes)
+    hp, wp = df.d2.shape[1:]
+    fy = max(int(s[:, 1].min()) + win.vmin + df.pad, 0) - my
+    fx = max(int(s[:, 0].min()) + win.umin + df.pad, 0) - mx
+    fy1 = min(int(s[:, 1].max()) + win.vmin + win.nv - 1 + df.pad, hp - 1) + 1 + my
+    fx1 = min(int(s[:, 0].max()) + win.umin + win.nu - 1 + df.pad, wp - 1) + 1 + mx
+    frame = (fy, fx, max(1, fy1 - fy), max(1, fx1 - fx))
+    wc = frame[3]
+    my, mx = -fy, -fx  # frame index = (y + my) * wc + (x + mx) for padded-tile (x, y)
+    # a point's code index and its plane's bit offset in one word (one load in the inner loop)
+    PIP = ps.flat(wc) * 16 + ps.PP.astype(np.int64) * nb
     if seeds is None or len(seeds) == 0:
         seeds = np.array([[win.umin + win.nu // 2, win.vmin + win.nv // 2]])
     seeds = np.asarray(seeds, np.int64).reshape(-1, 2)
@@ -1338,13 +2112,112 @@ def search_bnb(
     use_disc = win.radius is not None
     r2 = float(win.radius) ** 2 if use_disc else 0.0
     max_evaluations = int(max(8, min(max_evaluations, max_work / max(1, len(s)))))
-    cands, evals, exact, per_level = _bnb_kernel(
-        E, levels, ps.PX, ps.PY, ps.PW, ps.PWC, ps.SP, ps.sp0, ps.nstrips, ps.xmin, ps.look,
-        ps.side, len(s), df.pad, df.cap2, int(k), win.umin, win.vmin, win.nu, win.nv, use_disc,
-        float(win.gu), float(win.gv), r2, seeds[:, 0].copy(), seeds[:, 1].copy(),
-        float(margin), float(basin_radius) ** 2, int(max_candidates), int(max_evaluations))
+    n = len(s)
+    blk = (ps.PX, ps.PY, ps.PP, ps.SP, int(ps.nstrips[0]), int(ps.xmin[0]))
+    if levels == 0:  # a single offset
+        h2s, tts = _exact_list(df.d2, *blk, n, np.array([win.umin]), np.array([win.vmin]),
+                               df.pad, cap2, int(k))
+        search_bnb.last_per_level = np.zeros(1, np.int64)
+        search_bnb.last_codes = 0
+        return np.array([[win.umin, win.vmin, h2s[0], tts[0]]], np.int64), 1, True
+    # Incumbent from the seeds (exact scores).
+    h2s, tts = _exact_list(df.d2, *blk, n, seeds[:, 0].copy(), seeds[:, 1].copy(), df.pad, cap2,
+                           int(k))
+    b = int(np.lexsort((tts, h2s))[0])
+    inc = np.array([h2s[b], tts[b], seeds[b, 0], seeds[b, 1]], np.int64)
+    evals = len(seeds)
+    per_level = np.zeros(levels + 1, np.int64)
+    K = np.empty((1024, 6), np.int64)
+    size = 0
+    cands = np.zeros((int(max_candidates), 4), np.int64)
+    nc = 0
+    common = (levels, top, LK, SIDE, GSET, PIP, ps.PX, ps.PY, ps.PP, ps.PW, ps.PWC, ps.SP,
+              ps.sp0, ps.nstrips, ps.xmin, n, df.pad, my, mx, cap2, int(k))
+    geo = (win.umin, win.vmin, win.nu, win.nv, use_disc, float(win.gu), float(win.gv), r2,
+           float(margin), float(basin_radius) ** 2)
+    no_grade = np.iinfo(np.int64).max
+    n_codes = 0
+    rep = _representable(cap2)
+    buf: list = []
+
+    def grading(start, step=0.0):
+        """The ``nb - 1`` representable squared distances from ``start`` on (grading taus); with
+        ``step`` the first is the largest not beyond ``(sqrt(start) + step)^2`` (fewer rounds)."""
+        g = rep[rep >= start][: max(1, nb - 1)]
+        if step > 0 and len(g):
+            far = rep[rep <= (math.sqrt(start) + step) ** 2]
+            g = np.maximum(g, far[-1] if len(far) else g[0])
+        return g if len(g) else rep[-1:]
+
+    def build(grade, t2):
+        nonlocal n_codes
+        n_codes += 1
+        if nb >= 2:
+            # a grading threshold at or above the pruning one would grade nothing: just below it
+            below = rep[rep < t2]
+            grade = np.minimum(grade, below[-1] if len(below) else 0)
+            taus = np.concatenate([grade, [t2]])
+        else:
+            taus = np.array([t2])
+        codes = _codes(df.d2, sizes, taus, cap2, cdtype, out=buf[0] if buf else None,
+                       frame=frame)
+        if not buf:
+            buf.append(codes.C)  # reused: fresh pages cost more than the build itself
+        limit = int(taus[-2]) + 1 if nb >= 2 else no_grade
+        return codes, limit
+
+    DEF = np.empty((1024, 3), np.int64)
+    ndef = 0
+
+    def run(codes, gen, limit, assume, t2):
+        nonlocal K, size, nc, evals, DEF, ndef
+        K, size, nc, t2, evals, status, top_h2, DEF, ndef = _bnb_run(
+            codes.C, df.d2, *common, codes.LB, codes.cls_out, gen, limit, assume, *geo, K, size,
+            cands, nc, inc, t2, evals, max_evaluations, per_level, DEF, ndef)
+        return t2, status, top_h2
+
+    # Phase 1, the optimum: best-first under the assumption h2* <= H (the last grading
+    # threshold), pruning at the margin above H: nothing a later phase needs is lost if the
+    # assumption holds, and the search knows it failed as soon as the smallest key left exceeds
+    # H; it then restarts with the next grading (the small values first: a good match has
+    # h* of a pixel or two). No incumbent is needed for the pruning to bite from the start.
+    start, gen, step = int(first_assume), 0, 0.0
+    while True:
+        grade = grading(start, step)
+        assume = int(grade[-1]) if nb >= 2 else cap2 + 1
+        if assume < start:  # nothing representable left below the cap: no assumption
+            assume = cap2 + 1
+        t2 = min(_thr2(assume, margin, cap2), _thr2(int(inc[0]), margin, cap2))
+        codes, _ = build(grade, t2)
+        t2, status, top_h2 = run(codes, gen, no_grade, assume, t2)
+        if status != 4:
+            break
+        start = int(top_h2)
+        gen += 1  # the cells in the heap are re-bounded lazily, the deferred ones first
+        step = 0.5 * margin  # h2* >= start: assume up to half a margin more (cells phase 2 visits)
+    # Phase 2, the runner-up basins: prune at the optimum's margin, grade above the optimum;
+    # re-grade from the smallest key left when the codes no longer tell the cells on top apart.
+    regrades = 0
+    while status == 3:
+        h1 = int(cands[0, 2])
+        t2 = _thr2(h1, margin, cap2)
+        grade = grading(max(h1, int(top_h2)))
+        if not np.array_equal(codes.taus, np.minimum(np.append(grade, t2), t2)) and (
+                regrades > 0 or codes.taus[-1] > t2 + rebuild_slack):
+            gen += 1  # cells bounded so far are re-bounded lazily
+            codes, limit = build(grade, t2)
+        limit = int(codes.taus[-2]) + 1 if regrades < max_regrades and nb >= 2 else no_grade
+        if limit <= top_h2:
+            limit = no_grade
+        regrades += 1
+        t2, status, top_h2 = run(codes, gen, limit, cap2 + 1, t2)
+    exact = status != 2
+    if nc == 0:
+        cands[0] = [inc[2], inc[3], inc[0], inc[1]]
+        nc = 1
     search_bnb.last_per_level = per_level  # diagnostics: cells scored per level
-    return cands, int(evals), bool(exact)
+    search_bnb.last_codes = n_codes
+    return cands[:nc].copy(), int(evals), bool(exact)
 
 
 def search_exhaustive(
@@ -1491,14 +2364,19 @@ def cursory_offsets(
 # =============================================================================================
 
 @numba.njit(cache=True, nogil=True)
-def _surrogate_kernel(d, cap, px, py, ou, ov, kk, mean, kth):
-    """Trimmed mean of the kk smallest and the kk-th smallest bilinear DT value, per offset."""
-    hp, wp = d.shape
+def _surrogate_kernel(d2, table, cap, px, py, pp, ou, ov, kk, mean, kth):
+    """Trimmed mean of the kk smallest and the kk-th smallest bilinear DT value, per offset.
+
+    ``table[v]`` is the distance of the squared distance ``v`` (exact: ``v`` is an integer).
+    """
+    hp = d2.shape[1]
+    wp = d2.shape[2]
     vals = np.empty(px.shape[0], np.float64)
     for j in range(ou.shape[0]):
         for i in range(px.shape[0]):
             x = px[i] + ou[j]
             y = py[i] + ov[j]
+            p = pp[i]
             x0 = int(np.floor(x))
             y0 = int(np.floor(y))
             fx = x - x0
@@ -1510,7 +2388,7 @@ def _surrogate_kernel(d, cap, px, py, ou, ov, kk, mean, kth):
                     yi = y0 + dy
                     w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy)
                     if xi >= 0 and yi >= 0 and xi < wp and yi < hp:
-                        acc += w * d[yi, xi]
+                        acc += w * table[d2[p, yi, xi]]
                     else:
                         acc += w * cap
             vals[i] = acc
@@ -1519,31 +2397,45 @@ def _surrogate_kernel(d, cap, px, py, ou, ov, kk, mean, kth):
         kth[j] = part[kk - 1]
 
 
+def _pts_planes(pts):
+    pts = np.asarray(pts, float)
+    if pts.shape[1] == 3:
+        return pts[:, :2], pts[:, 2].astype(np.int64)
+    return pts, np.zeros(len(pts), np.int64)
+
+
 def _surrogate(df, pts, offsets, kk):
-    """Trimmed mean and kk-th smallest of the capped bilinear DT at ``pts + offset``."""
+    """Trimmed mean and kk-th smallest of the capped bilinear DT at ``pts + offset``.
+
+    ``pts`` (S, 2) sub-pixel positions, or (S, 3) with each point's orientation plane.
+    """
+    xy, pl = _pts_planes(pts)
     offsets = np.asarray(offsets, float).reshape(-1, 2)
     mean = np.empty(len(offsets))
     kth = np.empty(len(offsets))
-    _surrogate_kernel(df.d, float(df.cap), pts[:, 0] + df.pad, pts[:, 1] + df.pad,
-                      offsets[:, 0].copy(), offsets[:, 1].copy(), int(kk), mean, kth)
+    _surrogate_kernel(df.d2, df.sqrt_table().astype(np.float64), float(df.cap), xy[:, 0] + df.pad,
+                      xy[:, 1] + df.pad, pl, offsets[:, 0].copy(), offsets[:, 1].copy(), int(kk),
+                      mean, kth)
     return mean, kth
 
 
 def _surrogate_reference(df, pts, offsets, kk):
     """Plain numpy twin of :func:`_surrogate` (for tests)."""
-    hp, wp = df.d.shape
+    xy, pl = _pts_planes(pts)
+    d = df.d
+    _, hp, wp = d.shape
     out_m, out_k = [], []
     for ou, ov in np.asarray(offsets, float).reshape(-1, 2):
-        x, y = pts[:, 0] + ou + df.pad, pts[:, 1] + ov + df.pad
+        x, y = xy[:, 0] + ou + df.pad, xy[:, 1] + ov + df.pad
         x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
         fx, fy = x - x0, y - y0
-        acc = np.zeros(len(pts))
+        acc = np.zeros(len(xy))
         for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
             xi, yi = x0 + dx, y0 + dy
             w = (fx if dx else 1 - fx) * (fy if dy else 1 - fy)
             inb = (xi >= 0) & (yi >= 0) & (xi < wp) & (yi < hp)
-            v = np.full(len(pts), float(df.cap))
-            v[inb] = df.d[yi[inb], xi[inb]]
+            v = np.full(len(xy), float(df.cap))
+            v[inb] = d[pl[inb], yi[inb], xi[inb]]
             acc += w * v
         part = np.sort(acc)[:kk]
         out_m.append(part.mean())
@@ -1596,6 +2488,95 @@ def _ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1e3
 
 
+@dataclass(frozen=True)
+class _Prepared:
+    """The search problem of a match: model edges, samples, window, rank (see match_edges)."""
+
+    me: ModelEdges
+    uv: np.ndarray  # (S, 3): sub-pixel samples (projection frame) that can reach the tile, plane
+    splane: np.ndarray
+    win: SearchWindow
+    samples: np.ndarray  # (N, 3) int: deduplicated integer samples with planes
+    k: int
+    n_view: int
+    edges_used: int
+
+
+def _prepare(tile_shape, model, camera, has_guess, radius, params, with_quads) -> _Prepared:
+    """Model-edge samples that can come into view, the search window and the rank k."""
+    hgt, wid = tile_shape
+    pad = int(math.ceil(params.match_max_distance_px)) + 1
+    region = None
+    if has_guess:
+        gu, gv = camera.u0, camera.v0
+        region = (-pad - (gu + radius) - 1, -pad - (gv + radius) - 1,
+                  wid - 1 + pad - (gu - radius) + 1, hgt - 1 + pad - (gv - radius) + 1)
+    me = model_edge_samples(model, camera, params, region=region, with_quads=with_quads)
+    vis = me.visible
+    uv = me.uv[vis]
+    if len(uv) < params.match_min_samples:
+        raise NoMatchError(
+            f"only {len(uv)} visible model-edge samples could come into view "
+            f"(at least {params.match_min_samples} needed): the model does not project onto the "
+            "tile within the search window")
+    si = np.rint(uv).astype(np.int64)
+    win = search_window(si, (hgt, wid), guess=(camera.u0, camera.v0) if has_guess else None,
+                        radius=radius)
+    # Keep only samples that can enter the padded tile for some offset of the window; the others
+    # are at the cap for every offset.
+    reach = ((si[:, 0] + win.umin + win.nu - 1 >= -pad) & (si[:, 0] + win.umin <= wid - 1 + pad)
+             & (si[:, 1] + win.vmin + win.nv - 1 >= -pad) & (si[:, 1] + win.vmin <= hgt - 1 + pad))
+    uv, si, sedge = uv[reach], si[reach], me.edge[vis][reach]
+    # Orientation plane of each sample: the one nearest to its projected edge's direction.
+    planes = int(params.match_orientation_planes)
+    splane = plane_of_direction(me.angle, planes)[sedge]
+    # Deduplicate integer positions per plane (overlapping edges, shared endpoints); raster
+    # order keeps the DT lookups cache-friendly.
+    lo = si.min(axis=0)
+    span = si.max(axis=0) - lo + 1
+    npix = int(span[0]) * int(span[1])
+    keys = np.unique(splane * npix + (si[:, 1] - lo[1]) * span[0] + (si[:, 0] - lo[0]))
+    pix = keys % npix
+    samples = np.column_stack([pix % span[0] + lo[0], pix // span[0] + lo[1],
+                               keys // npix]).astype(np.int64)
+    samples = samples[np.lexsort((samples[:, 0], samples[:, 1]))]
+    if len(samples) > params.match_max_samples:
+        samples = samples[np.linspace(0, len(samples) - 1, params.match_max_samples).astype(np.int64)]
+    n_view = _view_count(samples, (hgt, wid), win)
+    if n_view < params.match_min_samples:
+        raise NoMatchError(
+            f"at most {n_view} visible model-edge samples fall inside the tile over the search "
+            f"window (at least {params.match_min_samples} needed)")
+    k = max(1, min(len(samples), int(math.ceil(params.match_rank_fraction * n_view))))
+    return _Prepared(me, np.column_stack([uv, splane]), splane, win, samples, k, n_view,
+                     int(len(np.unique(sedge))))
+
+
+def match_problem(
+    edge_mask: np.ndarray,
+    model: CityModel,
+    camera: SimpleCamera,
+    *,
+    has_guess: bool,
+    search_radius_px: float | None,
+    params: MatchParams = MatchParams(),
+    gradients: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[DistanceField, np.ndarray, SearchWindow, int]:
+    """The exact search problem :func:`match_edges` solves: ``(df, samples, window, k)``.
+
+    For benchmarks and tests of :func:`search_bnb` on the very inputs of a match (the guess, if
+    any, is the seed :func:`match_edges` scores first: ``round(camera.u0), round(camera.v0)``).
+    """
+    mask = np.asarray(edge_mask, bool)
+    radius = (DEFAULT_SEARCH_RADIUS_PX if search_radius_px is None else float(search_radius_px)
+              ) if has_guess else None
+    pr = _prepare(mask.shape, model, camera, has_guess, radius, params, False)
+    df = distance_field(mask, params.match_max_distance_px,
+                        planes=int(params.match_orientation_planes), gradients=gradients,
+                        tolerance_deg=params.match_orientation_tolerance_deg)
+    return df, pr.samples, pr.win, pr.k
+
+
 def match_edges(
     edge_mask: np.ndarray,
     model: CityModel,
@@ -1606,6 +2587,7 @@ def match_edges(
     params: MatchParams = MatchParams(),
     parallelograms: np.ndarray | None = None,
     timings: dict | None = None,
+    gradients: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> MatchResult:
     """Find ``(u0, v0)`` matching the projected model edges to an image edge map.
 
@@ -1627,6 +2609,10 @@ def match_edges(
     timings : dict, optional
         Receives stage times in ms (``model_edges``, ``distance``, ``cursory``, ``search``,
         ``refine``, ``match``).
+    gradients : (gx, gy), optional
+        Image gradients along x and y (e.g. :attr:`pipeline.edges.EdgeMap.gx`, ``gy``) giving
+        the edge directions for the orientation planes; without them the directions are
+        estimated from the edge map itself (:func:`edge_directions_from_mask`).
 
     Returns
     -------
@@ -1666,49 +2652,18 @@ def match_edges(
 
     # 1. model edges (projection frame), only the part that can come into view.
     t0 = time.perf_counter()
-    region = None
-    if has_guess:
-        gu, gv = camera.u0, camera.v0
-        region = (-pad - (gu + radius) - 1, -pad - (gv + radius) - 1,
-                  wid - 1 + pad - (gu - radius) + 1, hgt - 1 + pad - (gv - radius) + 1)
     use_para = bool(params.match_use_parallelograms and parallelograms is not None
                     and len(np.asarray(parallelograms)) > 0)
-    me = model_edge_samples(model, camera, params, region=region, with_quads=use_para)
-    vis = me.visible
-    uv = me.uv[vis]
-    if len(uv) < params.match_min_samples:
-        raise NoMatchError(
-            f"only {len(uv)} visible model-edge samples could come into view "
-            f"(at least {params.match_min_samples} needed): the model does not project onto the "
-            "tile within the search window")
-    si = np.rint(uv).astype(np.int64)
-    win = search_window(si, (hgt, wid), guess=(camera.u0, camera.v0) if has_guess else None,
-                        radius=radius)
-    # Keep only samples that can enter the padded tile for some offset of the window; the others
-    # are at the cap for every offset.
-    reach = ((si[:, 0] + win.umin + win.nu - 1 >= -pad) & (si[:, 0] + win.umin <= wid - 1 + pad)
-             & (si[:, 1] + win.vmin + win.nv - 1 >= -pad) & (si[:, 1] + win.vmin <= hgt - 1 + pad))
-    uv, si, sedge = uv[reach], si[reach], me.edge[vis][reach]
-    # Deduplicate integer positions (overlapping edges, shared endpoints); raster order keeps
-    # the DT lookups cache-friendly.
-    lo = si.min(axis=0)
-    span = si.max(axis=0) - lo + 1
-    keys = np.unique((si[:, 1] - lo[1]) * span[0] + (si[:, 0] - lo[0]))
-    samples = np.column_stack([keys % span[0] + lo[0], keys // span[0] + lo[1]]).astype(np.int64)
-    if len(samples) > params.match_max_samples:
-        samples = samples[np.linspace(0, len(samples) - 1, params.match_max_samples).astype(np.int64)]
-    n_view = _view_count(samples, (hgt, wid), win)
-    if n_view < params.match_min_samples:
-        raise NoMatchError(
-            f"at most {n_view} visible model-edge samples fall inside the tile over the search "
-            f"window (at least {params.match_min_samples} needed)")
-    k = max(1, min(len(samples), int(math.ceil(params.match_rank_fraction * n_view))))
-    edges_used = int(len(np.unique(sedge)))
+    pr = _prepare(mask.shape, model, camera, has_guess, radius, params, use_para)
+    me, uv, splane, win, samples, k = pr.me, pr.uv, pr.splane, pr.win, pr.samples, pr.k
+    edges_used = pr.edges_used
+    planes = int(params.match_orientation_planes)
     tm["model_edges"] = _ms(t0)
 
-    # 3a. distance transform
+    # 3a. distance transform (one per orientation plane)
     t0 = time.perf_counter()
-    df = distance_field(mask, cap)
+    df = distance_field(mask, cap, planes=planes, gradients=gradients,
+                        tolerance_deg=params.match_orientation_tolerance_deg)
     tm["distance"] = _ms(t0)
 
     # 2. cursory seeds
@@ -1814,18 +2769,18 @@ def match_image(
     para = None
     if params.match_use_parallelograms and (
             not has_guess or radius > params.match_cursory_min_radius_px):
-        para = _parallelograms(intensity, ep, feature_params, tm, report)
+        para = _parallelograms(intensity, ep, feature_params, tm, report, em)
     report("match", 0.6)
     res = match_edges(em.mask, model, camera, has_guess=has_guess,
                       search_radius_px=search_radius_px, params=params, parallelograms=para,
-                      timings=tm)
+                      timings=tm, gradients=(em.gx, em.gy))
     tm["total"] = _ms(t_all)
     report("done", 1.0)
     return res
 
 
-def _parallelograms(intensity, edge_params, feature_params, tm, report):
-    """Image parallelograms (P, 4, 2) from the line and shape extractor."""
+def _parallelograms(intensity, edge_params, feature_params, tm, report, edge_map=None):
+    """Image parallelograms (P, 4, 2) from the line and shape extractor (reusing ``edge_map``)."""
     from .lines import detect_lines
     from .shapes import organise
 
@@ -1834,8 +2789,7 @@ def _parallelograms(intensity, edge_params, feature_params, tm, report):
           if name in by_name}
     report("lines", 0.2)
     lt: dict = {}
-    # Departure (cost): detect_lines runs its own edge detection; it takes no EdgeMap yet.
-    lines = detect_lines(intensity, edge_params, timings=lt, **kw)
+    lines = detect_lines(intensity, edge_params, timings=lt, edge_map=edge_map, **kw)
     tm["lines"] = lt.get("edges", 0.0) + lt.get("lines", 0.0)
     report("shapes", 0.4)
     t0 = time.perf_counter()

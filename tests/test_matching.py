@@ -78,14 +78,86 @@ def test_distance_field_is_exact_squared_edt_on_the_padded_tile():
     mask = rng.random((37, 53)) < 0.01
     mask[5, 7] = True
     df = M.distance_field(mask, 6.5)
-    assert df.pad == 8 and df.cap2 == 42
-    big = np.zeros(df.d2.shape, bool)
+    assert df.pad == 8 and df.cap2 == 42 and df.planes == 1
+    big = np.zeros(df.d2.shape[1:], bool)
     big[df.pad:-df.pad, df.pad:-df.pad] = mask
     ref = ndimage.distance_transform_edt(~big) ** 2
-    np.testing.assert_array_equal(df.d2, np.minimum(np.rint(ref), 42))
-    np.testing.assert_allclose(df.d, np.minimum(np.sqrt(ref), 6.5), atol=1e-5)
+    np.testing.assert_array_equal(df.d2[0], np.minimum(np.rint(ref), 42))
+    # d: the distance below the cap, the cap itself for the capped values
+    np.testing.assert_allclose(df.d[0], np.where(ref >= 42, 6.5, np.sqrt(ref)), atol=1e-5)
     # beyond the padding everything is farther than the cap
-    assert (df.d2[0] == 42).all() and (df.d2[:, -1] == 42).all()
+    assert (df.d2[0, 0] == 42).all() and (df.d2[0, :, -1] == 42).all()
+
+
+@pytest.mark.parametrize("cap2", [1, 9, 42, 225, 300, 10000])
+def test_capped_edt_kernel_equals_scipy(cap2):
+    rng = np.random.default_rng(cap2)
+    for density in (0.0, 0.002, 0.05, 0.3):
+        edge = rng.random((41, 67)) < density
+        got = M.capped_squared_edt(edge, cap2)
+        assert got.dtype == (np.uint8 if cap2 <= 255 else np.uint16)
+        if edge.any():
+            ref = np.rint(ndimage.distance_transform_edt(~edge) ** 2)
+        else:
+            ref = np.full(edge.shape, np.inf)
+        np.testing.assert_array_equal(got, np.minimum(ref, cap2))
+
+
+def test_plane_of_direction_is_the_nearest_centre():
+    theta = np.radians([0.0, 10.0, 22.4, 22.6, 44.0, 46.0, 89.0, 91.0, 134.0, 136.0, 170.0, 179.9])
+    np.testing.assert_array_equal(M.plane_of_direction(theta, 4),
+                                  [0, 0, 0, 1, 1, 1, 2, 2, 3, 3, 0, 0])
+    np.testing.assert_array_equal(M.plane_of_direction(theta + np.pi, 4),
+                                  M.plane_of_direction(theta, 4))  # directions are modulo pi
+    assert (M.plane_of_direction(theta, 1) == 0).all()
+
+
+def test_orientation_planes_keep_every_edge_within_the_tolerance():
+    # A model edge's plane holds every image edge within the tolerance of the edge's direction
+    # (and the planes are no wider than needed: a perpendicular edge is never in it).
+    rng = np.random.default_rng(14)
+    phi = rng.uniform(0, np.pi, 4000)
+    mask = np.ones((40, 100), bool)
+    for planes, tol in ((2, 10.0), (4, 11.25), (8, 5.0)):
+        member = M.orientation_planes(mask, phi.reshape(mask.shape), planes, tol)
+        theta = rng.uniform(0, np.pi, 300)  # model edge directions
+        p = M.plane_of_direction(theta, planes)
+        diff = np.abs((phi[None] - theta[:, None] + np.pi / 2) % np.pi - np.pi / 2)
+        m = member.reshape(planes, -1)[p]  # (300, 4000): in the sample's plane?
+        assert m[diff <= np.radians(tol)].all()
+        assert not m[diff > np.pi / (2 * planes) * 2 + np.radians(tol) + 1e-9].any()
+
+
+def test_oriented_distance_field_from_gradients_equals_the_reference_planes():
+    rng = np.random.default_rng(15)
+    mask = rng.random((50, 60)) < 0.08
+    gx = rng.normal(size=mask.shape).astype(np.float32)
+    gy = rng.normal(size=mask.shape).astype(np.float32)
+    df = M.distance_field(mask, 7.0, planes=4, gradients=(gx, gy), tolerance_deg=11.25)
+    ref_planes = M.orientation_planes(mask, M.edge_directions(gx, gy), 4, 11.25)
+    assert df.planes == 4 and df.tolerance_deg == 11.25
+    for p in range(4):
+        big = np.zeros(df.d2.shape[1:], bool)
+        big[df.pad:-df.pad, df.pad:-df.pad] = ref_planes[p]
+        ref = np.rint(ndimage.distance_transform_edt(~big) ** 2)
+        np.testing.assert_array_equal(df.d2[p], np.minimum(ref, df.cap2))
+    # an edge pixel is in 1 or 2 planes (they overlap by twice the tolerance)
+    n = ref_planes.sum(axis=0)[mask]
+    assert n.min() >= 1 and n.max() <= 2
+
+
+def test_edge_directions_from_a_bare_mask():
+    m = np.zeros((60, 60), bool)
+    m[20, 5:55] = True  # horizontal
+    m[5:55, 40] = True  # vertical
+    rr = np.arange(5, 35)
+    m[rr + 20, rr - 2] = True  # diagonal (down-right in image coordinates: 45 deg)
+    d = np.full(m.shape, np.nan)
+    d[m] = M.edge_directions_from_mask(m)
+    assert np.allclose(np.degrees(d[20, 10:30]), 0, atol=2) or np.allclose(
+        np.degrees(d[20, 10:30]), 180, atol=2)
+    assert np.allclose(np.degrees(d[30:50, 40]), 90, atol=2)
+    assert np.allclose(np.degrees(d[rr[8:-8] + 20, rr[8:-8] - 2]), 45, atol=3)
 
 
 def test_box_min_pyramid_matches_brute_force():
@@ -100,11 +172,33 @@ def test_box_min_pyramid_matches_brute_force():
         np.testing.assert_array_equal(E[j], ref)
 
 
-def test_score_kernel_equals_numpy_reference():
+def test_codes_are_the_thermometer_of_the_box_min_of_each_plane():
+    rng = np.random.default_rng(16)
+    P = 4
+    d2 = rng.integers(0, 50, (P, 23, 31)).astype(np.uint8)
+    taus = np.array([5, 20])
+    codes = M._codes(d2, [2, 5, 8], taus, 49)
+    my, mx = M._code_margins(codes.sizes)
+    for j, side in enumerate(codes.sizes):
+        for p in range(P):
+            E, sizes = M._pyramid(d2[p], [side], 49)
+            bm = E[list(sizes).index(side)]
+            code = codes.C[j, my:my + 23, mx:mx + 31].astype(int)
+            cls = codes.POP[(code >> (p * 2)) & 3]
+            np.testing.assert_array_equal(cls, (bm > 5).astype(int) + (bm > 20))
+        # the margins hold the code of the cap (above both thresholds, every plane)
+        assert (codes.C[j, 0] == 0xFF).all() and (codes.C[j, :, -1] == 0xFF).all()
+    np.testing.assert_array_equal(codes.LB, [0, 6, 21])
+    assert codes.cls_out == 2
+
+
+@pytest.mark.parametrize("planes", [1, 4])
+def test_score_kernel_equals_numpy_reference(planes):
     rng = np.random.default_rng(13)
     mask = rng.random((60, 80)) < 0.02
-    df = M.distance_field(mask, 9.0)
-    samples = rng.integers(-30, 110, (400, 2))
+    g = rng.normal(size=(2,) + mask.shape)
+    df = M.distance_field(mask, 9.0, planes=planes, gradients=(g[0], g[1]))
+    samples = np.column_stack([rng.integers(-30, 110, (400, 2)), rng.integers(0, planes, 400)])
     offsets = rng.integers(-60, 60, (300, 2))
     for k in (1, 57, 300, 400):
         h2, tt = M.score_offsets(df, samples, offsets, k)
@@ -117,7 +211,7 @@ def test_score_kernel_equals_numpy_reference():
 # branch and bound == exhaustive
 # ---------------------------------------------------------------------------------------------
 
-def _random_case(rng):
+def _random_case(rng, planes=1):
     import cv2
 
     h, w = int(rng.integers(60, 110)), int(rng.integers(60, 110))
@@ -126,49 +220,110 @@ def _random_case(rng):
     for x0, y0, x1, y1 in segs:
         cv2.line(m, (int(x0), int(y0)), (int(x1), int(y1)), 1, 1)
     m[rng.integers(0, h, 20), rng.integers(0, w, 20)] = 1
-    # samples: the same segments (a subset), shifted by an unknown offset, plus junk
+    # samples: the same segments (a subset), shifted by an unknown offset, plus junk; each with
+    # the orientation plane of its segment (the junk with random ones)
     true = rng.integers(-15, 16, 2)
     pts = []
     for x0, y0, x1, y1 in segs[: max(2, len(segs) - 3)]:
         n = int(max(2, math.hypot(x1 - x0, y1 - y0)))
         t = np.linspace(0, 1, n)
-        pts.append(np.column_stack([x0 + t * (x1 - x0), y0 + t * (y1 - y0)]))
-    pts = np.concatenate(pts + [rng.uniform(0, 1, (30, 2)) * [w, h]])
-    samples = np.unique(np.rint(pts - true).astype(np.int64), axis=0)
+        p = M.plane_of_direction(np.arctan2(y1 - y0, x1 - x0), planes)
+        pts.append(np.column_stack([x0 + t * (x1 - x0), y0 + t * (y1 - y0), np.full(n, p)]))
+    pts.append(np.column_stack([rng.uniform(0, 1, (30, 2)) * [w, h], rng.integers(0, planes, 30)]))
+    pts = np.concatenate(pts)
+    samples = np.unique(np.column_stack([np.rint(pts[:, :2] - true), pts[:, 2]]).astype(np.int64),
+                        axis=0)
     return m.astype(bool), samples, true
 
 
+@pytest.mark.parametrize("planes", [1, 4])
 @pytest.mark.parametrize("seed", range(8))
-def test_branch_and_bound_equals_exhaustive(seed):
+def test_branch_and_bound_equals_exhaustive(seed, planes):
     rng = np.random.default_rng(100 + seed)
-    mask, samples, true = _random_case(rng)
-    df = M.distance_field(mask, float(rng.choice([5.0, 8.0, 12.5])))
+    mask, samples, true = _random_case(rng, planes)
+    cap = float(rng.choice([5.0, 8.0, 12.5]))
+    df = M.distance_field(mask, cap, planes=planes)  # directions from the mask itself
     frac = float(rng.choice([0.5, 0.75, 0.9, 1.0]))
     k = max(1, int(math.ceil(frac * len(samples))))
     margin = float(rng.choice([1.0, 2.0, 4.0]))
     rho = float(rng.choice([2.0, 4.0]))
     if seed % 2:
-        win = M.search_window(samples, mask.shape, guess=None, radius=None)  # whole tile
+        win = M.search_window(samples[:, :2], mask.shape, guess=None, radius=None)  # whole tile
     else:
         g = true + rng.uniform(-6, 6, 2)
-        win = M.search_window(samples, mask.shape, guess=tuple(g), radius=float(rng.uniform(8, 30)))
+        win = M.search_window(samples[:, :2], mask.shape, guess=tuple(g),
+                              radius=float(rng.uniform(8, 30)))
     ref, _ = M.search_exhaustive(df, samples, win, k, margin=margin, basin_radius=rho,
                                  max_candidates=4)
-    for group_from in (2, 3, 99):
+    for group_from, assume in ((2, 0), (3, 2), (99, 9)):
         got, evals, exact = M.search_bnb(df, samples, win, k, margin=margin, basin_radius=rho,
-                                         max_candidates=4, group_from=group_from)
+                                         max_candidates=4, group_from=group_from,
+                                         first_assume=assume)
         assert exact
         np.testing.assert_array_equal(got, ref)
     n_off = len(win.offsets())
-    if n_off > 2000:
+    if n_off > 2000 and ref[0, 2] < df.cap2:
+        # (at the cap nothing can be pruned: the order then rests on the tie-break alone, whose
+        # class-code bound is weak -- see search_bnb)
         assert evals < n_off / 2  # it did prune
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_branch_and_bound_equals_exhaustive_with_large_optimum(seed):
+    # Clutter-free image, far-off samples: h2* well above the first assumptions, so the search
+    # goes through several assumption rounds and their deferred cells.
+    rng = np.random.default_rng(300 + seed)
+    mask, samples, _ = _random_case(rng, 4)
+    samples[:40, :2] += rng.integers(-6, 7, (40, 2))  # a part of the model does not match
+    df = M.distance_field(mask, 10.0, planes=4)
+    k = int(0.95 * len(samples))
+    win = M.search_window(samples[:, :2], mask.shape, guess=None, radius=None)
+    ref, _ = M.search_exhaustive(df, samples, win, k, max_candidates=3)
+    got, _, exact = M.search_bnb(df, samples, win, k, max_candidates=3)
+    assert exact and ref[0, 2] > 9
+    np.testing.assert_array_equal(got, ref)
+
+
+def test_oriented_objective_ignores_clutter_of_other_directions():
+    # Vertical model edges; the image has them at the true offset, plus horizontal lines every
+    # 3 rows. To the plain distance every offset then looks nearly as good as the true one; with
+    # orientation planes, only the true offset matches.
+    h, w = 90, 120
+    mask = np.zeros((h, w), bool)
+    mask[::3, :] = True
+    true = np.array([7, -4])
+    xs = np.array([20, 37, 55, 81, 98])
+    ys = np.arange(10, 80)
+    X, Y = np.meshgrid(xs, ys)
+    pts = np.column_stack([X.ravel(), Y.ravel()])
+    mask[pts[:, 1] + true[1], pts[:, 0] + true[0]] = True
+    gx = np.zeros(mask.shape, np.float32)
+    gy = np.ones(mask.shape, np.float32)  # horizontal edges: vertical gradient ...
+    gx[pts[:, 1] + true[1], pts[:, 0] + true[0]] = 1.0  # ... but on the model's vertical ones
+    gy[pts[:, 1] + true[1], pts[:, 0] + true[0]] = 0.0
+    win = M.search_window(pts, mask.shape, guess=tuple(true + [3.3, -2.1]), radius=12.0)
+    k = len(pts) - 2  # (a vertical slide must not pass for a match by dropping its ends)
+    plain = M.distance_field(mask, 10.0)
+    orient = M.distance_field(mask, 10.0, planes=4, gradients=(gx, gy))
+    s4 = np.column_stack([pts, np.full(len(pts), 2)])  # plane 2 = 90 deg
+    got, _, exact = M.search_bnb(orient, s4, win, k)
+    assert exact and list(got[0, :2]) == list(true) and got[0, 2] == 0
+    # the oriented runner-up is far worse than the optimum; the plain one is not
+    if len(got) > 1:
+        assert got[1, 2] >= 4
+    offs = win.offsets()
+    h_plain, _ = M.score_offsets(plain, pts, offs, k)
+    h_orient, _ = M.score_offsets(orient, s4, offs, k)
+    off = np.hypot(*(offs - true).T) > 2
+    assert h_plain[off].min() <= 1  # clutter within a pixel of every sample, somewhere else
+    assert h_orient[off].min() >= 4
 
 
 def test_branch_and_bound_work_bound_reports_inexact():
     rng = np.random.default_rng(7)
     mask, samples, _ = _random_case(rng)
     df = M.distance_field(mask, 10.0)
-    win = M.search_window(samples, mask.shape, guess=None, radius=None)
+    win = M.search_window(samples[:, :2], mask.shape, guess=None, radius=None)
     k = int(0.75 * len(samples))
     got, evals, exact = M.search_bnb(df, samples, win, k, max_evaluations=30)
     assert not exact and evals <= 30 and len(got) >= 1
@@ -387,3 +542,67 @@ def test_surrogate_kernel_equals_reference():
     rm, rk = M._surrogate_reference(df, pts, offs, 200)
     np.testing.assert_allclose(m, rm, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(k, rk, rtol=1e-5, atol=1e-5)
+
+
+def test_surrogate_kernel_equals_reference_with_planes():
+    rng = np.random.default_rng(29)
+    mask = rng.random((50, 70)) < 0.03
+    g = rng.normal(size=(2,) + mask.shape)
+    df = M.distance_field(mask, 7.0, planes=4, gradients=(g[0], g[1]))
+    pts = np.column_stack([rng.uniform(-20, 90, (300, 2)), rng.integers(0, 4, 300)])
+    offs = rng.uniform(-10, 10, (7, 2))
+    m, k = M._surrogate(df, pts, offs, 200)
+    rm, rk = M._surrogate_reference(df, pts, offs, 200)
+    np.testing.assert_allclose(m, rm, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(k, rk, rtol=1e-5, atol=1e-5)
+
+
+def test_match_problem_is_what_match_edges_searches():
+    rng = np.random.default_rng(30)
+    model = random_boxes(rng, 20)
+    cam = placed_camera(model, (512, 512))
+    mask = add_clutter(rng, edge_image(model, cam, (512, 512)), 80)
+    guess = cam.with_offset(cam.u0 + 17.2, cam.v0 - 9.6)
+    r = M.match_edges(mask, model, guess, has_guess=True, search_radius_px=40)
+    df, s, win, k = M.match_problem(mask, model, guess, has_guess=True, search_radius_px=40)
+    assert s.shape[1] == 3 and df.planes == M.MatchParams().match_orientation_planes
+    cands, _, exact = M.search_bnb(df, s, win, k, seeds=np.array([[round(guess.u0),
+                                                                   round(guess.v0)]]))
+    assert exact and r.exact
+    assert abs(r.u0 - cands[0, 0]) <= 1.0 and abs(r.v0 - cands[0, 1]) <= 1.0  # sub-pixel
+    # the runner-ups are reported at their grid optimum and grid distance
+    for (u, v, d), c in zip(r.candidates[1:], cands[1:]):
+        assert (u, v) == (c[0], c[1]) and d == pytest.approx(math.sqrt(c[2]))
+
+
+def test_plain_and_oriented_objectives_both_match_a_clean_tile():
+    rng = np.random.default_rng(31)
+    model = random_boxes(rng, 20)
+    cam = placed_camera(model, (512, 512), frac=(0.2, 0.7))
+    mask = edge_image(model, cam, (512, 512))
+    guess = cam.with_offset(cam.u0 - 21.0, cam.v0 + 14.0)
+    for planes in (1, 2, 4, 8):
+        p = M.MatchParams(match_orientation_planes=planes)
+        r = M.match_edges(mask, model, guess, has_guess=True, search_radius_px=48, params=p)
+        assert r.exact and abs(r.u0 - cam.u0) < 0.3 and abs(r.v0 - cam.v0) < 0.3, planes
+
+
+def test_match_image_detects_the_edges_once_with_the_cursory_step(monkeypatch):
+    from pipeline import edges
+    from pipeline.zbuffer import render_zbuffer
+
+    rng = np.random.default_rng(32)
+    model = random_boxes(rng, 12, 320)
+    cam = placed_camera(model, (320, 320))
+    zb = render_zbuffer(model, cam, (320, 320))
+    shade = rng.uniform(90, 240, len(model.faces)).astype(np.float32)
+    img = np.where(zb.face_id >= 0, shade[np.maximum(zb.face_id, 0)], 60.0).astype(np.float32)
+    calls = []
+    real = edges.detect_edges
+    monkeypatch.setattr(edges, "detect_edges", lambda *a, **kw: calls.append(1) or real(*a, **kw))
+    tm: dict = {}
+    r = M.match_image(img, model, cam.with_offset(0.0, 0.0), has_guess=False,
+                      search_radius_px=None, timings=tm)
+    assert "lines" in tm and "shapes" in tm  # the cursory step ran ...
+    assert len(calls) == 1  # ... on the same edge map
+    assert abs(r.u0 - cam.u0) < 1.0 and abs(r.v0 - cam.v0) < 1.0
