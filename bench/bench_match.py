@@ -9,14 +9,19 @@ styles and loaded again, then :func:`pipeline.matching.match_image` runs with a 
 Printed: one row per scene (error px, wall and CPU ms, exact?, confidence), the accuracy and speed
 summary against the targets, and the competitor: scipy's ``directed_hausdorff`` (the plain directed
 maximum, not the partial distance) called per offset, timed on a sample of offsets and extrapolated
-to the whole window, against the branch and bound's search time. The exhaustive check scores every
-offset of the window with the same objective and compares its optimum with the branch and bound's.
+to the whole window, against the branch and bound's search time (``search_bnb`` on the very inputs
+of the match, :func:`pipeline.matching.match_problem`; its distance transform is reported apart).
+The exhaustive check scores every offset of the window with the same objective and compares its
+optimum with the branch and bound's. Without a guess, the match also runs without the cursory
+step (``match_use_parallelograms=False``) to show what the line and shape extraction buys.
+Wall and CPU (``time.process_time``) times are both printed, and the load average.
 
 Usage::
 
     .venv/bin/python bench/bench_match.py            # ~25 scenes
     .venv/bin/python bench/bench_match.py --quick    # 8 scenes
     .venv/bin/python bench/bench_match.py --scenes 60 --no-guess-every 2
+    .venv/bin/python bench/bench_match.py --planes 1     # the plain (orientation-free) objective
 
 Seeds start at 5000 (the tests use none of the simulator's seeds).
 """
@@ -25,6 +30,7 @@ from __future__ import annotations
 import argparse
 import io
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -85,16 +91,15 @@ def scenes(n: int, seed0: int, size: int):
     return out
 
 
-def competitor(edge_mask, model, camera, params, n_offsets=12, seed=0):
+def competitor(samples_xy, edge_mask, center, n_offsets=12, seed=0):
     """Seconds per offset of scipy's directed_hausdorff (plain max) on the same point sets."""
     from scipy.spatial.distance import directed_hausdorff
 
-    me = M.model_edge_samples(model, camera, params, with_quads=False)
-    s = np.unique(np.rint(me.uv[me.visible]).astype(np.int64), axis=0)
+    s = np.unique(np.asarray(samples_xy, np.int64), axis=0).astype(np.float64)
     ys, xs = np.nonzero(edge_mask)
     img = np.column_stack([xs, ys]).astype(np.float64)
     rng = np.random.default_rng(seed)
-    offs = np.column_stack([camera.u0, camera.v0]) + rng.uniform(-64, 64, (n_offsets, 2))
+    offs = np.asarray(center, float)[None] + rng.uniform(-64, 64, (n_offsets, 2))
     t0 = time.perf_counter()
     for o in np.rint(offs):
         directed_hausdorff(s + o, img, seed=0)
@@ -113,13 +118,23 @@ def main(argv=None) -> int:
                     help="check the optimum against the exhaustive search on every n-th scene")
     ap.add_argument("--buildings", type=int, default=60, help="procedural city size")
     ap.add_argument("--rank", type=float, default=None, help="match_rank_fraction to use")
+    ap.add_argument("--planes", type=int, default=None, help="match_orientation_planes to use")
     args = ap.parse_args(argv)
     n = 8 if args.quick else args.scenes
-    params = M.MatchParams() if args.rank is None else M.MatchParams(match_rank_fraction=args.rank)
+    kw = {}
+    if args.rank is not None:
+        kw["match_rank_fraction"] = args.rank
+    if args.planes is not None:
+        kw["match_orientation_planes"] = args.planes
+    params = M.MatchParams(**kw)
+    print(f"load average at start: {' '.join(f'{x:.2f}' for x in os.getloadavg())}; params: "
+          f"rank {params.match_rank_fraction}, planes {params.match_orientation_planes}, "
+          f"tolerance {params.match_orientation_tolerance_deg} deg")
     rows, ng_rows, comp = [], [], []
     print(f"{'scene':>6} {'model':>28} {'fmt':>4} {'tris':>5} {'err px':>7} {'wall ms':>8} "
           f"{'cpu ms':>7} {'search':>7} {'exact':>5} {'conf':>5} {'evals':>6} | "
-          f"{'no-guess err':>12} {'wall ms':>8} {'exact':>5}")
+          f"{'no-guess err':>12} {'wall ms':>8} {'cpu ms':>7} {'search':>7} {'cursory':>7} "
+          f"{'exact':>5} | {'w/o cursory wall':>16} {'cpu':>6} {'same':>5}")
     warm = False
     for i, (seed, offset, fmt, style, src) in enumerate(scenes(n, args.seed, args.size)):
         model_in = None
@@ -156,43 +171,47 @@ def main(argv=None) -> int:
                                                      has_guess=False, search_radius_px=None,
                                                      params=params, timings=tn))
             en = math.hypot(rn.u0 - cam.u0, rn.v0 - cam.v0)
+            cur = tn.get("lines", 0.0) + tn.get("shapes", 0.0) + tn.get("cursory", 0.0)
+            pn = M.MatchParams(**{**kw, "match_use_parallelograms": False})
+            ro, wo, co = timed(lambda: M.match_image(gray, model, cam.with_offset(0.0, 0.0),
+                                                     has_guess=False, search_radius_px=None,
+                                                     params=pn))
+            same = (ro.u0, ro.v0) == (rn.u0, rn.v0)
             ng_rows.append(dict(err=en, wall=wn, cpu=cn, exact=rn.exact, search=tn["search"],
-                                evals=rn.offsets_evaluated))
-            tail = f"{en:12.3f} {wn:8.0f} {str(rn.exact):>5}"
+                                evals=rn.offsets_evaluated, cursory=cur, wall_nc=wo, cpu_nc=co,
+                                same=same, exact_nc=ro.exact))
+            tail = (f"{en:12.3f} {wn:8.0f} {cn:7.0f} {tn['search']:7.0f} {cur:7.0f} "
+                    f"{str(rn.exact):>5} | {wo:16.0f} {co:6.0f} {str(same):>5}")
         print(f"{seed:6d} {label:>28} {fmt:>4} {model.triangle_count:5d} {err:7.3f} {wall:8.0f} "
               f"{cpu:7.0f} {tm['search']:7.1f} {str(r.exact):>5} {r.confidence:5.2f} "
               f"{r.offsets_evaluated:6d} | {tail}", flush=True)
         if args.exhaustive_every and i % args.exhaustive_every == 0:
             em = detect_edges(gray)
-            comp.append(exhaustive_check(em.mask, model, guess, params, r, seed))
+            comp.append(exhaustive_check(em, model, guess, params, seed))
     summary(rows, ng_rows, comp)
     return 0
 
 
-def exhaustive_check(mask, model, guess, params, r, seed):
+def exhaustive_check(em, model, guess, params, seed):
     """Same optimum as exhaustive scoring? And the competitor's extrapolated time."""
-    me = M.model_edge_samples(model, guess, params, with_quads=False)
-    si = np.rint(me.uv[me.visible]).astype(np.int64)
-    win = M.search_window(si, mask.shape, guess=(guess.u0, guess.v0), radius=64.0)
-    hgt, wid = mask.shape
-    pad = int(math.ceil(params.match_max_distance_px)) + 1
-    reach = ((si[:, 0] + win.umin + win.nu - 1 >= -pad) & (si[:, 0] + win.umin <= wid - 1 + pad)
-             & (si[:, 1] + win.vmin + win.nv - 1 >= -pad) & (si[:, 1] + win.vmin <= hgt - 1 + pad))
-    s = np.unique(si[reach], axis=0)
-    s = s[np.lexsort((s[:, 0], s[:, 1]))]
-    k = max(1, int(math.ceil(params.match_rank_fraction * M._view_count(s, mask.shape, win))))
-    df = M.distance_field(mask, params.match_max_distance_px)
+    (df, s, win, k), t_df, c_df = timed(lambda: M.match_problem(
+        em.mask, model, guess, has_guess=True, search_radius_px=64.0, params=params,
+        gradients=(em.gx, em.gy)))
     offs = win.offsets()
     (h2, tt), t_exh, _ = timed(lambda: M.score_offsets(df, s, offs, k))
     best = np.lexsort((offs[:, 0], offs[:, 1], tt, h2))[0]
-    (cands, evals, exact), t_bnb, _ = timed(lambda: M.search_bnb(
-        df, s, win, k, seeds=np.array([[round(guess.u0), round(guess.v0)]]),
-        margin=params.match_confidence_margin_px, basin_radius=params.match_basin_radius_px,
-        max_candidates=max(2, params.match_candidates)))
+    seeds = np.array([[round(guess.u0), round(guess.v0)]])
+    kw = dict(seeds=seeds, margin=params.match_confidence_margin_px,
+              basin_radius=params.match_basin_radius_px,
+              max_candidates=max(2, params.match_candidates))
+    M.search_bnb(df, s, win, k, **kw)  # (its first call may load compiled kernels)
+    runs = [timed(lambda: M.search_bnb(df, s, win, k, **kw)) for _ in range(3)]
+    (cands, evals, exact), t_bnb, c_bnb = min(runs, key=lambda r: r[1])
     same = bool(exact and cands[0, 0] == offs[best, 0] and cands[0, 1] == offs[best, 1])
-    per, ns, ni = competitor(mask, model, guess, params, seed=seed)
-    return dict(same=same, n_off=len(offs), t_exh=t_exh, t_bnb=t_bnb, t_scipy_offset=per * 1e3,
-                t_scipy_all=per * len(offs) * 1e3, n_samples=ns, n_img=ni, evals=evals)
+    per, ns, ni = competitor(s[:, :2], em.mask, (guess.u0, guess.v0), seed=seed)
+    return dict(same=same, n_off=len(offs), t_exh=t_exh, t_bnb=t_bnb, c_bnb=c_bnb, t_df=t_df,
+                t_scipy_offset=per * 1e3, t_scipy_all=per * len(offs) * 1e3, n_samples=ns,
+                n_img=ni, evals=evals)
 
 
 def summary(rows, ng_rows, comp):
@@ -215,25 +234,39 @@ def summary(rows, ng_rows, comp):
         e = np.array([r["err"] for r in ng_rows])
         w = np.array([r["wall"] for r in ng_rows])
         c = np.array([r["cpu"] for r in ng_rows])
+        wo = np.array([r["wall_nc"] for r in ng_rows])
+        co = np.array([r["cpu_nc"] for r in ng_rows])
         print("\n== without a guess (whole tile) ==")
         print(f"scenes {len(ng_rows)}; within 1 px: {np.mean(e <= 1.0) * 100:.1f} %; wall median "
-              f"{np.median(w):.0f} ms, max {w.max():.0f} ms; CPU max {c.max():.0f} ms (target "
-              f"<= 2000 ms); all exact: {all(r['exact'] for r in ng_rows)}")
+              f"{np.median(w):.0f} ms, max {w.max():.0f} ms; CPU median {np.median(c):.0f} ms, "
+              f"max {c.max():.0f} ms (target <= 2000 ms); all exact: "
+              f"{all(r['exact'] for r in ng_rows)}")
+        print(f"cursory step (lines + shapes + seeds): median "
+              f"{np.median([r['cursory'] for r in ng_rows]):.0f} ms; without it: wall median "
+              f"{np.median(wo):.0f} ms, max {wo.max():.0f} ms, CPU max {co.max():.0f} ms, same "
+              f"answer {sum(r['same'] for r in ng_rows)}/{len(ng_rows)}, all exact "
+              f"{all(r['exact_nc'] for r in ng_rows)}")
     if comp:
         print("\n== search vs competitor (scipy.spatial.distance.directed_hausdorff per offset; "
               "note: it is the plain max, not the partial distance) ==")
         print(f"{'offsets':>8} {'samples':>8} {'img px':>7} {'scipy/off ms':>12} "
-              f"{'scipy all s':>11} {'exh ms':>8} {'B&B ms':>7} {'evals':>6} {'x scipy':>9} "
-              f"{'x exh':>6} {'same opt':>8}")
+              f"{'scipy all s':>11} {'exh ms':>8} {'DT ms':>6} {'B&B ms':>7} {'B&B cpu':>7} "
+              f"{'evals':>6} {'x scipy':>9} {'x incl DT':>9} {'x exh':>6} {'same opt':>8}")
         for c in comp:
             print(f"{c['n_off']:8d} {c['n_samples']:8d} {c['n_img']:7d} {c['t_scipy_offset']:12.2f} "
-                  f"{c['t_scipy_all'] / 1e3:11.1f} {c['t_exh']:8.1f} {c['t_bnb']:7.1f} "
-                  f"{c['evals']:6d} {c['t_scipy_all'] / c['t_bnb']:9.0f} "
+                  f"{c['t_scipy_all'] / 1e3:11.1f} {c['t_exh']:8.1f} {c['t_df']:6.1f} "
+                  f"{c['t_bnb']:7.1f} {c['c_bnb']:7.1f} {c['evals']:6d} "
+                  f"{c['t_scipy_all'] / c['t_bnb']:9.0f} "
+                  f"{c['t_scipy_all'] / (c['t_bnb'] + c['t_df']):9.0f} "
                   f"{c['t_exh'] / c['t_bnb']:6.1f} {str(c['same']):>8}")
         ratio = np.array([c["t_scipy_all"] / c["t_bnb"] for c in comp])
-        print(f"speed-up over scipy: median {np.median(ratio):.0f}x, min {ratio.min():.0f}x "
-              f"(target >= 10,000x); same optimum as exhaustive: "
+        ratio_df = np.array([c["t_scipy_all"] / (c["t_bnb"] + c["t_df"]) for c in comp])
+        print(f"speed-up over scipy (search, wall, best of 3): median {np.median(ratio):.0f}x, min "
+              f"{ratio.min():.0f}x (target >= 10,000x); with the distance transform and the "
+              f"sample preparation counted: median {np.median(ratio_df):.0f}x, min "
+              f"{ratio_df.min():.0f}x; same optimum as exhaustive: "
               f"{sum(c['same'] for c in comp)}/{len(comp)}")
+    print(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

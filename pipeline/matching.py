@@ -1134,6 +1134,9 @@ def _kth(hist, t2, k):
 #: Width of the column strips the point sets are bucketed in (px).
 STRIP_PX = 64
 
+#: The bound kernels test for their early exit every this many points.
+EXIT_EVERY = 16
+
 def _strip_order(x, y):
     """Order by (64-px column strip, row, column) and the strip pointers."""
     x0 = int(x.min()) if len(x) else 0
@@ -1451,13 +1454,19 @@ def _bound(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, pa
     base = (oy + my) * wc + (ox + mx)
     acc = np.int64(0)
     for j in range(m):
-        for i in range(lo[j], hi[j]):
-            v = PIP[i]
-            # unsigned index: numba then skips its negative-index check
-            code = np.int64(Cl[np.uint64((v >> 4) + base)])
-            bits = (code >> (v & 15)) & 3
-            inc = (bits & 1) | ((bits >> 1) << 32)
-            acc += PW[i] * inc if weighted else inc
+        i = lo[j]
+        end = hi[j]
+        while i < end:
+            # the exit test every EXIT_EVERY points: it costs as much as a lookup
+            stop = min(i + EXIT_EVERY, end)
+            for ii in range(i, stop):
+                v = PIP[ii]
+                # unsigned index: numba then skips its negative-index check
+                code = np.int64(Cl[np.uint64((v >> 4) + base)])
+                bits = (code >> (v & 15)) & 3
+                inc = (bits & 1) | ((bits >> 1) << 32)
+                acc += PW[ii] * inc if weighted else inc
+            i = stop
             if ((acc >> lane) & low) > allow:
                 return -1, 0
     # acc & low: box-min > taus[0] (in view); acc >> 32: > taus[1]
@@ -1524,19 +1533,38 @@ def _bound4(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, h
     d2 = np.uint64(h * wc)
     d3 = np.uint64(h * wc + h)
     for j in range(m):
-        for i in range(lo[j], hi[j]):
-            v = PIP[i]
-            idx = np.uint64((v >> 4) + base)
-            sh = v & 15
-            c0 = (np.int64(Cl[idx]) >> sh) & 3
-            c1 = (np.int64(Cl[idx + d1]) >> sh) & 3
-            c2 = (np.int64(Cl[idx + d2]) >> sh) & 3
-            c3 = (np.int64(Cl[idx + d3]) >> sh) & 3
-            w = PW[i] if weighted else 1
-            a0 += w * ((c0 & 1) | ((c0 >> 1) << 32))
-            a1 += w * ((c1 & 1) | ((c1 >> 1) << 32))
-            a2 += w * ((c2 & 1) | ((c2 >> 1) << 32))
-            a3 += w * ((c3 & 1) | ((c3 >> 1) << 32))
+        i = lo[j]
+        end = hi[j]
+        while i < end:
+            stop = min(i + EXIT_EVERY, end)
+            if weighted:
+                for ii in range(i, stop):
+                    v = PIP[ii]
+                    idx = np.uint64((v >> 4) + base)
+                    sh = v & 15
+                    w = np.int64(PW[ii])
+                    c0 = (np.int64(Cl[idx]) >> sh) & 3
+                    c1 = (np.int64(Cl[idx + d1]) >> sh) & 3
+                    c2 = (np.int64(Cl[idx + d2]) >> sh) & 3
+                    c3 = (np.int64(Cl[idx + d3]) >> sh) & 3
+                    a0 += w * ((c0 & 1) | ((c0 >> 1) << 32))
+                    a1 += w * ((c1 & 1) | ((c1 >> 1) << 32))
+                    a2 += w * ((c2 & 1) | ((c2 >> 1) << 32))
+                    a3 += w * ((c3 & 1) | ((c3 >> 1) << 32))
+            else:
+                for ii in range(i, stop):
+                    v = PIP[ii]
+                    idx = np.uint64((v >> 4) + base)
+                    sh = v & 15
+                    c0 = (np.int64(Cl[idx]) >> sh) & 3
+                    c1 = (np.int64(Cl[idx + d1]) >> sh) & 3
+                    c2 = (np.int64(Cl[idx + d2]) >> sh) & 3
+                    c3 = (np.int64(Cl[idx + d3]) >> sh) & 3
+                    a0 += (c0 & 1) | ((c0 >> 1) << 32)
+                    a1 += (c1 & 1) | ((c1 >> 1) << 32)
+                    a2 += (c2 & 1) | ((c2 >> 1) << 32)
+                    a3 += (c3 & 1) | ((c3 >> 1) << 32)
+            i = stop
             if min(min((a0 >> lane) & low, (a1 >> lane) & low),
                    min((a2 >> lane) & low, (a3 >> lane) & low)) > allow:
                 return
@@ -1596,72 +1624,77 @@ def _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips, xmin, n, cu, cv, pad, my, 
     b3 = bad[3]
     uwc = np.uint64(wc)
     for j in range(m):
-        for i in range(lo[j], hi[j]):
-            v = PIP[i]
-            idx = np.uint64((v >> 4) + base)
-            sh = (v & 15) + jb
-            b0 += (np.int64(C0[idx]) >> sh) & 1
-            b1 += (np.int64(C0[idx + 1]) >> sh) & 1
-            b2 += (np.int64(C0[idx + uwc]) >> sh) & 1
-            b3 += (np.int64(C0[idx + uwc + 1]) >> sh) & 1
+        i = lo[j]
+        end = hi[j]
+        while i < end:
+            stop = min(i + EXIT_EVERY, end)
+            for ii in range(i, stop):
+                v = PIP[ii]
+                idx = np.uint64((v >> 4) + base)
+                sh = (v & 15) + jb
+                b0 += (np.int64(C0[idx]) >> sh) & 1
+                b1 += (np.int64(C0[idx + 1]) >> sh) & 1
+                b2 += (np.int64(C0[idx + uwc]) >> sh) & 1
+                b3 += (np.int64(C0[idx + uwc + 1]) >> sh) & 1
+            i = stop
             if min(min(b0, b1), min(b2, b3)) > allow:
                 return
     bad[0] = b0
     bad[1] = b1
     bad[2] = b2
     bad[3] = b3
+    # pass 2: exact values of the survivors; hist4[q, t2 + 1] counts those above t2
+    t1 = t2 + 1
     alive = 0
     for q in range(4):
         if live[q] and bad[q] > allow:
             live[q] = False
-        bad[q] = 0
-        for b in range(t2 + 1):
+        for b in range(t1 + 1):
             hist4[q, b] = 0
-        if live[q]:
-            if cap2 > t2:
-                bad[q] = nout
-                if nout > allow:
-                    live[q] = False
-            else:
-                hist4[q, cap2] += nout
-        if live[q]:
+        if not live[q]:
+            hist4[q, t1] = dead
+        elif cap2 > t2:
+            hist4[q, t1] = nout
+        else:
+            hist4[q, cap2] = nout
+        if live[q] and hist4[q, t1] <= allow:
             alive += 1
     if alive == 0:
         return
-    # pass 2: exact values of the survivors
-    vals = np.empty(4, np.int64)
+    h0 = hist4[0]
+    h1 = hist4[1]
+    h2 = hist4[2]
+    h3 = hist4[3]
     for j in range(m):
-        for i in range(lo[j], hi[j]):
-            x = PX[i] + ox
-            y = PY[i] + oy
-            p = PP[i]
-            if x >= 0 and y >= 0 and x + 1 < wp and y + 1 < hp:
-                vals[0] = D[p, y, x]
-                vals[1] = D[p, y, x + 1]
-                vals[2] = D[p, y + 1, x]
-                vals[3] = D[p, y + 1, x + 1]
-            else:
-                for q in range(4):
-                    xx = x + (q & 1)
-                    yy = y + (q >> 1)
-                    if xx >= 0 and yy >= 0 and xx < wp and yy < hp:
-                        vals[q] = D[p, yy, xx]
-                    else:
-                        vals[q] = cap2
-            for q in range(4):
-                if live[q]:
-                    val = vals[q]
-                    if val > t2:
-                        bad[q] += 1
-                        if bad[q] > allow:
-                            live[q] = False
-                            alive -= 1
-                    else:
-                        hist4[q, val] += 1
-            if alive == 0:
+        i = lo[j]
+        end = hi[j]
+        while i < end:
+            stop = min(i + EXIT_EVERY, end)
+            for ii in range(i, stop):
+                x = PX[ii] + ox
+                y = PY[ii] + oy
+                p = PP[ii]
+                if x >= 0 and y >= 0 and x + 1 < wp and y + 1 < hp:
+                    v0 = np.int64(D[p, y, x])
+                    v1 = np.int64(D[p, y, x + 1])
+                    v2 = np.int64(D[p, y + 1, x])
+                    v3 = np.int64(D[p, y + 1, x + 1])
+                else:
+                    v0 = np.int64(D[p, y, x]) if 0 <= x < wp and 0 <= y < hp else cap2
+                    v1 = np.int64(D[p, y, x + 1]) if 0 <= x + 1 < wp and 0 <= y < hp else cap2
+                    v2 = np.int64(D[p, y + 1, x]) if 0 <= x < wp and 0 <= y + 1 < hp else cap2
+                    v3 = (np.int64(D[p, y + 1, x + 1]) if 0 <= x + 1 < wp and 0 <= y + 1 < hp
+                          else cap2)
+                # branch-free: a value above t2 lands in the last bin
+                h0[min(v0, t1)] += 1
+                h1[min(v1, t1)] += 1
+                h2[min(v2, t1)] += 1
+                h3[min(v3, t1)] += 1
+            i = stop
+            if min(min(h0[t1], h1[t1]), min(h2[t1], h3[t1])) > allow:
                 return
     for q in range(4):
-        if live[q]:
+        if live[q] and hist4[q, t1] <= allow:
             a, b = _kth(hist4[q], t2, k)
             out[q, 0] = a
             out[q, 1] = b
@@ -1749,7 +1782,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
     nb1 = LB.shape[0]
     cbad = _cbad(LB, t2)
     hist = np.zeros(max(nb1, cap2 + 1), np.int64)
-    hist4 = np.zeros((4, cap2 + 1), np.int64)
+    hist4 = np.zeros((4, cap2 + 2), np.int64)
     lo = np.empty(SP.shape[0], np.int64)
     hi = np.empty(SP.shape[0], np.int64)
     hp = D.shape[1]
@@ -2023,7 +2056,7 @@ def search_bnb(
     top_level: int | None = None,
     max_regrades: int = 0,
     first_assume: int = 2,
-    rebuild_slack: int = 0,
+    rebuild_slack: int = 3,
 ):
     """Exact best-first branch and bound over the window's integer offsets (numba kernel).
 
@@ -2078,7 +2111,12 @@ def search_bnb(
     P = df.planes
     nb, cdtype = _code_bits(P)
     levels = _levels_for(win)
-    top = min(levels, _top_level(df.cap) if top_level is None else int(top_level))
+    if top_level is None:
+        # Boxes much wider than the cap bound nothing (an edge in nearly every box) but cost
+        # code planes; in a wide window (no guess) the coarse levels prune the offsets where
+        # the model leaves the tile.
+        top_level = _top_level(df.cap) if levels > 8 else 3
+    top = min(levels, int(top_level))
     plan = _level_plan(top, group_from)
     sizes = np.asarray(_sizes_with_steps([z for z, _ in plan]), np.int64)
     index = {int(z): j for j, z in enumerate(sizes)}
