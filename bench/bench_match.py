@@ -12,8 +12,9 @@ maximum, not the partial distance) called per offset, timed on a sample of offse
 to the whole window, against the branch and bound's search time (``search_bnb`` on the very inputs
 of the match, :func:`pipeline.matching.match_problem`; its distance transform is reported apart).
 The exhaustive check scores every offset of the window with the same objective and compares its
-optimum with the branch and bound's. Without a guess, the match also runs without the cursory
-step (``match_use_parallelograms=False``) to show what the line and shape extraction buys.
+optimum with the branch and bound's. Without a guess, the match also runs with the other setting
+of the cursory step (``match_use_parallelograms``, off by default) to show what the line and
+shape extraction buys.
 Wall and CPU (``time.process_time``) times are both printed, and the load average.
 
 Usage::
@@ -134,7 +135,7 @@ def main(argv=None) -> int:
     print(f"{'scene':>6} {'model':>28} {'fmt':>4} {'tris':>5} {'err px':>7} {'wall ms':>8} "
           f"{'cpu ms':>7} {'search':>7} {'exact':>5} {'conf':>5} {'evals':>6} | "
           f"{'no-guess err':>12} {'wall ms':>8} {'cpu ms':>7} {'search':>7} {'cursory':>7} "
-          f"{'exact':>5} | {'w/o cursory wall':>16} {'cpu':>6} {'same':>5}")
+          f"{'exact':>5} | {'other cursory wall':>18} {'cpu':>6} {'same':>5}")
     warm = False
     for i, (seed, offset, fmt, style, src) in enumerate(scenes(n, args.seed, args.size)):
         model_in = None
@@ -172,7 +173,8 @@ def main(argv=None) -> int:
                                                      params=params, timings=tn))
             en = math.hypot(rn.u0 - cam.u0, rn.v0 - cam.v0)
             cur = tn.get("lines", 0.0) + tn.get("shapes", 0.0) + tn.get("cursory", 0.0)
-            pn = M.MatchParams(**{**kw, "match_use_parallelograms": False})
+            pn = M.MatchParams(**{**kw, "match_use_parallelograms":
+                                  not params.match_use_parallelograms})
             ro, wo, co = timed(lambda: M.match_image(gray, model, cam.with_offset(0.0, 0.0),
                                                      has_guess=False, search_radius_px=None,
                                                      params=pn))
@@ -181,14 +183,14 @@ def main(argv=None) -> int:
                                 evals=rn.offsets_evaluated, cursory=cur, wall_nc=wo, cpu_nc=co,
                                 same=same, exact_nc=ro.exact))
             tail = (f"{en:12.3f} {wn:8.0f} {cn:7.0f} {tn['search']:7.0f} {cur:7.0f} "
-                    f"{str(rn.exact):>5} | {wo:16.0f} {co:6.0f} {str(same):>5}")
+                    f"{str(rn.exact):>5} | {wo:18.0f} {co:6.0f} {str(same):>5}")
         print(f"{seed:6d} {label:>28} {fmt:>4} {model.triangle_count:5d} {err:7.3f} {wall:8.0f} "
               f"{cpu:7.0f} {tm['search']:7.1f} {str(r.exact):>5} {r.confidence:5.2f} "
               f"{r.offsets_evaluated:6d} | {tail}", flush=True)
         if args.exhaustive_every and i % args.exhaustive_every == 0:
             em = detect_edges(gray)
             comp.append(exhaustive_check(em, model, guess, params, seed))
-    summary(rows, ng_rows, comp)
+    summary(rows, ng_rows, comp, params)
     return 0
 
 
@@ -214,7 +216,7 @@ def exhaustive_check(em, model, guess, params, seed):
                 n_img=ni, evals=evals)
 
 
-def summary(rows, ng_rows, comp):
+def summary(rows, ng_rows, comp, params):
     def pct(xs, q):
         return float(np.percentile(xs, q)) if len(xs) else float("nan")
 
@@ -241,8 +243,9 @@ def summary(rows, ng_rows, comp):
               f"{np.median(w):.0f} ms, max {w.max():.0f} ms; CPU median {np.median(c):.0f} ms, "
               f"max {c.max():.0f} ms (target <= 2000 ms); all exact: "
               f"{all(r['exact'] for r in ng_rows)}")
+        other = "off" if params.match_use_parallelograms else "on"
         print(f"cursory step (lines + shapes + seeds): median "
-              f"{np.median([r['cursory'] for r in ng_rows]):.0f} ms; without it: wall median "
+              f"{np.median([r['cursory'] for r in ng_rows]):.0f} ms; with it {other}: wall median "
               f"{np.median(wo):.0f} ms, max {wo.max():.0f} ms, CPU max {co.max():.0f} ms, same "
               f"answer {sum(r['same'] for r in ng_rows)}/{len(ng_rows)}, all exact "
               f"{all(r['exact_nc'] for r in ng_rows)}")

@@ -15,44 +15,65 @@ distance, as the paper does. What this module adds to the paper, and why:
 2. **Cursory matching** ("partial matching between the extracted parallelogram and the 3D model"):
    image parallelograms matched to projected visible model quads (facades, roofs) of similar side
    lengths and directions vote for offsets (centroid differences) in a smoothed 2-D histogram; its
-   peaks seed the fine search with a good incumbent. Departure: the paper narrows the search to
-   the cursory result; here the seeds only tighten the fine search's bound, the search stays exact
-   over the whole window (a wrong cursory match cannot make the answer wrong, only slower).
+   peaks seed the fine search with an incumbent. Departure: the paper narrows the search to the
+   cursory result; here the seeds only bound the fine search's first threshold and the search stays
+   exact over the whole window (a wrong cursory match cannot make the answer wrong). Off by default
+   (``match_use_parallelograms``): the search below sets as tight a threshold on its own, so the
+   line and parallelogram extraction would only add its time.
 
 3. **Fine matching** by the *directed partial* Hausdorff distance from model edges to image edges
-   (the ``k``-th smallest distance instead of the maximum; departure from the paper's plain
-   Hausdorff distance, which one clutter-free gap or one occluded model edge ruins). It is
-   minimised *exactly* on the integer grid of offsets by best-first branch and bound over
-   quad-tree cells of offsets: the bound of a cell is the ``k``-th smallest, over the samples,
-   of the minimum of the distance transform over the cell's box of positions (a box-min pyramid
-   of the DT, so at fine levels the bound is the tightest per-sample one; at coarse levels,
-   where it prunes little, samples are grouped in blocks for a cheaper, looser valid bound).
-   The first leaf popped is the global optimum, the following leaves outside the basins already
-   found are the runner-up basins. This is Lipschitz pruning ("prune when score(c) - r exceeds
-   the best") made as tight as it gets: the box-min of a 1-Lipschitz DT is never below
-   ``D(c) - r``. Engineering that makes it fast: the samples are bucketed in column strips so a
-   score visits only what can land on the padded tile (out-of-view samples are counted as capped
-   without being touched); a score stops as soon as more than ``n - k`` samples exceed the
-   current threshold; a greedy dive to a leaf gives that threshold before the best-first search
-   starts; squared distances fit a byte (cap <= 15.9 px); the 2 x 2 leaves of a cell are scored
-   in one pass.
+   of about the same direction (the ``k``-th smallest distance instead of the maximum, and an
+   orientation test the paper does not have; see the objective below). It is minimised *exactly*
+   on the integer grid of offsets by best-first branch and bound over quad-tree cells of offsets:
+   the bound of a cell is the ``k``-th smallest, over the samples, of a lower bound of the distance
+   over the cell's box of positions (the box-min of the DT; this is Lipschitz pruning --
+   "prune when score(c) - r exceeds the best" -- made as tight as it gets: the box-min of a
+   1-Lipschitz DT is never below ``D(c) - r``). The first leaf popped is the global optimum, the
+   following leaves outside the basins already found are the runner-up basins. What makes it fast:
+
+   - *orientation planes*: on these edge-dense tiles (8-13 % of the pixels are edges) a box of
+     a few pixels holds an edge of some direction almost anywhere, so box bounds prune little;
+     an edge of the sample's own direction is far rarer, and the bounds prune several times more;
+   - *thermometer codes* instead of a pyramid of exact DT values: one byte per pixel and box size
+     holds, for all four planes, whether the box-min exceeds two thresholds (the pruning one and
+     one grading the bound for the best-first order), so the bounds of four planes take the
+     memory (and cache) of one; the codes are AND-pyramids (the AND of thermometer bits over a
+     box is the code of the box's minimum), built in a frame with margins so that no lookup
+     needs a bounds check; leaves are scored exactly (the DT planes);
+   - *an assumed optimum*: the search first assumes ``h*^2 <= H`` (2 px^2), so it prunes at the
+     margin above ``H`` from the very first cell, without an incumbent; when the smallest bound
+     left exceeds ``H`` the assumption was wrong and the search goes on with a larger one, the
+     cells pruned so far being kept aside and re-bounded (never lost);
+   - the samples are bucketed in column strips so a score visits only what can land on the
+     padded tile (out-of-view samples are counted as capped without being touched); a score
+     stops as soon as more than ``n - k`` samples are above the threshold; the four children of
+     a cell are scored in one pass (their codes share cache lines), the counting is branch-free.
 
 4. **Sub-pixel refinement** of the grid optimum by a quadratic fit of a smooth surrogate (the
    trimmed mean of bilinearly interpolated DT values), and a **confidence** from how much better
    the optimum is than the best offset outside its basin.
 
 The objective, precisely. Let ``S`` be the visible model-edge samples rounded to integer pixels
-(projection frame, deduplicated), ``D(p)`` the exact Euclidean distance from pixel centre ``p`` to
-the nearest image edge pixel of the tile (``p`` may be outside the tile: the DT is computed on the
-tile padded by the cap, so it stays the true distance and 1-Lipschitz), capped at
-``match_max_distance_px``. Then ``h(o) = k``-th smallest of ``D(s + o)`` over ``s`` in ``S`` with
-a fixed ``k = ceil(rank_fraction * N_view)``, ``N_view`` the largest number of samples that fall
-inside the tile over the search window. A fixed ``k`` over a fixed set keeps ``h`` a proper
-1-Lipschitz function of the offset (so the bounds are valid), and offsets where much of the model
-leaves the tile are penalised instead of rewarded. Ties of ``h`` (frequent: squared distances are
-integers) are broken by the sum of the ``k`` smallest squared distances, then by ``(v0, u0)``;
-both the branch and bound and the exhaustive reference use that same total order, so they return
-the very same offset.
+(projection frame), each with the orientation plane ``p(s)`` of its projected edge's direction
+(the nearest of ``P = match_orientation_planes`` directions ``0, 180/P, ...`` deg), deduplicated
+per plane. Plane ``j`` of the image holds the edge pixels whose direction (from the image
+gradient) is within ``90/P + match_orientation_tolerance_deg`` deg of plane ``j``'s direction, so
+an image edge within the tolerance of a model edge's direction is always in that edge's plane.
+``D_j(q)`` is the exact Euclidean distance from pixel centre ``q`` to the nearest edge pixel of
+plane ``j`` (``q`` may be outside the tile: the DT is computed on the tile padded by the cap, so it
+stays the true distance and 1-Lipschitz), capped at ``match_max_distance_px``. Then ``h(o) =
+k``-th smallest of ``D_p(s)(s + o)`` over ``s`` in ``S`` with a fixed ``k = ceil(rank_fraction *
+N_view)``, ``N_view`` the largest number of samples that fall inside the tile over the search
+window. A fixed ``k`` over a fixed set keeps ``h`` a proper 1-Lipschitz function of the offset (so
+the bounds are valid), and offsets where much of the model leaves the tile are penalised instead
+of rewarded. Ties of ``h`` (frequent: squared distances are integers) are broken by the sum of the
+``k`` smallest squared distances, then by ``(v0, u0)``; both the branch and bound and the
+exhaustive reference use that same total order, so they return the very same offset. With
+``P = 1`` this is the plain partial distance to any edge (the paper's Hausdorff distance, up to
+the rank). Departure from the paper: the orientation test, because clutter along other directions
+(cars, windows, markings, trees) would otherwise pass for a match and keep the search from
+pruning; it is the distance to the nearest edge *of the same direction*, still a distance, so
+the Hausdorff matching and its exactness are unchanged.
 """
 from __future__ import annotations
 
@@ -134,8 +155,10 @@ class MatchParams:
         3, "number of basins reported (the optimum first); the search for a runner-up stops at "
         "match_confidence_margin_px above the optimum", ge=1, le=16)
     match_use_parallelograms: bool = param(
-        True, "cursory matching: let image parallelograms matched to projected model quads seed "
-        "the fine search (it stays exact; the seeds only tighten its bound)")
+        False, "cursory matching: let image parallelograms matched to projected model quads seed "
+        "the fine search (it stays exact; the seeds only tighten its first threshold). Off by "
+        "default: the exact search finds as tight a threshold on its own, so the line and shape "
+        "extraction only adds its time (bench_match: same answer, ~60-140 ms more per tile)")
     match_cursory_min_radius_px: float = param(
         128.0, "match_image runs the (costly) line and parallelogram extraction for the cursory "
         "step only without a guess or when the search radius exceeds this, px", ge=0.0)
@@ -948,7 +971,8 @@ def _code_level0(d2, taus, out):
 def _sizes_with_steps(sizes) -> list[int]:
     """The box sides asked for, 1, and the powers of two below the largest (stepping stones)."""
     need = sorted({int(z) for z in np.atleast_1d(sizes)} | {1})
-    return sorted(set(need) | {1 << i for i in range(int(need[-1]).bit_length()) if 1 << i <= need[-1]})
+    steps = {1 << i for i in range(int(need[-1]).bit_length()) if 1 << i <= need[-1]}
+    return sorted(set(need) | steps)
 
 
 def _build_levels(base: np.ndarray, sizes, combine, out: np.ndarray | None = None) -> np.ndarray:
@@ -1010,30 +1034,6 @@ def _representable(cap2: int) -> np.ndarray:
     a = np.arange(r + 1)
     v = np.unique((a[:, None] ** 2 + a[None, :] ** 2).ravel())
     return v[v <= cap2]
-
-
-def _taus(start: int, t2: int, nb: int, cap2: int, spread: bool = False) -> np.ndarray:
-    """``nb`` non-decreasing code thresholds, the last one ``t2`` (the pruning threshold).
-
-    The others grade the bound below ``t2``: the representable squared distances from ``start``
-    on, consecutive (the finest grading where the best-first search is) or, with ``spread``,
-    spread evenly up to ``t2``.
-    """
-    t2 = int(min(t2, cap2))
-    if nb <= 1:
-        return np.array([t2], np.int64)
-    rep = _representable(cap2)
-    cand = rep[(rep >= start) & (rep < t2)]
-    if len(cand) == 0:
-        cand = rep[rep < t2][-1:]
-    if len(cand) == 0:
-        cand = np.array([max(0, t2 - 1)])
-    if spread:
-        cand = cand[np.unique(np.rint(np.linspace(0, len(cand) - 1, nb - 1)).astype(np.int64))]
-    tau = list(cand[: nb - 1]) + [t2]
-    while len(tau) < nb:  # too few distinct values: repeat the lowest (its class stays empty)
-        tau.insert(0, tau[0])
-    return np.asarray(tau, np.int64)
 
 
 @dataclass(frozen=True)
@@ -1243,34 +1243,38 @@ def _exact_one(D, PX, PY, PP, SP, nstrips, xmin, n, cu, cv, pad, cap2, k, t2, hi
     for j in range(m):
         inview += hi[j] - lo[j]
     allow = n - k
-    for b in range(t2 + 1):
+    t1 = t2 + 1  # hist[t1] counts the values above t2 (``hist`` has at least t2 + 2 bins)
+    for b in range(t1 + 1):
         hist[b] = 0
-    bad = 0
     if cap2 > t2:
-        bad = n - inview
-        if bad > allow:
+        hist[t1] = n - inview
+        if hist[t1] > allow:
             return -1, 0
     else:
         hist[cap2] += n - inview
+    Df = D.ravel()
+    plane = hp * wp
     for j in range(m):
-        for i in range(lo[j], hi[j]):
-            x = PX[i] + ox
-            if x < 0 or x >= wp:
-                val = cap2
-            else:
-                val = np.int64(D[PP[i], PY[i] + oy, x])
-            if val > t2:
-                bad += 1
-                if bad > allow:
-                    return -1, 0
-            else:
-                hist[val] += 1
+        i = lo[j]
+        end = hi[j]
+        while i < end:
+            stop = min(i + EXIT_EVERY, end)
+            for ii in range(i, stop):
+                x = PX[ii] + ox
+                if 0 <= x < wp:  # (rows are in range: _ranges)
+                    val = np.int64(Df[np.uint64(PP[ii] * plane + (PY[ii] + oy) * wp + x)])
+                else:
+                    val = cap2
+                hist[min(val, t1)] += 1  # branch-free
+            i = stop
+            if hist[t1] > allow:
+                return -1, 0
     return _kth(hist, t2, k)
 
 
 @numba.njit(cache=True, nogil=True)
 def _exact_list(D, PX, PY, PP, SP, nstrips, xmin, n, us, vs, pad, cap2, k):
-    hist = np.zeros(cap2 + 1, np.int64)
+    hist = np.zeros(cap2 + 2, np.int64)
     lo = np.empty(SP.shape[0], np.int64)
     hi = np.empty(SP.shape[0], np.int64)
     h2 = np.empty(us.shape[0], np.int64)
@@ -1401,21 +1405,6 @@ def _heap_pop(K, size, out):
             else:
                 break
     return size
-
-
-@numba.njit(cache=True, nogil=True)
-def _finish(hist, LB, cbad, k):
-    """(k-th smallest lower bound, sum of the k smallest) from the class histogram."""
-    cnt = 0
-    tot = 0
-    for c in range(cbad):
-        h = hist[c]
-        if cnt + h >= k:
-            tot += (k - cnt) * LB[c]
-            return LB[c], tot
-        cnt += h
-        tot += h * LB[c]
-    return -1, 0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1643,12 +1632,25 @@ def _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips, xmin, n, cu, cv, pad, my, 
     bad[1] = b1
     bad[2] = b2
     bad[3] = b3
-    # pass 2: exact values of the survivors; hist4[q, t2 + 1] counts those above t2
-    t1 = t2 + 1
-    alive = 0
+    nlive = 0
     for q in range(4):
         if live[q] and bad[q] > allow:
             live[q] = False
+        if live[q]:
+            nlive += 1
+    if nlive == 0:
+        return
+    if nlive == 1:  # one survivor: a single-offset pass reads a quarter of the lines
+        for q in range(4):
+            if live[q]:
+                a, b = _exact_one(D, PX, PY, PP, SP, nstrips, xmin, n, cu + (q & 1),
+                                  cv + (q >> 1), pad, cap2, k, t2, hist4[q], lo, hi)
+                out[q, 0] = a
+                out[q, 1] = b
+        return
+    # pass 2: exact values of the survivors; hist4[q, t2 + 1] counts those above t2
+    t1 = t2 + 1
+    for q in range(4):
         for b in range(t1 + 1):
             hist4[q, b] = 0
         if not live[q]:
@@ -1657,14 +1659,12 @@ def _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips, xmin, n, cu, cv, pad, my, 
             hist4[q, t1] = nout
         else:
             hist4[q, cap2] = nout
-        if live[q] and hist4[q, t1] <= allow:
-            alive += 1
-    if alive == 0:
-        return
     h0 = hist4[0]
     h1 = hist4[1]
     h2 = hist4[2]
     h3 = hist4[3]
+    Df = D.ravel()
+    plane = hp * wp
     for j in range(m):
         i = lo[j]
         end = hi[j]
@@ -1673,13 +1673,14 @@ def _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips, xmin, n, cu, cv, pad, my, 
             for ii in range(i, stop):
                 x = PX[ii] + ox
                 y = PY[ii] + oy
-                p = PP[ii]
                 if x >= 0 and y >= 0 and x + 1 < wp and y + 1 < hp:
-                    v0 = np.int64(D[p, y, x])
-                    v1 = np.int64(D[p, y, x + 1])
-                    v2 = np.int64(D[p, y + 1, x])
-                    v3 = np.int64(D[p, y + 1, x + 1])
+                    f = np.uint64(PP[ii] * plane + y * wp + x)
+                    v0 = np.int64(Df[f])
+                    v1 = np.int64(Df[f + 1])
+                    v2 = np.int64(Df[f + wp])
+                    v3 = np.int64(Df[f + wp + 1])
                 else:
+                    p = PP[ii]
                     v0 = np.int64(D[p, y, x]) if 0 <= x < wp and 0 <= y < hp else cap2
                     v1 = np.int64(D[p, y, x + 1]) if 0 <= x + 1 < wp and 0 <= y < hp else cap2
                     v2 = np.int64(D[p, y + 1, x]) if 0 <= x < wp and 0 <= y + 1 < hp else cap2
@@ -1769,8 +1770,9 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
     Before the optimum is found, the search works under the assumption ``h2* <= assume`` (so it
     may prune at the margin above ``assume``): cells pruned then are deferred (``DEF[:ndef]``,
     rows ``(level, u, v)``), and as soon as the smallest key left exceeds ``assume`` it returns
-    for a larger assumption (status 4); the next stretch first re-bounds the deferred cells. After the optimum it returns for
-    new codes (status 3) once, and then whenever the cell on top is graded no finer than
+    for a larger assumption (status 4); the next stretch first re-bounds the deferred cells.
+    After the optimum it returns for new codes (status 3) once, and then (if asked for with
+    ``grade_limit``) whenever the cell on top is graded no finer than
     ``grade_limit`` (every key left is at least that). A cell bounded with older codes (``gen``
     payload below the current one) is re-bounded with the current ones when it comes on top,
     and pushed back if the bound rose.
@@ -1779,9 +1781,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
     2 = work bound reached (inexact), 3 = new codes wanted, 4 = larger assumption wanted
     (``top_h2`` = the smallest key left).
     """
-    nb1 = LB.shape[0]
     cbad = _cbad(LB, t2)
-    hist = np.zeros(max(nb1, cap2 + 1), np.int64)
     hist4 = np.zeros((4, cap2 + 2), np.int64)
     lo = np.empty(SP.shape[0], np.int64)
     hi = np.empty(SP.shape[0], np.int64)
@@ -2086,7 +2086,13 @@ def search_bnb(
         Highest cell level scored (default from the cap: :func:`_top_level`); larger cells
         inherit their parent's bound.
     max_regrades : int
-        New code sets the search may ask for after the optimum is found.
+        After the optimum is found, how many times the search may ask for codes graded above
+        the smallest bound left (for an earlier stop at ``max_candidates``); 0 measured best.
+    first_assume : int
+        The first assumed squared optimum (see Notes).
+    rebuild_slack : int
+        Keep the codes after the optimum is found when their pruning threshold is at most this
+        much (squared px) above the optimum's.
 
     Returns
     -------
@@ -2098,11 +2104,20 @@ def search_bnb(
     Notes
     -----
     Bounds come from thermometer codes (:class:`_Codes`): one code per pixel and box size holds,
-    for every orientation plane, which of ``code_bits // P`` thresholds the box-min exceeds. The
-    last threshold is the pruning threshold, the others grade the bound for the best-first
-    order. An exact byte per plane and box would be ``P`` times the memory: with four planes the
-    box-min pyramid no longer fits the cache and every lookup costs several times more, which
-    eats the pruning that orientation buys. Leaves are scored exactly.
+    for every orientation plane, which of two thresholds the box-min exceeds: the pruning
+    threshold, and one grading the bound for the best-first order. An exact byte per plane and
+    box would be ``P`` times the memory: with four planes the box-min pyramid no longer fits the
+    cache and every lookup costs several times more (measured: 3-4x), which eats the pruning
+    that orientation buys. Leaves are scored exactly.
+
+    The search runs in stretches (:func:`_bnb_run`): under an assumed optimum ``h2* <= H``
+    (first ``first_assume``), pruning at the margin above ``H`` (cells pruned are kept aside);
+    then, once the optimum is known, at its margin (new codes unless the threshold only dropped
+    by ``rebuild_slack`` or less). Bounds are never discarded unless provably above the final
+    threshold, so the result is exact whatever the assumptions. Weak spot: when the optimum is
+    at the cap (no offset matches within ``cap`` at the rank) nothing can be pruned and the
+    order rests on the tie-break, whose class-code bound is weak: the search then visits up to
+    the whole window (bounded by ``max_evaluations`` / ``max_work``).
     """
     s = _as_samples(samples, df.planes)
     if not 1 <= k <= len(s):
@@ -2115,7 +2130,7 @@ def search_bnb(
         # Boxes much wider than the cap bound nothing (an edge in nearly every box) but cost
         # code planes; in a wide window (no guess) the coarse levels prune the offsets where
         # the model leaves the tile.
-        top_level = _top_level(df.cap) if levels > 8 else 3
+        top_level = _top_level(df.cap) + 1 if levels > 8 else 3
     top = min(levels, int(top_level))
     plan = _level_plan(top, group_from)
     sizes = np.asarray(_sizes_with_steps([z for z, _ in plan]), np.int64)
@@ -2693,7 +2708,7 @@ def match_edges(
     use_para = bool(params.match_use_parallelograms and parallelograms is not None
                     and len(np.asarray(parallelograms)) > 0)
     pr = _prepare(mask.shape, model, camera, has_guess, radius, params, use_para)
-    me, uv, splane, win, samples, k = pr.me, pr.uv, pr.splane, pr.win, pr.samples, pr.k
+    me, uv, win, samples, k = pr.me, pr.uv, pr.win, pr.samples, pr.k
     edges_used = pr.edges_used
     planes = int(params.match_orientation_planes)
     tm["model_edges"] = _ms(t0)

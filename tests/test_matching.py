@@ -455,10 +455,15 @@ def test_whole_tile_search_without_guess_is_exact_and_uses_parallelograms():
     me = M.model_edge_samples(model, cam, M.MatchParams())
     para = me.quads[: 20] + [cam.u0, cam.v0]  # the extractor would find some of the quads
     blind = cam.with_offset(0.0, 0.0)
+    with_para = M.MatchParams(match_use_parallelograms=True)
     r = M.match_edges(mask, model, blind, has_guess=False, search_radius_px=None,
-                      parallelograms=para)
+                      parallelograms=para, params=with_para)
     assert r.exact
     assert abs(r.u0 - cam.u0) < 1.0 and abs(r.v0 - cam.v0) < 1.0
+    # the seeds cannot change the (exact) answer; by default they are not even used
+    r0 = M.match_edges(mask, model, blind, has_guess=False, search_radius_px=None,
+                       parallelograms=para)
+    assert (r0.u0, r0.v0, r0.candidates) == (r.u0, r.v0, r.candidates)
     win = M.search_window(np.rint(me.uv[me.visible]), (400, 400), guess=None, radius=None)
     assert r.offsets_evaluated < win.nu * win.nv / 20
     # the cursory seeds alone point at the answer
@@ -602,7 +607,8 @@ def test_match_image_detects_the_edges_once_with_the_cursory_step(monkeypatch):
     monkeypatch.setattr(edges, "detect_edges", lambda *a, **kw: calls.append(1) or real(*a, **kw))
     tm: dict = {}
     r = M.match_image(img, model, cam.with_offset(0.0, 0.0), has_guess=False,
-                      search_radius_px=None, timings=tm)
+                      search_radius_px=None, timings=tm,
+                      params=M.MatchParams(match_use_parallelograms=True))
     assert "lines" in tm and "shapes" in tm  # the cursory step ran ...
     assert len(calls) == 1  # ... on the same edge map
     assert abs(r.u0 - cam.u0) < 1.0 and abs(r.v0 - cam.v0) < 1.0
