@@ -15,6 +15,7 @@ import struct
 import warnings
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from .errors import ImageDecodeError, LimitExceededError, ParameterError, UnsupportedMediaError
@@ -28,6 +29,7 @@ __all__ = [
     "load_image",
     "band_names",
     "intensity_image",
+    "intensity_image_reference",
     "rgb_image",
     "DEFAULT_MAX_PIXELS",
 ]
@@ -269,10 +271,12 @@ def _decode_cv(data: bytes, fmt: str) -> np.ndarray:
         img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ImageDecodeError(f"truncated or corrupt {fmt.upper()} (the decoder gave up)")
+    # cv2.cvtColor swaps the channels into a new contiguous array ~5x faster than numpy's
+    # flipped view followed by the contiguous copy load_image needs (12 vs 64 ms at 4096^2)
     if img.ndim == 3 and img.shape[2] == 3:
-        img = img[:, :, ::-1]  # BGR -> RGB
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     elif img.ndim == 3 and img.shape[2] == 4:
-        img = img[:, :, [2, 1, 0, 3]]  # BGRA -> RGBA
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGBA)
     elif img.ndim == 3 and img.shape[2] == 2:
         pass  # grey + alpha: refused by the band check with a clear message
     return img
@@ -319,14 +323,23 @@ def band_names(tile: Tile, params: ImageParams = ImageParams()) -> tuple[str, ..
 
 
 def _stretch(x: np.ndarray, lo_pct: float, hi_pct: float) -> np.ndarray:
-    # Percentiles on a subsample: exact enough for a stretch and O(1) in the tile size.
-    flat = x.reshape(-1)
-    step = max(1, flat.size // 1_000_000)
-    lo, hi = np.percentile(flat[::step], [lo_pct, hi_pct])
-    if hi <= lo:
-        hi = lo + 1.0
+    lo, hi = _stretch_limits(x.reshape(-1), lo_pct, hi_pct)
     out = (x - np.float32(lo)) * np.float32(255.0 / (hi - lo))
     return np.clip(out, 0.0, 255.0, out=out)
+
+
+def _stretch_limits(sample: np.ndarray, lo_pct: float, hi_pct: float) -> tuple[float, float]:
+    """The stretch's (lo, hi) from a flat float32 intensity (or an already strided subsample).
+
+    Percentiles on every ``size // 1e6``-th value: exact enough for a stretch and O(1) in the
+    tile size. The subsample is the one the first implementation drew from the whole
+    intensity image, so the fused kernel below reproduces its limits bit for bit.
+    """
+    step = max(1, sample.size // 1_000_000)
+    lo, hi = np.percentile(sample[::step], [lo_pct, hi_pct])
+    if hi <= lo:
+        hi = lo + 1.0
+    return float(lo), float(hi)
 
 
 def _band(tile: Tile, names: tuple[str, ...], name: str) -> np.ndarray:
@@ -335,12 +348,93 @@ def _band(tile: Tile, names: tuple[str, ...], name: str) -> np.ndarray:
     return tile.pixels[:, :, names.index(name)]
 
 
+def _intensity_bands(tile: Tile, params: ImageParams) -> tuple[int, int, int] | int:
+    """Band indices the intensity reads: (r, g, b) for the luminance, or one index."""
+    names = band_names(tile, params)
+    if params.intensity == "luminance":
+        if "r" in names and "g" in names and "b" in names:
+            return names.index("r"), names.index("g"), names.index("b")
+        return names.index("gray" if "gray" in names else names[0])
+    if params.intensity not in names:
+        _band(tile, names, params.intensity)  # raises the clear ParameterError
+    return names.index(params.intensity)
+
+
+# Rec. 601 luma weights as float32: numpy multiplies a float32 band by the Python float
+# weight in float32 (NEP 50), so the compiled kernel uses the same float32 constants.
+_W_R, _W_G, _W_B = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+
+
+@numba.njit(cache=True, nogil=True)
+def _intensity_kernel(pix, ir, ig, ib, lum, mode, lo, scale, out):
+    """Band selection, luminance and scaling in one pass over the interleaved pixels.
+
+    The float32 operations of :func:`intensity_image_reference` in the same order
+    (``(wr*r + wg*g) + wb*b``, then ``(x - lo) * scale`` clipped to 0..255, or ``x / 257``),
+    without fast-math, so the result is bit-identical. ``mode``: 0 none, 1 stretch, 2 /257.
+    """
+    h, w = out.shape
+    wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+    z, top, d257 = np.float32(0.0), np.float32(255.0), np.float32(257.0)
+    for y in range(h):
+        for x in range(w):
+            if lum:
+                v = (wr * np.float32(pix[y, x, ir]) + wg * np.float32(pix[y, x, ig])
+                     + wb * np.float32(pix[y, x, ib]))
+            else:
+                v = np.float32(pix[y, x, ib])
+            if mode == 1:
+                v = (v - lo) * scale
+                v = min(max(v, z), top)  # np.clip: minimum(maximum(x, lo), hi)
+            elif mode == 2:
+                v = v / d257
+            out[y, x] = v
+    return out
+
+
 def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
     """The float32 intensity on a 0..255 grey-level scale that the edge detector sees.
 
     Luminance uses the Rec. 601 weights (as ``cv2.cvtColor`` does); a 1-band image is its own
     luminance. 16-bit data is stretched between robust percentiles, never quantised.
+
+    One compiled pass over the interleaved pixels (no per-band float copies); the result is
+    bit-identical to :func:`intensity_image_reference`.
     """
+    sel = _intensity_bands(tile, params)
+    pix = tile.pixels
+    lum = isinstance(sel, tuple)
+    ir, ig, ib = sel if lum else (0, 0, sel)
+    is16 = pix.dtype == np.uint16
+    lo, scale, mode = 0.0, 1.0, 0
+    if params.stretch == "percentile" or (params.stretch == "auto" and is16):
+        # the limits from the subsample of the flat intensity that the reference draws,
+        # computed on those pixels only
+        h, w, c = pix.shape
+        step = max(1, (h * w) // 1_000_000)
+        if pix.flags.c_contiguous:
+            sub = pix.reshape(-1, c)[::step]
+        else:  # e.g. a flipped view: gather the pixels rather than copy the tile
+            k = np.arange(0, h * w, step)
+            sub = pix[k // w, k % w]
+        if lum:
+            x = (_W_R * sub[:, ir].astype(np.float32) + _W_G * sub[:, ig].astype(np.float32)
+                 + _W_B * sub[:, ib].astype(np.float32))
+        else:
+            x = sub[:, ib].astype(np.float32)
+        # `x` is the reference's flat intensity[::step], value for value
+        lo, hi = np.percentile(x, [params.stretch_low_pct, params.stretch_high_pct])
+        if hi <= lo:
+            hi = lo + 1.0
+        lo, scale, mode = float(lo), 255.0 / (float(hi) - float(lo)), 1
+    elif is16:
+        mode = 2
+    out = np.empty(pix.shape[:2], np.float32)
+    return _intensity_kernel(pix, ir, ig, ib, lum, mode, np.float32(lo), np.float32(scale), out)
+
+
+def intensity_image_reference(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
+    """Plain-numpy reference of :func:`intensity_image` (three band copies and arithmetic)."""
     names = band_names(tile, params)
     if params.intensity == "luminance":
         if "r" in names and "g" in names and "b" in names:

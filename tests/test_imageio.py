@@ -145,3 +145,32 @@ def test_band_param_errors():
         intensity_image(tile, ImageParams(intensity="nir"))
     with pytest.raises(ParameterError):
         intensity_image(tile, ImageParams(bands="r,g"))
+
+
+@pytest.mark.parametrize("dtype, top", [(np.uint8, 256), (np.uint16, 65536), (np.uint16, 4096)])
+@pytest.mark.parametrize("bands", [1, 3, 4])
+def test_compiled_intensity_is_bit_identical_to_the_reference(dtype, top, bands):
+    from pipeline.imageio import Tile, intensity_image_reference
+
+    rng = np.random.default_rng(7)
+    # > 1e6 pixels so that the stretch subsamples (step 2), as on a real tile
+    pix = rng.integers(0, top, (1100, 1000, bands)).astype(dtype)
+    one = "gray" if bands == 1 else "g"
+    for p in (ImageParams(), ImageParams(stretch="percentile"), ImageParams(stretch="none"),
+              ImageParams(intensity=one, stretch_low_pct=2.0, stretch_high_pct=97.0)):
+        for t in (Tile(pix, "png"), Tile(pix[::-1, ::2], "png")):  # contiguous and a strided view
+            got, ref = intensity_image(t, p), intensity_image_reference(t, p)
+            assert got.dtype == np.float32 and got.flags.c_contiguous
+            np.testing.assert_array_equal(got, ref)
+
+
+def test_png_colour_channels_swapped_without_a_view():
+    rng = np.random.default_rng(3)
+    for bands in (3, 4):
+        for dtype, top in ((np.uint8, 256), (np.uint16, 65536)):
+            arr = rng.integers(0, top, (20, 30, bands)).astype(dtype)
+            ok, buf = cv2.imencode(".png", cv2.cvtColor(arr, cv2.COLOR_RGB2BGR if bands == 3
+                                                        else cv2.COLOR_RGBA2BGRA))
+            tile = load_image(buf.tobytes())
+            assert tile.pixels.flags.c_contiguous and tile.pixels.dtype == dtype
+            np.testing.assert_array_equal(tile.pixels, arr)
