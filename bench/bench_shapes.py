@@ -23,11 +23,29 @@ Command (from the repository root)::
    point: the estimate's cost). ``--sweep`` runs the evidence mode.
 3. Matching: one-to-one, greedy by IoU, a detection matches a truth quad at IoU >= ``--iou``
    (0.5), both clipped to the tile (a face the tile shows in part counts with its visible part).
-   Recall = matched truth / truth (also per kind: roof, wall); precision = matched detections /
-   detections (clutter the truth does not list -- roof fixtures, parked cars, shadows, lane
-   markings, but also L-shaped roofs and faces less than 60 % visible -- counts against
-   precision, as it would in matching), split into closed, complemented and facade
-   parallelograms.
+   Recall = matched truth / truth, over all truth quads; also per kind (roof, wall) and, for
+   walls, per thickness bucket (< 10, 10-20, >= 20 px; thickness = visible area / longest side).
+   Two precisions are reported side by side:
+
+   * **strict**: matched detections / all detections. Clutter the truth does not list -- roof
+     fixtures, parked cars, shadows, lane markings, but also L-shaped roofs and faces less than
+     60 % visible -- counts against precision, as it would in matching.
+   * **don't-care** (the "difficult" / "iscrowd" protocol of PASCAL VOC and COCO): a detection
+     that matches no truth quad is IGNORED (neither TP nor FP) when it lies on a real face that
+     the truth omits: a roof or wall outline of ``scene.outlines`` that is not a truth quad
+     (non-quadrilateral outline such as an L-shaped roof, or < 60 % / < 150 px visible) and
+     either IoU >= 0.5 with that face's visible outline (its polygon clipped to the tile), or
+     >= 70 % of the detection's area (in the tile) inside that face's polygon. Precision =
+     TP / (TP + FP) over the non-ignored detections; the share of ignored detections is printed.
+     Detections on truth faces that miss IoU 0.5 stay false positives (bad localisation).
+     Two choices of this bench beyond that wording: ``ground`` outlines (building footprints,
+     hidden under their building) and faces with no visible pixel (back-facing walls, whose
+     projection lies over the roof) are never don't-care faces, else a badly placed roof would
+     be excused by the footprint or the back wall under it. Non-convex outlines are compared
+     by rasterising both polygons (1/8 px vertex precision, OpenCV fillPoly) in their common
+     bounding box clipped to the tile.
+
+   Detections are split into closed, complemented and facade parallelograms (TP / all).
 4. Timing: ``organise`` on 20,000 random segments (10-120 px) in a 4096^2 tile, single thread,
    minimum of ``--repeat`` runs, wall and CPU time (numba kernels warmed up first). No image:
    the paper's grouping (the evidence stage's cost is in the ``organise ... ms`` of each line).
@@ -62,21 +80,38 @@ def _clockwise(v: np.ndarray) -> np.ndarray:
     return v if a >= 0 else v[::-1]
 
 
-def load_scene(seed: int, size: int, offset: tuple[float, float]):
-    """(intensity (H, W) float32, truth quads (T, 4, 2), truth kinds (T,)) of a simulated tile."""
-    CACHE.mkdir(parents=True, exist_ok=True)
-    f = CACHE / f"scene_{seed}_{size}_{offset[0]:g}_{offset[1]:g}.npz"
-    if f.exists():
-        z = np.load(f)
-        return z["gray"], z["quads"], z["kinds"]
-    from pipeline.simulate import simulate_scene
+#: Cache format version (bump when the stored fields change): v2 adds the face outlines.
+CACHE_VERSION = 2
 
-    s = simulate_scene(seed, size=(size, size), offset=offset)
-    gray = intensity_image(Tile(s.image_rgb, "png"))
-    quads = np.array([_clockwise(q.vertices) for q in s.quads]).reshape(-1, 4, 2)
-    kinds = np.array([q.kind for q in s.quads])
-    np.savez_compressed(f, gray=gray, quads=quads, kinds=kinds)
-    return gray, quads, kinds
+
+def load_scene(seed: int, size: int, offset: tuple[float, float]) -> dict:
+    """A simulated tile: ``gray`` (H, W) float32 intensity, the truth ``quads`` (T, 4, 2),
+    ``kinds`` (T,), ``quad_px`` (T,) visible px, ``quad_face`` (T,) face ids, and the face
+    outlines: ``out_poly`` (list of (k, 2)), ``out_kind``, ``out_face``, ``out_px`` (visible px)
+    and ``out_truth`` (the face is a truth quad)."""
+    CACHE.mkdir(parents=True, exist_ok=True)
+    f = CACHE / f"scene_v{CACHE_VERSION}_{seed}_{size}_{offset[0]:g}_{offset[1]:g}.npz"
+    if not f.exists():
+        from pipeline.simulate import simulate_scene
+
+        s = simulate_scene(seed, size=(size, size), offset=offset)
+        gray = intensity_image(Tile(s.image_rgb, "png"))
+        quads = np.array([_clockwise(q.vertices) for q in s.quads]).reshape(-1, 4, 2)
+        qface = np.array([q.face for q in s.quads], np.int64)
+        polys = [np.asarray(o.polygon, float).reshape(-1, 2) for o in s.outlines]
+        np.savez_compressed(
+            f, gray=gray, quads=quads, kinds=np.array([q.kind for q in s.quads], dtype="U8"),
+            quad_px=np.array([q.visible_px for q in s.quads], np.int64), quad_face=qface,
+            out_kind=np.array([o.kind for o in s.outlines], dtype="U8"),
+            out_face=np.array([o.face for o in s.outlines], np.int64),
+            out_px=np.array([o.visible_px for o in s.outlines], np.int64),
+            out_truth=np.isin([o.face for o in s.outlines], qface),
+            out_len=np.array([len(p) for p in polys], np.int64),
+            out_xy=np.concatenate(polys) if polys else np.zeros((0, 2)))
+    z = dict(np.load(f))
+    cut = np.cumsum(z.pop("out_len"))[:-1]
+    z["out_poly"] = np.split(z.pop("out_xy"), cut) if len(z["out_kind"]) else []
+    return z
 
 
 def _tile_clip(quads: np.ndarray, shape) -> list[np.ndarray]:
@@ -134,20 +169,81 @@ def match(det: np.ndarray, truth: np.ndarray, thr: float, shape=None):
     return dm, tm
 
 
+def _raster(poly: np.ndarray, x0: int, y0: int, w: int, h: int) -> np.ndarray:
+    """Mask (h, w) of pixel centres inside ``poly`` in the window at (x0, y0)."""
+    m = np.zeros((h, w), np.uint8)
+    pts = np.round((np.asarray(poly, float) - (x0, y0)) * 8).astype(np.int32)
+    cv2.fillPoly(m, [pts.reshape(-1, 1, 2)], 1, lineType=cv2.LINE_8, shift=3)
+    return m.view(bool)
+
+
+def dont_care(det: np.ndarray, unmatched: np.ndarray, sc: dict, shape, thr: float = 0.5,
+              inside_min: float = 0.7) -> np.ndarray:
+    """True for unmatched detections lying on a real face the truth omits (module docstring,
+    3.): a roof / wall outline with visible pixels that is not a truth quad, with IoU >= thr
+    against the detection (both clipped to the tile) or holding >= inside_min of its area."""
+    h, w = shape
+    out = np.zeros(len(det), bool)
+    cand = [k for k in range(len(sc["out_kind"])) if not sc["out_truth"][k]
+            and sc["out_kind"][k] in ("roof", "wall") and sc["out_px"][k] > 0]
+    if not cand or not unmatched.any():
+        return out
+    polys = [sc["out_poly"][k] for k in cand]
+    lo = np.array([p.min(0) for p in polys])
+    hi = np.array([p.max(0) for p in polys])
+    for d in np.flatnonzero(unmatched):
+        q = det[d]
+        ql, qh = q.min(0), q.max(0)
+        for k in np.flatnonzero((lo[:, 0] <= qh[0]) & (ql[0] <= hi[:, 0])
+                                & (lo[:, 1] <= qh[1]) & (ql[1] <= hi[:, 1])):
+            x0 = int(max(np.floor(min(ql[0], lo[k, 0])), 0))
+            y0 = int(max(np.floor(min(ql[1], lo[k, 1])), 0))
+            x1 = int(min(np.ceil(max(qh[0], hi[k, 0])) + 1, w))
+            y1 = int(min(np.ceil(max(qh[1], hi[k, 1])) + 1, h))
+            if x1 <= x0 or y1 <= y0:
+                continue
+            md = _raster(q, x0, y0, x1 - x0, y1 - y0)
+            mf = _raster(polys[k], x0, y0, x1 - x0, y1 - y0)
+            a_d = int(md.sum())
+            if a_d == 0:
+                continue
+            inter = int((md & mf).sum())
+            union = a_d + int(mf.sum()) - inter
+            if inter >= inside_min * a_d or (union and inter >= thr * union):
+                out[d] = True
+                break
+    return out
+
+
+#: Wall thickness buckets (px): thickness = visible area / longest side of the truth quad.
+THICK_EDGES = (10.0, 20.0)
+THICK_NAMES = ("<10", "10-20", ">=20")
+
+
+def _thickness(quads: np.ndarray, px: np.ndarray) -> np.ndarray:
+    side = np.hypot(*(np.roll(quads, -1, axis=1) - quads).transpose(2, 0, 1)).max(axis=1)
+    return px / np.maximum(side, 1e-9)
+
+
 def evaluate(scenes, params: ShapeParams, thr: float, evidence: bool = True,
              vp: str = "estimate") -> dict:
-    tot = {"det": 0, "det_ok": 0, "truth": 0, "truth_ok": 0, "roof": [0, 0], "wall": [0, 0],
-           "complemented": 0, "complemented_ok": 0, "facade": 0, "facade_ok": 0, "ms": 0.0}
-    for gray, lines, quads, kinds, em, nadir in scenes:
+    tot = {"det": 0, "det_ok": 0, "ignored": 0, "truth": 0, "truth_ok": 0, "roof": [0, 0],
+           "wall": [0, 0], "thick": [[0, 0] for _ in THICK_NAMES], "complemented": 0,
+           "complemented_ok": 0, "facade": 0, "facade_ok": 0, "ms": 0.0}
+    for sc in scenes:
+        gray, lines, quads, kinds = sc["gray"], sc["lines"], sc["quads"], sc["kinds"]
         t0 = time.perf_counter()
-        sh = organise(lines, params, image_shape=gray.shape, edges=em if evidence else None,
-                      vanishing_point=nadir if vp == "truth" else None)
+        sh = organise(lines, params, image_shape=gray.shape,
+                      edges=sc["edges"] if evidence else None,
+                      vanishing_point=sc["nadir"] if vp == "truth" else None)
         tot["ms"] += (time.perf_counter() - t0) * 1e3
         P = sh.parallelograms
         dm, tm = match(P.vertices, quads, thr, gray.shape)
+        ign = dont_care(P.vertices, ~dm, sc, gray.shape, thr)
         fac = P.source == SOURCE_FACADE
         tot["det"] += len(P)
         tot["det_ok"] += int(dm.sum())
+        tot["ignored"] += int(ign.sum())
         tot["truth"] += len(quads)
         tot["truth_ok"] += int(tm.sum())
         tot["complemented"] += int((P.complemented & ~fac).sum())
@@ -158,21 +254,31 @@ def evaluate(scenes, params: ShapeParams, thr: float, evidence: bool = True,
             m = kinds == k
             tot[k][0] += int(m.sum())
             tot[k][1] += int((tm & m).sum())
+        bucket = np.searchsorted(THICK_EDGES, _thickness(quads, sc["quad_px"]), "right")
+        for b in range(len(THICK_NAMES)):
+            m = (kinds == "wall") & (bucket == b)
+            tot["thick"][b][0] += int(m.sum())
+            tot["thick"][b][1] += int((tm & m).sum())
     return tot
 
 
 def fmt(tot: dict) -> str:
     rec = tot["truth_ok"] / max(tot["truth"], 1)
     prec = tot["det_ok"] / max(tot["det"], 1)
+    prec_dc = tot["det_ok"] / max(tot["det"] - tot["ignored"], 1)
     r_roof = tot["roof"][1] / max(tot["roof"][0], 1)
     r_wall = tot["wall"][1] / max(tot["wall"][0], 1)
+    thick = ", ".join(f"{n} {ok / max(t, 1):.2f} of {t}"
+                      for n, (t, ok) in zip(THICK_NAMES, tot["thick"]))
     n_closed = tot["det"] - tot["complemented"] - tot["facade"]
     ok_closed = tot["det_ok"] - tot["complemented_ok"] - tot["facade_ok"]
     return (f"recall {rec:.3f} ({tot['truth_ok']}/{tot['truth']}; roof {r_roof:.3f} of "
-            f"{tot['roof'][0]}, wall {r_wall:.3f} of {tot['wall'][0]})  precision {prec:.3f} "
-            f"({tot['det_ok']}/{tot['det']}; closed {ok_closed}/{n_closed}, complemented "
-            f"{tot['complemented_ok']}/{tot['complemented']}, facade {tot['facade_ok']}/"
-            f"{tot['facade']})  organise {tot['ms']:.0f} ms")
+            f"{tot['roof'][0]}, wall {r_wall:.3f} of {tot['wall'][0]}; wall px {thick})  "
+            f"precision strict {prec:.3f} ({tot['det_ok']}/{tot['det']}) don't-care "
+            f"{prec_dc:.3f} ({tot['det_ok']}/{tot['det'] - tot['ignored']}, ignored "
+            f"{tot['ignored'] / max(tot['det'], 1):.1%})  [closed {ok_closed}/{n_closed}, "
+            f"complemented {tot['complemented_ok']}/{tot['complemented']}, facade "
+            f"{tot['facade_ok']}/{tot['facade']}]  organise {tot['ms']:.0f} ms")
 
 
 def random_segments(n: int, size: int, seed: int = 0):
@@ -191,10 +297,11 @@ def _load(seeds, size, offsets):
     for offset in offsets:
         nadir = ((size - 1) / 2.0 - offset[0], (size - 1) / 2.0 - offset[1])
         for s in seeds:
-            gray, quads, kinds = load_scene(s, size, offset)
-            em = detect_edges(gray)
-            lines = detect_lines(gray, edge_map=em)
-            scenes.append((gray, lines, quads, kinds, em, nadir))
+            sc = load_scene(s, size, offset)
+            sc["edges"] = detect_edges(sc["gray"])
+            sc["lines"] = detect_lines(sc["gray"], edge_map=sc["edges"])
+            sc["nadir"] = nadir
+            scenes.append(sc)
     return scenes
 
 
@@ -235,10 +342,10 @@ def main(argv=None) -> int:
     for name, scenes in sets:
         print(f"{name}: {len(scenes)} scenes {args.size}^2 (seeds "
               f"{args.seeds if name == 'train' else args.heldout} at offsets {offsets}): "
-              f"{sum(len(sc[1]) for sc in scenes)} lines, "
-              f"{sum(len(sc[2]) for sc in scenes)} true quads")
+              f"{sum(len(sc['lines']) for sc in scenes)} lines, "
+              f"{sum(len(sc['quads']) for sc in scenes)} true quads")
     base = ShapeParams()
-    organise(sets[0][1][0][1], base, edges=sets[0][1][0][4])  # warm the numba kernels
+    organise(sets[0][1][0]['lines'], base, edges=sets[0][1][0]['edges'])  # warm the numba kernels
     modes = {"paper": (False, "estimate"), "evidence": (True, "estimate"),
              "evidence-truevp": (True, "truth")}
     for mode in args.mode:

@@ -1166,6 +1166,81 @@ def _segment_hits_nb(gx, gy, A, B, counts, trim, band, tau, cos_min):  # pragma:
     return hit, inside
 
 
+@numba.njit(cache=True, nogil=True)
+def _segment_support_nb(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
+    # pragma: no cover - compiled; checked against _segment_support_py
+    # The supported fraction of each segment, as _segment_hits_nb samples it, but a segment
+    # stops being sampled as soon as its misses push the fraction to <= floor (the value then
+    # returned is that bound, <= floor): callers only need to know it cannot pass floor.
+    h, w = gx.shape
+    out = np.full(len(counts), np.nan)
+    c2 = cos_min * cos_min
+    for i in range(len(counts)):
+        dx = B[i, 0] - A[i, 0]
+        dy = B[i, 1] - A[i, 1]
+        ln = math.sqrt(dx * dx + dy * dy)
+        if ln <= 0.0:
+            continue
+        ux = dx / ln
+        uy = dy / ln
+        nx = -uy
+        ny = ux
+        span = max(ln - 2.0 * trim, 0.0)
+        n = counts[i]
+        ni = 0  # samples inside the image (cheap: no pixel reads)
+        for s in range(n):
+            t = trim + (s + 0.5) * span / n
+            px = A[i, 0] + t * ux
+            py = A[i, 1] + t * uy
+            if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+                ni += 1
+        if ni == 0:
+            continue
+        miss_max = (1.0 - floor) * ni  # more misses than this: fraction <= floor
+        nh = 0
+        miss = 0
+        stopped = False
+        for s in range(n):
+            t = trim + (s + 0.5) * span / n
+            px = A[i, 0] + t * ux
+            py = A[i, 1] + t * uy
+            if not (px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5):
+                continue
+            hit = False
+            for o in range(-band, band + 1):
+                qx = int(math.floor(px + o * nx + 0.5))
+                qy = int(math.floor(py + o * ny + 0.5))
+                if qx < 0 or qy < 0 or qx >= w or qy >= h:
+                    continue
+                g0 = gx[qy, qx]
+                g1 = gy[qy, qx]
+                c = abs(g0 * nx + g1 * ny)
+                if c >= tau and c * c >= c2 * (g0 * g0 + g1 * g1):
+                    hit = True
+                    break
+            if hit:
+                nh += 1
+            else:
+                miss += 1
+                if miss >= miss_max:
+                    stopped = True
+                    break
+        out[i] = (ni - miss) / ni if stopped else nh / ni
+    return out
+
+
+def _segment_support_py(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
+    """Reference for :func:`_segment_support_nb`: the exact supported fraction (NaN outside the
+    image); the kernel agrees where this is > floor and returns a value <= floor elsewhere."""
+    counts = np.asarray(counts, np.int64)
+    hit, inside = _segment_hits_py(gx, gy, A, B, counts, trim, band, tau, cos_min)
+    owner = np.repeat(np.arange(len(counts)), counts)
+    nh = np.bincount(owner, weights=hit, minlength=len(counts))
+    ni = np.bincount(owner, weights=inside, minlength=len(counts))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(ni > 0, nh / ni, np.nan)
+
+
 def _segment_hits_py(gx, gy, A, B, counts, trim, band, tau, cos_min):
     """Reference for :func:`_segment_hits_nb` (vectorised numpy, same sample positions)."""
     h, w = gx.shape
@@ -1231,6 +1306,18 @@ class _Evidence:
         ni = np.bincount(owner, weights=inside, minlength=len(A))
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(ni > 0, nh / ni, np.nan)
+
+    def support_above(self, A, B, floor: float, trim: float = 2.0) -> np.ndarray:
+        """:meth:`support`, exact where it exceeds ``floor``; elsewhere some value <= floor
+        (sampling stops once the side cannot pass: the evidence stage only thresholds)."""
+        A = np.ascontiguousarray(A, np.float64).reshape(-1, 2)
+        B = np.ascontiguousarray(B, np.float64).reshape(-1, 2)
+        if len(A) == 0:
+            return np.zeros(0)
+        ln = np.hypot(*(B - A).T)
+        counts = np.maximum(np.ceil(ln - 2.0 * trim), 1).astype(np.int64)
+        return _segment_support_nb(self.gx, self.gy, A, B, counts, float(trim), int(self.band),
+                                   float(self.tau), float(self.cos_min), float(floor))
 
     def quad_support(self, V: np.ndarray) -> np.ndarray:
         """(P, 4) support of the sides of quads (P, 4, 2); side k runs from vertex k to k+1."""
@@ -1605,14 +1692,21 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     k = 1.0 - lean / d1[owner]
     b1 = vp + k[:, None] * (e1[owner] - vp)
     b2 = vp + k[:, None] * (e2[owner] - vp)
-    s_bot = np.nan_to_num(ev.support(b2, b1), nan=0.0)
     # Vertical support up to the bottom: the run's hit fraction, diluted beyond its end.
     l1 = np.maximum(lean, 1.0)
     l2 = np.maximum(lean * d2[owner] / d1[owner], 1.0)
     s_v1 = np.where(end1[owner] > 0, nh1[owner] / np.maximum(l1, end1[owner]), 0.0)
     s_v2 = np.where(end2[owner] > 0, nh2[owner] / np.maximum(l2, end2[owner]), 0.0)
-    bel = np.minimum(s_bot, prm.facade_vertical_weight * np.maximum(s_v1, s_v2)
-                     + (1 - prm.facade_vertical_weight) * np.minimum(s_v1, s_v2))
+    s_v = (prm.facade_vertical_weight * np.maximum(s_v1, s_v2)
+           + (1 - prm.facade_vertical_weight) * np.minimum(s_v1, s_v2))
+    # The belief is min(bottom, verticals) and only a belief above evidence_belief_min can be
+    # accepted: the bottom is sampled only where the verticals pass, and only until it cannot
+    # pass either (the chosen facade is the same; a rejected one keeps some belief <= floor).
+    floor = prm.evidence_belief_min
+    s_bot = np.zeros(len(owner))
+    need = np.flatnonzero(s_v > floor)
+    s_bot[need] = np.nan_to_num(ev.support_above(b2[need], b1[need], floor), nan=0.0)
+    bel = np.minimum(s_bot, s_v)
     # Best lean per line (on ties the longer one: a facade ends at the ground, not at a
     # window row).
     o = np.lexsort((-lean, -bel, owner))
@@ -2022,9 +2116,18 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
     idx = np.flatnonzero(alive)
     if len(idx) == 0:
         return out.astype(np.float32), facade_all
-    s = ev.quad_support(V[idx])
+    # Support only of the sides that can lower the belief (a facade's belief is already its
+    # evidence; a side's support only matters where the belief could still pass the floor),
+    # sampled only until it cannot pass: the result is thresholded at evidence_belief_min.
+    floor = prm.evidence_belief_min
+    need = np.broadcast_to(((source[idx] != SOURCE_FACADE) & (out[idx] > floor))[:, None],
+                           (len(idx), 4)).copy()
     if prm.evidence_sides == "synthetic":
-        s = np.where(lines4[idx] >= 0, np.nan, s)
+        need &= lines4[idx] < 0
+    s = np.full((len(idx), 4), np.nan)
+    r, k = np.nonzero(need)
+    Vi = V[idx]
+    s[r, k] = ev.support_above(Vi[r, k], Vi[r, (k + 1) % 4], floor)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: no evidence needed
         edge = np.nan_to_num(np.nanmin(s, axis=1), nan=1.0)
@@ -2040,7 +2143,9 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
             top_line = np.take_along_axis(lines4[idx], _facade_top_side(V[idx], vp, first)[:, None],
                                           axis=1)[:, 0]
             att_f |= facade & (top_line >= 0) & roof_corner[np.maximum(top_line, 0)]
-        att |= horizontal & _hanging_verticals(V[idx], vp, ev, prm)
+        # Hanging verticals only where they can still change the outcome.
+        hv = np.flatnonzero(horizontal & good & ~att)
+        att[hv] |= _hanging_verticals(V[idx][hv], vp, ev, prm)
         sem = np.where(facade, np.where(att_f, 1.0, prm.unattached_facade_belief),
                        np.where(horizontal, np.where(att, 1.0, prm.unattached_belief),
                                 prm.mixed_belief))

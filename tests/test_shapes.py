@@ -33,6 +33,8 @@ from pipeline.shapes import (
     _ray_runs_py,
     _segment_hits_nb,
     _segment_hits_py,
+    _segment_support_nb,
+    _segment_support_py,
     organise,
     part_sides,
     quad_intersection_areas,
@@ -592,6 +594,28 @@ def test_segment_hits_kernel_matches_reference():
         np.testing.assert_array_equal(got[0], ref[0])
         np.testing.assert_array_equal(got[1], ref[1])
         assert 0.05 < got[0].mean() < 0.95  # the sample exercises both outcomes
+
+
+def test_segment_support_kernel_is_exact_above_its_floor():
+    rng = np.random.default_rng(13)
+    img = render((120, 150), [(rotated_rect(np.array([75.0, 60.0]), 90, 60, 0), 190)])
+    g = gradients(img, 0.7)
+    g.gx += rng.normal(0, 1.5, g.gx.shape).astype(np.float32)
+    # sides of the rectangle, shifted copies, and random segments (some outside the image)
+    A = np.r_[rng.uniform(-20, 170, (200, 2)), [[30.0, 30.0], [120.0, 30.0], [30.0, 33.0]]]
+    B = np.r_[A[:200] + rng.normal(0, 40, (200, 2)), [[120.0, 30.0], [120.0, 90.0],
+                                                      [120.0, 33.0]]]
+    counts = np.maximum(np.ceil(np.hypot(*(B - A).T) - 4), 1).astype(np.int64)
+    for floor in (0.0, 0.3, 0.5, 0.9):
+        got = _segment_support_nb(g.gx, g.gy, A, B, counts, 2.0, 1, 2.0, 0.95, floor)
+        ref = _segment_support_py(g.gx, g.gy, A, B, counts, 2.0, 1, 2.0, 0.95, floor)
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+        m = ~np.isnan(ref)
+        above = ref[m] > floor
+        np.testing.assert_allclose(got[m][above], ref[m][above], rtol=0, atol=1e-12)
+        assert (got[m][~above] <= floor + 1e-12).all()
+        assert (got[m][~above] >= ref[m][~above] - 1e-12).all()  # an upper bound of the truth
+    assert ref[-3] > 0.95 and ref[-1] < 0.2  # a real side, a side 3 px off the edge
 
 
 def test_ray_runs_kernel_matches_reference():
