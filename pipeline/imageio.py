@@ -245,7 +245,9 @@ def load_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Tile:
     if fmt == "tiff":
         pixels, geo = _decode_tiff(data, w, h)
     else:
-        pixels = _decode_cv(data, fmt)
+        pixels = _decode_png_fast(data) if fmt == "png" and _FAST_INFLATE else None
+        if pixels is None:
+            pixels = _decode_cv(data, fmt)
     if pixels.ndim == 2:
         pixels = pixels[:, :, None]
     if pixels.dtype not in (np.uint8, np.uint16):
@@ -280,6 +282,166 @@ def _decode_cv(data: bytes, fmt: str) -> np.ndarray:
     elif img.ndim == 3 and img.shape[2] == 2:
         pass  # grey + alpha: refused by the band check with a clear message
     return img
+
+
+# ---------------------------------------------------------------- PNG: a fast path for plain files
+#
+# Decoding a dense 4096^2 RGB PNG is inflate-bound: cv2.imdecode spends ~420 ms, ~340 of them in
+# zlib's inflate. ISA-L's inflate (the `isal` package) does the same stream in ~115 ms, and the
+# PNG row filters are one compiled pass, so a *plain* PNG -- 8/16-bit grey, RGB or RGBA, not
+# interlaced, no palette or tRNS, not animated, well-formed to the last byte (chunk lengths,
+# CRCs, one complete zlib stream of exactly the expected size, IEND last) -- is decoded here, to
+# the same pixels as cv2.imdecode(IMREAD_UNCHANGED) gives (tests/test_imageio.py compares every
+# filter type). Anything else, including every malformed file, goes to cv2 as before, so errors
+# and unusual layouts keep cv2's behaviour. Without `isal` this path is off (zlib's inflate
+# would make it no faster than cv2).
+try:  # optional dependency
+    from isal import isal_zlib as _FAST_INFLATE
+except ImportError:  # pragma: no cover - depends on the environment
+    _FAST_INFLATE = None
+
+_PNG_BANDS = {0: 1, 2: 3, 6: 4}  # colour type -> samples per pixel (grey, RGB, RGBA)
+
+
+def _decode_png_fast(data: bytes, inflate=None) -> np.ndarray | None:
+    """Decode a plain PNG (see above) to (H, W, C) uint8/uint16; None to leave it to cv2.
+
+    ``inflate`` is a zlib-compatible module (default: ISA-L's); the tests pass ``zlib``.
+    """
+    z = inflate or _FAST_INFLATE
+    if z is None:
+        return None
+    mv = memoryview(data)
+    n = len(data)
+    if n < 8 + 25 + 12 or data[12:16] != b"IHDR" or data[8:12] != b"\x00\x00\x00\x0d":
+        return None
+    if z.crc32(mv[12:29]) != struct.unpack(">I", data[29:33])[0]:
+        return None
+    w, h, depth, ctype, comp, filt, interlace = struct.unpack(">IIBBBBB", data[16:29])
+    if (depth not in (8, 16) or ctype not in _PNG_BANDS or comp or filt or interlace
+            or w == 0 or h == 0):
+        return None
+    bands = _PNG_BANDS[ctype]
+    bpp = bands * depth // 8
+    stride = w * bpp
+    expected = h * (stride + 1)
+    dec = z.decompressobj()
+    parts = []
+    got = 0
+    pos, seen_idat, idat_done = 33, False, False
+    while True:
+        if pos + 12 > n:
+            return None
+        length, ctag = struct.unpack(">I4s", data[pos:pos + 8])
+        end = pos + 8 + length
+        if length > 0x7FFFFFFF or end + 4 > n:
+            return None
+        if ctag == b"IDAT":
+            if idat_done:
+                return None  # IDAT chunks must be consecutive
+            seen_idat = True
+            body = mv[pos + 4:end]  # type + data, what the CRC covers
+            if z.crc32(body) != struct.unpack(">I", data[end:end + 4])[0]:
+                return None
+            # never inflate past the expected size: a bomb stops here
+            out = dec.decompress(body[4:], expected + 1 - got)
+            got += len(out)
+            parts.append(out)
+            if got > expected or dec.unconsumed_tail:
+                return None
+        else:
+            if seen_idat:
+                idat_done = True
+            if ctag == b"IEND":
+                if length != 0 or end + 4 != n:
+                    return None
+                break
+            # critical chunks (PLTE, ...) and those that change the pixels cv2 returns
+            if not (ctag[0] & 0x20) or ctag in (b"tRNS", b"acTL", b"fcTL", b"fdAT"):
+                return None
+        pos = end + 4
+    if not (dec.eof and got == expected and not dec.unused_data):
+        return None
+    raw = np.frombuffer(parts[0] if len(parts) == 1 else b"".join(parts), np.uint8)
+    dtype = np.uint8 if depth == 8 else np.uint16
+    pixels = np.empty((h, w, bands), dtype)
+    # 16-bit samples are big-endian in the file: the kernel stores each byte pair swapped,
+    # which gives native little-endian uint16 (as cv2 does) without a second pass
+    swap = int(depth == 16 and np.little_endian)
+    if not _png_unfilter(raw, h, stride, bpp, swap, pixels.reshape(-1).view(np.uint8)):
+        return None  # a bad filter type: cv2 reports it
+    return pixels
+
+
+@numba.njit(cache=True, nogil=True)
+def _png_unfilter(raw, h, stride, bpp, sw, out):
+    """Undo the PNG row filters (None, Sub, Up, Average, Paeth) of ``raw`` into ``out``.
+
+    ``raw`` holds ``h`` rows of a filter byte and ``stride`` bytes; ``out`` ``h * stride``
+    bytes. Byte ``i`` of a row is stored at ``i ^ sw`` (``sw = 1`` swaps 16-bit samples to
+    little-endian; ``bpp`` is even then, so the left neighbour ``i - bpp`` of a stored byte is
+    stored at ``(i ^ sw) - bpp``). Returns False on a filter type above 4. Serial within a
+    row (each byte needs its left neighbour's result), hence compiled.
+    """
+    if len(raw) != h * (stride + 1) or len(out) != h * stride or bpp < 1 or bpp > stride:
+        return False
+    for y in range(h):
+        s = y * (stride + 1)
+        f = raw[s]
+        s += 1
+        d = y * stride
+        u = d - stride
+        first = y == 0
+        if f == 0 or (f == 2 and first):
+            for i in range(stride):
+                out[d + (i ^ sw)] = raw[s + i]
+        elif (f == 1 or (f == 4 and first)) and sw == 0 and bpp == 3:
+            # 8-bit RGB Sub (cv2.imencode's choice): running sums in registers, not re-read
+            # from the row just written (~25% faster than the general loop below)
+            a0 = np.uint8(0)
+            a1 = np.uint8(0)
+            a2 = np.uint8(0)
+            for i in range(0, stride, 3):
+                a0 = np.uint8(a0 + raw[s + i])
+                a1 = np.uint8(a1 + raw[s + i + 1])
+                a2 = np.uint8(a2 + raw[s + i + 2])
+                out[d + i] = a0
+                out[d + i + 1] = a1
+                out[d + i + 2] = a2
+        elif f == 1 or (f == 4 and first):  # Paeth of (left, 0, 0) is left
+            for i in range(bpp):
+                out[d + (i ^ sw)] = raw[s + i]
+            for i in range(bpp, stride):
+                j = i ^ sw
+                out[d + j] = raw[s + i] + out[d + j - bpp]
+        elif f == 2:
+            for i in range(stride):
+                j = i ^ sw
+                out[d + j] = raw[s + i] + out[u + j]
+        elif f == 3:
+            for i in range(stride):
+                j = i ^ sw
+                left = np.int64(out[d + j - bpp]) if i >= bpp else np.int64(0)
+                up = np.int64(0) if first else np.int64(out[u + j])
+                out[d + j] = (np.int64(raw[s + i]) + ((left + up) >> 1)) & 255
+        elif f == 4:
+            for i in range(bpp):
+                j = i ^ sw
+                out[d + j] = raw[s + i] + out[u + j]  # Paeth of (0, up, 0) is up
+            for i in range(bpp, stride):
+                j = i ^ sw
+                a = np.int64(out[d + j - bpp])
+                b = np.int64(out[u + j])
+                c = np.int64(out[u + j - bpp])
+                p = a + b - c
+                pa = abs(p - a)
+                pb = abs(p - b)
+                pc = abs(p - c)
+                pr = a if (pa <= pb and pa <= pc) else (b if pb <= pc else c)
+                out[d + j] = (np.int64(raw[s + i]) + pr) & 255
+        else:
+            return False
+    return True
 
 
 def _decode_tiff(data: bytes, w: int, h: int) -> tuple[np.ndarray, tuple | None]:

@@ -174,3 +174,88 @@ def test_png_colour_channels_swapped_without_a_view():
             tile = load_image(buf.tobytes())
             assert tile.pixels.flags.c_contiguous and tile.pixels.dtype == dtype
             np.testing.assert_array_equal(tile.pixels, arr)
+
+
+def _png_chunk(tag: bytes, body: bytes) -> bytes:
+    return struct.pack(">I", len(body)) + tag + body + struct.pack(">I", zlib.crc32(tag + body))
+
+
+def _paeth(a, b, c):
+    p = a + b - c
+    pa, pb, pc = np.abs(p - a), np.abs(p - b), np.abs(p - c)
+    return np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
+
+
+def encode_png(arr: np.ndarray, filters, idat_size: int = 97, extra: bytes = b"") -> bytes:
+    """A PNG with the given filter type per row (cycled), split into small IDAT chunks."""
+    h, w, c = arr.shape
+    depth = 8 * arr.dtype.itemsize
+    ctype = {1: 0, 3: 2, 4: 6}[c]
+    rows = arr.astype(">u2" if depth == 16 else np.uint8).reshape(h, -1).view(np.uint8)
+    rows = rows.reshape(h, -1).astype(np.int64)
+    bpp = c * depth // 8
+    raw = bytearray()
+    prev = np.zeros(rows.shape[1], np.int64)
+    for y in range(h):
+        x = rows[y]
+        left = np.concatenate([np.zeros(bpp, np.int64), x[:-bpp]])
+        upleft = np.concatenate([np.zeros(bpp, np.int64), prev[:-bpp]])
+        f = filters[y % len(filters)]
+        preds = [0 * x, left, prev, (left + prev) // 2, _paeth(left, prev, upleft)]
+        pred = preds[f] if f < 5 else 0 * x  # f >= 5: an invalid type, for the error tests
+        raw += bytes([f]) + ((x - pred) % 256).astype(np.uint8).tobytes()
+        prev = x
+    comp = zlib.compress(bytes(raw), 6)
+    ihdr = struct.pack(">IIBBBBB", w, h, depth, ctype, 0, 0, 0)
+    out = b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + extra
+    for i in range(0, len(comp), idat_size):
+        out += _png_chunk(b"IDAT", comp[i:i + idat_size])
+    return out + _png_chunk(b"IEND", b"")
+
+
+@pytest.mark.parametrize("bands", [1, 3, 4])
+@pytest.mark.parametrize("dtype, top", [(np.uint8, 256), (np.uint16, 65536)])
+def test_fast_png_path_gives_cv2_pixels_for_every_filter(bands, dtype, top):
+    from pipeline.imageio import _decode_cv, _decode_png_fast
+
+    rng = np.random.default_rng(11)
+    arr = rng.integers(0, top, (23, 17, bands)).astype(dtype)
+    arr[5:9] = arr[4]  # flat runs too, where Up/Average/Paeth predict exactly
+    for filters in ([0], [1], [2], [3], [4], [4, 3, 2, 1, 0, 1, 4]):
+        data = encode_png(arr, filters)
+        ref = _decode_cv(data, "png")
+        ref = ref[:, :, None] if ref.ndim == 2 else ref
+        np.testing.assert_array_equal(ref, arr)  # the encoder above is a valid PNG writer
+        got = _decode_png_fast(data, zlib)
+        assert got is not None and got.dtype == dtype and got.flags.c_contiguous
+        np.testing.assert_array_equal(got, arr)
+        np.testing.assert_array_equal(load_image(data).pixels, arr)  # whichever path runs
+
+
+def test_fast_png_path_leaves_anything_unusual_to_cv2():
+    from pipeline.imageio import _decode_png_fast
+
+    rng = np.random.default_rng(12)
+    arr = rng.integers(0, 256, (12, 10, 3)).astype(np.uint8)
+    good = encode_png(arr, [1, 4])
+    assert _decode_png_fast(good, zlib) is not None
+    assert _decode_png_fast(encode_png(arr, [1], extra=_png_chunk(b"tEXt", b"k\x00v")), zlib) is not None
+    bad_crc = bytearray(good)
+    bad_crc[-20] ^= 1  # inside the last IDAT's data
+    unusual = [
+        bytes(bad_crc),
+        good + b"trailing",
+        good[:-12],  # no IEND
+        good[:len(good) // 2],
+        encode_png(arr, [5]),  # bad filter type
+        encode_png(arr, [1], extra=_png_chunk(b"tRNS", b"\x00\x01\x00\x02\x00\x03")),
+        encode_png(arr, [1], extra=_png_chunk(b"PLTE", b"\x00" * 6)),
+        # a stream that inflates to more than the image: stopped at the expected size
+        good[:33] + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 10 ** 6)) + _png_chunk(b"IEND", b""),
+    ]
+    for data in unusual:
+        assert _decode_png_fast(data, zlib) is None
+    with pytest.raises(ImageDecodeError):
+        load_image(bytes(bad_crc))
+    with pytest.raises(ImageDecodeError):
+        load_image(encode_png(arr, [5]))
