@@ -319,6 +319,20 @@ class ShapeParams:
     mixed_belief: float = param(
         0.0, "semantics: belief cap of a parallelogram with one vertical side, or adjacent "
              "vertical sides (neither a facade nor a horizontal face)", ge=0.0, le=1.0)
+    shared_lean: bool = param(
+        True, "with a vanishing point: hang further facades with the lean of an accepted "
+              "facade meeting their top at a roof corner (the walls of a flat roof share one "
+              "relief displacement)")
+    shared_corner_px: float = param(
+        16.0, "shared lean: the two tops' ends lie within this (px) of their lines' "
+              "intersection", ge=0.0, le=64.0)
+    shared_search_px: int = param(
+        2, "shared lean: the lean at the corner is refined within +-this (px) on the bottom's "
+           "edge support", ge=0, le=16)
+    facade_extend_px: int = param(
+        100, "facades: an accepted facade's top is extended along its line while the edge "
+           "evidence of the top continues, up to this (px) at each end, and the facade with "
+           "the extended top (same lean) is a further candidate (0: off)", ge=0, le=512)
     attach_distance_px: float = param(
         3.0, "semantics: a facade hangs from a side if its top side lies within this (px)",
         ge=0.0)
@@ -1626,11 +1640,12 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     ``unattached_facade_belief`` anyway, and on a 16-Mpixel tile most horizontal lines are
     road markings and kerbs.
 
-    Returns ``(V, belief, line_id)``: V (F, 4, 2) ordered top (vertex 0 -> 1, the line), right
-    vertical, bottom, left vertical; the belief is the evidence of the synthetic sides.
+    Returns ``(V, belief, line_id, tops)``: V (F, 4, 2) ordered top (vertex 0 -> 1, the line),
+    right vertical, bottom, left vertical; the belief is the evidence of the synthetic sides;
+    ``tops`` = (line id, end 1, end 2) of every top tried (for :func:`_shared_lean_facades`).
     """
     e = np.zeros(0, np.int64)
-    empty = np.zeros((0, 4, 2)), np.zeros(0), e
+    empty = np.zeros((0, 4, 2)), np.zeros(0), e, (e, np.zeros((0, 2)), np.zeros((0, 2)))
     dev = _ray_deviation_deg(L.mid, L.u, vp)
     ids = np.flatnonzero(L.valid & (L.length >= prm.facade_min_top_px)
                          & (dev >= prm.facade_horizontal_min_deg))
@@ -1652,6 +1667,7 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     ids, e1, e2, d1, d2, lmax = ids[ok], e1[ok], e2[ok], d1[ok], d2[ok], lmax[ok]
     if len(ids) == 0:
         return empty
+    tops = (ids, e1, e2)
     # Edge evidence along rays towards the vanishing point, 1 sample per px, until the vertical
     # edge ends (the kernel stops there: most rays end within a few px). A line often stops a
     # few px short of the corner (or overshoots it), so each end is also tried shifted by up to
@@ -1688,7 +1704,7 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     ok = np.isfinite(lean) & (lean >= prm.facade_min_lean_px) & (lean <= lmax[owner])
     owner, lean = owner[ok], lean[ok]
     if len(owner) == 0:
-        return empty
+        return empty[:3] + (tops,)
     k = 1.0 - lean / d1[owner]
     b1 = vp + k[:, None] * (e1[owner] - vp)
     b2 = vp + k[:, None] * (e2[owner] - vp)
@@ -1712,7 +1728,191 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     o = np.lexsort((-lean, -bel, owner))
     o = o[np.r_[True, owner[o][1:] != owner[o][:-1]]]
     V = np.stack([e1[owner[o]], e2[owner[o]], b2[o], b1[o]], axis=1)
-    return V, bel[o], ids[owner[o]]
+    return V, bel[o], ids[owner[o]], tops
+
+
+def _donor_leans(V: np.ndarray, lines4: np.ndarray, source: np.ndarray, vp: np.ndarray,
+                 prm: "ShapeParams"):
+    """Top sides (A -> B), their line ids and the homothety ratio about the vanishing point
+    (bottom distance / top distance, mean of the two verticals) of facade quads."""
+    _, _, first = _quad_classes(V, vp, prm.facade_ray_tolerance_deg)
+    top = _facade_top_side(V, vp, first)
+    top = np.where(source == SOURCE_FACADE, np.argmax(lines4 >= 0, axis=1), top)
+    r = np.arange(len(V))
+    A, B = V[r, top], V[r, (top + 1) % 4]
+    bA, bB = V[r, (top + 3) % 4], V[r, (top + 2) % 4]  # bottom ends under A and B
+    with np.errstate(invalid="ignore", divide="ignore"):
+        k = 0.5 * (np.hypot(*(bA - vp).T) / np.hypot(*(A - vp).T)
+                   + np.hypot(*(bB - vp).T) / np.hypot(*(B - vp).T))
+    return A, B, lines4[r, top], k
+
+
+#: Set by tests / the bench to capture the shared-lean hypotheses (diagnostics only).
+_SHARED_DEBUG: dict | None = None
+
+
+def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
+                         source: np.ndarray, donor: np.ndarray, vp: np.ndarray,
+                         ev: _Evidence, prm: "ShapeParams"):
+    """Facades hung with the lean of an accepted neighbouring facade (beyond the paper).
+
+    The walls of a flat-roofed building all end at the ground: under the camera of
+    CONVENTIONS.md their bottoms are the roof outline's homothety about the nadir with one
+    ratio. Where the lean of a wall cannot be measured by itself (its far vertical edge is
+    against a same-coloured neighbour, its bottom has no line, a car hides the corner), it is
+    taken from an accepted facade whose top meets this top at a roof corner (their top ends
+    within ``shared_corner_px`` of the two top lines' intersection, at least
+    ``corner_min_angle_deg`` apart, both tops facing the vanishing point across the roof):
+    that is the shared vertical edge of the two walls. The ratio is refined within
+    +-``shared_search_px`` (lean at the corner, 1 px steps) on the bottom's edge support; the
+    hypothesis is then verified by the evidence of the sides it adds: its belief is
+    ``min(corner vertical, max(bottom, far vertical))`` (edge support), no line is required
+    there. On tuning (seeds 1-8) ``min(corner, bottom)``, ``w bottom + (1 - w) far`` and their
+    min with the corner did 0.01-0.015 worse in recall at the same precision.
+
+    Returns ``(V, belief, line_id)`` as :func:`_facades`.
+    """
+    e = np.zeros(0, np.int64)
+    empty = np.zeros((0, 4, 2)), np.zeros(0), e
+    tid, T1, T2 = tops
+    d = np.flatnonzero(donor)
+    if len(d) == 0 or len(tid) == 0:
+        return empty
+    DA, DB, dline, dk = _donor_leans(V[d], lines4[d], source[d], vp, prm)
+    if _SHARED_DEBUG is not None:
+        _SHARED_DEBUG.update(tops=(tid, T1, T2), donors=(DA, DB, dk))
+    ok = np.isfinite(dk) & (dk > 0) & (dk < 1)
+    DA, DB, dline, dk = DA[ok], DB[ok], dline[ok], dk[ok]
+    # Tops whose line already carries an accepted facade need none.
+    has = np.zeros(len(L), bool)
+    has[dline[dline >= 0]] = True
+    keep = ~has[tid]
+    tid, T1, T2 = tid[keep], T1[keep], T2[keep]
+    if len(tid) == 0 or len(dk) == 0:
+        return empty
+    R = prm.shared_corner_px
+    tree = cKDTree(np.concatenate([DA, DB]))
+    nd = len(dk)
+    ends = np.concatenate([T1, T2])
+    hits = tree.query_ball_point(ends, R)
+    cnt = np.array([len(h) for h in hits], np.int64)
+    if cnt.sum() == 0:
+        return empty
+    q = np.repeat(np.arange(len(ends)), cnt)
+    m = np.concatenate([np.asarray(h, np.int64) for h in hits if len(h)])
+    t = q % len(tid)
+    j = q // len(tid)           # which end of the top is at the corner (0: T1)
+    f = m % nd
+    fe = m // nd                # which end of the donor's top (0: A)
+    # The corner: intersection of the two top lines, at a real angle.
+    tu = T2[t] - T1[t]
+    tl = np.hypot(tu[:, 0], tu[:, 1])
+    tu = tu / np.maximum(tl, 1e-12)[:, None]
+    du = DB[f] - DA[f]
+    du = du / np.maximum(np.hypot(du[:, 0], du[:, 1]), 1e-12)[:, None]
+    sin = np.abs(_cross(tu, du))
+    ok = sin >= math.sin(math.radians(prm.corner_min_angle_deg))
+    t, j, f, fe, tu, du = t[ok], j[ok], f[ok], fe[ok], tu[ok], du[ok]
+    if len(t) == 0:
+        return empty
+    C = _intersect_lines(T1[t], tu, DA[f], du)
+    Ej = np.where((j == 0)[:, None], T1[t], T2[t])
+    Ef = np.where((j == 0)[:, None], T2[t], T1[t])  # the top's far end
+    Dm = np.where((fe == 0)[:, None], DA[f], DB[f])
+    Dfar = np.where((fe == 0)[:, None], DB[f], DA[f])
+    ok = (np.hypot(*(C - Ej).T) <= R) & (np.hypot(*(C - Dm).T) <= R)
+    # Both tops face the vanishing point across the roof: the roof (the wedge between the two
+    # tops at the corner) lies on the far side of each top from the vanishing point.
+    w_t = Ef - C
+    w_d = Dfar - C
+    nt = np.column_stack([-w_t[:, 1], w_t[:, 0]])
+    nd_ = np.column_stack([-w_d[:, 1], w_d[:, 0]])
+    ok &= np.sign(_dot(nt, vp - C)) == -np.sign(_dot(nt, w_d))
+    ok &= np.sign(_dot(nd_, vp - C)) == -np.sign(_dot(nd_, w_t))
+    ok &= np.hypot(w_t[:, 0], w_t[:, 1]) >= prm.facade_min_top_px
+    t, f, C, Ef = t[ok], f[ok], C[ok], Ef[ok]
+    if len(t) == 0:
+        return empty
+    # Leans at the corner around the donor's, refined on the bottom's support.
+    dC = np.hypot(*(vp - C).T)
+    dF = np.hypot(*(vp - Ef).T)
+    steps = _symmetric_steps(prm.shared_search_px, 1)
+    lean = ((1.0 - dk[f])[:, None] * dC[:, None] + steps[None, :]).ravel()
+    own = np.repeat(np.arange(len(t)), len(steps))
+    lmax = np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(dC, dF))[own]
+    ok = (lean >= prm.facade_min_lean_px) & (lean <= lmax)
+    own, lean = own[ok], lean[ok]
+    if len(own) == 0:
+        return empty
+    k = 1.0 - lean / dC[own]
+    bC = vp + k[:, None] * (C[own] - vp)
+    bF = vp + k[:, None] * (Ef[own] - vp)
+    s_bot = np.nan_to_num(ev.support(bF, bC), nan=0.0)
+    o = np.lexsort((np.arange(len(own)), -s_bot, own))  # best bottom per hypothesis
+    o = o[np.r_[True, own[o][1:] != own[o][:-1]]]
+    own, bC, bF, s_bot = own[o], bC[o], bF[o], s_bot[o]
+    s_far = np.nan_to_num(ev.support(Ef[own], bF), nan=0.0)
+    s_cor = np.nan_to_num(ev.support(C[own], bC), nan=0.0)
+    # The shared vertical edge must be there (it is the neighbour's, seen from this side too);
+    # of the two sides only this wall has, one suffices (the far vertical edge is often
+    # against a same-coloured neighbour, the bottom behind a car or a hedge).
+    bel = np.minimum(s_cor, np.maximum(s_bot, s_far))
+    Vn = np.stack([C[own], Ef[own], bF, bC], axis=1)
+    if _SHARED_DEBUG is not None:
+        _SHARED_DEBUG.update(V=Vn, s_bot=s_bot, s_far=s_far, s_cor=s_cor, bel=bel)
+    return Vn, bel, tid[t[own]]
+
+
+def _extended_facades(V: np.ndarray, lines4: np.ndarray, source: np.ndarray,
+                      accepted: np.ndarray, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
+    """Accepted facades with their top extended along its line (beyond the paper).
+
+    A roof edge is often extracted over part of its length only (a tree, a shadow or a
+    same-coloured neighbour breaks it for longer than ``facade_top_gap_px``), and the facade
+    hung from it is then too narrow. From each end of an accepted facade's top, the edge
+    evidence of the top's direction is followed outwards (the ray-run kernel: it must start
+    within ``facade_start_px``, gaps up to ``facade_gap_px``) for up to ``facade_extend_px``;
+    the facade with the extended top and the same homothety ratio (the same lean) is a further
+    candidate, believed by its own bottom and vertical edge support like any facade. The
+    narrower one then falls to the facade outer-contour rule when this one is accepted.
+
+    Returns ``(V, belief, line_id)`` as :func:`_facades`.
+    """
+    e = np.zeros(0, np.int64)
+    empty = np.zeros((0, 4, 2)), np.zeros(0), e
+    d = np.flatnonzero(accepted)
+    if len(d) == 0 or prm.facade_extend_px <= 0:
+        return empty
+    A, B, tl, k = _donor_leans(V[d], lines4[d], source[d], vp, prm)
+    ok = np.isfinite(k) & (k > 0) & (k < 1)
+    A, B, tl, k = A[ok], B[ok], tl[ok], k[ok]
+    n = len(k)
+    if n == 0:
+        return empty
+    u = B - A
+    u = u / np.maximum(np.hypot(u[:, 0], u[:, 1]), 1e-12)[:, None]
+    S = np.ascontiguousarray(np.concatenate([A, B]))
+    R = np.ascontiguousarray(np.concatenate([-u, u]))
+    lmax = np.full(2 * n, int(prm.facade_extend_px), np.int64)
+    end, _ = _ray_runs_nb(ev.gx, ev.gy, S, R, lmax, int(ev.band), float(ev.tau),
+                          float(ev.cos_min), int(prm.facade_start_px), 0.6,
+                          int(prm.facade_gap_px))
+    ext = np.maximum(end, 0).astype(np.float64)
+    eA, eB = ext[:n], ext[n:]
+    ok = (eA >= prm.facade_start_px) | (eB >= prm.facade_start_px)
+    A2 = A - eA[:, None] * u
+    B2 = B + eB[:, None] * u
+    A2, B2, tl, k = A2[ok], B2[ok], tl[ok], k[ok]
+    if len(k) == 0:
+        return empty
+    bA = vp + k[:, None] * (A2 - vp)
+    bB = vp + k[:, None] * (B2 - vp)
+    s_bot = np.nan_to_num(ev.support(bB, bA), nan=0.0)
+    s_vA = np.nan_to_num(ev.support(A2, bA), nan=0.0)
+    s_vB = np.nan_to_num(ev.support(B2, bB), nan=0.0)
+    w = prm.facade_vertical_weight
+    bel = np.minimum(s_bot, w * np.maximum(s_vA, s_vB) + (1 - w) * np.minimum(s_vA, s_vB))
+    return np.stack([A2, B2, bB, bA], axis=1), bel, tl
 
 
 def _quad_classes(V: np.ndarray, vp: np.ndarray, tol_deg: float):
@@ -2050,11 +2250,12 @@ def organise(
     rc = None
     if ev is not None and vp is not None:
         rc = _roof_corner_lines(L, C, vp, params)
+    tops = None
     if ev is not None and vp is not None and params.facades:
         # Tops: lines forming a roof corner, or sides of the paper's parallelograms (roofs).
         top_ok = rc.copy()
         top_ok[lines4[lines4 >= 0]] = True
-        Vf, bf, lf = _facades(L, vp, ev, params, top_ok)
+        Vf, bf, lf, tops = _facades(L, vp, ev, params, top_ok)
         V = np.concatenate([V, Vf])
         bel = np.concatenate([bel, bf.astype(np.float32)])
         lines4 = np.concatenate([lines4, np.column_stack([lf, np.full((len(lf), 3), -1)])])
@@ -2072,6 +2273,32 @@ def organise(
     if ev is not None:
         bel, facade = _evidence_beliefs(V, bel, lines4, source, alive, ev, vp, params, rc)
         alive &= bel > params.evidence_belief_min
+        for stage in ("shared", "extend"):
+            if vp is None or not params.facades:
+                break
+            if stage == "shared" and params.shared_lean:
+                Vn, bn, ln = _shared_lean_facades(L, tops, V, lines4, source, alive & facade,
+                                                  vp, ev, params)
+            elif stage == "extend" and params.facade_extend_px > 0:
+                Vn, bn, ln = _extended_facades(V, lines4, source, alive & facade, vp, ev,
+                                               params)
+            else:
+                continue
+            an, revn, cvn = _orient(Vn)
+            Vn[revn] = Vn[revn][:, ::-1]
+            l4n = np.column_stack([ln, np.full((len(ln), 3), -1)]).astype(np.int64)
+            l4n[revn] = l4n[revn][:, [2, 1, 0, 3]]
+            okn = (cvn & inside(Vn).all(axis=1) & (np.abs(an) > 0)
+                   & (bn > params.evidence_belief_min))
+            V = np.concatenate([V, Vn])
+            bel = np.concatenate([bel, bn.astype(np.float32)])
+            lines4 = np.concatenate([lines4, l4n])
+            comp = np.r_[comp, np.ones(len(bn), bool)]
+            source = np.r_[source, np.full(len(bn), SOURCE_FACADE, np.int8)]
+            absorbed = np.r_[absorbed, np.zeros(len(bn), bool)]
+            area = np.r_[area, np.abs(an)]
+            alive = np.r_[alive, okn]
+            facade = np.r_[facade, np.ones(len(bn), bool)]
         alive &= ~_facade_contour(V, area, bel, facade & alive, params)
 
     # Conflict rules on parallelograms: outer contour, then higher belief.
