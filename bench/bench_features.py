@@ -2,20 +2,26 @@
 
 Command (from the repository root)::
 
-    .venv/bin/python -m bench.bench_features                # both tiles, best of 3
+    .venv/bin/python -m bench.bench_features                # all tiles, best of 3
     .venv/bin/python -m bench.bench_features --repeat 5 --no-simulated
 
-Two tiles: the synthetic aerial-like tile of ``bench/bench_lines.py`` (roofs, shadows, roads,
+Tiles: the synthetic aerial-like tile of ``bench/bench_lines.py`` (roofs, shadows, roads,
 noise) and a simulated ADS40-like 4096 x 4096 city tile (``pipeline/simulate.py``, seed 4096,
-3,000 px east of the nadir, 200 buildings; cached as PNG under ``.cache/bench_features``).
-For each: decode the PNG, the intensity, edges, tracking + Hough + fusing, perceptual
-organisation, and the JSON body -- everything ``POST /features`` does but the HTTP transport --
-with the stage split, and OpenCV's LSD timed on the same grey image for reference (LSD gives
-lines only, no corners or parallelograms).
+3,000 px east of the nadir, 200 buildings; cached as PNG under ``.cache/bench_features``), the
+latter also as ADS40 deliveries come: a 16-bit 4-band (NIR, R, G, B) TIFF, uncompressed
+(its RGB bands are the 8-bit ones x 16 + 8, i.e. 12-bit data; NIR is a copy of G).
+For each: decode, the intensity, edges, tracking + Hough + fusing, perceptual organisation,
+and the JSON body -- everything ``POST /features`` does but the HTTP transport -- with the
+stage split, and OpenCV's LSD timed on the same grey image for reference (LSD gives lines
+only, no corners or parallelograms). Then the decode alone of the 16-bit tile under the usual
+TIFF compressions (deflate with and without the horizontal predictor, LZW: tifffile decodes
+LZW only with the optional ``imagecodecs`` package).
 """
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import io
 import os
 import time
 from pathlib import Path
@@ -29,7 +35,7 @@ import orjson  # noqa: E402
 
 from bench.bench_lines import aerial_tile, make_lsd  # noqa: E402
 from pipeline.features import extract_features, features_to_json  # noqa: E402
-from pipeline.imageio import load_image  # noqa: E402
+from pipeline.imageio import intensity_image, load_image  # noqa: E402
 
 CACHE = Path(__file__).resolve().parents[1] / ".cache" / "bench_features"
 
@@ -52,7 +58,42 @@ def tiles(simulated: bool) -> dict[str, bytes]:
             sc = simulate_scene(4096, size=(4096, 4096), offset=(3000.0, 0.0), n_buildings=200)
             path.write_bytes(_png(sc.image_rgb))
         out["simulated 4096^2 (200 bldg)"] = path.read_bytes()
+        out["simulated 16-bit NIRGB TIFF"] = _tiff(ads40_bands(load_image(out["simulated 4096^2 (200 bldg)"]).pixels))
     return out
+
+
+def ads40_bands(rgb: np.ndarray) -> np.ndarray:
+    """(H, W, 4) uint16 NIR, R, G, B of 12-bit range from an 8-bit RGB tile."""
+    v = rgb.astype(np.uint16) * np.uint16(16) + np.uint16(8)
+    return np.ascontiguousarray(np.concatenate([v[:, :, 1:2], v], axis=2))
+
+
+def _tiff(arr: np.ndarray, **kw) -> bytes:
+    import tifffile
+
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, arr, photometric="minisblack", planarconfig="contig", **kw)
+    return buf.getvalue()
+
+
+def tiff_decode_rows(arr: np.ndarray, repeat: int) -> list[str]:
+    """Decode-only times of the 16-bit tile under the common TIFF compressions."""
+    rows = []
+    for name, kw in (("uncompressed", {}), ("deflate", {"compression": "zlib"}),
+                     ("deflate + predictor 2", {"compression": "zlib", "predictor": 2}),
+                     ("LZW + predictor 2", {"compression": "lzw", "predictor": 2})):
+        try:
+            data = _tiff(arr, **kw)
+        except Exception as exc:  # LZW needs imagecodecs to write as well
+            rows.append(f"  {name:<24} not measured: {str(exc)[:70]}")
+            continue
+        t = []
+        for _ in range(repeat):
+            t0 = time.perf_counter()
+            load_image(data)
+            t.append((time.perf_counter() - t0) * 1e3)
+        rows.append(f"  {name:<24} {min(t):>7.0f} ms  ({len(data) / 2**20:.0f} MiB)")
+    return rows
 
 
 def run_once(data: bytes) -> tuple[dict[str, float], dict]:
@@ -79,7 +120,7 @@ def main(argv=None) -> None:
     cv2.setNumThreads(1)
     lsd = make_lsd()
     print(f"/features single-thread, best of {args.repeat} (load average {os.getloadavg()[0]:.1f})")
-    hdr = (f"{'tile':<28} {'decode':>7} {'edges':>7} {'lines':>7} {'shapes':>7} {'json':>6} "
+    hdr = (f"{'tile':<28} {'decode':>7} {'inten':>6} {'edges':>7} {'lines':>7} {'shapes':>7} {'json':>6} "
            f"{'total':>7} {'w/o dec':>8} {'lines#':>7} {'paras':>6} | {'LSD ms':>7} {'LSD #':>6}")
     print(hdr)
     print("-" * len(hdr))
@@ -90,17 +131,26 @@ def main(argv=None) -> None:
             tm, body = run_once(data)
             if best is None or tm["all"] < best["all"]:
                 best = tm
-        gray = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+        if data[:4] == b"\x89PNG":
+            gray = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+        else:  # the 16-bit tile: LSD takes 8 bits, so the stretched intensity, rounded
+            gray = np.rint(intensity_image(load_image(data))).astype(np.uint8)
         t_lsd = []
         for _ in range(args.repeat):
             t0 = time.perf_counter()
             segs = lsd(gray)
             t_lsd.append((time.perf_counter() - t0) * 1e3)
-        print(f"{name:<28} {best['decode']:>7.0f} {best['edges']:>7.0f} {best['lines']:>7.0f} "
+        print(f"{name:<28} {best['decode']:>7.0f} {best['intensity']:>6.0f} {best['edges']:>7.0f} {best['lines']:>7.0f} "
               f"{best['shapes']:>7.0f} {best['json']:>6.0f} {best['all']:>7.0f} "
               f"{best['all'] - best['decode']:>8.0f} {len(body['lines']):>7} {len(body['parallelograms']):>6} | "
               f"{min(t_lsd):>7.0f} {len(segs):>6}")
     print("(ms; 'total' = decode + intensity + edges + lines + shapes + JSON; target: total <= 1000 ms)")
+    if not args.no_simulated:
+        print("decode only, the 16-bit NIR,R,G,B tile as TIFF (tifffile"
+              f"{' + imagecodecs' if importlib.util.find_spec('imagecodecs') else ', no imagecodecs'}):")
+        sim = load_image((CACHE / "simulated_4096_seed4096.png").read_bytes()).pixels
+        print("\n".join(tiff_decode_rows(ads40_bands(sim), args.repeat)))
+    print(f"PNG inflate: {'ISA-L (isal)' if importlib.util.find_spec('isal') else 'zlib via cv2 (isal not installed)'}")
 
 
 if __name__ == "__main__":

@@ -522,35 +522,38 @@ def _intensity_bands(tile: Tile, params: ImageParams) -> tuple[int, int, int] | 
     return names.index(params.intensity)
 
 
-# Rec. 601 luma weights as float32: numpy multiplies a float32 band by the Python float
-# weight in float32 (NEP 50), so the compiled kernel uses the same float32 constants.
-_W_R, _W_G, _W_B = np.float32(0.299), np.float32(0.587), np.float32(0.114)
-
-
 @numba.njit(cache=True, nogil=True)
 def _intensity_kernel(pix, ir, ig, ib, lum, mode, lo, scale, out):
     """Band selection, luminance and scaling in one pass over the interleaved pixels.
 
     The float32 operations of :func:`intensity_image_reference` in the same order
     (``(wr*r + wg*g) + wb*b``, then ``(x - lo) * scale`` clipped to 0..255, or ``x / 257``),
-    without fast-math, so the result is bit-identical. ``mode``: 0 none, 1 stretch, 2 /257.
+    without fast-math, so the result is bit-identical (numpy multiplies a float32 band by
+    the Python float weight in float32, NEP 50, hence the float32 weights here).
+    ``mode``: 0 none, 1 stretch, 2 /257.
     """
     h, w = out.shape
     wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
     z, top, d257 = np.float32(0.0), np.float32(255.0), np.float32(257.0)
+    # the branches are hoisted out of the pixel loops (and the scaling done on the row while
+    # it is in L1) so that each loop vectorises: 3x faster on 16-bit 4-band tiles
     for y in range(h):
-        for x in range(w):
-            if lum:
-                v = (wr * np.float32(pix[y, x, ir]) + wg * np.float32(pix[y, x, ig])
-                     + wb * np.float32(pix[y, x, ib]))
-            else:
-                v = np.float32(pix[y, x, ib])
-            if mode == 1:
-                v = (v - lo) * scale
-                v = min(max(v, z), top)  # np.clip: minimum(maximum(x, lo), hi)
-            elif mode == 2:
-                v = v / d257
-            out[y, x] = v
+        row = out[y]
+        src = pix[y]
+        if lum:
+            for x in range(w):
+                row[x] = (wr * np.float32(src[x, ir]) + wg * np.float32(src[x, ig])
+                          + wb * np.float32(src[x, ib]))
+        else:
+            for x in range(w):
+                row[x] = np.float32(src[x, ib])
+        if mode == 1:
+            for x in range(w):
+                v = (row[x] - lo) * scale
+                row[x] = min(max(v, z), top)  # np.clip: minimum(maximum(x, lo), hi)
+        elif mode == 2:
+            for x in range(w):
+                row[x] = row[x] / d257
     return out
 
 
@@ -579,12 +582,9 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
         else:  # e.g. a flipped view: gather the pixels rather than copy the tile
             k = np.arange(0, h * w, step)
             sub = pix[k // w, k % w]
-        if lum:
-            x = (_W_R * sub[:, ir].astype(np.float32) + _W_G * sub[:, ig].astype(np.float32)
-                 + _W_B * sub[:, ib].astype(np.float32))
-        else:
-            x = sub[:, ib].astype(np.float32)
-        # `x` is the reference's flat intensity[::step], value for value
+        # the reference's flat intensity[::step], value for value (the same kernel, unscaled)
+        x = _intensity_kernel(sub[None], ir, ig, ib, lum, 0, np.float32(0), np.float32(1),
+                              np.empty((1, len(sub)), np.float32))[0]
         lo, hi = np.percentile(x, [params.stretch_low_pct, params.stretch_high_pct])
         if hi <= lo:
             hi = lo + 1.0
