@@ -781,6 +781,10 @@ def test_facade_under_a_fragmented_roof_edge():
                  segs((*a, *(m - 6 * u)), (*(m + 6 * u), *b)))
     P = organise(lines, edges=g, vanishing_point=VP).parallelograms
     assert best_iou(P, facades[0]) > 0.9
-    P = organise(lines, replace(P0, facade_top_gap_px=0.0), edges=g,
+    P = organise(lines, replace(P0, facade_top_gap_px=0.0, facade_extend_px=0), edges=g,
                  vanishing_point=VP).parallelograms
     assert best_iou(P, facades[0]) < 0.75  # each piece alone gives a narrower facade
+    # ... unless the facade hung from a piece is extended along the top's edge evidence
+    P = organise(lines, replace(P0, facade_top_gap_px=0.0), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, facades[0]) > 0.9
