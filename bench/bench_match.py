@@ -4,7 +4,9 @@ Every scene goes through what the service does: the simulator renders a tile of 
 or of a real LoD2 model (``../shared/data/models``, skipped when absent), the tile is encoded as PNG
 (8-bit RGB) or as a 16-bit 4-band TIFF and decoded again, the model is exported in one of the DXF
 styles and loaded again, then :func:`pipeline.matching.match_image` runs with a guess off by up to
-40 px (search radius 64) and, on some scenes, without a guess (whole tile).
+40 px (search radius 64) and, on some scenes, without a guess (whole tile). Every fourth
+procedural scene is a denser city (``--dense-buildings``, ~1,500 triangles: the size the /match
+target is stated for); the triangle count of every model is printed.
 
 Printed: one row per scene (error px, wall and CPU ms, exact?, confidence), the accuracy and speed
 summary against the targets, and the competitor: scipy's ``directed_hausdorff`` (the plain directed
@@ -23,6 +25,7 @@ Usage::
     .venv/bin/python bench/bench_match.py --quick    # 8 scenes
     .venv/bin/python bench/bench_match.py --scenes 60 --no-guess-every 2
     .venv/bin/python bench/bench_match.py --planes 1     # the plain (orientation-free) objective
+    .venv/bin/python bench/bench_match.py --exhaustive-every 4   # competitor on every 4th scene
 
 Seeds start at 5000 (the tests use none of the simulator's seeds).
 """
@@ -72,8 +75,8 @@ def timed(f):
     return r, (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
 
 
-def scenes(n: int, seed0: int, size: int):
-    """(name, seed, offset, fmt, style, model or None) for n scenes."""
+def scenes(n: int, seed0: int, size: int, dense_every: int = 4):
+    """(seed, offset, fmt, style, model or None, dense) for n scenes."""
     rng = np.random.default_rng(seed0)
     real = [p for p in REAL_MODELS if (SHARED / p).exists()]
     out = []
@@ -88,7 +91,8 @@ def scenes(n: int, seed0: int, size: int):
         if real and i % 3 == 2:
             src = real[(i // 3) % len(real)]
             style = "as-is"
-        out.append((seed, offset, fmt, style, src))
+        dense = src is None and dense_every > 0 and i % dense_every == dense_every - 1
+        out.append((seed, offset, fmt, style, src, dense))
     return out
 
 
@@ -115,9 +119,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=5000)
     ap.add_argument("--no-guess-every", type=int, default=3,
                     help="also match without a guess on every n-th scene (0 = never)")
-    ap.add_argument("--exhaustive-every", type=int, default=4,
-                    help="check the optimum against the exhaustive search on every n-th scene")
+    ap.add_argument("--exhaustive-every", type=int, default=1,
+                    help="check the optimum against the exhaustive search and time the "
+                    "competitor on every n-th scene")
     ap.add_argument("--buildings", type=int, default=60, help="procedural city size")
+    ap.add_argument("--dense-buildings", type=int, default=100,
+                    help="procedural city size of the dense scenes (~1,500 triangles)")
+    ap.add_argument("--dense-every", type=int, default=4,
+                    help="every n-th scene, when procedural, is a dense one (0 = none)")
     ap.add_argument("--rank", type=float, default=None, help="match_rank_fraction to use")
     ap.add_argument("--planes", type=int, default=None, help="match_orientation_planes to use")
     args = ap.parse_args(argv)
@@ -137,16 +146,18 @@ def main(argv=None) -> int:
           f"{'no-guess err':>12} {'wall ms':>8} {'cpu ms':>7} {'search':>7} {'cursory':>7} "
           f"{'exact':>5} | {'other cursory wall':>18} {'cpu':>6} {'same':>5}")
     warm = False
-    for i, (seed, offset, fmt, style, src) in enumerate(scenes(n, args.seed, args.size)):
+    for i, (seed, offset, fmt, style, src, dense) in enumerate(
+            scenes(n, args.seed, args.size, args.dense_every)):
         model_in = None
         if src is not None:
             model_in = load_dxf((SHARED / src).read_bytes())
         sc = simulate_scene(seed, size=(args.size, args.size), offset=offset,
-                            n_buildings=args.buildings, model=model_in)
+                            n_buildings=args.dense_buildings if dense else args.buildings,
+                            model=model_in)
         data = encode(sc, fmt)
         if src is None:
             model = load_dxf(export_dxf(sc.model, style))
-            label = f"city/{style}"
+            label = f"{'dense' if dense else 'city'}/{style}"
         else:
             model = sc.model
             label = src.replace(".dxf", "")[:28]
@@ -164,7 +175,7 @@ def main(argv=None) -> int:
         err = math.hypot(r.u0 - cam.u0, r.v0 - cam.v0)
         rows.append(dict(err=err, wall=wall, cpu=cpu, search=tm["search"], exact=r.exact,
                          conf=r.confidence, tris=model.triangle_count, evals=r.offsets_evaluated,
-                         label=label))
+                         label=label, seed=seed, tm=dict(tm)))
         tail = ""
         if args.no_guess_every and i % args.no_guess_every == 0:
             tn: dict = {}
@@ -189,7 +200,8 @@ def main(argv=None) -> int:
               f"{r.offsets_evaluated:6d} | {tail}", flush=True)
         if args.exhaustive_every and i % args.exhaustive_every == 0:
             em = detect_edges(gray)
-            comp.append(exhaustive_check(em, model, guess, params, seed))
+            comp.append(dict(exhaustive_check(em, model, guess, params, seed), seed=seed,
+                             tris=model.triangle_count))
     summary(rows, ng_rows, comp, params)
     return 0
 
@@ -232,6 +244,14 @@ def summary(rows, ng_rows, comp, params):
     print(f"all exact: {all(r['exact'] for r in rows)}; confidence median "
           f"{np.median([r['conf'] for r in rows]):.2f}; triangles "
           f"{min(r['tris'] for r in rows)}..{max(r['tris'] for r in rows)}")
+    big = [r for r in rows if r["tris"] >= 1400]
+    if big:
+        print(f"models of >= 1,400 triangles: {len(big)} scenes, wall max "
+              f"{max(r['wall'] for r in big):.0f} ms, CPU max {max(r['cpu'] for r in big):.0f} ms")
+    worst = max(rows, key=lambda r: r["cpu"])
+    stages = ("edges", "model_edges", "distance", "cursory", "search", "refine")
+    print(f"slowest (CPU) scene {worst['seed']} ({worst['label']}, {worst['tris']} triangles): "
+          + ", ".join(f"{k} {worst['tm'].get(k, 0.0):.0f}" for k in stages) + " ms")
     if ng_rows:
         e = np.array([r["err"] for r in ng_rows])
         w = np.array([r["wall"] for r in ng_rows])
@@ -252,11 +272,11 @@ def summary(rows, ng_rows, comp, params):
     if comp:
         print("\n== search vs competitor (scipy.spatial.distance.directed_hausdorff per offset; "
               "note: it is the plain max, not the partial distance) ==")
-        print(f"{'offsets':>8} {'samples':>8} {'img px':>7} {'scipy/off ms':>12} "
+        print(f"{'scene':>6} {'tris':>5} {'offsets':>8} {'samples':>8} {'img px':>7} {'scipy/off ms':>12} "
               f"{'scipy all s':>11} {'exh ms':>8} {'DT ms':>6} {'B&B ms':>7} {'B&B cpu':>7} "
               f"{'evals':>6} {'x scipy':>9} {'x incl DT':>9} {'x exh':>6} {'same opt':>8}")
         for c in comp:
-            print(f"{c['n_off']:8d} {c['n_samples']:8d} {c['n_img']:7d} {c['t_scipy_offset']:12.2f} "
+            print(f"{c['seed']:6d} {c['tris']:5d} {c['n_off']:8d} {c['n_samples']:8d} {c['n_img']:7d} {c['t_scipy_offset']:12.2f} "
                   f"{c['t_scipy_all'] / 1e3:11.1f} {c['t_exh']:8.1f} {c['t_df']:6.1f} "
                   f"{c['t_bnb']:7.1f} {c['c_bnb']:7.1f} {c['evals']:6d} "
                   f"{c['t_scipy_all'] / c['t_bnb']:9.0f} "

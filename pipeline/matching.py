@@ -1442,6 +1442,9 @@ def _bound(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, pa
     low = np.int64(0xFFFFFFFF)
     base = (oy + my) * wc + (ox + mx)
     acc = np.int64(0)
+    # Early accept: once k samples are in class 0 the bound is (LB[0], k LB[0]) whatever the
+    # rest (class 0 is never bad: LB[0] = 0 <= t2), so a cell in a good region stops at ~k.
+    done = nout if cls_out == 0 else 0  # samples known to be in class 0 or above taus[0]
     for j in range(m):
         i = lo[j]
         end = hi[j]
@@ -1455,9 +1458,12 @@ def _bound(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, pa
                 bits = (code >> (v & 15)) & 3
                 inc = (bits & 1) | ((bits >> 1) << 32)
                 acc += PW[ii] * inc if weighted else inc
+            done += (PWC[stop] - PWC[i]) if weighted else (stop - i)
             i = stop
             if ((acc >> lane) & low) > allow:
                 return -1, 0
+            if done - (acc & low) >= k:
+                return LB[0], k * LB[0]
     # acc & low: box-min > taus[0] (in view); acc >> 32: > taus[1]
     return _class_bound(acc & low, acc >> 32, inview, nout, cls_out, k, LB, cbad)
 
@@ -1521,6 +1527,10 @@ def _bound4(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, h
     d1 = np.uint64(h)
     d2 = np.uint64(h * wc)
     d3 = np.uint64(h * wc + h)
+    # A cell is settled when pruned (bad count > allow) or accepted (k samples in class 0:
+    # its bound is (LB[0], k LB[0]) whatever the rest); the pass ends when all four are.
+    # An invalid cell's preset count makes it settled (pruned) from the start.
+    done = nout if cls_out == 0 else 0
     for j in range(m):
         i = lo[j]
         end = hi[j]
@@ -1553,9 +1563,19 @@ def _bound4(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, h
                     a1 += (c1 & 1) | ((c1 >> 1) << 32)
                     a2 += (c2 & 1) | ((c2 >> 1) << 32)
                     a3 += (c3 & 1) | ((c3 >> 1) << 32)
+            done += (PWC[stop] - PWC[i]) if weighted else (stop - i)
             i = stop
             if min(min((a0 >> lane) & low, (a1 >> lane) & low),
                    min((a2 >> lane) & low, (a3 >> lane) & low)) > allow:
+                return
+            if (_settled(a0, lane, low, allow, done, k) and _settled(a1, lane, low, allow, done, k)
+                    and _settled(a2, lane, low, allow, done, k)
+                    and _settled(a3, lane, low, allow, done, k)):
+                for q in range(4):
+                    a = a0 if q == 0 else (a1 if q == 1 else (a2 if q == 2 else a3))
+                    if valid[q] and ((a >> lane) & low) <= allow:
+                        out[q, 0] = LB[0]
+                        out[q, 1] = k * LB[0]
                 return
     for q in range(4):
         if not valid[q]:
@@ -1566,6 +1586,12 @@ def _bound4(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, h
         r0, r1 = _class_bound(a & low, a >> 32, inview, nout, cls_out, k, LB, cbad)
         out[q, 0] = r0
         out[q, 1] = r1
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _settled(a, lane, low, allow, done, k):
+    """Is a cell with counters ``a`` pruned (bad > allow) or accepted (k in class 0)?"""
+    return ((a >> lane) & low) > allow or done - (a & low) >= k
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1612,7 +1638,16 @@ def _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips, xmin, n, cu, cv, pad, my, 
     b2 = bad[2]
     b3 = bad[3]
     uwc = np.uint64(wc)
+    # Pass 1 only filters: an offset with k samples known not bad survives it whatever the
+    # rest, so the pass ends once every offset is pruned or sure to survive (the dead ones'
+    # preset count makes them pruned). ``good - b`` is the count known not bad: ``good`` counts
+    # the samples seen and those out of view, ``b`` the bad ones (out of view included when the
+    # cap is bad).
+    good = nout
+    sure = False
     for j in range(m):
+        if sure:
+            break
         i = lo[j]
         end = hi[j]
         while i < end:
@@ -1625,9 +1660,14 @@ def _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips, xmin, n, cu, cv, pad, my, 
                 b1 += (np.int64(C0[idx + 1]) >> sh) & 1
                 b2 += (np.int64(C0[idx + uwc]) >> sh) & 1
                 b3 += (np.int64(C0[idx + uwc + 1]) >> sh) & 1
+            good += stop - i
             i = stop
             if min(min(b0, b1), min(b2, b3)) > allow:
                 return
+            if ((b0 > allow or good - b0 >= k) and (b1 > allow or good - b1 >= k)
+                    and (b2 > allow or good - b2 >= k) and (b3 > allow or good - b3 >= k)):
+                sure = True
+                break
     bad[0] = b0
     bad[1] = b1
     bad[2] = b2
@@ -1806,12 +1846,14 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
             evals += 1
         if a >= 0:
             size = _heap_push(K, size, a, b, vmin, umin, -levels, gen)
-        else:
-            DEF[0, 0] = levels
-            DEF[0, 1] = umin
-            DEF[0, 2] = vmin
-            ndef = 1
-    defer = nc == 0 and assume <= cap2  # prunes are provisional
+        elif nc == 0 and assume <= cap2:
+            size = _heap_push(K, size, t2 + 1, 0, vmin, umin, -levels, -1)
+    # Under an assumption prunes are provisional: a cell pruned at t2 goes back to the heap
+    # with the key (t2 + 1, 0) (every offset in it is above t2) and payload -1 (re-bound or
+    # re-score when it comes on top). It then costs nothing unless the search gets that far
+    # (a failed assumption, or runner-ups above t2), where eager re-bounding of all pruned
+    # cells would redo the pruning of the whole window.
+    defer = nc == 0 and assume <= cap2
     if nc == 0 and ndef > 0:
         # Re-bound the cells deferred under the previous assumption; keep the still pruned.
         keep = 0
@@ -1861,6 +1903,9 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
             size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
             return K, size, nc, t2, evals, 4, h2, DEF, ndef
         if h2 > t2:
+            if defer:  # (as a failed assumption: the provisional prunes are still there)
+                size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
+                return K, size, nc, t2, evals, 4, h2, DEF, ndef
             size = 0  # the heap is ordered: nothing left can be within the threshold
             break
         v = top[2]
@@ -1875,6 +1920,32 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
                     near = True
                     break
             if near:
+                continue
+            if top[5] < 0:
+                # A leaf pruned under an assumption: its exact score now.
+                if evals + 1 > max_evals:
+                    size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
+                    status = 2
+                    break
+                valid[0] = True
+                valid[1] = False
+                valid[2] = False
+                valid[3] = False
+                _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips[0], xmin[0], n, u, v, pad, my,
+                         mx, cap2, k, cbad, cls_out, t2, hist4, valid, out4, lo, hi)
+                evals += 1
+                per_level[0] += 1
+                a = out4[0, 0]
+                b = out4[0, 1]
+                if a >= 0:
+                    if a < inc[0] or (a == inc[0] and b < inc[1]):
+                        inc[0] = a
+                        inc[1] = b
+                        inc[2] = u
+                        inc[3] = v
+                    size = _heap_push(K, size, a, b, v, u, 0, gen)
+                elif defer:
+                    size = _heap_push(K, size, t2 + 1, 0, v, u, 0, -1)
                 continue
             cands[nc, 0] = u
             cands[nc, 1] = v
@@ -1917,7 +1988,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
             per_level[lev] += 1
             if a < 0:
                 if defer:
-                    DEF, ndef = _defer(DEF, ndef, lev, u, v)
+                    size = _heap_push(K, size, t2 + 1, 0, v, u, -lev, -1)
                 continue
             if a > h2 or (a == h2 and b > top[1]):
                 size = _heap_push(K, size, a, b, v, u, -lev, gen)
@@ -1952,7 +2023,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
                 cv = v + (q >> 1)
                 if a < 0:
                     if defer:
-                        DEF, ndef = _defer(DEF, ndef, 0, cu, cv)
+                        size = _heap_push(K, size, t2 + 1, 0, cv, cu, 0, -1)
                     continue
                 b = out4[q, 1]
                 if a < inc[0] or (a == inc[0] and b < inc[1]):
@@ -1985,7 +2056,8 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
                 size = _heap_push(K, size, a, out4[q, 1], v + (q >> 1) * half,
                                   u + (q & 1) * half, -clev, gen)
             elif defer:
-                DEF, ndef = _defer(DEF, ndef, clev, u + (q & 1) * half, v + (q >> 1) * half)
+                size = _heap_push(K, size, t2 + 1, 0, v + (q >> 1) * half, u + (q & 1) * half,
+                                  -clev, -1)
     if nc == 0 and defer and status == 0 and ndef > 0:
         # Nothing within the threshold under the assumption: h2* is above it, the deferred
         # cells are all that is left.
@@ -2056,6 +2128,7 @@ def search_bnb(
     top_level: int | None = None,
     max_regrades: int = 0,
     first_assume: int = 2,
+    exact_steps: int = 0,
     rebuild_slack: int = 3,
 ):
     """Exact best-first branch and bound over the window's integer offsets (numba kernel).
@@ -2247,7 +2320,10 @@ def search_bnb(
             break
         start = int(top_h2)
         gen += 1  # the cells in the heap are re-bounded lazily, the deferred ones first
-        step = 0.5 * margin  # h2* >= start: assume up to half a margin more (cells phase 2 visits)
+        # h2* >= start: assume up to half a margin more (cells phase 2 visits), except for the
+        # first ``exact_steps`` failures, which assume the next representable value
+        rounds = gen
+        step = 0.5 * margin if rounds > exact_steps else 0.0
     # Phase 2, the runner-up basins: prune at the optimum's margin, grade above the optimum;
     # re-grade from the smallest key left when the codes no longer tell the cells on top apart.
     regrades = 0
