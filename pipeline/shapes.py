@@ -217,6 +217,17 @@ class ShapeParams:
     complement_agreement_weight: float = param(
         0.25, "how much unequal arms lower a complemented parallelogram's belief: the belief is "
               "capped by 1 - weight * (1 - shorter arm / longer arm)", ge=0.0, le=1.0)
+    complement_search_px: int = param(
+        0, "with edges: a complemented parallelogram's synthetic side slides along the arms "
+           "(parallel to the base) within +-this (px) to its best edge support (0: off)",
+        ge=0, le=32)
+    complement_reach_px: int = param(
+        100, "with edges: a synthetic side still without edge support is swept outwards along "
+           "the arms up to this (px) to the first position with support (truncated arms; 0: "
+           "off)", ge=0, le=256)
+    complement_reach_support: float = param(
+        0.75, "with edges: ... the swept side's edge support must exceed this (a sweep meets "
+             "chance edges: it is held to more than evidence_belief_min)", ge=0.0, lt=1.0)
     absorb_distance_px: float = param(
         6.0, "neighbour-absorb rule: a real line within this distance (px) of a complemented "
              "side replaces it", ge=0.0)
@@ -247,6 +258,10 @@ class ShapeParams:
         "synthetic", "evidence: which sides' edge support (fraction of the side's length "
                      "crossed by an edge) caps the belief: 'synthetic' (complemented sides) or "
                      "'all'", choices=("synthetic", "all"))
+    evidence_border_px: float = param(
+        3.0, "evidence: a side whose both ends lie within this (px) of the same image border "
+             "(or beyond it) needs no edge support (the face is cut by the tile there)",
+        ge=-1.0, le=64.0)
     evidence_belief_min: float = param(
         0.5, "with edges: a parallelogram is accepted if its combined belief (geometry, edge "
              "support, facade / roof semantics) is greater than this", ge=0.0, lt=1.0)
@@ -1255,6 +1270,113 @@ def _segment_support_py(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
         return np.where(ni > 0, nh / ni, np.nan)
 
 
+@numba.njit(cache=True, nogil=True)
+def _hit_at(gx, gy, px, py, nx, ny, band, tau, c2):  # pragma: no cover - compiled
+    h, w = gx.shape
+    for o in range(-band, band + 1):
+        qx = int(math.floor(px + o * nx + 0.5))
+        qy = int(math.floor(py + o * ny + 0.5))
+        if qx < 0 or qy < 0 or qx >= w or qy >= h:
+            continue
+        g0 = gx[qy, qx]
+        g1 = gy[qy, qx]
+        c = abs(g0 * nx + g1 * ny)
+        if c >= tau and c * c >= c2 * (g0 * g0 + g1 * g1):
+            return True
+    return False
+
+
+@numba.njit(cache=True, nogil=True)
+def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coarse, floor):
+    # pragma: no cover - compiled; checked against _sweep_side_py
+    # For each side P -> Q moved by s * (dP, dQ), s = 1, 2, ... nsteps: the first s where the
+    # side is supported (the fraction of its samples, as _segment_hits_nb takes them, with an
+    # edge across it) above floor; first screened on `coarse` evenly spread samples (at least
+    # the floor's share of them hit). -1 if none.
+    h, w = gx.shape
+    n = len(nsteps)
+    out = np.full(n, -1, np.int64)
+    c2 = cos_min * cos_min
+    for i in range(n):
+        for s in range(1, nsteps[i] + 1):
+            ax = P[i, 0] + s * dP[i, 0]
+            ay = P[i, 1] + s * dP[i, 1]
+            bx = Q[i, 0] + s * dQ[i, 0]
+            by = Q[i, 1] + s * dQ[i, 1]
+            dx = bx - ax
+            dy = by - ay
+            ln = math.sqrt(dx * dx + dy * dy)
+            if ln <= 0.0:
+                continue
+            ux = dx / ln
+            uy = dy / ln
+            span = max(ln - 2.0 * trim, 0.0)
+            m = max(int(math.ceil(ln - 2.0 * trim)), 1)
+            # coarse screen
+            k = min(coarse, m)
+            nh = 0
+            for j in range(k):
+                t = trim + (j + 0.5) * span / k
+                px = ax + t * ux
+                py = ay + t * uy
+                if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+                    if _hit_at(gx, gy, px, py, -uy, ux, band, tau, c2):
+                        nh += 1
+            if nh <= floor * k:
+                continue
+            # full support (inside the image only), early exit once it cannot pass
+            ni = 0
+            for j in range(m):
+                t = trim + (j + 0.5) * span / m
+                px = ax + t * ux
+                py = ay + t * uy
+                if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+                    ni += 1
+            if ni == 0:
+                continue
+            miss = 0
+            nh = 0
+            for j in range(m):
+                t = trim + (j + 0.5) * span / m
+                px = ax + t * ux
+                py = ay + t * uy
+                if not (px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5):
+                    continue
+                if _hit_at(gx, gy, px, py, -uy, ux, band, tau, c2):
+                    nh += 1
+                else:
+                    miss += 1
+                    if miss >= (1.0 - floor) * ni:
+                        break
+            if nh > floor * ni:
+                out[i] = s
+                break
+    return out
+
+
+def _sweep_side_py(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coarse, floor):
+    """Reference for :func:`_sweep_side_nb` (plain loops over the numpy support reference)."""
+    out = np.full(len(nsteps), -1, np.int64)
+    for i in range(len(nsteps)):
+        for s in range(1, int(nsteps[i]) + 1):
+            A = (P[i] + s * dP[i])[None]
+            B = (Q[i] + s * dQ[i])[None]
+            ln = float(np.hypot(*(B - A)[0]))
+            if ln <= 0:
+                continue
+            m = max(int(math.ceil(ln - 2.0 * trim)), 1)
+            k = min(coarse, m)
+            hit, _ = _segment_hits_py(gx, gy, A, B, np.array([k]), trim, band, tau, cos_min)
+            if hit.sum() <= floor * k:
+                continue
+            sup = _segment_support_py(gx, gy, A, B, np.array([m]), trim, band, tau, cos_min,
+                                      floor)[0]
+            if np.isfinite(sup) and sup > floor:
+                out[i] = s
+                break
+    return out
+
+
 def _segment_hits_py(gx, gy, A, B, counts, trim, band, tau, cos_min):
     """Reference for :func:`_segment_hits_nb` (vectorised numpy, same sample positions)."""
     h, w = gx.shape
@@ -1915,6 +2037,86 @@ def _extended_facades(V: np.ndarray, lines4: np.ndarray, source: np.ndarray,
     return np.stack([A2, B2, bB, bA], axis=1), bel, tl
 
 
+def _place_complements(V: np.ndarray, bel: np.ndarray, lines4: np.ndarray,
+                       source: np.ndarray, alive: np.ndarray, ev: _Evidence,
+                       prm: "ShapeParams") -> np.ndarray:
+    """Synthetic sides moved to their best edge support (beyond the paper).
+
+    A complemented parallelogram's fourth side is placed at the longer arm's reach
+    (:func:`_complement`), a guess that is often a few px off the real edge (arms overshoot
+    into a parapet's shadow or stop short at a roof fixture), and its edge support then caps
+    the belief. With the image, the side is slid along the arms, parallel to the base, within
+    +-``complement_search_px`` (1 px steps) to where its edge support is highest (on ties the
+    smallest move). Only synthetic sides (3, vertex 3 -> 0) of complemented, non-absorbed,
+    still acceptable parallelograms move. Returns the new vertices.
+    """
+    R = prm.complement_search_px
+    c = np.flatnonzero(alive & (source == SOURCE_COMPLEMENTED) & (lines4[:, 3] < 0)
+                       & (bel > prm.evidence_belief_min))
+    if (R <= 0 and prm.complement_reach_px <= 0) or len(c) == 0:
+        return V
+    Q = V[c]
+    base = Q[:, 2] - Q[:, 1]
+    nb = np.column_stack([-base[:, 1], base[:, 0]])
+    nb /= np.maximum(np.hypot(nb[:, 0], nb[:, 1]), 1e-12)[:, None]
+    nb *= np.sign(_dot(nb, Q[:, 3] - Q[:, 2]))[:, None]  # into the U, towards the side
+    ua = Q[:, 0] - Q[:, 1]
+    uc = Q[:, 3] - Q[:, 2]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ua = ua / _dot(nb, ua)[:, None]  # moves 1 px away from the base per unit
+        uc = uc / _dot(nb, uc)[:, None]
+    steps = _symmetric_steps(R, 1)
+    own = np.repeat(np.arange(len(c)), len(steps))
+    dl = np.tile(steps, len(c))
+    h = _dot(nb, Q[:, 3] - Q[:, 2])[own] + dl
+    ok = np.isfinite(ua).all(axis=1)[own] & np.isfinite(uc).all(axis=1)[own]
+    ok &= h >= prm.corner_min_side_px
+    own, dl = own[ok], dl[ok]
+    if len(own) == 0:
+        return V
+    A = Q[own, 3] + dl[:, None] * uc[own]
+    B = Q[own, 0] + dl[:, None] * ua[own]
+    sup = np.nan_to_num(ev.support(A, B), nan=1.0)
+    o = np.lexsort((np.abs(dl), -sup, own))
+    o = o[np.r_[True, own[o][1:] != own[o][:-1]]]
+    V = V.copy()
+    V[c[own[o]], 3] = A[o]
+    V[c[own[o]], 0] = B[o]
+    # Still unsupported: the arms were truncated (occlusion, shadows, low contrast: on tuning
+    # the real side lay 13-77 px beyond the longer arm's reach); the side is swept outwards
+    # to the first position where an edge supports it, up to complement_reach_px.
+    floor = prm.evidence_belief_min
+    bad = sup[o] <= floor
+    if prm.complement_reach_px > 0 and bad.any():
+        k = own[o][bad]
+        steps = np.full(len(k), int(prm.complement_reach_px), np.int64)
+        s = _sweep_side_nb(ev.gx, ev.gy, np.ascontiguousarray(Q[k, 3]),
+                           np.ascontiguousarray(Q[k, 0]), np.ascontiguousarray(uc[k]),
+                           np.ascontiguousarray(ua[k]), steps, 2.0, int(ev.band),
+                           float(ev.tau), float(ev.cos_min), 8,
+                           max(floor, prm.complement_reach_support))
+        f = s > 0
+        k, s = k[f], s[f].astype(np.float64)
+        # The sweep stops where the edge first enters the band (evidence_band_px short of
+        # it): the side goes to the middle of the run of best support that follows.
+        span = np.arange(0, 2 * int(ev.band) + 3, dtype=np.float64)
+        kk = np.repeat(k, len(span))
+        ss = (s[:, None] + span[None, :]).ravel()
+        sup2 = np.nan_to_num(ev.support(Q[kk, 3] + ss[:, None] * uc[kk],
+                                        Q[kk, 0] + ss[:, None] * ua[kk]), nan=0.0)
+        sup2 = sup2.reshape(len(k), len(span))
+        best = sup2.max(axis=1, keepdims=True)
+        at = sup2 >= best - 1e-9
+        first = np.argmax(at, axis=1)
+        run = np.cumprod(at[:, ::-1][:, ::-1] | (np.arange(len(span))[None, :] < first[:, None]),
+                         axis=1)  # ones up to the end of the first run of best support
+        last = run.sum(axis=1) - 1
+        s = s + 0.5 * (first + last)
+        V[c[k], 3] = Q[k, 3] + s[:, None] * uc[k]
+        V[c[k], 0] = Q[k, 0] + s[:, None] * ua[k]
+    return V
+
+
 def _quad_classes(V: np.ndarray, vp: np.ndarray, tol_deg: float):
     """Facade-like (two opposite sides on rays to the vanishing point, the other two not) and
     horizontal (no side on a ray) quads; the index (0 or 1) of a facade's first vertical side."""
@@ -2271,6 +2473,10 @@ def organise(
     area = np.abs(area)
     alive = convex & inside(V).all(axis=1) & (area > 0)
     if ev is not None:
+        V = _place_complements(V, bel, lines4, source, alive, ev, params)
+        area, _, convex = _orient(V)
+        alive &= convex & inside(V).all(axis=1) & (area > 0)
+        area = np.abs(area)
         bel, facade = _evidence_beliefs(V, bel, lines4, source, alive, ev, vp, params, rc)
         alive &= bel > params.evidence_belief_min
         for stage in ("shared", "extend"):
@@ -2351,9 +2557,18 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
                            (len(idx), 4)).copy()
     if prm.evidence_sides == "synthetic":
         need &= lines4[idx] < 0
+    Vi = V[idx]
+    # A side along the image border (a face cut by the tile: the parallelogram closes there)
+    # has no edge to show, which is no evidence against it.
+    h, w = ev.shape
+    m = prm.evidence_border_px
+    P0, P1 = Vi, np.roll(Vi, -1, axis=1)
+    on_border = ((P0[..., 0] <= m) & (P1[..., 0] <= m)) | ((P0[..., 1] <= m) & (P1[..., 1] <= m))
+    on_border |= (P0[..., 0] >= w - 1 - m) & (P1[..., 0] >= w - 1 - m)
+    on_border |= (P0[..., 1] >= h - 1 - m) & (P1[..., 1] >= h - 1 - m)
+    need &= ~on_border
     s = np.full((len(idx), 4), np.nan)
     r, k = np.nonzero(need)
-    Vi = V[idx]
     s[r, k] = ev.support_above(Vi[r, k], Vi[r, (k + 1) % 4], floor)
     with np.errstate(invalid="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows: no evidence needed

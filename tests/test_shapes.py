@@ -35,6 +35,8 @@ from pipeline.shapes import (
     _segment_hits_py,
     _segment_support_nb,
     _segment_support_py,
+    _sweep_side_nb,
+    _sweep_side_py,
     organise,
     part_sides,
     quad_intersection_areas,
@@ -788,3 +790,92 @@ def test_facade_under_a_fragmented_roof_edge():
     P = organise(lines, replace(P0, facade_top_gap_px=0.0), edges=g,
                  vanishing_point=VP).parallelograms
     assert best_iou(P, facades[0]) > 0.9
+
+
+# ---------------------------------------------------------------------------------------------
+# Beyond the paper, with the image: shared lean, extended tops, swept and border sides
+# ---------------------------------------------------------------------------------------------
+
+
+def _occluded_building(f1_value=95.0, nb_value=95.0):
+    """The box building with facade 1's far vertical edge against a same-coloured neighbour
+    and a tree over the vertical edge the two facades share: facade 1 cannot measure its lean
+    by itself (its only vertical edges are broken or invisible)."""
+    roof, facades = building(lean=45.0)
+    f0, f1 = facades
+    nb = np.array([[226.8, 198.7], [272.4, 197.9], [262.0, 170.0], [215.0, 172.0]])
+    tree = np.array([[203.0, 258.0], [216.0, 258.0], [216.0, 276.0], [203.0, 276.0]])
+    img = render((520, 600), [(nb, nb_value), (f0, 125), (f1, f1_value), (roof, 205),
+                              (tree, 160)])
+    return roof, f0, f1, gradients(img)
+
+
+def test_wall_hung_with_the_lean_of_its_neighbour():
+    roof, f0, f1, g = _occluded_building()
+    lines = polygon_lines(roof, shrink=2.0)
+    P = organise(lines, replace(P0, shared_lean=False), edges=g, vanishing_point=VP)
+    P = P.parallelograms
+    assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, f0) > 0.9 and best_iou(P, roof) > 0.98
+    k = int(np.argmax([iou(v, f1) for v in P.vertices]))
+    assert iou(P.vertices[k], f1) > 0.9 and P.source[k] == SOURCE_FACADE
+    check_side_convention(P, lines, k)
+
+
+def test_shared_lean_hypothesis_needs_edges_of_its_own():
+    # facade 1 has the ground's colour: no bottom, no far vertical edge -> no wall there
+    roof, f0, f1, g = _occluded_building(f1_value=60.0, nb_value=60.0)
+    P = organise(polygon_lines(roof, shrink=2.0), edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
+
+
+def test_sweep_side_kernel_matches_reference():
+    rng = np.random.default_rng(21)
+    img = render((160, 200), [(RECT, 180), (rotated_rect(np.array([120.0, 60.0]), 50, 30, 10),
+                                            120)])
+    g = gradients(img)
+    n = 120
+    P = rng.uniform(0, 200, (n, 2))
+    Q = P + rng.normal(0, 40, (n, 2))
+    a = rng.uniform(0, 2 * math.pi, n)
+    d = np.column_stack([np.cos(a), np.sin(a)])
+    # half of them horizontal sides swept up or down across the rectangle's edges
+    h = n // 2
+    P[:h] = np.column_stack([rng.uniform(10, 60, h), rng.uniform(0, 160, h)])
+    Q[:h] = P[:h] + np.column_stack([rng.uniform(20, 90, h), rng.normal(0, 1, h)])
+    d[:h] = np.column_stack([np.zeros(h), rng.choice([-1.0, 1.0], h)])
+    steps = rng.integers(0, 60, n).astype(np.int64)
+    for floor in (0.5, 0.75):
+        args = (2.0, 1, 2.0, math.cos(math.radians(10)), 8, floor)
+        got = _sweep_side_nb(g.gx, g.gy, P, Q, d, d, steps, *args)
+        ref = _sweep_side_py(g.gx, g.gy, P, Q, d, d, steps, *args)
+        np.testing.assert_array_equal(got, ref)
+        assert (got > 0).sum() >= 5 and (got < 0).sum() >= 5
+
+
+def test_complement_swept_out_to_the_real_side():
+    # a U whose arms stop 35 px short of the rectangle's real bottom side
+    rect = np.array([[40, 30], [160, 30], [160, 130], [40, 130]], float)
+    lines = segs((40, 95, 40, 30), (40, 30, 160, 30), (160, 30, 160, 95))
+    img = render((170, 200), [(rect, 180)])
+    P = organise(lines, replace(P0, complement_reach_px=0), edges=gradients(img)).parallelograms
+    assert best_iou(P, rect) < 0.5  # the side at the arms' reach has no edge
+    P = organise(lines, edges=gradients(img)).parallelograms
+    assert len(P) == 1 and best_iou(P, rect) > 0.97 and P.complemented[0]
+    # no real side within reach (the region runs on out of the tile): nothing
+    longer = rect + [[0, 0], [0, 0], [0, 100], [0, 100]]
+    P = organise(lines, edges=gradients(render((170, 200), [(longer, 180)]))).parallelograms
+    assert len(P) == 0
+
+
+def test_face_cut_by_the_tile_border_needs_no_edge_there():
+    # a roof running out of the tile at the bottom: its synthetic side lies on the border
+    rect = np.array([[40, 30], [160, 30], [160, 169], [40, 169]], float)
+    lines = segs((40, 169, 40, 30), (40, 30, 160, 30), (160, 30, 160, 169))
+    img = render((170, 200), [(rect + [[0, 0], [0, 0], [0, 40], [0, 40]], 180)])
+    g = gradients(img)
+    P = organise(lines, edges=g).parallelograms
+    assert len(P) == 1 and best_iou(P, rect) > 0.97
+    P = organise(lines, replace(P0, evidence_border_px=-1.0), edges=g).parallelograms
+    assert len(P) == 0
