@@ -523,7 +523,7 @@ def _intensity_bands(tile: Tile, params: ImageParams) -> tuple[int, int, int] | 
 
 
 @numba.njit(cache=True, nogil=True)
-def _intensity_kernel(pix, ir, ig, ib, lum, mode, lo, scale, out):
+def _intensity_kernel(pix, ir, ig, ib, lum, mode, lo, scale, out, split):
     """Band selection, luminance and scaling in one pass over the interleaved pixels.
 
     The float32 operations of :func:`intensity_image_reference` in the same order
@@ -535,15 +535,28 @@ def _intensity_kernel(pix, ir, ig, ib, lum, mode, lo, scale, out):
     h, w = out.shape
     wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
     z, top, d257 = np.float32(0.0), np.float32(255.0), np.float32(257.0)
-    # the branches are hoisted out of the pixel loops (and the scaling done on the row while
-    # it is in L1) so that each loop vectorises: 3x faster on 16-bit 4-band tiles
+    # The branches are hoisted out of the pixel loops, the bands are first de-interleaved into
+    # float rows, and the scaling is done on the row while it is in L1: each loop then
+    # vectorises (2x faster on 16-bit 4-band tiles than one loop doing it all per pixel; on
+    # 8-bit RGB the direct loop is faster: ``split`` chooses).
+    tmp = np.empty((3, w), np.float32)
+    r, g, b = tmp[0], tmp[1], tmp[2]
     for y in range(h):
         row = out[y]
         src = pix[y]
-        if lum:
+        if lum and not split:
             for x in range(w):
                 row[x] = (wr * np.float32(src[x, ir]) + wg * np.float32(src[x, ig])
                           + wb * np.float32(src[x, ib]))
+        elif lum:
+            for x in range(w):
+                r[x] = np.float32(src[x, ir])
+            for x in range(w):
+                g[x] = np.float32(src[x, ig])
+            for x in range(w):
+                b[x] = np.float32(src[x, ib])
+            for x in range(w):
+                row[x] = (wr * r[x] + wg * g[x]) + wb * b[x]
         else:
             for x in range(w):
                 row[x] = np.float32(src[x, ib])
@@ -584,7 +597,7 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
             sub = pix[k // w, k % w]
         # the reference's flat intensity[::step], value for value (the same kernel, unscaled)
         x = _intensity_kernel(sub[None], ir, ig, ib, lum, 0, np.float32(0), np.float32(1),
-                              np.empty((1, len(sub)), np.float32))[0]
+                              np.empty((1, len(sub)), np.float32), False)[0]  # one long row
         lo, hi = np.percentile(x, [params.stretch_low_pct, params.stretch_high_pct])
         if hi <= lo:
             hi = lo + 1.0
@@ -592,7 +605,8 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
     elif is16:
         mode = 2
     out = np.empty(pix.shape[:2], np.float32)
-    return _intensity_kernel(pix, ir, ig, ib, lum, mode, np.float32(lo), np.float32(scale), out)
+    return _intensity_kernel(pix, ir, ig, ib, lum, mode, np.float32(lo), np.float32(scale), out,
+                             is16)
 
 
 def intensity_image_reference(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
