@@ -252,6 +252,7 @@ def test_fast_png_path_leaves_anything_unusual_to_cv2():
         encode_png(arr, [1], extra=_png_chunk(b"PLTE", b"\x00" * 6)),
         # a stream that inflates to more than the image: stopped at the expected size
         good[:33] + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 10 ** 6)) + _png_chunk(b"IEND", b""),
+        good[:33] + _png_chunk(b"IEND", b""),  # no IDAT at all
     ]
     for data in unusual:
         assert _decode_png_fast(data, zlib) is None
