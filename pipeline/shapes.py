@@ -344,6 +344,8 @@ class ShapeParams:
     shared_search_px: int = param(
         2, "shared lean: the lean at the corner is refined within +-this (px) on the bottom's "
            "edge support", ge=0, le=16)
+    facade_min_thickness_px: float = param(
+        6.0, "facades: a facade thinner than this (area / longest side, px) is dropped", ge=0.0)
     facade_extend_px: int = param(
         100, "facades: an accepted facade's top is extended along its line while the edge "
            "evidence of the top continues, up to this (px) at each end, and the facade with "
@@ -2505,6 +2507,12 @@ def organise(
             area = np.r_[area, np.abs(an)]
             alive = np.r_[alive, okn]
             facade = np.r_[facade, np.ones(len(bn), bool)]
+        if params.facade_min_thickness_px > 0:
+            # Slivers: on tuning, 104 of the 122 accepted facades thinner than 8 px were false
+            # (kerbs, crosswalk ends and parking rows leaning along their own top).
+            side = np.hypot(*(np.roll(V, -1, axis=1) - V).transpose(2, 0, 1)).max(axis=1)
+            thin = area < params.facade_min_thickness_px * side
+            alive &= ~(thin & (source == SOURCE_FACADE))
         alive &= ~_facade_contour(V, area, bel, facade & alive, params)
 
     # Conflict rules on parallelograms: outer contour, then higher belief.
