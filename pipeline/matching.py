@@ -40,10 +40,13 @@ distance, as the paper does. What this module adds to the paper, and why:
      memory (and cache) of one; the codes are AND-pyramids (the AND of thermometer bits over a
      box is the code of the box's minimum), built in a frame with margins so that no lookup
      needs a bounds check; leaves are scored exactly (the DT planes);
-   - *an assumed optimum*: the search first assumes ``h*^2 <= H`` (2 px^2), so it prunes at the
+   - *an assumed optimum*: the search first assumes ``h*^2 <= H`` (1 px^2), so it prunes at the
      margin above ``H`` from the very first cell, without an incumbent; when the smallest bound
-     left exceeds ``H`` the assumption was wrong and the search goes on with a larger one, the
-     cells pruned so far being kept aside and re-bounded (never lost);
+     left exceeds ``H`` the assumption was wrong and the search goes on with a larger one. A
+     cell pruned under an assumption is never lost: it goes back to the heap with the key
+     ``(t2 + 1, 0)`` (all its offsets are above the threshold ``t2`` it was pruned at) and is
+     re-bounded only if it ever comes on top, so a failed assumption costs only the cells the
+     next one really needs (bench_match: 1 px^2 then beats 2 px^2, ~15 % less search time);
    - the samples are bucketed in column strips so a score visits only what can land on the
      padded tile (out-of-view samples are counted as capped without being touched); a score
      stops as soon as more than ``n - k`` samples are above the threshold; the four children of
@@ -1135,7 +1138,7 @@ def _kth(hist, t2, k):
 STRIP_PX = 64
 
 #: The bound kernels test for their early exit every this many points.
-EXIT_EVERY = 16
+EXIT_EVERY = 32
 
 def _strip_order(x, y):
     """Order by (64-px column strip, row, column) and the strip pointers."""
@@ -1144,7 +1147,14 @@ def _strip_order(x, y):
     strip = (x - x0) // STRIP_PX
     wx = int(x.max()) - x0 + 1 if len(x) else 1
     hy = int(y.max()) - y0 + 1 if len(y) else 1
-    order = np.argsort((strip * hy + (y - y0)) * wx + (x - x0))  # one key: ~3x faster than lexsort
+    ns = int(strip.max()) + 1 if len(x) else 1
+    key = (y - y0) * wx + (x - x0)
+    if ns < 1 << 16 and (len(key) < 2 or bool(np.all(key[1:] >= key[:-1]))):
+        # Already in raster order (the samples of a match are): a stable sort by strip alone is
+        # a radix sort of 16-bit keys, several times faster than sorting the full key.
+        order = np.argsort(strip.astype(np.uint16), kind="stable")
+    else:
+        order = np.argsort(strip * (hy * wx) + key)  # one key: ~3x faster than lexsort
     st = strip[order]
     ns = int(st[-1]) + 1 if len(x) else 1
     return order, np.searchsorted(st, np.arange(ns + 1)), ns, x0
@@ -1775,19 +1785,6 @@ def _level_bound(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips,
 
 
 @numba.njit(cache=True, nogil=True)
-def _defer(DEF, ndef, lev, u, v):
-    """Append the cell (lev, u, v) to the deferred cells (growing the array)."""
-    if ndef >= DEF.shape[0]:
-        D2 = np.empty((DEF.shape[0] * 2, 3), np.int64)
-        D2[:ndef] = DEF[:ndef]
-        DEF = D2
-    DEF[ndef, 0] = lev
-    DEF[ndef, 1] = u
-    DEF[ndef, 2] = v
-    return DEF, ndef + 1
-
-
-@numba.njit(cache=True, nogil=True)
 def _level_bound4(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips, xmin, n, cu, cv,
                   h, pad, my, mx, hp, wp, k, LB, cbad, cls_out, valid, out, lo, hi):
     """:func:`_bound4` of four cells of level ``lev``."""
@@ -1800,7 +1797,7 @@ def _level_bound4(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips
 def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, SP, sp0, nstrips,
              xmin, n, pad, my, mx, cap2, k, LB, cls_out, gen, grade_limit, assume,
              umin, vmin, nu, nv, use_disc, gu, gv, r2, margin, rho2, K, size, cands, nc, inc, t2,
-             evals, max_evals, per_level, DEF, ndef):
+             evals, max_evals, per_level):
     """One stretch of the best-first branch and bound with one set of codes (state carried).
 
     Cells are keyed ``(h2, T, v, u, -level)``: inner cells by their class lower bounds, leaves by
@@ -1808,16 +1805,17 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
     the basins found are the runner-up basins, in the objective's total order.
 
     Before the optimum is found, the search works under the assumption ``h2* <= assume`` (so it
-    may prune at the margin above ``assume``): cells pruned then are deferred (``DEF[:ndef]``,
-    rows ``(level, u, v)``), and as soon as the smallest key left exceeds ``assume`` it returns
-    for a larger assumption (status 4); the next stretch first re-bounds the deferred cells.
+    may prune at the margin above ``assume``): a cell pruned then goes back to the heap with the
+    key ``(t2 + 1, 0)`` and payload -1 (re-bounded, or re-scored for a leaf, when it comes on
+    top), and as soon as the smallest key left exceeds ``assume`` the stretch returns for a
+    larger assumption (status 4).
     After the optimum it returns for new codes (status 3) once, and then (if asked for with
     ``grade_limit``) whenever the cell on top is graded no finer than
     ``grade_limit`` (every key left is at least that). A cell bounded with older codes (``gen``
     payload below the current one) is re-bounded with the current ones when it comes on top,
     and pushed back if the bound rose.
 
-    Returns ``(K, size, nc, t2, evals, status, top_h2, DEF, ndef)``; status 0 = finished,
+    Returns ``(K, size, nc, t2, evals, status, top_h2)``; status 0 = finished,
     2 = work bound reached (inexact), 3 = new codes wanted, 4 = larger assumption wanted
     (``top_h2`` = the smallest key left).
     """
@@ -1836,7 +1834,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
     max_cands = cands.shape[0]
     top = np.empty(6, np.int64)
 
-    if size == 0 and nc == 0 and ndef == 0:
+    if size == 0 and nc == 0:
         if levels > top_eval:
             a, b = 0, 0
         else:
@@ -1854,58 +1852,17 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
     # (a failed assumption, or runner-ups above t2), where eager re-bounding of all pruned
     # cells would redo the pruning of the whole window.
     defer = nc == 0 and assume <= cap2
-    if nc == 0 and ndef > 0:
-        # Re-bound the cells deferred under the previous assumption; keep the still pruned.
-        keep = 0
-        for d in range(ndef):
-            lev = DEF[d, 0]
-            u = DEF[d, 1]
-            v = DEF[d, 2]
-            if size + 4 > K.shape[0]:
-                K2 = np.empty((K.shape[0] * 2, 6), np.int64)
-                K2[:size] = K[:size]
-                K = K2
-            if lev == 0:
-                valid[0] = True
-                valid[1] = False
-                valid[2] = False
-                valid[3] = False
-                _leaves4(C0, wc, D, PIP, PX, PY, PP, SP, nstrips[0], xmin[0], n, u, v, pad, my,
-                         mx, cap2, k, cbad, cls_out, t2, hist4, valid, out4, lo, hi)
-                a = out4[0, 0]
-                b = out4[0, 1]
-                if a >= 0 and (a < inc[0] or (a == inc[0] and b < inc[1])):
-                    inc[0] = a
-                    inc[1] = b
-                    inc[2] = u
-                    inc[3] = v
-            elif lev > top_eval:
-                a, b = 0, 0
-            else:
-                a, b = _level_bound(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0,
-                                    nstrips, xmin, n, u, v, pad, my, mx, hp, wp, k, LB, cbad,
-                                    cls_out, lo, hi)
-            evals += 1
-            per_level[lev] += 1
-            if a >= 0:
-                size = _heap_push(K, size, a, b, v, u, -lev, gen)
-            else:
-                DEF[keep, 0] = lev
-                DEF[keep, 1] = u
-                DEF[keep, 2] = v
-                keep += 1
-        ndef = keep
     status = 0
     while size > 0:
         size = _heap_pop(K, size, top)
         h2 = top[0]
         if nc == 0 and h2 > assume:
             size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
-            return K, size, nc, t2, evals, 4, h2, DEF, ndef
+            return K, size, nc, t2, evals, 4, h2
         if h2 > t2:
             if defer:  # (as a failed assumption: the provisional prunes are still there)
                 size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
-                return K, size, nc, t2, evals, 4, h2, DEF, ndef
+                return K, size, nc, t2, evals, 4, h2
             size = 0  # the heap is ordered: nothing left can be within the threshold
             break
         v = top[2]
@@ -1957,7 +1914,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
             if nc == 1:
                 t2 = _thr2_nb(h2, margin, cap2)
                 cbad = _cbad(LB, t2)
-                return K, size, nc, t2, evals, 3, h2, DEF, 0
+                return K, size, nc, t2, evals, 3, h2
             continue
         cside = 1 << lev
         u1 = min(u + cside, u_end) - 1
@@ -1996,7 +1953,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
         elif nc > 0 and h2 >= grade_limit and lev <= top_eval:
             # Every key left is at least what the current codes can tell apart: new codes.
             size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
-            return K, size, nc, t2, evals, 3, h2, DEF, ndef
+            return K, size, nc, t2, evals, 3, h2
         half = cside >> 1
         clev = lev - 1
         nvalid = 0
@@ -2058,11 +2015,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
             elif defer:
                 size = _heap_push(K, size, t2 + 1, 0, v + (q >> 1) * half, u + (q & 1) * half,
                                   -clev, -1)
-    if nc == 0 and defer and status == 0 and ndef > 0:
-        # Nothing within the threshold under the assumption: h2* is above it, the deferred
-        # cells are all that is left.
-        return K, 0, nc, t2, evals, 4, t2 + 1, DEF, ndef
-    return K, size, nc, t2, evals, status, 0, DEF, ndef
+    return K, size, nc, t2, evals, status, 0
 
 
 def _level_plan(levels: int, group_from: int) -> list[tuple[int, int]]:
@@ -2127,8 +2080,7 @@ def search_bnb(
     max_work: float = 4e9,
     top_level: int | None = None,
     max_regrades: int = 0,
-    first_assume: int = 2,
-    exact_steps: int = 0,
+    first_assume: int = 1,
     rebuild_slack: int = 3,
 ):
     """Exact best-first branch and bound over the window's integer offsets (numba kernel).
@@ -2184,7 +2136,8 @@ def search_bnb(
     that orientation buys. Leaves are scored exactly.
 
     The search runs in stretches (:func:`_bnb_run`): under an assumed optimum ``h2* <= H``
-    (first ``first_assume``), pruning at the margin above ``H`` (cells pruned are kept aside);
+    (first ``first_assume``), pruning at the margin above ``H`` (cells pruned go back to the
+    heap with the key ``(t2 + 1, 0)`` and are re-bounded when they come on top);
     then, once the optimum is known, at its margin (new codes unless the threshold only dropped
     by ``rebuild_slack`` or less). Bounds are never discarded unless provably above the final
     threshold, so the result is exact whatever the assumptions. Weak spot: when the optimum is
@@ -2292,14 +2245,11 @@ def search_bnb(
         limit = int(taus[-2]) + 1 if nb >= 2 else no_grade
         return codes, limit
 
-    DEF = np.empty((1024, 3), np.int64)
-    ndef = 0
-
     def run(codes, gen, limit, assume, t2):
-        nonlocal K, size, nc, evals, DEF, ndef
-        K, size, nc, t2, evals, status, top_h2, DEF, ndef = _bnb_run(
+        nonlocal K, size, nc, evals
+        K, size, nc, t2, evals, status, top_h2 = _bnb_run(
             codes.C, df.d2, *common, codes.LB, codes.cls_out, gen, limit, assume, *geo, K, size,
-            cands, nc, inc, t2, evals, max_evaluations, per_level, DEF, ndef)
+            cands, nc, inc, t2, evals, max_evaluations, per_level)
         return t2, status, top_h2
 
     # Phase 1, the optimum: best-first under the assumption h2* <= H (the last grading
@@ -2320,10 +2270,7 @@ def search_bnb(
             break
         start = int(top_h2)
         gen += 1  # the cells in the heap are re-bounded lazily, the deferred ones first
-        # h2* >= start: assume up to half a margin more (cells phase 2 visits), except for the
-        # first ``exact_steps`` failures, which assume the next representable value
-        rounds = gen
-        step = 0.5 * margin if rounds > exact_steps else 0.0
+        step = 0.5 * margin  # h2* >= start: assume up to half a margin more (cells phase 2 visits)
     # Phase 2, the runner-up basins: prune at the optimum's margin, grade above the optimum;
     # re-grade from the smallest key left when the codes no longer tell the cells on top apart.
     regrades = 0

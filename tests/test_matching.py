@@ -255,7 +255,7 @@ def test_branch_and_bound_equals_exhaustive(seed, planes):
                               radius=float(rng.uniform(8, 30)))
     ref, _ = M.search_exhaustive(df, samples, win, k, margin=margin, basin_radius=rho,
                                  max_candidates=4)
-    for group_from, assume in ((2, 0), (3, 2), (99, 9)):
+    for group_from, assume in ((2, 0), (3, 2), (99, 9), (4, 1)):
         got, evals, exact = M.search_bnb(df, samples, win, k, margin=margin, basin_radius=rho,
                                          max_candidates=4, group_from=group_from,
                                          first_assume=assume)
