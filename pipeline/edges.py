@@ -703,7 +703,7 @@ def _hysteresis_kernel(state, labels, surv, w):
         lab[p] *= s
         kept[m] = p
         m += s
-    return kept[:m].copy()
+    return kept[:m]  # a view: no second 16 MB array (the ~10% unused tail is not worth a copy)
 
 
 def _nms_hysteresis_numba(gx, gy, low, high):
@@ -834,7 +834,7 @@ def _thin_kernel(m, lab, idx, w, kinds):
     for p in idx:
         out[n] = p
         n += m[p]
-    return out[:n].copy()
+    return out[:n]  # a view (nearly all of idx is kept)
 
 
 def _thin_list(m: np.ndarray, lab: np.ndarray, idx: np.ndarray, w: int) -> np.ndarray:

@@ -222,7 +222,8 @@ def _track_kernel(labels, h, w, seeds, phase_tol, min_pixels, dirs, turn_order, 
         pos += n
         n_chain += 1
         offsets[n_chain] = pos
-    return xs[:pos].copy(), ys[:pos].copy(), offsets[: n_chain + 1].copy()
+    # xs, ys as views (most edge pixels end up in chains); offsets copied (sized for the worst case)
+    return xs[:pos], ys[:pos], offsets[: n_chain + 1].copy()
 
 
 #: Half-width (pixels) of the turning-angle estimate used to find a closed chain's sharpest corner.
