@@ -593,9 +593,9 @@ def _endpoint_line_pairs(L: _Lines, radius: float, k: int) -> tuple[np.ndarray, 
         e = np.zeros(0, np.int64)
         return e, e
     pts = ends[idx]
-    tree = cKDTree(pts)
     # Cheap upper bound of the pair count (grid occupancy, Cauchy-Schwarz) decides between the
     # exact all-pairs query (fast when sparse) and a k-nearest query (bounded when cluttered).
+    tree = cKDTree(pts)
     cells = np.floor(pts / max(radius, 1.0)).astype(np.int64)  # >= radius: still an upper bound
     ck = np.sort(cells[:, 0] * (1 << 32) + cells[:, 1])
     occ = np.diff(np.flatnonzero(np.r_[True, ck[1:] != ck[:-1], True]))
@@ -664,7 +664,8 @@ class _SegmentGrid:
         owner, pts = _sample_segments(L.p1[ids], L.p2[ids], self.cell / 2)
         keys = self._keys(np.floor(pts / self.cell).astype(np.int64))
         line = ids[owner]
-        order = np.lexsort((line, keys))
+        # Samples come in line order: a stable sort by cell gives (cell, line) order.
+        order = np.argsort(keys, kind="stable")
         keys, line = keys[order], line[order]
         keep = np.r_[True, (keys[1:] != keys[:-1]) | (line[1:] != line[:-1])]
         self.keys, self.line, self.n = keys[keep], line[keep], len(L)
@@ -1289,18 +1290,21 @@ def _hit_at(gx, gy, px, py, nx, ny, band, tau, c2):  # pragma: no cover - compil
 
 
 @numba.njit(cache=True, nogil=True)
-def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coarse, floor):
+def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coarse, floor,
+                   step):
     # pragma: no cover - compiled; checked against _sweep_side_py
-    # For each side P -> Q moved by s * (dP, dQ), s = 1, 2, ... nsteps: the first s where the
-    # side is supported (the fraction of its samples, as _segment_hits_nb takes them, with an
-    # edge across it) above floor; first screened on `coarse` evenly spread samples (at least
-    # the floor's share of them hit). -1 if none.
+    # For each side P -> Q moved by s * (dP, dQ), s = step, 2 step, ... <= nsteps: the first s
+    # where the side is supported (the fraction of its samples, as _segment_hits_nb takes them,
+    # with an edge across it) above floor; first screened on `coarse` evenly spread samples
+    # (more than the floor's share of them hit). -1 if none. A side that has left the image
+    # does not come back (the image is convex): the sweep stops there.
     h, w = gx.shape
     n = len(nsteps)
     out = np.full(n, -1, np.int64)
     c2 = cos_min * cos_min
     for i in range(n):
-        for s in range(1, nsteps[i] + 1):
+        was_in = False
+        for s in range(step, nsteps[i] + 1, step):
             ax = P[i, 0] + s * dP[i, 0]
             ay = P[i, 1] + s * dP[i, 1]
             bx = Q[i, 0] + s * dQ[i, 0]
@@ -1324,8 +1328,6 @@ def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coars
                 if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
                     if _hit_at(gx, gy, px, py, -uy, ux, band, tau, c2):
                         nh += 1
-            if nh <= floor * k:
-                continue
             # full support (inside the image only), early exit once it cannot pass
             ni = 0
             for j in range(m):
@@ -1335,6 +1337,11 @@ def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coars
                 if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
                     ni += 1
             if ni == 0:
+                if was_in:
+                    break
+                continue
+            was_in = True
+            if nh <= floor * k:
                 continue
             miss = 0
             nh = 0
@@ -1356,11 +1363,13 @@ def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coars
     return out
 
 
-def _sweep_side_py(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coarse, floor):
+def _sweep_side_py(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coarse, floor,
+                   step):
     """Reference for :func:`_sweep_side_nb` (plain loops over the numpy support reference)."""
     out = np.full(len(nsteps), -1, np.int64)
     for i in range(len(nsteps)):
-        for s in range(1, int(nsteps[i]) + 1):
+        was_in = False
+        for s in range(step, int(nsteps[i]) + 1, step):
             A = (P[i] + s * dP[i])[None]
             B = (Q[i] + s * dQ[i])[None]
             ln = float(np.hypot(*(B - A)[0]))
@@ -1368,15 +1377,118 @@ def _sweep_side_py(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coars
                 continue
             m = max(int(math.ceil(ln - 2.0 * trim)), 1)
             k = min(coarse, m)
+            sup = _segment_support_py(gx, gy, A, B, np.array([m]), trim, band, tau, cos_min,
+                                      floor)[0]
+            if not np.isfinite(sup):
+                if was_in:
+                    break
+                continue
+            was_in = True
             hit, _ = _segment_hits_py(gx, gy, A, B, np.array([k]), trim, band, tau, cos_min)
             if hit.sum() <= floor * k:
                 continue
-            sup = _segment_support_py(gx, gy, A, B, np.array([m]), trim, band, tau, cos_min,
-                                      floor)[0]
-            if np.isfinite(sup) and sup > floor:
+            if sup > floor:
                 out[i] = s
                 break
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _support_bounded(gx, gy, ax, ay, bx, by, trim, band, tau, c2, need, strict):
+    # pragma: no cover - compiled
+    # Supported fraction of segment a -> b sampled as Evidence.support does (0 outside the
+    # image); sampling stops once the fraction cannot reach `need` (cannot exceed it when
+    # `strict`), returning that upper bound.
+    h, w = gx.shape
+    dx = bx - ax
+    dy = by - ay
+    ln = math.sqrt(dx * dx + dy * dy)
+    n = max(int(math.ceil(ln - 2.0 * trim)), 1)
+    if ln <= 0.0:
+        return 0.0
+    ux = dx / ln
+    uy = dy / ln
+    span = max(ln - 2.0 * trim, 0.0)
+    ni = 0
+    for s in range(n):
+        t = trim + (s + 0.5) * span / n
+        px = ax + t * ux
+        py = ay + t * uy
+        if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+            ni += 1
+    if ni == 0:
+        return 0.0
+    nh = 0
+    miss = 0
+    for s in range(n):
+        t = trim + (s + 0.5) * span / n
+        px = ax + t * ux
+        py = ay + t * uy
+        if not (px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5):
+            continue
+        if _hit_at(gx, gy, px, py, -uy, ux, band, tau, c2):
+            nh += 1
+        else:
+            miss += 1
+            u = (ni - miss) / ni
+            if u < need or (strict and u <= need):
+                return u
+    return nh / ni
+
+
+@numba.njit(cache=True, nogil=True)
+def _best_bottoms_nb(gx, gy, A, B, owner, s_v, lean, trim, band, tau, cos_min, floor):
+    # pragma: no cover - compiled; checked against _best_bottoms_py
+    # Candidates grouped by owner (ascending): per owner the candidate of largest
+    # min(support(A -> B), s_v), then longest lean, then first; only beliefs > floor.
+    n = len(owner)
+    c2 = cos_min * cos_min
+    pick = np.empty(n, np.int64)
+    bel = np.empty(n)
+    m = 0
+    i = 0
+    while i < n:
+        j = i
+        while j < n and owner[j] == owner[i]:
+            j += 1
+        best = -1
+        bb = floor
+        bl = -np.inf
+        for c in range(i, j):
+            sv = s_v[c]
+            # can c still win? (belief > bb, or equal with a longer lean once one is found)
+            tie_ok = best >= 0 and lean[c] > bl
+            if sv < bb or (sv == bb and not tie_ok):
+                continue
+            sb = _support_bounded(gx, gy, A[c, 0], A[c, 1], B[c, 0], B[c, 1], trim, band, tau,
+                                  c2, bb, not tie_ok)
+            b = min(sb, sv)
+            if b > bb or (b == bb and tie_ok):
+                best = c
+                bb = b
+                bl = lean[c]
+        if best >= 0:
+            pick[m] = best
+            bel[m] = bb
+            m += 1
+        i = j
+    return pick[:m], bel[:m]
+
+
+def _best_bottoms_py(gx, gy, A, B, owner, s_v, lean, trim, band, tau, cos_min, floor):
+    """Reference for :func:`_best_bottoms_nb`: exact supports, then the lexicographic choice."""
+    A = np.asarray(A, np.float64)
+    B = np.asarray(B, np.float64)
+    ln = np.hypot(*(B - A).T)
+    counts = np.maximum(np.ceil(ln - 2.0 * trim), 1).astype(np.int64)
+    sup = np.nan_to_num(_segment_support_py(gx, gy, A, B, counts, trim, band, tau, cos_min,
+                                            floor), nan=0.0)
+    sup = np.where(ln > 0, sup, 0.0)
+    b = np.minimum(sup, s_v)
+    o = np.lexsort((np.arange(len(owner)), -lean, -b, owner))
+    o = o[np.r_[True, owner[o][1:] != owner[o][:-1]]] if len(o) else o
+    o = o[b[o] > floor]
+    return o.astype(np.int64), b[o]
 
 
 def _segment_hits_py(gx, gy, A, B, counts, trim, band, tau, cos_min):
@@ -1842,17 +1954,16 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     # The belief is min(bottom, verticals) and only a belief above evidence_belief_min can be
     # accepted: the bottom is sampled only where the verticals pass, and only until it cannot
     # pass either (the chosen facade is the same; a rejected one keeps some belief <= floor).
-    floor = prm.evidence_belief_min
-    s_bot = np.zeros(len(owner))
-    need = np.flatnonzero(s_v > floor)
-    s_bot[need] = np.nan_to_num(ev.support_above(b2[need], b1[need], floor), nan=0.0)
-    bel = np.minimum(s_bot, s_v)
     # Best lean per line (on ties the longer one: a facade ends at the ground, not at a
-    # window row).
-    o = np.lexsort((-lean, -bel, owner))
-    o = o[np.r_[True, owner[o][1:] != owner[o][:-1]]]
+    # window row); lines whose best belief does not pass evidence_belief_min get none. The
+    # kernel samples a bottom only while it can still beat the line's best so far.
+    floor = prm.evidence_belief_min
+    o, bel = _best_bottoms_nb(ev.gx, ev.gy, np.ascontiguousarray(b2), np.ascontiguousarray(b1),
+                              owner.astype(np.int64), np.ascontiguousarray(s_v, np.float64),
+                              np.ascontiguousarray(lean, np.float64), 2.0, int(ev.band),
+                              float(ev.tau), float(ev.cos_min), float(floor))
     V = np.stack([e1[owner[o]], e2[owner[o]], b2[o], b1[o]], axis=1)
-    return V, bel[o], ids[owner[o]], tops
+    return V, bel, ids[owner[o]], tops
 
 
 def _donor_leans(V: np.ndarray, lines4: np.ndarray, source: np.ndarray, vp: np.ndarray,
@@ -2092,16 +2203,18 @@ def _place_complements(V: np.ndarray, bel: np.ndarray, lines4: np.ndarray,
     if prm.complement_reach_px > 0 and bad.any():
         k = own[o][bad]
         steps = np.full(len(k), int(prm.complement_reach_px), np.int64)
+        # Steps of the band's half-width: a side moved by less is seen by the same pixels.
+        st = max(int(ev.band), 1)
         s = _sweep_side_nb(ev.gx, ev.gy, np.ascontiguousarray(Q[k, 3]),
                            np.ascontiguousarray(Q[k, 0]), np.ascontiguousarray(uc[k]),
                            np.ascontiguousarray(ua[k]), steps, 2.0, int(ev.band),
                            float(ev.tau), float(ev.cos_min), 8,
-                           max(floor, prm.complement_reach_support))
+                           max(floor, prm.complement_reach_support), st)
         f = s > 0
         k, s = k[f], s[f].astype(np.float64)
         # The sweep stops where the edge first enters the band (evidence_band_px short of
         # it): the side goes to the middle of the run of best support that follows.
-        span = np.arange(0, 2 * int(ev.band) + 3, dtype=np.float64)
+        span = np.arange(1 - st, 2 * int(ev.band) + 3, dtype=np.float64)
         kk = np.repeat(k, len(span))
         ss = (s[:, None] + span[None, :]).ravel()
         sup2 = np.nan_to_num(ev.support(Q[kk, 3] + ss[:, None] * uc[kk],

@@ -36,6 +36,8 @@ from pipeline.shapes import (
     _segment_support_nb,
     _segment_support_py,
     _sweep_side_nb,
+    _best_bottoms_nb,
+    _best_bottoms_py,
     _sweep_side_py,
     organise,
     part_sides,
@@ -846,8 +848,8 @@ def test_sweep_side_kernel_matches_reference():
     Q[:h] = P[:h] + np.column_stack([rng.uniform(20, 90, h), rng.normal(0, 1, h)])
     d[:h] = np.column_stack([np.zeros(h), rng.choice([-1.0, 1.0], h)])
     steps = rng.integers(0, 60, n).astype(np.int64)
-    for floor in (0.5, 0.75):
-        args = (2.0, 1, 2.0, math.cos(math.radians(10)), 8, floor)
+    for floor, step in ((0.5, 1), (0.75, 1), (0.6, 2)):
+        args = (2.0, 1, 2.0, math.cos(math.radians(10)), 8, floor, step)
         got = _sweep_side_nb(g.gx, g.gy, P, Q, d, d, steps, *args)
         ref = _sweep_side_py(g.gx, g.gy, P, Q, d, d, steps, *args)
         np.testing.assert_array_equal(got, ref)
@@ -879,3 +881,24 @@ def test_face_cut_by_the_tile_border_needs_no_edge_there():
     assert len(P) == 1 and best_iou(P, rect) > 0.97
     P = organise(lines, replace(P0, evidence_border_px=-1.0), edges=g).parallelograms
     assert len(P) == 0
+
+
+def test_best_bottoms_kernel_matches_reference():
+    rng = np.random.default_rng(22)
+    img = render((160, 200), [(RECT, 180), (rotated_rect(np.array([120.0, 60.0]), 50, 30, 10),
+                                            120)])
+    g = gradients(img)
+    n = 400
+    owner = np.sort(rng.integers(0, 60, n)).astype(np.int64)
+    A = np.column_stack([rng.uniform(0, 80, n), rng.choice([30.0, 110.0, 70.0], n)])
+    A[:, 1] += rng.integers(-3, 4, n)
+    B = A + np.column_stack([rng.uniform(20, 120, n), rng.normal(0, 1, n)])
+    s_v = np.round(rng.uniform(0.3, 1.0, n), 1)     # rounded: ties happen
+    lean = rng.integers(12, 20, n).astype(np.float64)
+    for floor in (0.5, 0.7):
+        args = (2.0, 1, 2.0, math.cos(math.radians(10)), floor)
+        got = _best_bottoms_nb(g.gx, g.gy, A, B, owner, s_v, lean, *args)
+        ref = _best_bottoms_py(g.gx, g.gy, A, B, owner, s_v, lean, *args)
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_allclose(got[1], ref[1], rtol=0, atol=1e-12)
+        assert 5 <= len(got[0]) < len(np.unique(owner))
