@@ -7,6 +7,11 @@ with the limit, so a decompression bomb is refused without allocating its pixels
 The intensity the edge detector sees is a float32 image on a 0..255 grey-level scale. It is float
 so that 16-bit data keeps its dynamic range: a naive ``/256`` would quantise a 12-bit ADS40 band
 with values 1000..1040 to ~ 4 grey levels; a robust percentile stretch to float keeps all 40.
+
+Speed (a dense 4096^2 tile, single thread): plain PNGs are inflated by ISA-L when the optional
+``isal`` package is installed (~170 ms instead of cv2's ~420 ms; see ``_decode_png_fast``), and
+the intensity is one compiled pass over the interleaved pixels (~25-40 ms instead of ~150-190 ms
+for three float copies and the arithmetic), bit-identical to :func:`intensity_image_reference`.
 """
 from __future__ import annotations
 
@@ -590,7 +595,9 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
         h, w, c = pix.shape
         step = max(1, (h * w) // 1_000_000)
         if pix.flags.c_contiguous:
-            sub = pix.reshape(-1, c)[::step]
+            # gathered into a contiguous array: the kernel below then runs with the tile's own
+            # compiled signature (one less to compile or warm up) for a few ms more
+            sub = np.ascontiguousarray(pix.reshape(-1, c)[::step])
         else:  # e.g. a flipped view: gather the pixels rather than copy the tile
             k = np.arange(0, h * w, step)
             sub = pix[k // w, k % w]
