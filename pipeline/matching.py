@@ -2444,33 +2444,81 @@ def _surrogate_kernel(d2, table, cap, px, py, pp, ou, ov, kk, mean, kth):
     """Trimmed mean of the kk smallest and the kk-th smallest bilinear DT value, per offset.
 
     ``table[v]`` is the distance of the squared distance ``v`` (exact: ``v`` is an integer).
+    The kk smallest are selected by a histogram of the values (they lie in ``[0, cap]``): the
+    bins below the one holding the kk-th value are summed whole, only that bin is partitioned
+    -- the same values as ``np.partition`` over all of them (only the summation order differs),
+    at a fraction of its cost (the refinement scores 35 offsets of ~20-30k samples).
     """
     hp = d2.shape[1]
     wp = d2.shape[2]
-    vals = np.empty(px.shape[0], np.float64)
+    Df = d2.ravel()
+    plane = hp * wp
+    n = px.shape[0]
+    kk = min(kk, n)
+    NB = 2048
+    scale = NB / cap if cap > 0 else 0.0
+    vals = np.empty(n, np.float64)
+    hist = np.zeros(NB + 1, np.int64)
+    sums = np.zeros(NB + 1, np.float64)
+    buf = np.empty(n, np.float64)
     for j in range(ou.shape[0]):
-        for i in range(px.shape[0]):
+        hist[:] = 0
+        sums[:] = 0.0
+        for i in range(n):
             x = px[i] + ou[j]
             y = py[i] + ov[j]
-            p = pp[i]
             x0 = int(np.floor(x))
             y0 = int(np.floor(y))
             fx = x - x0
             fy = y - y0
+            if x0 >= 0 and y0 >= 0 and x0 + 1 < wp and y0 + 1 < hp:
+                f = pp[i] * plane + y0 * wp + x0
+                v00 = table[Df[f]]
+                v10 = table[Df[f + 1]]
+                v01 = table[Df[f + wp]]
+                v11 = table[Df[f + wp + 1]]
+            else:
+                p = pp[i]
+                v00 = table[d2[p, y0, x0]] if 0 <= x0 < wp and 0 <= y0 < hp else cap
+                v10 = table[d2[p, y0, x0 + 1]] if 0 <= x0 + 1 < wp and 0 <= y0 < hp else cap
+                v01 = table[d2[p, y0 + 1, x0]] if 0 <= x0 < wp and 0 <= y0 + 1 < hp else cap
+                v11 = (table[d2[p, y0 + 1, x0 + 1]] if 0 <= x0 + 1 < wp and 0 <= y0 + 1 < hp
+                       else cap)
+            # the weights and their order as in the plain reference
             acc = 0.0
-            for dy in range(2):
-                for dx in range(2):
-                    xi = x0 + dx
-                    yi = y0 + dy
-                    w = (fx if dx else 1.0 - fx) * (fy if dy else 1.0 - fy)
-                    if xi >= 0 and yi >= 0 and xi < wp and yi < hp:
-                        acc += w * table[d2[p, yi, xi]]
-                    else:
-                        acc += w * cap
+            acc += (1.0 - fx) * (1.0 - fy) * v00
+            acc += fx * (1.0 - fy) * v10
+            acc += (1.0 - fx) * fy * v01
+            acc += fx * fy * v11
             vals[i] = acc
-        part = np.partition(vals, kk - 1)
-        mean[j] = part[:kk].mean()
-        kth[j] = part[kk - 1]
+            b = int(acc * scale)
+            b = b if b < NB else NB
+            b = b if b > 0 else 0
+            hist[b] += 1
+            sums[b] += acc
+        c = 0
+        tot = 0.0
+        bs = 0
+        for bb in range(NB + 1):
+            if c + hist[bb] >= kk:
+                bs = bb
+                break
+            c += hist[bb]
+            tot += sums[bb]
+        m = 0
+        for i in range(n):
+            b = int(vals[i] * scale)
+            b = b if b < NB else NB
+            b = b if b > 0 else 0
+            if b == bs:
+                buf[m] = vals[i]
+                m += 1
+        r = kk - c  # 1 <= r <= m
+        part = np.partition(buf[:m], r - 1)
+        for i in range(r):
+            tot += part[i]
+        mean[j] = tot / kk
+        kth[j] = part[r - 1]
 
 
 def _pts_planes(pts):
