@@ -584,6 +584,20 @@ def _prepare(lines: Any) -> _Lines:
 # --------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True, nogil=True)
+def _line_pair_keys_nb(idx, i, j, n):  # pragma: no cover - compiled
+    # End point pairs (i, j) -> keys a * n + b of their lines (a < b), pairs on one line left out.
+    out = np.empty(len(i), np.int64)
+    m = 0
+    for k in range(len(i)):
+        a = idx[i[k]] % n
+        b = idx[j[k]] % n
+        if a != b:
+            out[m] = min(a, b) * n + max(a, b)
+            m += 1
+    return out[:m]
+
+
 def _endpoint_line_pairs(L: _Lines, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
     """Unique line pairs (a < b) having end points within ``radius`` of each other."""
     N = len(L)
@@ -595,7 +609,8 @@ def _endpoint_line_pairs(L: _Lines, radius: float, k: int) -> tuple[np.ndarray, 
     pts = ends[idx]
     # Cheap upper bound of the pair count (grid occupancy, Cauchy-Schwarz) decides between the
     # exact all-pairs query (fast when sparse) and a k-nearest query (bounded when cluttered).
-    tree = cKDTree(pts)
+    # (An unbalanced tree builds in half the time and queries as fast on end points.)
+    tree = cKDTree(pts, leafsize=32, balanced_tree=False, compact_nodes=False)
     cells = np.floor(pts / max(radius, 1.0)).astype(np.int64)  # >= radius: still an upper bound
     ck = np.sort(cells[:, 0] * (1 << 32) + cells[:, 1])
     occ = np.diff(np.flatnonzero(np.r_[True, ck[1:] != ck[:-1], True]))
@@ -609,12 +624,8 @@ def _endpoint_line_pairs(L: _Lines, radius: float, k: int) -> tuple[np.ndarray, 
         j = nb.ravel()
         ok = j < len(pts)
         i, j = i[ok], j[ok]
-    la = idx[i] % N
-    lb = idx[j] % N
-    ok = la != lb
-    a = np.minimum(la[ok], lb[ok]).astype(np.int64)
-    b = np.maximum(la[ok], lb[ok]).astype(np.int64)
-    key = _unique_int(a * N + b)
+    key = _unique_int(_line_pair_keys_nb(idx.astype(np.int64), i.astype(np.int64),
+                                         j.astype(np.int64), N))
     return key // N, key % N
 
 
@@ -647,6 +658,33 @@ def _sample_segments(p1: np.ndarray, p2: np.ndarray, step: float) -> tuple[np.nd
     owner, pos = _expand_ranges(np.zeros(len(n), np.int64), n)
     t = pos / np.maximum(n - 1, 1)[owner]
     return owner, p1[owner] + t[:, None] * d[owner]
+
+
+@numba.njit(cache=True, nogil=True)
+def _ranges_unique_nb(q, lo, hi, line, n_lines):  # pragma: no cover - compiled
+    # For entries k (q[k] ascending): the unique line[lo[k]:hi[k]] per q, each q's lines sorted.
+    total = 0
+    for k in range(len(q)):
+        total += hi[k] - lo[k]
+    out_q = np.empty(total, np.int64)
+    out_l = np.empty(total, np.int64)
+    seen = np.full(n_lines, -1, np.int64)
+    m = 0
+    k = 0
+    while k < len(q):
+        start = m
+        cur = q[k]
+        while k < len(q) and q[k] == cur:
+            for p in range(lo[k], hi[k]):
+                e = line[p]
+                if seen[e] != cur:
+                    seen[e] = cur
+                    out_q[m] = cur
+                    out_l[m] = e
+                    m += 1
+            k += 1
+        out_l[start:m] = np.sort(out_l[start:m])
+    return out_q[:m], out_l[:m]
 
 
 class _SegmentGrid:
@@ -684,6 +722,23 @@ class _SegmentGrid:
         if len(q1) == 0 or len(self.keys) == 0:
             e = np.zeros(0, np.int64)
             return e, e
+        owner, pts = _sample_segments(q1, q2, self.cell / 2)
+        c = np.floor(pts / self.cell).astype(np.int64)
+        off = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
+        keys = self._keys(c[:, None, :] + off[None, :, :]).ravel()
+        q = np.repeat(owner, len(off))
+        lo = np.searchsorted(self.keys, keys, "left")
+        hi = np.searchsorted(self.keys, keys, "right")
+        if max_pairs is not None:
+            per_q = np.bincount(q, weights=hi - lo, minlength=len(q1))
+            served = np.cumsum(per_q) <= max_pairs
+            hi = np.where(served[q], hi, lo)
+        # Unique lines per query with a last-seen marker (q ascending), then sorted by line.
+        qi, li = _ranges_unique_nb(q.astype(np.int64), lo, hi, self.line, self.n)
+        return qi, li
+
+    def _candidates_py(self, q1, q2, max_pairs=None):
+        """Reference for :meth:`candidates` (sort-based unique)."""
         owner, pts = _sample_segments(q1, q2, self.cell / 2)
         c = np.floor(pts / self.cell).astype(np.int64)
         off = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
@@ -1616,6 +1671,31 @@ def _ray_deviation_deg(p: np.ndarray, u: np.ndarray, vp: np.ndarray) -> np.ndarr
     return np.degrees(np.arccos(np.clip(np.nan_to_num(c, nan=1.0), 0.0, 1.0)))
 
 
+@numba.njit(cache=True, nogil=True)
+def _vp_scores_nb(v, mid, u, ln, cos_tol):  # pragma: no cover - compiled; see _vp_scores_py
+    # Length of the lines whose extension passes within the tolerance of each hypothesis.
+    out = np.zeros(len(v))
+    for i in range(len(v)):
+        s = 0.0
+        for j in range(len(mid)):
+            tx = v[i, 0] - mid[j, 0]
+            ty = v[i, 1] - mid[j, 1]
+            tn = math.sqrt(tx * tx + ty * ty)
+            if tn > 0.0 and abs(tx * u[j, 0] + ty * u[j, 1]) >= cos_tol * tn:
+                s += ln[j]
+        out[i] = s
+    return out
+
+
+def _vp_scores_py(v, mid, u, ln, cos_tol):
+    """Reference for :func:`_vp_scores_nb` (numpy broadcasting)."""
+    T = v[:, None, :] - mid[None]
+    tn = np.hypot(T[..., 0], T[..., 1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        c = np.abs(_dot(T, u[None])) / tn
+    return ((c >= cos_tol) * ln[None]).sum(axis=1)
+
+
 def vertical_vanishing_point(
     lines: Any,
     image_shape: tuple[int, int],
@@ -1676,16 +1756,9 @@ def vertical_vanishing_point(
     if len(v) == 0:
         return None, 0.0
     cos_tol = math.cos(math.radians(prm.vp_tolerance_deg))
-    best, best_score = None, -1.0
-    for s in range(0, len(v), 64):  # blocks of hypotheses x lines
-        T = v[s:s + 64, None, :] - mid[None]
-        tn = np.hypot(T[..., 0], T[..., 1])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            c = np.abs(_dot(T, u[None])) / tn
-        score = ((c >= cos_tol) * ln[None]).sum(axis=1)
-        k = int(np.argmax(score))
-        if score[k] > best_score:
-            best, best_score = v[s + k], float(score[k])
+    score = _vp_scores_nb(np.ascontiguousarray(v), np.ascontiguousarray(mid),
+                          np.ascontiguousarray(u), np.ascontiguousarray(ln), cos_tol)
+    best = v[int(np.argmax(score))]
     # Least-squares refinement on the inliers: minimise sum w (n . x - c)^2 over the lines.
     for _ in range(2):
         inl = _ray_deviation_deg(mid, u, best) <= prm.vp_tolerance_deg

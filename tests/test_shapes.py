@@ -902,3 +902,34 @@ def test_best_bottoms_kernel_matches_reference():
         np.testing.assert_array_equal(got[0], ref[0])
         np.testing.assert_allclose(got[1], ref[1], rtol=0, atol=1e-12)
         assert 5 <= len(got[0]) < len(np.unique(owner))
+
+
+def test_segment_grid_candidates_match_reference():
+    from pipeline.shapes import _prepare, _SegmentGrid
+
+    rng = np.random.default_rng(23)
+    c = rng.uniform(0, 800, (3000, 2))
+    grid = _SegmentGrid(_prepare(SimpleNamespace(p1=c, p2=c + rng.normal(0, 30, (3000, 2)))),
+                        16.0)
+    q1 = rng.uniform(0, 800, (500, 2))
+    q2 = q1 + rng.normal(0, 60, (500, 2))
+    for max_pairs in (None, 5000):
+        got = grid.candidates(q1, q2, max_pairs)
+        ref = grid._candidates_py(q1, q2, max_pairs)
+        np.testing.assert_array_equal(got[0], ref[0])
+        np.testing.assert_array_equal(got[1], ref[1])
+        assert len(got[0]) > 100
+
+
+def test_vanishing_point_scores_kernel_matches_reference():
+    from pipeline.shapes import _vp_scores_nb, _vp_scores_py
+
+    rng = np.random.default_rng(24)
+    mid = rng.uniform(0, 1000, (300, 2))
+    a = rng.uniform(0, math.pi, 300)
+    u = np.column_stack([np.cos(a), np.sin(a)])
+    v = np.r_[rng.uniform(-3000, 3000, (100, 2)), mid[:5]]  # some on a line's midpoint
+    ln = rng.uniform(10, 100, 300)
+    cos_tol = math.cos(math.radians(2.0))
+    np.testing.assert_allclose(_vp_scores_nb(v, mid, u, ln, cos_tol),
+                               _vp_scores_py(v, mid, u, ln, cos_tol), rtol=1e-12)
