@@ -436,7 +436,8 @@ def model_edge_samples(
     tuv, tdep = tuv.reshape(-1, 3, 2), tdep.reshape(-1, 3)
     zb = rasterize_triangles(tuv, tdep, tid, (zh, zw))
     p = (uv - [ox, oy]) * scale
-    visible = _visible(zb.face_id, zb.depth, p, depth, edge, efaces, params.match_visibility_tol_m)
+    visible = _visible_kernel(zb.face_id, np.ascontiguousarray(zb.depth), np.ascontiguousarray(p),
+                              depth, edge, efaces, float(params.match_visibility_tol_m))
 
     # Visible quads for the cursory step.
     qids, qverts = _quads(model) if with_quads else (np.zeros(0, np.int64), None)
@@ -456,6 +457,41 @@ def model_edge_samples(
     dvec = ends[:, 1] - ends[:, 0]
     angle = np.mod(np.arctan2(dvec[:, 1], dvec[:, 0]), np.pi)
     return ModelEdges(uv, depth, edge, visible, segs, efaces, n_cop, scale, quads, angle)
+
+
+@numba.njit(cache=True, nogil=True)
+def _visible_kernel(face_id, zdepth, p, depth, edge, efaces, tol):
+    """Compiled :func:`_visible` (the same test, one pass over the samples; the numpy version
+    builds (S, 4) temporaries four times and costs ~10 ms on a 1,500-triangle model)."""
+    zh, zw = face_id.shape
+    n = p.shape[0]
+    vis = np.zeros(n, np.bool_)
+    for i in range(n):
+        x0 = int(np.floor(p[i, 0]))
+        y0 = int(np.floor(p[i, 1]))
+        e = edge[i]
+        ok = False
+        for dx in range(2):
+            for dy in range(2):
+                x = x0 + dx
+                y = y0 + dy
+                if x < 0 or x >= zw or y < 0 or y >= zh:
+                    ok = True
+                    break
+                f = face_id[y, x]
+                if f < 0 or np.float64(zdepth[y, x]) >= depth[i] - tol:
+                    ok = True
+                    break
+                for j in range(efaces.shape[1]):
+                    if efaces[e, j] == f:
+                        ok = True
+                        break
+                if ok:
+                    break
+            if ok:
+                break
+        vis[i] = ok
+    return vis
 
 
 def _visible(face_id, zdepth, p, depth, edge, efaces, tol):

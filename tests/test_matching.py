@@ -361,6 +361,24 @@ def test_hidden_line_removal_removes_far_side_edges_of_a_box():
     assert frac_visible(z1) > 0.95  # the roof outline is seen all round
 
 
+def test_visibility_kernel_equals_numpy_reference():
+    rng = np.random.default_rng(41)
+    zh, zw = 40, 60
+    face_id = rng.integers(0, 40, (zh, zw))
+    face_id[rng.random((zh, zw)) < 0.02] = -1  # background
+    zdepth = rng.uniform(10, 20, (zh, zw)).astype(np.float32)
+    p = rng.uniform(-1.5, 60.5, (3000, 2))  # a few next to or beyond the border
+    p[:50] = rng.integers(0, 59, (50, 2))  # integer positions
+    depth = rng.uniform(14, 30, 3000)
+    efaces = rng.integers(-1, 40, (25, 4))
+    edge = rng.integers(0, 25, 3000)
+    for tol in (0.0, 0.5, 3.0):
+        ref = M._visible(face_id, zdepth, p, depth, edge, efaces, tol)
+        got = M._visible_kernel(face_id, zdepth, p, depth, edge, efaces, tol)
+        np.testing.assert_array_equal(got, ref)
+        assert 0.05 < ref.mean() < 0.98  # both outcomes occur
+
+
 def test_hidden_line_removal_behind_a_taller_building():
     # B (low) is directly behind tall A as seen from a camera to the west: B's west edges hide.
     a = box_building((300.0, -10.0, 0.0), (10.0, 20.0, 60.0), "A")
