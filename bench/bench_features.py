@@ -126,11 +126,16 @@ def main(argv=None) -> None:
     print("-" * len(hdr))
     for name, data in tiles(not args.no_simulated).items():
         run_once(data)  # warm-up: kernels loaded from the numba cache
-        best, body = None, None
+        best, body, runs = None, None, []
         for _ in range(args.repeat):
             tm, body = run_once(data)
+            runs.append(tm)
             if best is None or tm["all"] < best["all"]:
                 best = tm
+        # each stage's own best over the repeats: steadier than the best run's split on a
+        # shared machine (their sum is what the stages cost without interference)
+        mins = {k: min(r[k] for r in runs) for k in best}
+        mins["all"] = sum(mins[k] for k in ("decode", "intensity", "edges", "lines", "shapes", "json"))
         if data[:4] == b"\x89PNG":
             gray = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
         else:  # the 16-bit tile: LSD takes 8 bits, so the stretched intensity, rounded
@@ -144,13 +149,21 @@ def main(argv=None) -> None:
               f"{best['shapes']:>7.0f} {best['json']:>6.0f} {best['all']:>7.0f} "
               f"{best['all'] - best['decode']:>8.0f} {len(body['lines']):>7} {len(body['parallelograms']):>6} | "
               f"{min(t_lsd):>7.0f} {len(segs):>6}")
-    print("(ms; 'total' = decode + intensity + edges + lines + shapes + JSON; target: total <= 1000 ms)")
+        print(f"{'  stage minima':<28} {mins['decode']:>7.0f} {mins['intensity']:>6.0f} {mins['edges']:>7.0f} "
+              f"{mins['lines']:>7.0f} {mins['shapes']:>7.0f} {mins['json']:>6.0f} {mins['all']:>7.0f} "
+              f"{mins['all'] - mins['decode']:>8.0f}")
+    print("(ms; 'total' = decode + intensity + edges + lines + shapes + JSON; target: total <= 1000 ms;\n"
+          " a tile's first row is its best run, 'stage minima' each stage's best run and their sum)")
     if not args.no_simulated:
         print("decode only, the 16-bit NIR,R,G,B tile as TIFF (tifffile"
               f"{' + imagecodecs' if importlib.util.find_spec('imagecodecs') else ', no imagecodecs'}):")
         sim = load_image((CACHE / "simulated_4096_seed4096.png").read_bytes()).pixels
         print("\n".join(tiff_decode_rows(ads40_bands(sim), args.repeat)))
-    print(f"PNG inflate: {'ISA-L (isal)' if importlib.util.find_spec('isal') else 'zlib via cv2 (isal not installed)'}")
+    import pipeline.imageio as imageio
+
+    fast = getattr(imageio, "_FAST_INFLATE", None) is not None
+    print(f"PNG decode: {'ISA-L inflate + compiled unfiltering' if fast else 'cv2.imdecode (zlib)'}"
+          f"{'' if importlib.util.find_spec('isal') else ' (isal not installed)'}")
 
 
 if __name__ == "__main__":
