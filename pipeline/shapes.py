@@ -294,7 +294,7 @@ class ShapeParams:
     facade_min_top_px: float = param(
         15.0, "facades: shortest top line (px)", ge=2.0)
     facade_horizontal_min_deg: float = param(
-        6.0, "facades: a top line makes at least this angle with the ray to the vanishing "
+        3.0, "facades: a top line makes at least this angle with the ray to the vanishing "
              "point, degrees", ge=0.0, lt=90.0)
     facade_top_gap_px: float = param(
         24.0, "facades: collinear fragments of a top line whose ends are this close (px) also "
@@ -344,6 +344,12 @@ class ShapeParams:
     shared_search_px: int = param(
         2, "shared lean: the lean at the corner is refined within +-this (px) on the bottom's "
            "edge support", ge=0, le=16)
+    complement_min_side_px: float = param(
+        30.0, "with edges: a complemented parallelogram with a side shorter than this (px) is "
+              "dropped", ge=0.0)
+    facade_min_area_px: float = param(
+        500.0, "facades: a facade smaller than this (px^2) is dropped (on tuning 38 of the 45 "
+               "accepted ones under 500 px^2 were false)", ge=0.0)
     facade_min_thickness_px: float = param(
         6.0, "facades: a facade thinner than this (area / longest side, px) is dropped", ge=0.0)
     facade_extend_px: int = param(
@@ -2693,6 +2699,12 @@ def organise(
             area = np.r_[area, np.abs(an)]
             alive = np.r_[alive, okn]
             facade = np.r_[facade, np.ones(len(bn), bool)]
+        # Small complemented parallelograms are clutter (cars, parking stalls, roof fixtures):
+        # on tuning, 21 of the 22 accepted ones with a side under 30 px were false.
+        sides = np.hypot(*(np.roll(V, -1, axis=1) - V).transpose(2, 0, 1))
+        alive &= ~((source == SOURCE_COMPLEMENTED)
+                   & (sides.min(axis=1) < params.complement_min_side_px))
+        alive &= ~((source == SOURCE_FACADE) & (area < params.facade_min_area_px))
         if params.facade_min_thickness_px > 0:
             # Slivers: on tuning, 104 of the 122 accepted facades thinner than 8 px were false
             # (kerbs, crosswalk ends and parking rows leaning along their own top).
