@@ -2667,6 +2667,10 @@ def organise(
     area = np.abs(area)
     alive = convex & inside(V).all(axis=1) & (area > 0)
     if ev is not None:
+        # The size rule below where it is already decided (a complemented base does not move):
+        # spares the evidence work.
+        base = np.hypot(*(V[:, 2] - V[:, 1]).T)
+        alive &= ~((source == SOURCE_COMPLEMENTED) & (base < params.complement_min_side_px))
         V = _place_complements(V, bel, lines4, source, alive, ev, params)
         area, _, convex = _orient(V)
         alive &= convex & inside(V).all(axis=1) & (area > 0)
