@@ -1173,6 +1173,16 @@ def _kth(hist, t2, k):
 #: Width of the column strips the point sets are bucketed in (px).
 STRIP_PX = 64
 
+def _spread_table() -> np.ndarray:
+    """``T[(off << 8) | code]``: the 2-bit field at bit ``off`` of a byte code, its low bit
+    counted in the low 32-bit half and its high bit in the high half (see :func:`_bound`)."""
+    off = np.arange(16)[:, None]
+    b = (np.arange(256)[None, :] >> off) & 3
+    return ((b & 1) | ((b >> 1) << 32)).astype(np.int64).ravel()
+
+
+_SPREAD = _spread_table()
+
 #: The bound kernels test for their early exit every this many points.
 EXIT_EVERY = 32
 
@@ -1491,6 +1501,7 @@ def _bound(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, pa
     # Early accept: once k samples are in class 0 the bound is (LB[0], k LB[0]) whatever the
     # rest (class 0 is never bad: LB[0] = 0 <= t2), so a cell in a good region stops at ~k.
     done = nout if cls_out == 0 else 0  # samples known to be in class 0 or above taus[0]
+    byte_codes = Cl.itemsize == 1  # (then the spread comes from a table, see _bound4)
     for j in range(m):
         i = lo[j]
         end = hi[j]
@@ -1501,8 +1512,11 @@ def _bound(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, pa
                 v = PIP[ii]
                 # unsigned index: numba then skips its negative-index check
                 code = np.int64(Cl[np.uint64((v >> 4) + base)])
-                bits = (code >> (v & 15)) & 3
-                inc = (bits & 1) | ((bits >> 1) << 32)
+                if byte_codes:
+                    inc = _SPREAD[((v & 15) << 8) + code]
+                else:
+                    bits = (code >> (v & 15)) & 3
+                    inc = (bits & 1) | ((bits >> 1) << 32)
                 acc += PW[ii] * inc if weighted else inc
             done += (PWC[stop] - PWC[i]) if weighted else (stop - i)
             i = stop
@@ -1577,6 +1591,7 @@ def _bound4(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, h
     # its bound is (LB[0], k LB[0]) whatever the rest); the pass ends when all four are.
     # An invalid cell's preset count makes it settled (pruned) from the start.
     done = nout if cls_out == 0 else 0
+    byte_codes = Cl.itemsize == 1
     for j in range(m):
         i = lo[j]
         end = hi[j]
@@ -1588,14 +1603,32 @@ def _bound4(Cl, PIP, PW, PWC, PY, SP, sp0, nstrips, xmin, weighted, n, cu, cv, h
                     idx = np.uint64((v >> 4) + base)
                     sh = v & 15
                     w = np.int64(PW[ii])
-                    c0 = (np.int64(Cl[idx]) >> sh) & 3
-                    c1 = (np.int64(Cl[idx + d1]) >> sh) & 3
-                    c2 = (np.int64(Cl[idx + d2]) >> sh) & 3
-                    c3 = (np.int64(Cl[idx + d3]) >> sh) & 3
-                    a0 += w * ((c0 & 1) | ((c0 >> 1) << 32))
-                    a1 += w * ((c1 & 1) | ((c1 >> 1) << 32))
-                    a2 += w * ((c2 & 1) | ((c2 >> 1) << 32))
-                    a3 += w * ((c3 & 1) | ((c3 >> 1) << 32))
+                    if byte_codes:
+                        tb = sh << 8
+                        a0 += w * _SPREAD[tb + np.int64(Cl[idx])]
+                        a1 += w * _SPREAD[tb + np.int64(Cl[idx + d1])]
+                        a2 += w * _SPREAD[tb + np.int64(Cl[idx + d2])]
+                        a3 += w * _SPREAD[tb + np.int64(Cl[idx + d3])]
+                    else:
+                        c0 = (np.int64(Cl[idx]) >> sh) & 3
+                        c1 = (np.int64(Cl[idx + d1]) >> sh) & 3
+                        c2 = (np.int64(Cl[idx + d2]) >> sh) & 3
+                        c3 = (np.int64(Cl[idx + d3]) >> sh) & 3
+                        a0 += w * ((c0 & 1) | ((c0 >> 1) << 32))
+                        a1 += w * ((c1 & 1) | ((c1 >> 1) << 32))
+                        a2 += w * ((c2 & 1) | ((c2 >> 1) << 32))
+                        a3 += w * ((c3 & 1) | ((c3 >> 1) << 32))
+            elif byte_codes:
+                # the field's two bits already spread to the two counter halves: one L1 table
+                # load per lookup instead of a shift, two masks and a shift
+                for ii in range(i, stop):
+                    v = PIP[ii]
+                    idx = np.uint64((v >> 4) + base)
+                    tb = (v & 15) << 8
+                    a0 += _SPREAD[tb + np.int64(Cl[idx])]
+                    a1 += _SPREAD[tb + np.int64(Cl[idx + d1])]
+                    a2 += _SPREAD[tb + np.int64(Cl[idx + d2])]
+                    a3 += _SPREAD[tb + np.int64(Cl[idx + d3])]
             else:
                 for ii in range(i, stop):
                     v = PIP[ii]
