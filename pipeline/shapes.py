@@ -1983,6 +1983,19 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     if len(ids) == 0:
         return empty
     tops = (ids, e1, e2)
+    V, bel, lid = _hang_facades(ids, e1, e2, lmax, vp, ev, prm)
+    return V, bel, lid, tops
+
+
+def _hang_facades(ids, e1, e2, lmax, vp, ev: _Evidence, prm: "ShapeParams"):
+    """Facades hanging from given tops e1 -> e2 (line ids ``ids``): the vertical edges from
+    the ray runs at both ends, the bottom from their ends refined on its support (see
+    :func:`_facades`). Returns ``(V, belief, line_id)``."""
+    e = np.zeros(0, np.int64)
+    empty = np.zeros((0, 4, 2)), np.zeros(0), e
+    if len(ids) == 0:
+        return empty
+    d1, d2 = np.hypot(*(vp - e1).T), np.hypot(*(vp - e2).T)
     # Edge evidence along rays towards the vanishing point, 1 sample per px, until the vertical
     # edge ends (the kernel stops there: most rays end within a few px). A line often stops a
     # few px short of the corner (or overshoots it), so each end is also tried shifted by up to
@@ -2019,7 +2032,7 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     ok = np.isfinite(lean) & (lean >= prm.facade_min_lean_px) & (lean <= lmax[owner])
     owner, lean = owner[ok], lean[ok]
     if len(owner) == 0:
-        return empty[:3] + (tops,)
+        return empty
     k = 1.0 - lean / d1[owner]
     b1 = vp + k[:, None] * (e1[owner] - vp)
     b2 = vp + k[:, None] * (e2[owner] - vp)
@@ -2042,7 +2055,7 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
                               np.ascontiguousarray(lean, np.float64), 2.0, int(ev.band),
                               float(ev.tau), float(ev.cos_min), float(floor))
     V = np.stack([e1[owner[o]], e2[owner[o]], b2[o], b1[o]], axis=1)
-    return V, bel, ids[owner[o]], tops
+    return V, bel, ids[owner[o]]
 
 
 def _donor_leans(V: np.ndarray, lines4: np.ndarray, source: np.ndarray, vp: np.ndarray,
