@@ -2339,7 +2339,10 @@ def search_bnb(
             break
         start = int(top_h2)
         gen += 1  # the cells in the heap are re-bounded lazily, the deferred ones first
-        step = 0.5 * margin  # h2* >= start: assume up to half a margin more (cells phase 2 visits)
+        # h2* >= start: assume up to half a margin more (cells phase 2 visits), but after the
+        # first failure only the next representable value (the common h2* = 2 then costs one
+        # set of codes less)
+        step = 0.5 * margin if gen > 1 else 0.0
     # Phase 2, the runner-up basins: prune at the optimum's margin, grade above the optimum;
     # re-grade from the smallest key left when the codes no longer tell the cells on top apart.
     regrades = 0
