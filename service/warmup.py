@@ -16,8 +16,11 @@ import numpy as np
 log = logging.getLogger("sideview")
 
 
-def _tiny_inputs() -> tuple[bytes, bytes, dict]:
+def _tiny_inputs() -> tuple[bytes, bytes, bytes, dict]:
+    import io
+
     import cv2
+    import tifffile
 
     from pipeline.dxf import export_dxf
     from pipeline.model_build import box_building, model_from_buildings
@@ -25,10 +28,14 @@ def _tiny_inputs() -> tuple[bytes, bytes, dict]:
     img = np.full((96, 96), 60, np.uint8)
     cv2.rectangle(img, (30, 28), (66, 70), 200, -1)
     ok, png = cv2.imencode(".png", img)
+    # A 16-bit 4-band TIFF too: the uint16 intensity and stretch kernels compile separately.
+    tif = io.BytesIO()
+    tifffile.imwrite(tif, np.repeat(img[:, :, None].astype(np.uint16) * 257, 4, axis=2),
+                     photometric="minisblack", planarconfig="contig")
     model = model_from_buildings([box_building((0.0, 0.0, 0.0), (8.0, 8.0, 10.0), "warmup")])
     camera = {"focal_px": 9657.0, "center": [4.0, 4.0, 1931.0], "u0": 48.0, "v0": 48.0,
               "search_radius_px": 8}
-    return png.tobytes(), export_dxf(model, "3dface"), camera
+    return png.tobytes(), tif.getvalue(), export_dxf(model, "3dface"), camera
 
 
 def warm_up() -> None:
@@ -36,12 +43,13 @@ def warm_up() -> None:
 
     t0 = time.perf_counter()
     try:
-        png, dxf, camera = _tiny_inputs()
+        png, tif, dxf, camera = _tiny_inputs()
         for kind in work.KINDS:
-            try:
-                work.run(kind, png, dxf, camera, {})
-            except Exception as exc:  # a tiny scene may legitimately not match; kernels are loaded
-                log.debug("warm-up %s: %s", kind, exc)
+            for image in (png, tif):
+                try:
+                    work.run(kind, image, dxf, camera, {})
+                except Exception as exc:  # a tiny scene may not match; the kernels are loaded
+                    log.debug("warm-up %s: %s", kind, exc)
     except Exception:
         log.exception("warm-up failed")
     log.info("warm-up done", extra={"duration_ms": round((time.perf_counter() - t0) * 1e3, 1)})

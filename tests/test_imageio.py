@@ -260,3 +260,21 @@ def test_fast_png_path_leaves_anything_unusual_to_cv2():
         load_image(bytes(bad_crc))
     with pytest.raises(ImageDecodeError):
         load_image(encode_png(arr, [5]))
+
+
+@pytest.mark.parametrize("compression", ["lzw", "deflate", "zstd", "packbits"])
+def test_compressed_16bit_4band_tiff_decodes_exactly(compression):
+    # GIS exports are mostly LZW- or deflate-compressed TIFF; tifffile decodes them through
+    # imagecodecs (a declared dependency), without it an LZW tile would be refused.
+    import io as _io
+
+    import tifffile
+
+    rng = np.random.default_rng(31)
+    arr = rng.integers(0, 4096, (40, 56, 4)).astype(np.uint16)
+    buf = _io.BytesIO()
+    tifffile.imwrite(buf, arr, compression=compression, photometric="minisblack",
+                     planarconfig="contig")
+    tile = load_image(buf.getvalue())
+    assert tile.pixels.dtype == np.uint16 and tile.pixels.shape == (40, 56, 4)
+    np.testing.assert_array_equal(tile.pixels, arr)
