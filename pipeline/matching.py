@@ -1007,6 +1007,40 @@ def _code_level0(d2, taus, out):
                     o[x] = o[x] | (bit if r[x] > t else zero)
 
 
+@numba.njit(cache=True, nogil=True)
+def _code_frame0(d2, taus, fy, fx, outside, out):
+    """Level-0 codes of the frame ``out`` whose (0, 0) is padded-tile pixel (fy, fx):
+    :func:`_code_level0` where the frame overlaps the padded tile, ``outside`` elsewhere."""
+    P = d2.shape[0]
+    nb = taus.shape[0]
+    hp, wp = d2.shape[1], d2.shape[2]
+    fh, fw = out.shape
+    zero = out.dtype.type(0)
+    c0 = max(0, -fx)
+    c1 = max(c0, min(fw, wp - fx))
+    for r in range(fh):
+        o = out[r]
+        y = fy + r
+        if y < 0 or y >= hp or c1 <= c0:
+            for x in range(fw):
+                o[x] = outside
+            continue
+        for x in range(c0):
+            o[x] = outside
+        for x in range(c1, fw):
+            o[x] = outside
+        oi = o[c0:c1]
+        for x in range(c1 - c0):
+            oi[x] = zero
+        for p in range(P):
+            row = d2[p, y, fx + c0:fx + c1]
+            for j in range(nb):
+                t = taus[j]
+                bit = out.dtype.type(1 << (p * nb + j))
+                for x in range(c1 - c0):
+                    oi[x] = oi[x] | (bit if row[x] > t else zero)
+
+
 def _sizes_with_steps(sizes) -> list[int]:
     """The box sides asked for, 1, and the powers of two below the largest (stepping stones)."""
     need = sorted({int(z) for z in np.atleast_1d(sizes)} | {1})
@@ -1024,7 +1058,8 @@ def _build_levels(base: np.ndarray, sizes, combine, out: np.ndarray | None = Non
     shape = (len(allz),) + base.shape
     E = out if out is not None and out.shape == shape and out.dtype == base.dtype else np.empty(
         shape, base.dtype)
-    E[0] = base
+    if not np.may_share_memory(base, E):  # (the codes are built in place)
+        E[0] = base
     for j in range(1, len(allz)):
         n = allz[j]
         a = max(i for i in range(j) if 2 * allz[i] >= n)
@@ -1140,15 +1175,12 @@ def _codes(d2: np.ndarray, sizes, taus: np.ndarray, cap2: int, dtype=np.uint8,
         my, mx = _code_margins(allz)
         frame = (-my, -mx, hp + 2 * my, wp + 2 * mx)
     fy, fx, fh, fw = frame
-    base = np.full((fh, fw), o, dtype)
-    ty0, ty1 = max(0, fy), min(hp, fy + fh)
-    tx0, tx1 = max(0, fx), min(wp, fx + fw)
-    if ty1 > ty0 and tx1 > tx0:
-        inner = np.empty((ty1 - ty0, tx1 - tx0), dtype)
-        _code_level0(np.ascontiguousarray(d2[:, ty0:ty1, tx0:tx1]),
-                     np.asarray(taus).astype(d2.dtype), inner)
-        base[ty0 - fy:ty1 - fy, tx0 - fx:tx1 - fx] = inner
-    C = _build_levels(base, allz, lambda prev, h, dst: _and_level(prev, h, o, dst), out)
+    shape = (len(allz), fh, fw)
+    C = out if out is not None and out.shape == shape and out.dtype == dtype else np.empty(
+        shape, dtype)
+    # level 0 straight into the stack (no base copy, no copy of the planes' window)
+    _code_frame0(d2, np.asarray(taus).astype(d2.dtype), fy, fx, o, C[0])
+    _build_levels(C[0], allz, lambda prev, h, dst: _and_level(prev, h, o, dst), C)
     POP = np.array([bin(c).count("1") for c in range(1 << nb)], np.int64)
     LB = np.concatenate([[0], np.asarray(taus, np.int64) + 1])
     cls_out = int((cap2 > np.asarray(taus)).sum())
