@@ -124,11 +124,37 @@ parallelograms are false (79 %). The evidence stage therefore looks at the image
 * **Outer contour for facades.** A facade inside a larger accepted facade is deleted even
   without a shared line (facades hanging from window rows share only the rays).
 
-With the defaults, on the 16 training tiles: recall 0.61 (roofs 0.65, walls 0.60), precision
-0.42; on 32 held-out tiles (seeds 101-116): recall 0.54, precision 0.36 (the paper alone: 0.39 /
-0.20). The roofs lose against the paper alone (0.78) because an unattached horizontal
-parallelogram is taken for ground. The stage roughly triples the grouping's time (16 tiles:
-~0.8 s against ~0.25 s of CPU; a 4096^2 tile: ~0.4 s against ~0.2 s).
+Further evidence-stage steps (beyond the paper; each measured on seeds 1-8 only, numbers in
+the commit log):
+
+* **Shared lean** (:func:`_shared_lean_facades`). The walls of a flat-roofed building end at the
+  ground: their bottoms are the roof outline's homothety about the nadir with one ratio. A top
+  with no accepted facade whose end meets an accepted facade's top at a roof corner (both
+  facing the vanishing point across the roof) is hung with that facade's ratio, refined on the
+  bottom's support, and believed by ``min(shared vertical, max(bottom, far vertical))`` -- no
+  bottom line and no second vertical edge are required. Recall 0.611 -> 0.648.
+* **Extended tops** (:func:`_extended_facades`). A roof edge extracted over part of its length
+  gives a too narrow facade; the top of an accepted facade is followed along its own edge
+  evidence (``facade_extend_px``) and the wider facade, same lean, competes. 0.648 -> 0.674,
+  precision up as well (the narrow one was a false positive).
+* **Swept synthetic sides** (:func:`_place_complements`). A complemented side without edge
+  support (the arms were truncated, on tuning by 13-77 px) is swept outwards along the arms to
+  the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
+* **Tile border.** A side along the image border needs no edge support (the face is cut by the
+  tile there, and the truth is clipped to the tile too).
+* **Size rules.** Facades thinner than ``facade_min_thickness_px`` (area / longest side) or
+  smaller than ``facade_min_area_px``, and complemented parallelograms with a side under
+  ``complement_min_side_px``, are dropped: kerbs, crosswalk ends, cars and parking stalls
+  make most of them (precision 0.432 -> 0.515 for 0.01 of recall).
+* **Work.** Edge support is sampled only for sides that can still change the outcome and only
+  until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
+  a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`).
+
+With the defaults, on the 16 training tiles: recall TRAIN_RECALL, precision TRAIN_PREC (strict) /
+TRAIN_DC (don't-care, see ``bench/bench_shapes.py``); on 32 held-out tiles (seeds 101-116):
+recall HO_RECALL, precision HO_PREC / HO_DC (before these steps: 0.54, 0.36 / 0.42; the paper
+alone: 0.39 / 0.20). On the simulated 4096^2 tile of ``bench/bench_features.py`` (33,311 lines)
+``organise`` takes DENSE_MS ms of CPU (it took ~600 ms before these steps, with fewer of them).
 """
 from __future__ import annotations
 
@@ -954,6 +980,15 @@ def _corners(L: _Lines, a: np.ndarray, b: np.ndarray, prm: ShapeParams) -> _Corn
     # P = p1a + t * da = p1b + s * db (t, s in units of the full segment)
     t = _cross(w, L.u[b]) / cr / L.length[a]
     s = _cross(w, L.u[a]) / cr / L.length[b]
+    if prm.corner_t_belief <= prm.corner_belief_min:
+        # Without T-junction arms a corner's belief exceeds corner_belief_min only if both
+        # lines end within (1 - corner_belief_min) * corner_gap_px of the vertex: the other
+        # pairs (most of them in clutter) are left out before the arms are worked out.
+        reach = (1.0 - prm.corner_belief_min) * prm.corner_gap_px
+        near_a = np.minimum(np.abs(t), np.abs(1.0 - t)) * L.length[a]
+        near_b = np.minimum(np.abs(s), np.abs(1.0 - s)) * L.length[b]
+        ok = (near_a <= reach) & (near_b <= reach)
+        a, b, t, s = a[ok], b[ok], t[ok], s[ok]
     P = L.p1[a] + (t * L.length[a])[:, None] * L.u[a]
     va, ea, fa, ba, ga, stem_a = _arms(t, L.length[a], prm)
     vb, eb, fb, bb, gb, stem_b = _arms(s, L.length[b], prm)
@@ -2281,7 +2316,11 @@ def _place_complements(V: np.ndarray, bel: np.ndarray, lines4: np.ndarray,
         return V
     A = Q[own, 3] + dl[:, None] * uc[own]
     B = Q[own, 0] + dl[:, None] * ua[own]
-    sup = np.nan_to_num(ev.support(A, B), nan=1.0)
+    floor = prm.evidence_belief_min
+    if len(steps) > 1:
+        sup = np.nan_to_num(ev.support(A, B), nan=1.0)
+    else:  # only "does it pass?" matters
+        sup = np.nan_to_num(ev.support_above(A, B, floor), nan=1.0)
     o = np.lexsort((np.abs(dl), -sup, own))
     o = o[np.r_[True, own[o][1:] != own[o][:-1]]]
     V = V.copy()
@@ -2290,7 +2329,6 @@ def _place_complements(V: np.ndarray, bel: np.ndarray, lines4: np.ndarray,
     # Still unsupported: the arms were truncated (occlusion, shadows, low contrast: on tuning
     # the real side lay 13-77 px beyond the longer arm's reach); the side is swept outwards
     # to the first position where an edge supports it, up to complement_reach_px.
-    floor = prm.evidence_belief_min
     bad = sup[o] <= floor
     if prm.complement_reach_px > 0 and bad.any():
         k = own[o][bad]
@@ -2835,5 +2873,6 @@ def _facade_contour(V, area, bel, facade, prm: ShapeParams) -> np.ndarray:
     s = np.where(small_i, i, j)
     big = np.where(small_i, j, i)
     inter = quad_intersection_areas(V[s], V[big])
-    inner[s[inter >= prm.contain_min_fraction * area[s]]] = True
+    ok = inter >= prm.contain_min_fraction * area[s]
+    inner[s[ok]] = True
     return inner
