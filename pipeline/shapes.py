@@ -150,11 +150,13 @@ the commit log):
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`).
 
-With the defaults, on the 16 training tiles: recall TRAIN_RECALL, precision TRAIN_PREC (strict) /
-TRAIN_DC (don't-care, see ``bench/bench_shapes.py``); on 32 held-out tiles (seeds 101-116):
-recall HO_RECALL, precision HO_PREC / HO_DC (before these steps: 0.54, 0.36 / 0.42; the paper
-alone: 0.39 / 0.20). On the simulated 4096^2 tile of ``bench/bench_features.py`` (33,311 lines)
-``organise`` takes DENSE_MS ms of CPU (it took ~600 ms before these steps, with fewer of them).
+With the defaults, on the 16 training tiles: recall 0.686 (roofs 0.77, walls 0.66), precision
+0.517 strict / 0.632 don't-care (see ``bench/bench_shapes.py``); on 32 held-out tiles (seeds
+101-116): recall 0.580 (roofs 0.71, walls 0.54), precision 0.409 / 0.494 (before these steps:
+0.542, 0.357 / 0.421; the paper's grouping alone: 0.386, 0.202 / 0.236). Walls thinner than
+10 px (area / longest side) stay out of reach (held-out recall 0.13). On the simulated 4096^2
+tile of ``bench/bench_features.py`` (33,311 lines) ``organise`` takes ~480 ms of CPU (minimum
+of 7 on a loaded machine; the code before these steps took ~700 ms in the same runs).
 """
 from __future__ import annotations
 
