@@ -173,7 +173,14 @@ def main(argv=None) -> int:
         r, wall, cpu = timed(lambda: M.match_image(gray, model, guess, has_guess=True,
                                                    search_radius_px=64, params=params, timings=tm))
         err = math.hypot(r.u0 - cam.u0, r.v0 - cam.v0)
-        rows.append(dict(err=err, wall=wall, cpu=cpu, search=tm["search"], exact=r.exact,
+        # two more runs: the best of three shows the cost without the other engineers' load
+        again = [timed(lambda: M.match_image(gray, model, guess, has_guess=True,
+                                             search_radius_px=64, params=params))
+                 for _ in range(2)]
+        wall3 = min([wall] + [a[1] for a in again])
+        cpu3 = min([cpu] + [a[2] for a in again])
+        rows.append(dict(err=err, wall=wall, cpu=cpu, wall3=wall3, cpu3=cpu3, search=tm["search"],
+                         exact=r.exact,
                          conf=r.confidence, tris=model.triangle_count, evals=r.offsets_evaluated,
                          label=label, seed=seed, tm=dict(tm)))
         tail = ""
@@ -238,16 +245,21 @@ def summary(rows, ng_rows, comp, params):
     print("\n== with a guess (off by <= 40 px, radius 64) ==")
     print(f"scenes {len(rows)}; within 1 px: {np.mean(err <= 1.0) * 100:.1f} % (target >= 95 %); "
           f"median error {np.median(err):.3f} px, 90th pct {pct(err, 90):.3f} px")
-    print(f"whole match_image (edges included): wall median {np.median(wall):.0f} ms, max "
-          f"{wall.max():.0f} ms; CPU median {np.median(cpu):.0f} ms, max {cpu.max():.0f} ms "
+    print(f"whole match_image (edges included), first run: wall median {np.median(wall):.0f} ms, "
+          f"max {wall.max():.0f} ms; CPU median {np.median(cpu):.0f} ms, max {cpu.max():.0f} ms "
           f"(target <= 250 ms)")
+    w3 = np.array([r["wall3"] for r in rows])
+    c3 = np.array([r["cpu3"] for r in rows])
+    print(f"whole match_image, best of 3 runs: wall median {np.median(w3):.0f} ms, max "
+          f"{w3.max():.0f} ms; CPU median {np.median(c3):.0f} ms, max {c3.max():.0f} ms")
     print(f"all exact: {all(r['exact'] for r in rows)}; confidence median "
           f"{np.median([r['conf'] for r in rows]):.2f}; triangles "
           f"{min(r['tris'] for r in rows)}..{max(r['tris'] for r in rows)}")
     big = [r for r in rows if r["tris"] >= 1400]
     if big:
-        print(f"models of >= 1,400 triangles: {len(big)} scenes, wall max "
-              f"{max(r['wall'] for r in big):.0f} ms, CPU max {max(r['cpu'] for r in big):.0f} ms")
+        print(f"models of >= 1,400 triangles: {len(big)} scenes, first run wall max "
+              f"{max(r['wall'] for r in big):.0f} ms, CPU max {max(r['cpu'] for r in big):.0f} ms;"
+              f" best of 3 wall max {max(r['wall3'] for r in big):.0f} ms")
     worst = max(rows, key=lambda r: r["cpu"])
     stages = ("edges", "model_edges", "distance", "cursory", "search", "refine")
     print(f"slowest (CPU) scene {worst['seed']} ({worst['label']}, {worst['tris']} triangles): "
@@ -284,11 +296,16 @@ def summary(rows, ng_rows, comp, params):
                   f"{c['t_exh'] / c['t_bnb']:6.1f} {str(c['same']):>8}")
         ratio = np.array([c["t_scipy_all"] / c["t_bnb"] for c in comp])
         ratio_df = np.array([c["t_scipy_all"] / (c["t_bnb"] + c["t_df"]) for c in comp])
+        ratio_cpu = np.array([c["t_scipy_all"] / c["c_bnb"] for c in comp])
+        low = [f"{c['seed']} ({r:.0f}x)" for c, r in zip(comp, ratio) if r < 1e4]
         print(f"speed-up over scipy (search, wall, best of 3): median {np.median(ratio):.0f}x, min "
               f"{ratio.min():.0f}x (target >= 10,000x); with the distance transform and the "
               f"sample preparation counted: median {np.median(ratio_df):.0f}x, min "
               f"{ratio_df.min():.0f}x; same optimum as exhaustive: "
               f"{sum(c['same'] for c in comp)}/{len(comp)}")
+        print(f"  against the B&B's CPU time instead: median {np.median(ratio_cpu):.0f}x, min "
+              f"{ratio_cpu.min():.0f}x; scenes below 10,000x (wall): {len(low)} of {len(comp)}"
+              + (": " + ", ".join(low) if low else ""))
     print(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

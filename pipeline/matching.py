@@ -49,8 +49,11 @@ distance, as the paper does. What this module adds to the paper, and why:
      next one really needs (bench_match: 1 px^2 then beats 2 px^2, ~15 % less search time);
    - the samples are bucketed in column strips so a score visits only what can land on the
      padded tile (out-of-view samples are counted as capped without being touched); a score
-     stops as soon as more than ``n - k`` samples are above the threshold; the four children of
-     a cell are scored in one pass (their codes share cache lines), the counting is branch-free.
+     stops as soon as more than ``n - k`` samples are above the threshold, and a cell's bound as
+     soon as ``k`` samples are in the lowest class (its bound is then 0 whatever the rest); the
+     four children of a cell are scored in one pass (their codes share cache lines), the
+     counting is branch-free, a code's 2-bit field goes to the two counter halves by one L1
+     table lookup (the kernels are compute-bound: ~15-20 % of the search time).
 
 4. **Sub-pixel refinement** of the grid optimum by a quadratic fit of a smooth surrogate (the
    trimmed mean of bilinearly interpolated DT values), and a **confidence** from how much better
