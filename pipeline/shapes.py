@@ -2111,10 +2111,6 @@ def _donor_leans(V: np.ndarray, lines4: np.ndarray, source: np.ndarray, vp: np.n
     return A, B, lines4[r, top], k
 
 
-#: Set by tests / the bench to capture the shared-lean hypotheses (diagnostics only).
-_SHARED_DEBUG: dict | None = None
-
-
 def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
                          source: np.ndarray, donor: np.ndarray, vp: np.ndarray,
                          ev: _Evidence, prm: "ShapeParams"):
@@ -2143,8 +2139,6 @@ def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
     if len(d) == 0 or len(tid) == 0:
         return empty
     DA, DB, dline, dk = _donor_leans(V[d], lines4[d], source[d], vp, prm)
-    if _SHARED_DEBUG is not None:
-        _SHARED_DEBUG.update(tops=(tid, T1, T2), donors=(DA, DB, dk))
     ok = np.isfinite(dk) & (dk > 0) & (dk < 1)
     DA, DB, dline, dk = DA[ok], DB[ok], dline[ok], dk[ok]
     # Tops whose line already carries an accepted facade need none.
@@ -2222,8 +2216,6 @@ def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
     # against a same-coloured neighbour, the bottom behind a car or a hedge).
     bel = np.minimum(s_cor, np.maximum(s_bot, s_far))
     Vn = np.stack([C[own], Ef[own], bF, bC], axis=1)
-    if _SHARED_DEBUG is not None:
-        _SHARED_DEBUG.update(V=Vn, s_bot=s_bot, s_far=s_far, s_cor=s_cor, bel=bel)
     return Vn, bel, tid[t[own]]
 
 
