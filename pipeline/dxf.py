@@ -18,7 +18,8 @@ Writing (:func:`export_dxf`) styles:
 Every file gets ``$INSUNITS = 6`` (metres). Building names become layer / block names with the
 characters DXF forbids there replaced by ``_`` (and ``#2``, ``#3`` for case-insensitive repeats).
 
-Reading (:func:`load_dxf`) treats the file as hostile: ezdxf's recover mode for ASCII (its recover
+Reading (:func:`load_dxf`) treats the file as hostile: ezdxf's standard loader for a well-formed
+ASCII file (faster) and its recover mode whenever the standard loader refuses the file (recover
 mode does not read binary DXF, which goes through ezdxf's binary tag loader and the same audit),
 every failure a :class:`~pipeline.errors.ModelError`, a triangle budget checked before INSERT /
 MINSERT expansion, recursion and depth guards, NaN / absurd coordinates dropped and counted.
@@ -788,8 +789,33 @@ def _read_doc(data: bytes):
         doc = Drawing.load(binary_tags_loader(data, errors="surrogateescape"))
         auditor = doc.audit()
     else:
-        doc, auditor = recover.read(io.BytesIO(data))
+        doc = _read_strict(data)
+        if doc is not None:
+            auditor = doc.audit()
+        else:
+            doc, auditor = recover.read(io.BytesIO(data))
     return doc, len(auditor.fixes), len(auditor.errors)
+
+
+def _read_strict(data: bytes):
+    """ezdxf's standard loader on a well-formed ASCII DXF, or None to go to recover mode.
+
+    The standard loader is ~1.8x faster than recover mode (a 300 kB model: 44 vs 79 ms of CPU;
+    GIL-bound Python, so it is the cold-model part of a /match request). It raises on any
+    structural fault, and then recover mode, built for damaged and hostile files, reads the
+    file from scratch; both are followed by the same audit. Same text decoding as recover:
+    the header's code page (UTF-8 from R2007), undecodable bytes kept as surrogates.
+    """
+    from ezdxf.filemanagement import dxf_stream_info
+
+    try:
+        head = io.StringIO(data[:65536].decode("cp1252", errors="replace"))
+        encoding = dxf_stream_info(head).encoding
+        return ezdxf.read(io.StringIO(data.decode(encoding, errors="surrogateescape")))
+    except RecursionError:
+        raise
+    except Exception:  # any refusal: recover mode decides
+        return None
 
 
 def load_dxf(

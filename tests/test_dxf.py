@@ -819,3 +819,61 @@ def test_loading_speed():
     dt = time.perf_counter() - t
     assert len(m.faces) == 750
     assert dt < 0.25, f"{dt * 1e3:.0f} ms"
+
+
+def _outcome(data):
+    try:
+        m = load_dxf(data)
+    except ModelError as exc:
+        return ("error", str(exc))
+    # the audit's fix count and a missing header's defaults may differ, not the geometry
+    keep = ("dxf_version", "entities", "block_entities", "scale_to_m", "skipped", "triangles", "faces")
+    return (len(m.buildings), [b.name for b in m.buildings],
+            [np.round(f.vertices, 9).tolist() for f in m.faces], {k: m.stats[k] for k in keep})
+
+
+def _variants(text: str) -> list[bytes]:
+    # well-formed and slightly damaged spellings of one file
+    return [v.encode() for v in (
+        text,
+        text[:text.rfind("EOF")],  # no EOF: the standard loader refuses, recover mode reads it
+        text.replace("\n3DFACE\n", "\r\n3DFACE\r\n", 5),  # mixed line endings
+        "0\nSECTION\n2\nENTITIES\n" + text[text.find("ENTITIES") + 9:],  # no header
+    )]
+
+
+def test_standard_loader_and_recover_mode_give_the_same_model(monkeypatch):
+    # load_dxf reads well-formed files with ezdxf's (faster) standard loader and falls back to
+    # recover mode when it refuses; either way the model (or the error) must be the same.
+    import pipeline.dxf as D
+
+    files = []
+    for style in EXPORT_STYLES:
+        files += _variants(export_dxf(_scene(prismatic_only=(style == "extrusion")), style).decode())
+    files += [p.read_bytes() for p in sorted(MODELS.glob("*.dxf"))] if MODELS.is_dir() else []
+    used_strict = 0
+    for data in files:
+        used_strict += D._read_strict(data) is not None
+        fast = _outcome(data)
+        monkeypatch.setattr(D, "_read_strict", lambda data: None)
+        slow = _outcome(data)
+        monkeypatch.undo()
+        if slow[0] == "error" and fast[0] != "error":
+            # recover mode takes a headerless file for R12 and then refuses its MESH subclasses;
+            # the standard loader reads it: never worse
+            assert "MESH" in slow[1]
+            continue
+        if slow[0] == "error":  # both refuse (the reasons may be worded differently)
+            assert fast[0] == "error"
+            continue
+        assert fast == slow
+    assert used_strict >= len(EXPORT_STYLES)
+
+
+def test_damaged_file_goes_to_recover_mode():
+    import pipeline.dxf as D
+
+    good = export_dxf(_scene(), "3dface").decode()
+    damaged = good[:good.rfind("EOF")].encode()
+    assert D._read_strict(damaged) is None
+    assert len(load_dxf(damaged).faces) == len(load_dxf(good.encode()).faces)
