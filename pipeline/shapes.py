@@ -632,8 +632,124 @@ def _line_pair_keys_nb(idx, i, j, n):  # pragma: no cover - compiled
     return out[:m]
 
 
-def _endpoint_line_pairs(L: _Lines, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Unique line pairs (a < b) having end points within ``radius`` of each other."""
+@numba.njit(cache=True, nogil=True)
+def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach):
+    # pragma: no cover - compiled; see _grid_pair_keys_py
+    # Keys a * n + b (a < b) of the lines of all point pairs within `radius` (distance <=
+    # radius), pairs on one line left out, unsorted and with repeats. Uniform grid of cell
+    # `radius`: each point meets the points of its own cell after it and of the 4 "forward"
+    # neighbour cells (each unordered pair of cells once). Optionally gated as _corners gates
+    # its candidates (sin of the lines' angle >= sin_min, both lines ending within `reach` of
+    # their intersection), with a margin: the gated keys are a superset of what _corners keeps.
+    m = len(pts)
+    cx = np.empty(m, np.int64)
+    cy = np.empty(m, np.int64)
+    for k in range(m):
+        cx[k] = int(math.floor(pts[k, 0] / radius))
+        cy[k] = int(math.floor(pts[k, 1] / radius))
+    x0 = cx.min() - 1
+    y0 = cy.min() - 1
+    ny = cy.max() - y0 + 2
+    key = (cx - x0) * ny + (cy - y0)
+    order = np.argsort(key, kind="mergesort")
+    sk = key[order]
+    sp = np.empty((m, 2))
+    sl = np.empty(m, np.int64)
+    for k in range(m):  # gathered in cell order: the pair loops read memory in sequence
+        sp[k, 0] = pts[order[k], 0]
+        sp[k, 1] = pts[order[k], 1]
+        sl[k] = line[order[k]]
+    r2 = radius * radius
+    gate = sin_min > -1.0 or reach < np.inf
+    s_lo = sin_min - 1e-9
+    reach_hi = reach * (1.0 + 1e-9) + 1e-9
+    # the own cell, then cells (+0, +1), (+1, -1), (+1, 0), (+1, +1)
+    offs = np.array([1, ny - 1, ny, ny + 1], np.int64)
+    lo_c = np.empty(5, np.int64)
+    hi_c = np.empty(5, np.int64)
+    cap = 4 * m + 16
+    out = np.empty(cap, np.int64)
+    cnt = 0
+    s = 0
+    while s < m:
+        e = s
+        while e < m and sk[e] == sk[s]:
+            e += 1
+        lo_c[0] = s
+        hi_c[0] = e
+        tests = 0
+        for q in range(4):
+            kk = sk[s] + offs[q]
+            lo = np.searchsorted(sk[e:], kk) + e
+            hi = lo
+            while hi < m and sk[hi] == kk:
+                hi += 1
+            lo_c[q + 1] = lo
+            hi_c[q + 1] = hi
+            tests += hi - lo
+        tests = (e - s) * (tests + e - s)
+        if cnt + tests > cap:
+            cap = max(2 * cap, cnt + tests)
+            tmp = np.empty(cap, np.int64)
+            tmp[:cnt] = out[:cnt]
+            out = tmp
+        for q in range(5):
+            for i in range(s, e):
+                j0 = i + 1 if q == 0 else lo_c[q]
+                xi = sp[i, 0]
+                yi = sp[i, 1]
+                li = sl[i]
+                for j in range(j0, hi_c[q]):
+                    dx = xi - sp[j, 0]
+                    dy = yi - sp[j, 1]
+                    lj = sl[j]
+                    if dx * dx + dy * dy <= r2 and li != lj:
+                        a = min(li, lj)
+                        b = max(li, lj)
+                        if gate:
+                            cr = u[a, 0] * u[b, 1] - u[a, 1] * u[b, 0]
+                            if abs(cr) < s_lo:
+                                continue
+                            if reach < np.inf:
+                                wx = p1[b, 0] - p1[a, 0]
+                                wy = p1[b, 1] - p1[a, 1]
+                                t = (wx * u[b, 1] - wy * u[b, 0]) / cr / length[a]
+                                sb = (wx * u[a, 1] - wy * u[a, 0]) / cr / length[b]
+                                if min(abs(t), abs(1.0 - t)) * length[a] > reach_hi:
+                                    continue
+                                if min(abs(sb), abs(1.0 - sb)) * length[b] > reach_hi:
+                                    continue
+                        out[cnt] = a * n + b
+                        cnt += 1
+        s = e
+    return out[:cnt]
+
+
+def _grid_pair_keys_py(pts, line, radius, n, u, p1, length, sin_min, reach):
+    """Reference for :func:`_grid_pair_keys_nb` (k-d tree pairs; the gate without margin), as
+    sorted unique keys."""
+    pr = cKDTree(pts).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
+    a, b = line[pr[:, 0]], line[pr[:, 1]]
+    ok = a != b
+    a, b = np.minimum(a[ok], b[ok]), np.maximum(a[ok], b[ok])
+    cr = _cross(u[a], u[b])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = p1[b] - p1[a]
+        t = _cross(w, u[b]) / cr / length[a]
+        s = _cross(w, u[a]) / cr / length[b]
+        near = np.maximum(np.minimum(np.abs(t), np.abs(1 - t)) * length[a],
+                          np.minimum(np.abs(s), np.abs(1 - s)) * length[b])
+    ok = (np.abs(cr) >= sin_min) & ((near <= reach) | (reach == np.inf))
+    return _unique_int(a[ok] * n + b[ok])
+
+
+def _endpoint_line_pairs(L: _Lines, radius: float, k: int, sin_min: float = -2.0,
+                         reach: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+    """Unique line pairs (a < b) having end points within ``radius`` of each other.
+
+    ``sin_min`` / ``reach``: on sparse end points, pairs that :func:`_corners` would leave out
+    at once (angle, both ends within ``reach`` of the intersection) may be left out here
+    already (a superset of its survivors is returned: the corners are the same)."""
     N = len(L)
     ends = np.concatenate([L.p1, L.p2])
     idx = np.flatnonzero(np.concatenate([L.valid, L.valid]))
@@ -643,21 +759,25 @@ def _endpoint_line_pairs(L: _Lines, radius: float, k: int) -> tuple[np.ndarray, 
     pts = ends[idx]
     # Cheap upper bound of the pair count (grid occupancy, Cauchy-Schwarz) decides between the
     # exact all-pairs query (fast when sparse) and a k-nearest query (bounded when cluttered).
-    # (An unbalanced tree builds in half the time and queries as fast on end points.)
-    tree = cKDTree(pts, leafsize=32, balanced_tree=False, compact_nodes=False)
+    radius = max(float(radius), 1e-9)
     cells = np.floor(pts / max(radius, 1.0)).astype(np.int64)  # >= radius: still an upper bound
     ck = np.sort(cells[:, 0] * (1 << 32) + cells[:, 1])
     occ = np.diff(np.flatnonzero(np.r_[True, ck[1:] != ck[:-1], True]))
     if 4.5 * float((occ.astype(np.float64) ** 2).sum()) <= 64.0 * len(pts) + 1e5:
-        pr = tree.query_pairs(radius, output_type="ndarray")
-        i, j = pr[:, 0], pr[:, 1]
-    else:
-        kk = min(k + 1, len(pts))
-        _, nb = tree.query(pts, k=list(range(1, kk + 1)), distance_upper_bound=radius)
-        i = np.repeat(np.arange(len(pts)), kk)
-        j = nb.ravel()
-        ok = j < len(pts)
-        i, j = i[ok], j[ok]
+        # All pairs within the radius from a uniform grid (a compiled kernel: ~5x faster than
+        # building a k-d tree and listing its pairs; the same pairs).
+        key = _grid_pair_keys_nb(np.ascontiguousarray(pts), (idx % N).astype(np.int64),
+                                 radius, N, L.u, L.p1, L.length, float(sin_min), float(reach))
+        key = _unique_int(key)
+        return key // N, key % N
+    # (An unbalanced tree builds in half the time and queries as fast on end points.)
+    tree = cKDTree(pts, leafsize=32, balanced_tree=False, compact_nodes=False)
+    kk = min(k + 1, len(pts))
+    _, nb = tree.query(pts, k=list(range(1, kk + 1)), distance_upper_bound=radius)
+    i = np.repeat(np.arange(len(pts)), kk)
+    j = nb.ravel()
+    ok = j < len(pts)
+    i, j = i[ok], j[ok]
     key = _unique_int(_line_pair_keys_nb(idx.astype(np.int64), i.astype(np.int64),
                                          j.astype(np.int64), N))
     return key // N, key % N
@@ -2662,7 +2782,9 @@ def organise(
     # Corner candidates. A corner's belief exceeds corner_belief_min only if each line's gap is
     # below reach = (1 - corner_belief_min) * corner_gap_px, so end points are within 2 reach.
     reach = (1.0 - params.corner_belief_min) * params.corner_gap_px
-    a, b = _endpoint_line_pairs(L, 2.0 * reach, params.corner_neighbours)
+    gate = reach if params.corner_t_belief <= params.corner_belief_min else np.inf
+    a, b = _endpoint_line_pairs(L, 2.0 * reach, params.corner_neighbours,
+                                math.sin(math.radians(params.corner_min_angle_deg)), gate)
     if params.corner_t_belief > params.corner_belief_min:
         ta, tb = _t_junction_pairs(L, reach)
         key = _unique_int(np.r_[a * len(L) + b, ta * len(L) + tb])

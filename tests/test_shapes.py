@@ -933,3 +933,27 @@ def test_vanishing_point_scores_kernel_matches_reference():
     cos_tol = math.cos(math.radians(2.0))
     np.testing.assert_allclose(_vp_scores_nb(v, mid, u, ln, cos_tol),
                                _vp_scores_py(v, mid, u, ln, cos_tol), rtol=1e-12)
+
+
+def test_end_point_grid_pairs_match_the_kd_tree():
+    from pipeline.shapes import _grid_pair_keys_nb, _grid_pair_keys_py, _prepare, _unique_int
+
+    rng = np.random.default_rng(25)
+    c = np.r_[rng.uniform(-50, 900, (1500, 2)), rng.normal(300, 8, (300, 2))]  # and a cluster
+    L = _prepare(SimpleNamespace(p1=c, p2=c + rng.normal(0, 25, c.shape)))
+    n = len(L)
+    pts = np.concatenate([L.p1, L.p2])
+    pts[:40] = np.round(pts[:40])  # exact distances at the radius occur
+    line = np.arange(len(pts)) % n
+    for radius, sin_min, reach in ((20.0, -2.0, np.inf), (7.0, -2.0, np.inf),
+                                   (32.0, math.sin(math.radians(20)), 16.0)):
+        args = (pts, line, radius, n, L.u, L.p1, L.length, sin_min, reach)
+        got = _unique_int(_grid_pair_keys_nb(*args))
+        ref = _grid_pair_keys_py(*args)
+        if reach == np.inf:
+            np.testing.assert_array_equal(got, ref)
+        else:  # the gate keeps a superset (its margin), within the ungated pairs
+            ung = _grid_pair_keys_py(pts, line, radius, n, L.u, L.p1, L.length, -2.0, np.inf)
+            assert np.isin(ref, got).all() and np.isin(got, ung).all()
+            assert len(got) <= len(ref) + 5 and len(got) < len(ung)
+        assert len(ref) > 100
