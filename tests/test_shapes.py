@@ -957,3 +957,34 @@ def test_end_point_grid_pairs_match_the_kd_tree():
             assert np.isin(ref, got).all() and np.isin(got, ung).all()
             assert len(got) <= len(ref) + 5 and len(got) < len(ung)
         assert len(ref) > 100
+
+
+def test_absorb_kernel_matches_reference():
+    from pipeline.shapes import (_absorb_pick_nb, _absorb_pick_py, _prepare, _SegmentGrid,
+                                 _USet)
+
+    rng = np.random.default_rng(26)
+    c = rng.uniform(0, 400, (1500, 2))
+    a = rng.choice([0.0, 0.5 * math.pi], 1500) + rng.normal(0, 0.05, 1500)
+    d = np.column_stack([np.cos(a), np.sin(a)]) * rng.uniform(10, 60, 1500)[:, None]
+    L = _prepare(SimpleNamespace(p1=c, p2=c + d))
+    P = 300
+    q1 = rng.uniform(0, 400, (P, 2))
+    b = rng.choice([0.0, 0.5 * math.pi], P) + rng.normal(0, 0.05, P)
+    q2 = q1 + np.column_stack([np.cos(b), np.sin(b)]) * rng.uniform(20, 80, P)[:, None]
+    lines = rng.integers(0, 1500, (P, 3))
+    base = rng.integers(0, 1500, P)
+    z = np.zeros(P, np.int64)
+    U = _USet(base, rng.choice([-1, 1], P).astype(np.int8), z, z.astype(np.int8), z, z,
+              z.astype(np.int8), z, z, z, np.round(rng.uniform(0.5, 1.0, P), 1).astype(np.float32))
+    qi, e = _SegmentGrid(L, 32.0).candidates(q1, q2)
+    prm = replace(P0, absorb_distance_px=8.0, absorb_max_angle_deg=15.0)
+    got = _absorb_pick_nb(qi, e, q1, q2, lines, L.p1, L.p2, L.u, L.n, L.mid, base,
+                          U.side_base.astype(np.float64), U.belief, prm.absorb_max_angle_deg,
+                          prm.absorb_min_overlap, prm.absorb_distance_px,
+                          prm.parallel_max_angle_deg, 0.3)
+    ref = _absorb_pick_py(L, qi, e, q1, q2, lines, U, replace(prm, complement_belief_min=0.3))
+    np.testing.assert_array_equal(got[0], ref[0])
+    np.testing.assert_array_equal(got[1], ref[1])
+    np.testing.assert_allclose(got[2], ref[2], rtol=0, atol=1e-12)
+    assert len(got[0]) > 20
