@@ -229,8 +229,14 @@ def exhaustive_check(em, model, guess, params, seed):
     runs = [timed(lambda: M.search_bnb(df, s, win, k, **kw)) for _ in range(3)]
     (cands, evals, exact), t_bnb, c_bnb = min(runs, key=lambda r: r[1])
     same = bool(exact and cands[0, 0] == offs[best, 0] and cands[0, 1] == offs[best, 1])
+    # The optimum alone (what scoring every offset with scipy gives), without the proof of the
+    # runner-up basin that the confidence needs.
+    kw1 = dict(kw, max_candidates=1)
+    runs1 = [timed(lambda: M.search_bnb(df, s, win, k, **kw1)) for _ in range(3)]
+    (c1, _, ex1), t_opt, _ = min(runs1, key=lambda r: r[1])
+    same = same and bool(ex1 and c1[0, 0] == offs[best, 0] and c1[0, 1] == offs[best, 1])
     per, ns, ni = competitor(s[:, :2], em.mask, (guess.u0, guess.v0), seed=seed)
-    return dict(same=same, n_off=len(offs), t_exh=t_exh, t_bnb=t_bnb, c_bnb=c_bnb, t_df=t_df,
+    return dict(same=same, n_off=len(offs), t_exh=t_exh, t_bnb=t_bnb, c_bnb=c_bnb, t_df=t_df, t_opt=t_opt,
                 t_scipy_offset=per * 1e3, t_scipy_all=per * len(offs) * 1e3, n_samples=ns,
                 n_img=ni, evals=evals)
 
@@ -286,14 +292,15 @@ def summary(rows, ng_rows, comp, params):
               "note: it is the plain max, not the partial distance) ==")
         print(f"{'scene':>6} {'tris':>5} {'offsets':>8} {'samples':>8} {'img px':>7} {'scipy/off ms':>12} "
               f"{'scipy all s':>11} {'exh ms':>8} {'DT ms':>6} {'B&B ms':>7} {'B&B cpu':>7} "
-              f"{'evals':>6} {'x scipy':>9} {'x incl DT':>9} {'x exh':>6} {'same opt':>8}")
+              f"{'evals':>6} {'x scipy':>9} {'x incl DT':>9} {'x exh':>6} {'same opt':>8} {'opt ms':>7} {'x opt':>7}")
         for c in comp:
             print(f"{c['seed']:6d} {c['tris']:5d} {c['n_off']:8d} {c['n_samples']:8d} {c['n_img']:7d} {c['t_scipy_offset']:12.2f} "
                   f"{c['t_scipy_all'] / 1e3:11.1f} {c['t_exh']:8.1f} {c['t_df']:6.1f} "
                   f"{c['t_bnb']:7.1f} {c['c_bnb']:7.1f} {c['evals']:6d} "
                   f"{c['t_scipy_all'] / c['t_bnb']:9.0f} "
                   f"{c['t_scipy_all'] / (c['t_bnb'] + c['t_df']):9.0f} "
-                  f"{c['t_exh'] / c['t_bnb']:6.1f} {str(c['same']):>8}")
+                  f"{c['t_exh'] / c['t_bnb']:6.1f} {str(c['same']):>8} {c['t_opt']:7.1f} "
+                  f"{c['t_scipy_all'] / c['t_opt']:7.0f}")
         ratio = np.array([c["t_scipy_all"] / c["t_bnb"] for c in comp])
         ratio_df = np.array([c["t_scipy_all"] / (c["t_bnb"] + c["t_df"]) for c in comp])
         ratio_cpu = np.array([c["t_scipy_all"] / c["c_bnb"] for c in comp])
@@ -306,6 +313,9 @@ def summary(rows, ng_rows, comp, params):
         print(f"  against the B&B's CPU time instead: median {np.median(ratio_cpu):.0f}x, min "
               f"{ratio_cpu.min():.0f}x; scenes below 10,000x (wall): {len(low)} of {len(comp)}"
               + (": " + ", ".join(low) if low else ""))
+        ropt = np.array([c["t_scipy_all"] / c["t_opt"] for c in comp])
+        print(f"  the optimum alone (no runner-up proof for the confidence; what scoring every "
+              f"offset gives): median {np.median(ropt):.0f}x, min {ropt.min():.0f}x")
     print(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

@@ -205,8 +205,10 @@ class MatchParams:
         2_000_000, "work bound of the branch and bound (cell evaluations); when reached the best "
         "offset found so far is returned with exact = false", ge=1)
     match_max_work: float = param(
-        4e9, "second work bound: cell evaluations times model-edge samples (an upper bound on the "
-        "distance lookups, ~1-2 ns each); when reached the search stops with exact = false",
+        1.2e10, "second work bound: cell evaluations times model-edge samples (an upper bound on the "
+        "distance lookups; early exits make the real cost ~0.1-0.2 ns per unit, so this is a "
+        "few seconds at most); when reached the search stops with exact = false (1.2e10 keeps "
+        "the no-guess search of dense 1024^2 scenes exact)",
         ge=1e6)
     match_zbuffer_max_pixels: int = param(
         16_000_000, "largest hidden-line z-buffer; a larger projection frame is rendered at a "
