@@ -1485,7 +1485,8 @@ def _segment_hits_nb(gx, gy, A, B, counts, trim, band, tau, cos_min):  # pragma:
             py = A[i, 1] + t * uy
             if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
                 inside[k] = True
-                for o in range(-band, band + 1):
+                for oi in range(2 * band + 1):  # 0, +1, -1, ...: nearest first, same result
+                    o = (oi + 1) // 2 if oi % 2 == 1 else -((oi + 1) // 2)
                     qx = int(math.floor(px + o * nx + 0.5))
                     qy = int(math.floor(py + o * ny + 0.5))
                     if qx < 0 or qy < 0 or qx >= w or qy >= h:
@@ -1541,7 +1542,8 @@ def _segment_support_nb(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
             if not (px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5):
                 continue
             hit = False
-            for o in range(-band, band + 1):
+            for oi in range(2 * band + 1):  # 0, +1, -1, ...: nearest first, same result
+                o = (oi + 1) // 2 if oi % 2 == 1 else -((oi + 1) // 2)
                 qx = int(math.floor(px + o * nx + 0.5))
                 qy = int(math.floor(py + o * ny + 0.5))
                 if qx < 0 or qy < 0 or qx >= w or qy >= h:
@@ -1578,7 +1580,8 @@ def _segment_support_py(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
 @numba.njit(cache=True, nogil=True)
 def _hit_at(gx, gy, px, py, nx, ny, band, tau, c2):  # pragma: no cover - compiled
     h, w = gx.shape
-    for o in range(-band, band + 1):
+    for oi in range(2 * band + 1):  # 0, +1, -1, ...: nearest first, same result
+        o = (oi + 1) // 2 if oi % 2 == 1 else -((oi + 1) // 2)
         qx = int(math.floor(px + o * nx + 0.5))
         qy = int(math.floor(py + o * ny + 0.5))
         if qx < 0 or qy < 0 or qx >= w or qy >= h:
@@ -2054,7 +2057,8 @@ def _ray_runs_nb(gx, gy, S, R, lmax, band, tau, cos_min, start, start_min, max_g
             py = S[i, 1] + (k + 0.5) * ry
             hit = False
             if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
-                for o in range(-band, band + 1):
+                for oi in range(2 * band + 1):  # 0, +1, -1, ...: nearest first, same result
+                    o = (oi + 1) // 2 if oi % 2 == 1 else -((oi + 1) // 2)
                     qx = int(math.floor(px + o * nx + 0.5))
                     qy = int(math.floor(py + o * ny + 0.5))
                     if qx < 0 or qy < 0 or qx >= w or qy >= h:
@@ -2073,11 +2077,14 @@ def _ray_runs_nb(gx, gy, S, R, lmax, band, tau, cos_min, start, start_min, max_g
             if k0 >= 0 and not ok_start:
                 if hit:
                     win += 1
+                need = start_min * min(start, lmax[i] - k0)
                 if k == k0 + start - 1 or k == lmax[i] - 1:
-                    if win >= start_min * min(start, lmax[i] - k0):
+                    if win >= need:
                         ok_start = True
                     else:
                         break
+                elif win + min(k0 + start - 1, lmax[i] - 1) - k < need:
+                    break  # the start window can no longer pass: the same -1, sooner
             if hit:
                 last = k
                 gap = 0
@@ -2249,10 +2256,18 @@ def _hang_facades(ids, e1, e2, lmax, vp, ev: _Evidence, prm: "ShapeParams"):
     R = vp - E
     dR = np.hypot(R[:, 0], R[:, 1])
     R = R / np.maximum(dR, 1e-12)[:, None]
-    end, nhit = _ray_runs_nb(ev.gx, ev.gy, np.ascontiguousarray(E), np.ascontiguousarray(R),
-                             np.repeat(np.concatenate([lmax, lmax]), ns), int(ev.band),
-                             float(ev.tau), float(ev.cos_min), int(prm.facade_start_px), 0.6,
-                             int(prm.facade_gap_px))
+    # Rays in the order of their start's 64 px cell (row-major): neighbouring rays share cached
+    # rows of the gradient images (~10 % less time; each ray's result is its own).
+    c = np.floor(E / 64.0).astype(np.int64)
+    o = np.argsort(c[:, 1] * (1 << 20) + c[:, 0], kind="stable")
+    lm = np.repeat(np.concatenate([lmax, lmax]), ns)
+    end_o, nhit_o = _ray_runs_nb(ev.gx, ev.gy, np.ascontiguousarray(E[o]),
+                                 np.ascontiguousarray(R[o]), lm[o], int(ev.band),
+                                 float(ev.tau), float(ev.cos_min), int(prm.facade_start_px),
+                                 0.6, int(prm.facade_gap_px))
+    end = np.empty_like(end_o)
+    nhit = np.empty_like(nhit_o)
+    end[o], nhit[o] = end_o, nhit_o
     best = np.argmax(end.reshape(-1, ns), axis=1)  # first maximum: the smallest shift
     pick = np.arange(len(best)) * ns + best
     end, nhit, E = end[pick], nhit[pick], E[pick]
@@ -2356,12 +2371,14 @@ def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
     tree = cKDTree(np.concatenate([DA, DB]))
     nd = len(dk)
     ends = np.concatenate([T1, T2])
-    hits = tree.query_ball_point(ends, R)
-    cnt = np.array([len(h) for h in hits], np.int64)
-    if cnt.sum() == 0:
+    # (top end, donor end) pairs within R, by top end then donor end (what a ball query per
+    # top end lists), from one tree-tree query: no Python lists per point.
+    sd = tree.sparse_distance_matrix(cKDTree(ends), R, output_type="ndarray")
+    if len(sd) == 0:
         return empty
-    q = np.repeat(np.arange(len(ends)), cnt)
-    m = np.concatenate([np.asarray(h, np.int64) for h in hits if len(h)])
+    o = np.lexsort((sd["i"], sd["j"]))
+    q = sd["j"][o].astype(np.int64)
+    m = sd["i"][o].astype(np.int64)
     t = q % len(tid)
     j = q // len(tid)           # which end of the top is at the corner (0: T1)
     f = m % nd
