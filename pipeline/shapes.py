@@ -1633,6 +1633,24 @@ def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coars
                 if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
                     if _hit_at(gx, gy, px, py, -uy, ux, band, tau, c2):
                         nh += 1
+            # Is any sample inside the image? (a coarse hit is one; else look, stopping at the
+            # first: the count itself is needed only for a full evaluation.)
+            anyin = nh > 0
+            if not anyin:
+                for j in range(m):
+                    t = trim + (j + 0.5) * span / m
+                    px = ax + t * ux
+                    py = ay + t * uy
+                    if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+                        anyin = True
+                        break
+            if not anyin:
+                if was_in:
+                    break
+                continue
+            was_in = True
+            if nh <= floor * k:
+                continue
             # full support (inside the image only), early exit once it cannot pass
             ni = 0
             for j in range(m):
@@ -1641,13 +1659,6 @@ def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coars
                 py = ay + t * uy
                 if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
                     ni += 1
-            if ni == 0:
-                if was_in:
-                    break
-                continue
-            was_in = True
-            if nh <= floor * k:
-                continue
             miss = 0
             nh = 0
             for j in range(m):
