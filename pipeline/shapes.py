@@ -1864,14 +1864,9 @@ class _Evidence:
         B = np.asarray(B, np.float64).reshape(-1, 2)
         if len(A) == 0:
             return np.zeros(0)
-        ln = np.hypot(*(B - A).T)
-        counts = np.maximum(np.ceil(ln - 2.0 * trim), 1).astype(np.int64)
-        hit, inside = self.hits(A, B, counts, trim)
-        owner = np.repeat(np.arange(len(A)), counts)
-        nh = np.bincount(owner, weights=hit, minlength=len(A))
-        ni = np.bincount(owner, weights=inside, minlength=len(A))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(ni > 0, nh / ni, np.nan)
+        # The bounded kernel with a floor it never reaches: exact fractions, no per-sample
+        # arrays (the same values as counting :meth:`hits`).
+        return self.support_above(A, B, -1.0, trim)
 
     def support_above(self, A, B, floor: float, trim: float = 2.0) -> np.ndarray:
         """:meth:`support`, exact where it exceeds ``floor``; elsewhere some value <= floor
@@ -1989,7 +1984,11 @@ def vertical_vanishing_point(
         Length fraction of the non-grid lines passing through ``vp``.
     """
     prm = ShapeParams() if params is None else params
-    L = _prepare(lines)
+    return _vanishing_point(_prepare(lines), image_shape, prm)
+
+
+def _vanishing_point(L: _Lines, image_shape, prm: ShapeParams):
+    """:func:`vertical_vanishing_point` on prepared lines (organise has them already)."""
     h, w = (int(v) for v in tuple(image_shape)[:2])
     keep = L.valid & (L.length >= prm.vp_min_line_px)
     if keep.sum() < 8:
@@ -2921,7 +2920,7 @@ def organise(
 
     # Evidence stage: facades hanging from lines when the vertical vanishing point is known.
     if ev is not None and vp is None and params.vp_estimate:
-        vp, _ = vertical_vanishing_point(lines, image_shape, params)
+        vp, _ = _vanishing_point(L, image_shape, params)
     rc = None
     if ev is not None and vp is not None:
         rc = _roof_corner_lines(L, C, vp, params)
