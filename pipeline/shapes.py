@@ -861,10 +861,38 @@ class _SegmentGrid:
         keys, line = keys[order], line[order]
         keep = np.r_[True, (keys[1:] != keys[:-1]) | (line[1:] != line[:-1])]
         self.keys, self.line, self.n = keys[keep], line[keep], len(L)
+        self._table = None  # dense cell table, built on the first query (see _ranges)
 
     @staticmethod
     def _keys(c: np.ndarray) -> np.ndarray:
         return c[..., 0] * (1 << 32) + (c[..., 1] + (1 << 31))
+
+    def _ranges(self, c: np.ndarray, off: np.ndarray, keys: np.ndarray):
+        """[lo, hi) of each of the 3 x 3 cells around the query cells ``c`` in the sorted keys:
+        from a dense table of cell starts when the occupied cells span a small rectangle (the
+        cells are sorted x-major like the keys, so the ranges are the binary search's), else by
+        binary search."""
+        if self._table is None and len(self.keys):
+            cx = self.keys >> 32
+            cy = (self.keys & 0xFFFFFFFF) - (1 << 31)
+            x0, y0 = int(cx.min()) - 1, int(cy.min()) - 1
+            nx, ny = int(cx.max()) - x0 + 2, int(cy.max()) - y0 + 2
+            if nx * ny <= max(4 * len(self.keys), 1 << 16):
+                flat = (cx - x0) * ny + (cy - y0)
+                start = np.searchsorted(flat, np.arange(nx * ny + 1))
+                self._table = (x0, y0, nx, ny, start)
+            else:
+                self._table = False
+        if self._table:
+            x0, y0, nx, ny, start = self._table
+            cc = (c[:, None, :] + off[None, :, :]).reshape(-1, 2)
+            gx, gy = cc[:, 0] - x0, cc[:, 1] - y0
+            inside = (gx >= 0) & (gx < nx) & (gy >= 0) & (gy < ny)
+            f = np.where(inside, gx * ny + gy, 0)
+            lo = np.where(inside, start[f], 0)
+            hi = np.where(inside, start[f + 1], 0)
+            return lo, hi
+        return np.searchsorted(self.keys, keys, "left"), np.searchsorted(self.keys, keys, "right")
 
     def candidates(self, q1: np.ndarray, q2: np.ndarray,
                    max_pairs: int | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -881,8 +909,7 @@ class _SegmentGrid:
         off = np.array([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)], np.int64)
         keys = self._keys(c[:, None, :] + off[None, :, :]).ravel()
         q = np.repeat(owner, len(off))
-        lo = np.searchsorted(self.keys, keys, "left")
-        hi = np.searchsorted(self.keys, keys, "right")
+        lo, hi = self._ranges(c, off, keys)
         if max_pairs is not None:
             per_q = np.bincount(q, weights=hi - lo, minlength=len(q1))
             served = np.cumsum(per_q) <= max_pairs
