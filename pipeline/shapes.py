@@ -1119,7 +1119,101 @@ def _arms(t: np.ndarray, length: np.ndarray, prm: ShapeParams):
     return valid, end, far, bel, sg, stem
 
 
+@numba.njit(cache=True, nogil=True)
+def _corners_nb(a, b, p1, p2, u, nrm, length, sin_min, reach, gcap, min_side, bel_min):
+    # pragma: no cover - compiled; checked against _corners_py
+    # _corners_py without T-junction arms (both lines end near the vertex), one pass over the
+    # candidate pairs with the same arithmetic. Returns the kept pairs' index and fields.
+    m = len(a)
+    keep = np.empty(m, np.int64)
+    P = np.empty((m, 2))
+    bel = np.empty(m, np.float32)
+    sa = np.empty(m, np.int8)
+    sb = np.empty(m, np.int8)
+    ea = np.empty(m, np.int8)
+    eb = np.empty(m, np.int8)
+    ga = np.empty(m)
+    gb = np.empty(m)
+    k = 0
+    for i in range(m):
+        x = a[i]
+        y = b[i]
+        cr = u[x, 0] * u[y, 1] - u[x, 1] * u[y, 0]
+        if not abs(cr) >= sin_min:
+            continue
+        wx = p1[y, 0] - p1[x, 0]
+        wy = p1[y, 1] - p1[x, 1]
+        la = length[x]
+        lb = length[y]
+        t = (wx * u[y, 1] - wy * u[y, 0]) / cr / la
+        s = (wx * u[x, 1] - wy * u[x, 0]) / cr / lb
+        if not (min(abs(t), abs(1.0 - t)) * la <= reach
+                and min(abs(s), abs(1.0 - s)) * lb <= reach):
+            continue
+        # arms (_arms): both lines must end within gcap of the vertex (stems)
+        d0a = abs(t) * la
+        d1a = abs(1.0 - t) * la
+        d0b = abs(s) * lb
+        d1b = abs(1.0 - s) * lb
+        na = min(d0a, d1a)
+        nb = min(d0b, d1b)
+        if not (na <= gcap and nb <= gcap):
+            continue
+        fa = max(d0a, d1a)
+        fb = max(d0b, d1b)
+        ba = 1.0 - na / min(fa, gcap)
+        bb = 1.0 - nb / min(fb, gcap)
+        v = min(ba, bb)
+        if not (fa > min_side and fb > min_side):
+            v = 0.0
+        if v != v:
+            v = 0.0
+        v = min(max(v, 0.0), 1.0)
+        if not v > bel_min:
+            continue
+        px = p1[x, 0] + (t * la) * u[x, 0]
+        py = p1[x, 1] + (t * la) * u[x, 1]
+        end_a = 1 if d1a < d0a else 0
+        end_b = 1 if d1b < d0b else 0
+        # far ends: the arm reaches from the vertex towards p2 (end 0) or p1 (end 1)
+        fax = p2[x, 0] if end_a == 0 else p1[x, 0]
+        fay = p2[x, 1] if end_a == 0 else p1[x, 1]
+        fbx = p2[y, 0] if end_b == 0 else p1[y, 0]
+        fby = p2[y, 1] if end_b == 0 else p1[y, 1]
+        side_a = np.sign(nrm[x, 0] * (fbx - px) + nrm[x, 1] * (fby - py))
+        side_b = np.sign(nrm[y, 0] * (fax - px) + nrm[y, 1] * (fay - py))
+        if side_a == 0 or side_b == 0:
+            continue
+        keep[k] = i
+        P[k, 0] = px
+        P[k, 1] = py
+        bel[k] = v
+        sa[k] = int(side_a)
+        sb[k] = int(side_b)
+        ea[k] = end_a
+        eb[k] = end_b
+        ga[k] = (-t if end_a == 0 else t - 1.0) * la
+        gb[k] = (-s if end_b == 0 else s - 1.0) * lb
+        k += 1
+    return (keep[:k], P[:k], bel[:k], sa[:k], sb[:k], ea[:k], eb[:k], ga[:k], gb[:k])
+
+
 def _corners(L: _Lines, a: np.ndarray, b: np.ndarray, prm: ShapeParams) -> _CornerSet:
+    """The paper's corner beliefs for candidate line pairs, angle-gated and thresholded (a
+    compiled pass without T-junction arms, the default; :func:`_corners_py` with them)."""
+    if prm.corner_t_belief > prm.corner_belief_min:
+        return _corners_py(L, a, b, prm)
+    a = np.asarray(a, np.int64)
+    b = np.asarray(b, np.int64)
+    k, P, bel, sa, sb, ea, eb, ga, gb = _corners_nb(
+        a, b, L.p1, L.p2, L.u, L.n, L.length,
+        math.sin(math.radians(prm.corner_min_angle_deg)),
+        (1.0 - prm.corner_belief_min) * prm.corner_gap_px, float(prm.corner_gap_px),
+        float(prm.corner_min_side_px), float(prm.corner_belief_min))
+    return _CornerSet(a[k], b[k], P, bel, sa, sb, ea, eb, ga, gb)
+
+
+def _corners_py(L: _Lines, a: np.ndarray, b: np.ndarray, prm: ShapeParams) -> _CornerSet:
     """The paper's corner beliefs for candidate line pairs, angle-gated and thresholded."""
     sin_min = math.sin(math.radians(prm.corner_min_angle_deg))
     cr = _cross(L.u[a], L.u[b])  # sin of the angle between the lines

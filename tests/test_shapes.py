@@ -988,3 +988,19 @@ def test_absorb_kernel_matches_reference():
     np.testing.assert_array_equal(got[1], ref[1])
     np.testing.assert_allclose(got[2], ref[2], rtol=0, atol=1e-12)
     assert len(got[0]) > 20
+
+
+def test_corner_kernel_matches_reference():
+    from pipeline.shapes import _corners, _corners_py, _endpoint_line_pairs, _prepare
+
+    rng = np.random.default_rng(27)
+    c = rng.uniform(0, 600, (2500, 2))
+    a = rng.uniform(0, math.pi, 2500)
+    d = np.column_stack([np.cos(a), np.sin(a)]) * rng.uniform(5, 80, 2500)[:, None]
+    L = _prepare(SimpleNamespace(p1=np.round(c), p2=np.round(c + d)))  # exact ties occur
+    i, j = _endpoint_line_pairs(L, 32.0, 16)
+    for prm in (P0, replace(P0, corner_min_side_px=5.0, corner_belief_min=0.2)):
+        got, ref = _corners(L, i, j, prm), _corners_py(L, i, j, prm)
+        assert len(got.belief) > 200
+        for f in got.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(got, f), getattr(ref, f), err_msg=f)
