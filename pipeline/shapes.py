@@ -633,7 +633,7 @@ def _line_pair_keys_nb(idx, i, j, n):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach):
+def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach, max_occ2=np.inf):
     # pragma: no cover - compiled; see _grid_pair_keys_py
     # Keys a * n + b (a < b) of the lines of all point pairs within `radius` (distance <=
     # radius), pairs on one line left out, unsorted and with repeats. Uniform grid of cell
@@ -653,6 +653,17 @@ def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach):
     key = (cx - x0) * ny + (cy - y0)
     order = np.argsort(key, kind="mergesort")
     sk = key[order]
+    # Too dense (sum of squared cell counts above max_occ2): no keys, the caller falls back.
+    occ2 = 0.0
+    s = 0
+    while s < m:
+        e = s
+        while e < m and sk[e] == sk[s]:
+            e += 1
+        occ2 += float(e - s) * float(e - s)
+        s = e
+    if occ2 > max_occ2:
+        return np.empty(0, np.int64), False
     sp = np.empty((m, 2))
     sl = np.empty(m, np.int64)
     for k in range(m):  # gathered in cell order: the pair loops read memory in sequence
@@ -722,7 +733,7 @@ def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach):
                         out[cnt] = a * n + b
                         cnt += 1
         s = e
-    return out[:cnt]
+    return out[:cnt], True
 
 
 def _grid_pair_keys_py(pts, line, radius, n, u, p1, length, sin_min, reach):
@@ -759,15 +770,19 @@ def _endpoint_line_pairs(L: _Lines, radius: float, k: int, sin_min: float = -2.0
     pts = ends[idx]
     # Cheap upper bound of the pair count (grid occupancy, Cauchy-Schwarz) decides between the
     # exact all-pairs query (fast when sparse) and a k-nearest query (bounded when cluttered).
-    radius = max(float(radius), 1e-9)
-    cells = np.floor(pts / max(radius, 1.0)).astype(np.int64)  # >= radius: still an upper bound
-    ck = np.sort(cells[:, 0] * (1 << 32) + cells[:, 1])
-    occ = np.diff(np.flatnonzero(np.r_[True, ck[1:] != ck[:-1], True]))
-    if 4.5 * float((occ.astype(np.float64) ** 2).sum()) <= 64.0 * len(pts) + 1e5:
-        # All pairs within the radius from a uniform grid (a compiled kernel: ~5x faster than
-        # building a k-d tree and listing its pairs; the same pairs).
-        key = _grid_pair_keys_nb(np.ascontiguousarray(pts), (idx % N).astype(np.int64),
-                                 radius, N, L.u, L.p1, L.length, float(sin_min), float(reach))
+    # All pairs within the radius come from a uniform grid of cell max(radius, 1) (a compiled
+    # kernel, ~3x faster than listing a k-d tree's pairs; the same pairs), which also checks
+    # the bound on its cells.
+    radius = float(radius)
+    if radius < 1.0:  # (sub-pixel radii: the k-d tree's pairs; never in the pipeline)
+        pr = cKDTree(pts).query_pairs(radius, output_type="ndarray").reshape(-1, 2)
+        key = _unique_int(_line_pair_keys_nb(idx.astype(np.int64), pr[:, 0].astype(np.int64),
+                                             pr[:, 1].astype(np.int64), N))
+        return key // N, key % N
+    key, sparse = _grid_pair_keys_nb(np.ascontiguousarray(pts), (idx % N).astype(np.int64),
+                                     radius, N, L.u, L.p1, L.length, float(sin_min),
+                                     float(reach), (64.0 * len(pts) + 1e5) / 4.5)
+    if sparse:
         key = _unique_int(key)
         return key // N, key % N
     # (An unbalanced tree builds in half the time and queries as fast on end points.)

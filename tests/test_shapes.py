@@ -948,7 +948,9 @@ def test_end_point_grid_pairs_match_the_kd_tree():
     for radius, sin_min, reach in ((20.0, -2.0, np.inf), (7.0, -2.0, np.inf),
                                    (32.0, math.sin(math.radians(20)), 16.0)):
         args = (pts, line, radius, n, L.u, L.p1, L.length, sin_min, reach)
-        got = _unique_int(_grid_pair_keys_nb(*args))
+        keys, sparse = _grid_pair_keys_nb(*args)
+        assert sparse
+        got = _unique_int(keys)
         ref = _grid_pair_keys_py(*args)
         if reach == np.inf:
             np.testing.assert_array_equal(got, ref)
@@ -957,6 +959,8 @@ def test_end_point_grid_pairs_match_the_kd_tree():
             assert np.isin(ref, got).all() and np.isin(got, ung).all()
             assert len(got) <= len(ref) + 5 and len(got) < len(ung)
         assert len(ref) > 100
+    # Too dense for the bound: no keys, the caller takes the k-nearest query instead.
+    assert not _grid_pair_keys_nb(pts, line, 20.0, n, L.u, L.p1, L.length, -2.0, np.inf, 100.0)[1]
 
 
 def test_absorb_kernel_matches_reference():
