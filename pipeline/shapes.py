@@ -239,7 +239,7 @@ class ShapeParams:
         0.3, "a closed parallelogram is accepted if its belief is greater than this",
         ge=0.0, lt=1.0)
     complement_belief_min: float = param(
-        0.6, "a U-shape with no closed parallelogram is complemented if its belief (and its "
+        0.75, "a U-shape with no closed parallelogram is complemented if its belief (and its "
              "arms' length agreement) is greater than this; 1 disables complementation",
         ge=0.0, le=1.0)
     complement_agreement_weight: float = param(
