@@ -865,9 +865,9 @@ class _SegmentGrid:
     ``cell / 2`` puts a sample of each within ``cell / 4`` of the closest points).
     """
 
-    def __init__(self, L: _Lines, cell: float):
+    def __init__(self, L: _Lines, cell: float, ids: np.ndarray | None = None):
         self.cell = float(cell)
-        ids = np.flatnonzero(L.valid)
+        ids = np.flatnonzero(L.valid) if ids is None else ids[L.valid[ids]]
         owner, pts = _sample_segments(L.p1[ids], L.p2[ids], self.cell / 2)
         keys = self._keys(np.floor(pts / self.cell).astype(np.int64))
         line = ids[owner]
@@ -1558,6 +1558,40 @@ def _absorb_pick_py(L: _Lines, qi, e, q1, q2, lines, U: _USet, prm: ShapeParams)
     return qi[first], e[first], new_bel[first]
 
 
+def _lines_near_boxes(L: _Lines, lo: np.ndarray, hi: np.ndarray, margin: float,
+                      cell: float = 16.0) -> np.ndarray | None:
+    """Ids of the lines whose bounding box meets a cell (of ``cell`` px) that one of the boxes
+    [lo, hi] grown by ``margin`` meets: a superset of the lines passing within ``margin`` of
+    anything inside the boxes (a summed-area table of the marked cells; None, i.e. all lines,
+    when the boxes span too many cells)."""
+    if len(lo) == 0:
+        return np.zeros(0, np.int64)
+    blo = np.floor((lo - margin) / cell).astype(np.int64)
+    bhi = np.floor((hi + margin) / cell).astype(np.int64)
+    c0 = blo.min(axis=0)
+    nx, ny = (bhi.max(axis=0) - c0 + 1).tolist()
+    if nx * ny > (1 << 22):
+        return None
+    # Mark the boxes' cell rectangles by 2-D differences, then count marks by prefix sums.
+    d = np.zeros((nx + 1, ny + 1), np.int32)
+    a, b = blo - c0, bhi - c0 + 1
+    np.add.at(d, (a[:, 0], a[:, 1]), 1)
+    np.add.at(d, (b[:, 0], a[:, 1]), -1)
+    np.add.at(d, (a[:, 0], b[:, 1]), -1)
+    np.add.at(d, (b[:, 0], b[:, 1]), 1)
+    marked = (d.cumsum(0).cumsum(1)[:nx, :ny] > 0).astype(np.int64)
+    sat = np.zeros((nx + 1, ny + 1), np.int64)
+    sat[1:, 1:] = marked.cumsum(0).cumsum(1)
+    llo = np.floor(np.minimum(L.p1, L.p2) / cell).astype(np.int64) - c0
+    lhi = np.floor(np.maximum(L.p1, L.p2) / cell).astype(np.int64) - c0
+    x0 = np.clip(llo[:, 0], 0, nx)
+    y0 = np.clip(llo[:, 1], 0, ny)
+    x1 = np.clip(lhi[:, 0] + 1, 0, nx)
+    y1 = np.clip(lhi[:, 1] + 1, 0, ny)
+    cnt = sat[x1, y1] - sat[x0, y1] - sat[x1, y0] + sat[x0, y0]
+    return np.flatnonzero((cnt > 0) & (x1 > x0) & (y1 > y0))
+
+
 def _absorb(L: _Lines, V: np.ndarray, bel: np.ndarray, lines: np.ndarray, U: _USet,
             prm: ShapeParams):
     """Neighbour-absorb rule: replace a synthetic side (V[:,3] -> V[:,0]) by a nearby real line."""
@@ -1565,8 +1599,10 @@ def _absorb(L: _Lines, V: np.ndarray, bel: np.ndarray, lines: np.ndarray, U: _US
     absorber = np.full(P, -1, np.int64)
     if P == 0:
         return V, bel, absorber
-    grid = _SegmentGrid(L, max(32.0, 2.0 * prm.absorb_distance_px))
     q1, q2 = V[:, 0], V[:, 3]  # the synthetic side, from arm a's end to arm c's end
+    grid = _SegmentGrid(L, max(32.0, 2.0 * prm.absorb_distance_px),
+                        _lines_near_boxes(L, np.minimum(q1, q2), np.maximum(q1, q2),
+                                          prm.absorb_distance_px + 1.0))
     qi, e = grid.candidates(q1, q2, max_pairs=_MAX_GRID_PAIRS)
     # The tests of every candidate in one compiled pass (the numpy version, _absorb_pick_py,
     # spent ~50 ms on the 160,000 candidates of a dense 4096^2 tile).

@@ -1008,3 +1008,21 @@ def test_corner_kernel_matches_reference():
         assert len(got.belief) > 200
         for f in got.__dataclass_fields__:
             np.testing.assert_array_equal(getattr(got, f), getattr(ref, f), err_msg=f)
+
+
+def test_lines_near_boxes_keeps_every_line_that_comes_near():
+    from pipeline.shapes import _lines_near_boxes, _prepare
+
+    rng = np.random.default_rng(28)
+    c = rng.uniform(0, 1000, (4000, 2))
+    L = _prepare(SimpleNamespace(p1=c, p2=c + rng.normal(0, 30, c.shape)))
+    lo = rng.uniform(0, 1000, (40, 2))
+    hi = lo + rng.uniform(0, 60, (40, 2))
+    got = _lines_near_boxes(L, lo, hi, 7.0)
+    # Reference: sample every line densely, keep it if a sample lies in a grown box.
+    t = np.linspace(0, 1, 200)
+    pts = L.p1[:, None, :] + t[None, :, None] * L.d[:, None, :]
+    near = ((pts[:, :, None, :] >= lo - 7.0) & (pts[:, :, None, :] <= hi + 7.0)).all(-1)
+    ref = np.flatnonzero(near.any(axis=(1, 2)))
+    assert np.isin(ref, got).all()
+    assert len(ref) > 50 and len(got) < 0.6 * len(L)
