@@ -2612,8 +2612,12 @@ def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
     o = np.lexsort((np.arange(len(own)), -s_bot, own))  # best bottom per hypothesis
     o = o[np.r_[True, own[o][1:] != own[o][:-1]]]
     own, bC, bF, s_bot = own[o], bC[o], bF[o], s_bot[o]
-    s_far = np.nan_to_num(ev.support(Ef[own], bF), nan=0.0)
-    s_cor = np.nan_to_num(ev.support(C[own], bC), nan=0.0)
+    # Only beliefs above evidence_belief_min are kept (the others are never accepted): both
+    # supports are exact above it and some value <= it otherwise, which leaves every belief
+    # above it exact and every other one at most it.
+    floor = prm.evidence_belief_min
+    s_far = np.nan_to_num(ev.support_above(Ef[own], bF, floor), nan=0.0)
+    s_cor = np.nan_to_num(ev.support_above(C[own], bC, floor), nan=0.0)
     # The shared vertical edge must be there (it is the neighbour's, seen from this side too);
     # of the two sides only this wall has, one suffices (the far vertical edge is often
     # against a same-coloured neighbour, the bottom behind a car or a hedge).
@@ -2666,10 +2670,22 @@ def _extended_facades(V: np.ndarray, lines4: np.ndarray, source: np.ndarray,
         return empty
     bA = vp + k[:, None] * (A2 - vp)
     bB = vp + k[:, None] * (B2 - vp)
-    s_bot = np.nan_to_num(ev.support(bB, bA), nan=0.0)
-    s_vA = np.nan_to_num(ev.support(A2, bA), nan=0.0)
-    s_vB = np.nan_to_num(ev.support(B2, bB), nan=0.0)
     w = prm.facade_vertical_weight
+    if w == 1.0:
+        # min(bottom, better vertical) is kept only above evidence_belief_min: supports exact
+        # above it (some value <= it otherwise) leave the kept beliefs exact; the verticals
+        # only where the bottom passes.
+        floor = prm.evidence_belief_min
+        s_bot = np.nan_to_num(ev.support_above(bB, bA, floor), nan=0.0)
+        s_vA = np.zeros(len(k))
+        s_vB = np.zeros(len(k))
+        p = s_bot > floor
+        s_vA[p] = np.nan_to_num(ev.support_above(A2[p], bA[p], floor), nan=0.0)
+        s_vB[p] = np.nan_to_num(ev.support_above(B2[p], bB[p], floor), nan=0.0)
+    else:
+        s_bot = np.nan_to_num(ev.support(bB, bA), nan=0.0)
+        s_vA = np.nan_to_num(ev.support(A2, bA), nan=0.0)
+        s_vB = np.nan_to_num(ev.support(B2, bB), nan=0.0)
     bel = np.minimum(s_bot, w * np.maximum(s_vA, s_vB) + (1 - w) * np.minimum(s_vA, s_vB))
     return np.stack([A2, B2, bB, bA], axis=1), bel, tl
 
