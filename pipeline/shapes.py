@@ -651,7 +651,23 @@ def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach, max_
     y0 = cy.min() - 1
     ny = cy.max() - y0 + 2
     key = (cx - x0) * ny + (cy - y0)
-    order = np.argsort(key, kind="mergesort")
+    nc = (cx.max() - x0 + 2) * ny
+    dense = nc <= 4 * m + 65536
+    if dense:
+        # Counting sort by cell (stable, as the merge sort) and a table of cell starts.
+        start = np.zeros(nc + 1, np.int64)
+        for k in range(m):
+            start[key[k] + 1] += 1
+        for c in range(nc):
+            start[c + 1] += start[c]
+        fill = start[:-1].copy()
+        order = np.empty(m, np.int64)
+        for k in range(m):
+            order[fill[key[k]]] = k
+            fill[key[k]] += 1
+    else:
+        start = np.zeros(1, np.int64)
+        order = np.argsort(key, kind="mergesort")
     sk = key[order]
     # Too dense (sum of squared cell counts above max_occ2): no keys, the caller falls back.
     occ2 = 0.0
@@ -691,10 +707,14 @@ def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach, max_
         tests = 0
         for q in range(4):
             kk = sk[s] + offs[q]
-            lo = np.searchsorted(sk[e:], kk) + e
-            hi = lo
-            while hi < m and sk[hi] == kk:
-                hi += 1
+            if dense:  # (the forward cells exist in the table: x0, y0 and ny leave margins)
+                lo = start[kk]
+                hi = start[kk + 1]
+            else:
+                lo = np.searchsorted(sk[e:], kk) + e
+                hi = lo
+                while hi < m and sk[hi] == kk:
+                    hi += 1
             lo_c[q + 1] = lo
             hi_c[q + 1] = hi
             tests += hi - lo
