@@ -633,14 +633,16 @@ def _line_pair_keys_nb(idx, i, j, n):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach, max_occ2=np.inf):
+def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach, max_occ2=np.inf,
+                       cos_min=-2.0):
     # pragma: no cover - compiled; see _grid_pair_keys_py
     # Keys a * n + b (a < b) of the lines of all point pairs within `radius` (distance <=
     # radius), pairs on one line left out, unsorted and with repeats. Uniform grid of cell
     # `radius`: each point meets the points of its own cell after it and of the 4 "forward"
     # neighbour cells (each unordered pair of cells once). Optionally gated as _corners gates
     # its candidates (sin of the lines' angle >= sin_min, both lines ending within `reach` of
-    # their intersection), with a margin: the gated keys are a superset of what _corners keeps.
+    # their intersection), with a margin: the gated keys are a superset of what _corners keeps;
+    # or as _collinear_chains gates its pairs (|cos| of the lines' angle >= cos_min).
     m = len(pts)
     cx = np.empty(m, np.int64)
     cy = np.empty(m, np.int64)
@@ -688,6 +690,7 @@ def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach, max_
         sl[k] = line[order[k]]
     r2 = radius * radius
     gate = sin_min > -1.0 or reach < np.inf
+    c_lo = cos_min - 1e-9
     s_lo = sin_min - 1e-9
     reach_hi = reach * (1.0 + 1e-9) + 1e-9
     # the own cell, then cells (+0, +1), (+1, -1), (+1, 0), (+1, +1)
@@ -737,6 +740,9 @@ def _grid_pair_keys_nb(pts, line, radius, n, u, p1, length, sin_min, reach, max_
                     if dx * dx + dy * dy <= r2 and li != lj:
                         a = min(li, lj)
                         b = max(li, lj)
+                        if cos_min > -1.0:
+                            if abs(u[a, 0] * u[b, 0] + u[a, 1] * u[b, 1]) < c_lo:
+                                continue
                         if gate:
                             cr = u[a, 0] * u[b, 1] - u[a, 1] * u[b, 0]
                             if abs(cr) < s_lo:
@@ -775,12 +781,14 @@ def _grid_pair_keys_py(pts, line, radius, n, u, p1, length, sin_min, reach):
 
 
 def _endpoint_line_pairs(L: _Lines, radius: float, k: int, sin_min: float = -2.0,
-                         reach: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+                         reach: float = np.inf, cos_min: float = -2.0
+                         ) -> tuple[np.ndarray, np.ndarray]:
     """Unique line pairs (a < b) having end points within ``radius`` of each other.
 
     ``sin_min`` / ``reach``: on sparse end points, pairs that :func:`_corners` would leave out
     at once (angle, both ends within ``reach`` of the intersection) may be left out here
-    already (a superset of its survivors is returned: the corners are the same)."""
+    already (a superset of its survivors is returned: the corners are the same); likewise
+    ``cos_min`` for :func:`_collinear_chains` (nearly parallel lines only)."""
     N = len(L)
     ends = np.concatenate([L.p1, L.p2])
     idx = np.flatnonzero(np.concatenate([L.valid, L.valid]))
@@ -801,7 +809,8 @@ def _endpoint_line_pairs(L: _Lines, radius: float, k: int, sin_min: float = -2.0
         return key // N, key % N
     key, sparse = _grid_pair_keys_nb(np.ascontiguousarray(pts), (idx % N).astype(np.int64),
                                      radius, N, L.u, L.p1, L.length, float(sin_min),
-                                     float(reach), (64.0 * len(pts) + 1e5) / 4.5)
+                                     float(reach), (64.0 * len(pts) + 1e5) / 4.5,
+                                     float(cos_min))
     if sparse:
         key = _unique_int(key)
         return key // N, key % N
@@ -2352,7 +2361,8 @@ def _collinear_chains(L: _Lines, ids: np.ndarray, prm: "ShapeParams", flag: np.n
     if len(ids) < 2 or prm.facade_top_gap_px <= 0:
         return none
     sub = _Lines(*(getattr(L, f)[ids] for f in L.__dataclass_fields__))
-    a, b = _endpoint_line_pairs(sub, prm.facade_top_gap_px, 8)
+    a, b = _endpoint_line_pairs(sub, prm.facade_top_gap_px, 8,
+                                cos_min=math.cos(math.radians(2.0)))
     if len(a) == 0:
         return none
     cos_ok = np.abs(_dot(sub.u[a], sub.u[b])) >= math.cos(math.radians(2.0))

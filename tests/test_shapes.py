@@ -1026,3 +1026,28 @@ def test_lines_near_boxes_keeps_every_line_that_comes_near():
     ref = np.flatnonzero(near.any(axis=(1, 2)))
     assert np.isin(ref, got).all()
     assert len(ref) > 50 and len(got) < 0.6 * len(L)
+
+
+def test_end_point_grid_pairs_collinear_gate_keeps_the_collinear_pairs():
+    from pipeline.shapes import _grid_pair_keys_nb, _grid_pair_keys_py, _prepare, _unique_int
+
+    rng = np.random.default_rng(29)
+    c = rng.uniform(0, 500, (1500, 2))
+    a = rng.choice([0.0, 0.02, 1.0], 1500)
+    d = np.column_stack([np.cos(a), np.sin(a)]) * rng.uniform(10, 40, 1500)[:, None]
+    L = _prepare(SimpleNamespace(p1=c, p2=c + d))
+    n = len(L)
+    pts = np.concatenate([L.p1, L.p2])
+    line = np.arange(len(pts)) % n
+    cos_min = math.cos(math.radians(2.0))
+    keys, sparse = _grid_pair_keys_nb(pts, line, 24.0, n, L.u, L.p1, L.length, -2.0, np.inf,
+                                      np.inf, cos_min)
+    got = _unique_int(keys)
+    ung = _grid_pair_keys_py(pts, line, 24.0, n, L.u, L.p1, L.length, -2.0, np.inf)
+    par = np.abs(_dot_u(L.u[ung // n], L.u[ung % n])) >= cos_min
+    np.testing.assert_array_equal(got, ung[par])
+    assert sparse and 100 < len(got) < len(ung)
+
+
+def _dot_u(a, b):
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]
