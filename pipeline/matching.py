@@ -1900,10 +1900,92 @@ def _level_bound4(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips
 
 
 @numba.njit(cache=True, nogil=True)
+def _witness_add(W, nw, u, v, a, b, cands, nc, rho2):
+    """Insert the scored leaf ``(u, v, a = h2, b = T)`` into the witness list ``W[:nw]``.
+
+    ``W`` keeps the best few leaves (its length) outside the basins of the ``nc`` candidates
+    found so far, sorted by ``(h2, T)``; a leaf inside a basin or worse than all of a full list
+    is left out. Returns the new length.
+    """
+    for c in range(nc):
+        du = u - cands[c, 0]
+        dv = v - cands[c, 1]
+        if du * du + dv * dv <= rho2:
+            return nw
+    m = W.shape[0]
+    i = nw if nw < m else m - 1
+    if nw >= m and (a > W[i, 2] or (a == W[i, 2] and b >= W[i, 3])):
+        return nw
+    while i > 0 and (W[i - 1, 2] > a or (W[i - 1, 2] == a and W[i - 1, 3] > b)):
+        W[i] = W[i - 1]
+        i -= 1
+    W[i, 0] = u
+    W[i, 1] = v
+    W[i, 2] = a
+    W[i, 3] = b
+    return min(nw + 1, m)
+
+
+@numba.njit(cache=True, nogil=True)
+def _witness_bound(W, nw, cands, nc, rho2, r):
+    """An upper bound on the squared score of each of the ``r`` basins still to be found; -1 if
+    the witness list cannot tell.
+
+    Greedy in the list's order: the first ``r`` leaves outside every found basin and more than
+    ``2 rho`` apart from each other. Each basin still to be found is the best offset outside the
+    basins found before it, and a disc of radius ``rho`` holds at most one of those ``r``
+    leaves, so at least one of them stays outside: no basin to come scores above the ``r``-th
+    (the returned ``h2``). See :func:`_witness_bound_reference`.
+    """
+    pick = np.empty(max(r, 1), np.int64)
+    npk = 0
+    for i in range(nw):
+        u = W[i, 0]
+        v = W[i, 1]
+        ok = True
+        for c in range(nc):
+            du = u - cands[c, 0]
+            dv = v - cands[c, 1]
+            if du * du + dv * dv <= rho2:
+                ok = False
+                break
+        if not ok:
+            continue
+        for j in range(npk):
+            du = u - W[pick[j], 0]
+            dv = v - W[pick[j], 1]
+            if du * du + dv * dv <= 4 * rho2:
+                ok = False
+                break
+        if not ok:
+            continue
+        pick[npk] = i
+        npk += 1
+        if npk == r:
+            return W[i, 2]
+    return -1
+
+
+def _witness_bound_reference(leaves, cands, rho2: float, r: int) -> int:
+    """Plain twin of :func:`_witness_bound` on ``leaves (L, 4)`` = ``(u, v, h2, T)`` rows (for
+    tests): the same greedy choice in ``(h2, T)`` order."""
+    picked: list = []
+    for u, v, a, _ in sorted((tuple(x) for x in leaves), key=lambda x: (x[2], x[3])):
+        if any((u - c[0]) ** 2 + (v - c[1]) ** 2 <= rho2 for c in cands):
+            continue
+        if any((u - p[0]) ** 2 + (v - p[1]) ** 2 <= 4 * rho2 for p in picked):
+            continue
+        picked.append((u, v))
+        if len(picked) == r:
+            return int(a)
+    return -1
+
+
+@numba.njit(cache=True, nogil=True)
 def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, SP, sp0, nstrips,
              xmin, n, pad, my, mx, cap2, k, LB, cls_out, gen, grade_limit, assume,
              umin, vmin, nu, nv, use_disc, gu, gv, r2, margin, rho2, K, size, cands, nc, inc, t2,
-             evals, max_evals, per_level):
+             evals, max_evals, per_level, W, wst):
     """One stretch of the best-first branch and bound with one set of codes (state carried).
 
     Cells are keyed ``(h2, T, v, u, -level)``: inner cells by their class lower bounds, leaves by
@@ -1921,9 +2003,16 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
     payload below the current one) is re-bounded with the current ones when it comes on top,
     and pushed back if the bound rose.
 
+    After the optimum, the leaves scored outside the basins found go to the witness list ``W``
+    (``wst = [length, on, rebound_top, limit]``); as soon as they prove every basin still to be
+    found scores at most some ``h2 <= limit`` (:func:`_witness_bound`) the stretch returns for
+    codes that prune there (status 5, ``top_h2`` = that ``h2``). With ``rebound_top`` 0 a cell of the top
+    scored level bounded with older codes is split at once instead of re-bounded first (its
+    children are bounded with the current codes: the same cells survive, at one pass less).
+
     Returns ``(K, size, nc, t2, evals, status, top_h2)``; status 0 = finished,
     2 = work bound reached (inexact), 3 = new codes wanted, 4 = larger assumption wanted
-    (``top_h2`` = the smallest key left).
+    (``top_h2`` = the smallest key left), 5 = a lower pruning threshold proven.
     """
     cbad = _cbad(LB, t2)
     hist4 = np.zeros((4, cap2 + 2), np.int64)
@@ -1959,7 +2048,10 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
     # cells would redo the pruning of the whole window.
     defer = nc == 0 and assume <= cap2
     status = 0
+    lower = -1  # a pruning threshold below t2 proven by the witnesses (status 5)
     while size > 0:
+        if lower >= 0:
+            return K, size, nc, t2, evals, 5, lower
         size = _heap_pop(K, size, top)
         h2 = top[0]
         if nc == 0 and h2 > assume:
@@ -2007,6 +2099,11 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
                         inc[2] = u
                         inc[3] = v
                     size = _heap_push(K, size, a, b, v, u, 0, gen)
+                    if nc > 0 and wst[1]:
+                        wst[0] = _witness_add(W, wst[0], u, v, a, b, cands, nc, rho2)
+                        w = _witness_bound(W, wst[0], cands, nc, rho2, max_cands - nc)
+                        if 0 <= w <= wst[3]:
+                            lower = w
                 elif defer:
                     size = _heap_push(K, size, t2 + 1, 0, v, u, 0, -1)
                 continue
@@ -2038,7 +2135,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
             K2 = np.empty((K.shape[0] * 2, 6), np.int64)
             K2[:size] = K[:size]
             K = K2
-        if top[5] < gen and lev <= top_eval:
+        if top[5] < gen and lev <= top_eval and (wst[2] or lev < top_eval):
             # Bounded with older codes: re-bound with the current ones (finer where it matters).
             if evals + 1 > max_evals:
                 size = _heap_push(K, size, top[0], top[1], top[2], top[3], top[4], top[5])
@@ -2100,6 +2197,11 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
                     cbad = _cbad(LB, t2)
                 if a <= t2:
                     size = _heap_push(K, size, a, b, cv, cu, 0, gen)
+                    if nc > 0 and wst[1]:
+                        wst[0] = _witness_add(W, wst[0], cu, cv, a, b, cands, nc, rho2)
+                        w = _witness_bound(W, wst[0], cands, nc, rho2, max_cands - nc)
+                        if 0 <= w <= wst[3]:
+                            lower = w
             continue
         if clev > top_eval:
             for q in range(4):
@@ -2188,6 +2290,7 @@ def search_bnb(
     max_regrades: int = 0,
     first_assume: int = 1,
     rebuild_slack: int = 3,
+    witnesses: bool = True,
 ):
     """Exact best-first branch and bound over the window's integer offsets (numba kernel).
 
@@ -2224,6 +2327,10 @@ def search_bnb(
     rebuild_slack : int
         Keep the codes after the optimum is found when their pruning threshold is at most this
         much (squared px) above the optimum's.
+    witnesses : bool
+        Lower the runner-up phase's pruning threshold as soon as scored leaves prove the basins
+        still to be found are below it (see Notes); False keeps the optimum's margin throughout
+        (same result, for comparison).
 
     Returns
     -------
@@ -2246,7 +2353,17 @@ def search_bnb(
     heap with the key ``(t2 + 1, 0)`` and are re-bounded when they come on top);
     then, once the optimum is known, at its margin (new codes unless the threshold only dropped
     by ``rebuild_slack`` or less). Bounds are never discarded unless provably above the final
-    threshold, so the result is exact whatever the assumptions. Weak spot: when the optimum is
+    threshold, so the result is exact whatever the assumptions.
+
+    The runner-up basins (phase 2) are pruned at the optimum's margin at first. The leaves it
+    scores outside the basins found are *witnesses*: once ``r`` of them (the basins still to be
+    found) lie outside every found basin and more than twice the basin radius apart, each basin
+    to come scores at most the ``r``-th of them (a basin's disc holds at most one; the others
+    stay eligible), so the search switches to codes pruning there (:func:`_witness_bound`).
+    On periodic layouts the runner-ups sit well inside the margin (``h2 = 5`` or ``8`` against
+    the threshold ``9``), and pruning at them instead of at the margin spares the cells between
+    (bench_match 5003: ~20 % less search time, 5007 ~15 %). The candidates stay the same: only offsets
+    that cannot be one of them are pruned. Weak spot: when the optimum is
     at the cap (no offset matches within ``cap`` at the rank) nothing can be pruned and the
     order rests on the tie-break, whose class-code bound is weak: the search then visits up to
     the whole window (bounded by ``max_evaluations`` / ``max_work``).
@@ -2316,10 +2433,15 @@ def search_bnb(
     size = 0
     cands = np.zeros((int(max_candidates), 4), np.int64)
     nc = 0
+    # witness list of phase 2: the best leaves outside the basins found, (u, v, h2, T); its
+    # state [length, on, re-bound the top level's old cells, switch limit]
+    W = np.zeros((32, 4), np.int64)
+    wst = np.array([0, int(bool(witnesses)), 1, -1], np.int64)
+    rho2 = float(basin_radius) ** 2
     common = (levels, top, LK, SIDE, GSET, PIP, ps.PX, ps.PY, ps.PP, ps.PW, ps.PWC, ps.SP,
               ps.sp0, ps.nstrips, ps.xmin, n, df.pad, my, mx, cap2, int(k))
     geo = (win.umin, win.vmin, win.nu, win.nv, use_disc, float(win.gu), float(win.gv), r2,
-           float(margin), float(basin_radius) ** 2)
+           float(margin), rho2)
     no_grade = np.iinfo(np.int64).max
     n_codes = 0
     rep = _representable(cap2)
@@ -2351,11 +2473,18 @@ def search_bnb(
         limit = int(taus[-2]) + 1 if nb >= 2 else no_grade
         return codes, limit
 
+    def switch_limit(t2):
+        """Witnesses switch the codes for any representable threshold below ``t2`` (bench_match
+        5007: 8 against 9 spares ~12 % of the search; when the switch comes late, as on 5013,
+        it costs about one set of codes)."""
+        below = rep[rep < t2]
+        return int(below[-1]) if len(below) else -1
+
     def run(codes, gen, limit, assume, t2):
         nonlocal K, size, nc, evals
         K, size, nc, t2, evals, status, top_h2 = _bnb_run(
             codes.C, df.d2, *common, codes.LB, codes.cls_out, gen, limit, assume, *geo, K, size,
-            cands, nc, inc, t2, evals, max_evaluations, per_level)
+            cands, nc, inc, t2, evals, max_evaluations, per_level, W, wst)
         return t2, status, top_h2
 
     # Phase 1, the optimum: best-first under the assumption h2* <= H (the last grading
@@ -2383,9 +2512,37 @@ def search_bnb(
     # Phase 2, the runner-up basins: prune at the optimum's margin, grade above the optimum;
     # re-grade from the smallest key left when the codes no longer tell the cells on top apart.
     regrades = 0
-    while status == 3:
+    t2_wit = cap2 + 1  # pruning threshold proven by witnesses (status 5)
+    switches: list = []
+    if status == 3 and witnesses and nc < len(cands):
+        # the leaves phase 1 scored are the first witnesses
+        L = K[:size]
+        L = L[(L[:, 4] == 0) & (L[:, 5] >= 0)]
+        L = L[((L[:, 3] - cands[0, 0]) ** 2 + (L[:, 2] - cands[0, 1]) ** 2) > rho2]
+        for row in L[np.lexsort((L[:, 1], L[:, 0]))][: len(W)]:
+            wst[0] = _witness_add(W, wst[0], row[3], row[2], row[0], row[1], cands, nc, rho2)
+        wst[3] = switch_limit(_thr2(int(cands[0, 2]), margin, cap2))
+        w = int(_witness_bound(W, wst[0], cands, nc, rho2, len(cands) - nc))
+        if 0 <= w <= wst[3]:
+            status, top_h2 = 5, w
+    while status in (3, 5):
+        if status == 5:
+            # every basin still to be found scores at most top_h2: prune there; the cells of
+            # the top level bounded with the old codes are split at once: most survive a
+            # re-bound there (box-8 bounds are weak on dense tiles), which then only adds a
+            # pass (bench_match 5003, threshold 5 known from the start: 37 -> 29 ms; about even
+            # when the switch comes late)
+            t2_wit = int(top_h2)
+            switches.append((t2_wit, int(evals)))
+            gen += 1
+            below = rep[rep < t2_wit]
+            codes, _ = build(below[-1:] if len(below) else rep[:1], t2_wit)
+            wst[2] = 0
+            wst[3] = switch_limit(t2_wit)
+            t2, status, top_h2 = run(codes, gen, no_grade, cap2 + 1, t2_wit)
+            continue
         h1 = int(cands[0, 2])
-        t2 = _thr2(h1, margin, cap2)
+        t2 = min(_thr2(h1, margin, cap2), t2_wit)
         grade = grading(max(h1, int(top_h2)))
         if not np.array_equal(codes.taus, np.minimum(np.append(grade, t2), t2)) and (
                 regrades > 0 or codes.taus[-1] > t2 + rebuild_slack):
@@ -2402,6 +2559,7 @@ def search_bnb(
         nc = 1
     search_bnb.last_per_level = per_level  # diagnostics: cells scored per level
     search_bnb.last_codes = n_codes
+    search_bnb.last_switches = switches  # (witnessed threshold, evaluations so far)
     return cands[:nc].copy(), int(evals), bool(exact)
 
 

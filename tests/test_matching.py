@@ -284,6 +284,91 @@ def test_branch_and_bound_equals_exhaustive_with_large_optimum(seed):
     np.testing.assert_array_equal(got, ref)
 
 
+def _periodic_case(rng, pitch=20, rows=3, cols=8):
+    """Rows of nearly equal rectangles (widths 12-14 px, pitch 20 px) and a model of the inner
+    ones: the true offset matches exactly and the shifts by a pitch nearly (h2 = 1 or 2), well
+    inside the confidence margin -- the periodic layouts where the runner-up proof is costly."""
+    import cv2
+
+    h, w = 40 + rows * 30, 80 + cols * pitch
+    m = np.zeros((h, w), np.uint8)
+    rects = []
+    for r in range(rows):
+        for c in range(cols):
+            x0, y0 = 20 + c * pitch, 20 + r * 30
+            rw, rh = 12 + (c % 2) + int(rng.integers(0, 2)), 18 + int(rng.integers(0, 2))
+            cv2.rectangle(m, (x0, y0), (x0 + rw, y0 + rh), 1, 1)
+            rects.append((x0, y0, rw, rh))
+    m[rng.integers(0, h, 40), rng.integers(0, w, 40)] = 1
+    true = np.array([7, -5])
+    pts = []
+    for x0, y0, rw, rh in rects[2:-2]:
+        xs, ys = np.arange(x0, x0 + rw + 1), np.arange(y0, y0 + rh + 1)
+        for y in (y0, y0 + rh):  # horizontal sides: plane 0, vertical sides: plane 2 (of 4)
+            pts.append(np.column_stack([xs, np.full_like(xs, y), np.zeros_like(xs)]))
+        for x in (x0, x0 + rw):
+            pts.append(np.column_stack([np.full_like(ys, x), ys, np.full_like(ys, 2)]))
+    s = np.unique(np.concatenate(pts), axis=0)
+    s[:, :2] -= true
+    return m.astype(bool), s, true
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_branch_and_bound_equals_exhaustive_with_runner_ups_inside_the_margin(seed):
+    rng = np.random.default_rng(400 + seed)
+    mask, samples, true = _periodic_case(rng)
+    df = M.distance_field(mask, 8.0, planes=4)
+    k = int(math.ceil(0.7 * len(samples)))
+    win = M.search_window(samples[:, :2], mask.shape, guess=tuple(true + [3.0, -2.0]),
+                          radius=40.0)
+    for mc, rho in ((3, 6.0), (4, 6.0), (2, 9.0)):
+        ref, _ = M.search_exhaustive(df, samples, win, k, margin=2.0, basin_radius=rho,
+                                     max_candidates=mc)
+        assert ref[0, 2] == 0 and len(ref) == mc and ref[1:, 2].max() <= 2  # within the margin
+        for group_from in (4, 2):
+            got, evals, exact = M.search_bnb(df, samples, win, k, margin=2.0, basin_radius=rho,
+                                             max_candidates=mc, group_from=group_from)
+            assert exact
+            np.testing.assert_array_equal(got, ref)
+            if mc == 3:
+                # the runner-ups' witnesses lowered the pruning threshold below the margin's 4
+                assert M.search_bnb.last_switches and M.search_bnb.last_switches[-1][0] <= 2
+            plain, evals0, _ = M.search_bnb(df, samples, win, k, margin=2.0, basin_radius=rho,
+                                            max_candidates=mc, group_from=group_from,
+                                            witnesses=False)
+            np.testing.assert_array_equal(plain, ref)
+            assert not M.search_bnb.last_switches
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_witness_bound_kernel_equals_reference(seed):
+    rng = np.random.default_rng(500 + seed)
+    rho2 = float(rng.choice([4.0, 16.0, 64.0]))
+    cands = np.zeros((4, 4), np.int64)
+    nc = int(rng.integers(1, 4))
+    cands[:nc, :2] = rng.integers(-20, 21, (nc, 2))
+    leaves = np.column_stack([rng.integers(-30, 31, (30, 2)), rng.integers(0, 6, 30),
+                              rng.integers(0, 4, 30)]).astype(np.int64)
+    leaves[rng.integers(0, 30, 5)] = leaves[0]  # duplicates (a leaf pushed twice)
+    W = np.zeros((32, 4), np.int64)
+    nw = 0
+    for u, v, a, b in leaves:
+        nw = M._witness_add(W, nw, u, v, a, b, cands, nc, rho2)
+    outside = [x for x in leaves if all((x[0] - c[0]) ** 2 + (x[1] - c[1]) ** 2 > rho2
+                                        for c in cands[:nc])]
+    assert nw == len(outside)
+    keys = [(int(a), int(b)) for a, b in W[:nw, 2:]]
+    assert keys == sorted(keys)
+    for r in range(1, 4):
+        got = M._witness_bound(W, nw, cands, nc, rho2, r)
+        assert got == M._witness_bound_reference(leaves, cands[:nc], rho2, r)
+        if got >= 0:
+            # the proof the search relies on: r leaves outside the basins, pairwise > 2 rho
+            # apart, none above the bound
+            sel = [x for x in outside if x[2] <= got]
+            assert len(sel) >= r
+
+
 def test_oriented_objective_ignores_clutter_of_other_directions():
     # Vertical model edges; the image has them at the true offset, plus horizontal lines every
     # 3 rows. To the plain distance every offset then looks nearly as good as the true one; with
