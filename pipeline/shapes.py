@@ -1306,7 +1306,74 @@ def _corners_py(L: _Lines, a: np.ndarray, b: np.ndarray, prm: ShapeParams) -> _C
     return cs.take(keep)
 
 
+@numba.njit(cache=True, nogil=True)
+def _block_off_nb(order, gkey, line, end, other, sg, corner, vertex, p1, p2, u, d, tol,
+                  sin_min, K):  # pragma: no cover - compiled; checked against _block_off_py
+    # Entries sorted by group key (order); within each group every ordered pair (i, j): the
+    # other line of i crossing the bridge of j blocks j's corner (the arithmetic of
+    # _block_off_py, pair by pair).
+    blocked = np.zeros(K, np.bool_)
+    n = len(order)
+    s = 0
+    while s < n:
+        e = s
+        while e < n and gkey[order[e]] == gkey[order[s]]:
+            e += 1
+        for jj in range(s, e):
+            j = order[jj]
+            if not sg[j] > tol or blocked[corner[j]]:
+                continue
+            a = line[j]
+            sgn = -1.0 if end[j] == 0 else 1.0  # outward at a's end
+            ox = sgn * u[a, 0]
+            oy = sgn * u[a, 1]
+            ex = p1[a, 0] if end[j] == 0 else p2[a, 0]
+            ey = p1[a, 1] if end[j] == 0 else p2[a, 1]
+            q1x = ex - tol * ox
+            q1y = ey - tol * oy
+            qdx = (vertex[corner[j], 0] - tol * ox) - q1x
+            qdy = (vertex[corner[j], 1] - tol * oy) - q1y
+            for ii in range(s, e):
+                i = order[ii]
+                if i == j or other[i] == other[j]:
+                    continue
+                b = other[i]
+                b1x = p1[b, 0] - tol * u[b, 0]
+                b1y = p1[b, 1] - tol * u[b, 1]
+                bdx = d[b, 0] + 2 * tol * u[b, 0]
+                bdy = d[b, 1] + 2 * tol * u[b, 1]
+                d1x = b1x - q1x
+                d1y = b1y - q1y
+                den = qdx * bdy - qdy * bdx
+                if den == 0.0:
+                    continue
+                lam = (d1x * bdy - d1y * bdx) / den
+                mu = (d1x * qdy - d1y * qdx) / den
+                sn = abs(den) / (math.hypot(qdx, qdy) * math.hypot(bdx, bdy))
+                if lam >= 0 and lam <= 1 and mu >= 0 and mu <= 1 and sn >= sin_min:
+                    blocked[corner[j]] = True
+                    break
+        s = e
+    return blocked
+
+
 def _block_off(L: _Lines, C: _CornerSet, prm: ShapeParams) -> np.ndarray:
+    """:func:`_block_off_py` in one compiled pass over the pairs of corners sharing a line end."""
+    K = len(C.belief)
+    if K < 2:
+        return np.zeros(K, bool)
+    line = np.concatenate([C.a, C.b]).astype(np.int64)
+    end = np.concatenate([C.end_a, C.end_b])
+    gkey = 2 * line + end
+    order = np.argsort(gkey, kind="stable")
+    return _block_off_nb(order, gkey, line, end, np.concatenate([C.b, C.a]).astype(np.int64),
+                         np.concatenate([C.gap_a, C.gap_b]),
+                         np.concatenate([np.arange(K), np.arange(K)]), C.vertex, L.p1, L.p2,
+                         L.u, L.d, float(prm.block_tolerance_px),
+                         math.sin(math.radians(prm.corner_min_angle_deg)), K)
+
+
+def _block_off_py(L: _Lines, C: _CornerSet, prm: ShapeParams) -> np.ndarray:
     """Block-off rule: True for corners (a, c) whose bridged gap is crossed by a line b that
     forms a corner with a at the same end of a (paper: "both a, b and a, c can form a corner
     structure, but b blocks a and c").
@@ -2638,10 +2705,13 @@ def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
     k = 1.0 - lean / dC[own]
     bC = vp + k[:, None] * (C[own] - vp)
     bF = vp + k[:, None] * (Ef[own] - vp)
-    s_bot = np.nan_to_num(ev.support(bF, bC), nan=0.0)
-    o = np.lexsort((np.arange(len(own)), -s_bot, own))  # best bottom per hypothesis
-    o = o[np.r_[True, own[o][1:] != own[o][:-1]]]
-    own, bC, bF, s_bot = own[o], bC[o], bF[o], s_bot[o]
+    # Best bottom per hypothesis (on ties the first): the bottoms' kernel with no vertical cap
+    # and no floor samples a bottom only while it can beat the hypothesis' best so far.
+    o, s_bot = _best_bottoms_nb(ev.gx, ev.gy, np.ascontiguousarray(bF), np.ascontiguousarray(bC),
+                                own.astype(np.int64), np.full(len(own), np.inf),
+                                np.zeros(len(own)), 2.0, int(ev.band), float(ev.tau),
+                                float(ev.cos_min), -1.0)
+    own, bC, bF = own[o], bC[o], bF[o]
     # Only beliefs above evidence_belief_min are kept (the others are never accepted): both
     # supports are exact above it and some value <= it otherwise, which leaves every belief
     # above it exact and every other one at most it.

@@ -1051,3 +1051,20 @@ def test_end_point_grid_pairs_collinear_gate_keeps_the_collinear_pairs():
 
 def _dot_u(a, b):
     return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1]
+
+
+def test_block_off_kernel_matches_reference():
+    from pipeline.shapes import (_block_off, _block_off_py, _corners, _endpoint_line_pairs,
+                                 _prepare)
+
+    rng = np.random.default_rng(30)
+    c = rng.uniform(0, 400, (3000, 2))
+    a = rng.choice([0.0, 0.5 * math.pi, 0.25 * math.pi], 3000) + rng.normal(0, 0.03, 3000)
+    d = np.column_stack([np.cos(a), np.sin(a)]) * rng.uniform(15, 60, 3000)[:, None]
+    L = _prepare(SimpleNamespace(p1=c, p2=c + d))
+    C = _corners(L, *_endpoint_line_pairs(L, 32.0, 16), P0)
+    for tol in (0.0, 2.0, 5.0):
+        prm = replace(P0, block_tolerance_px=tol)
+        got, ref = _block_off(L, C, prm), _block_off_py(L, C, prm)
+        np.testing.assert_array_equal(got, ref)
+        assert 20 < ref.sum() < len(ref)
