@@ -885,6 +885,65 @@ def _ranges_unique_nb(q, lo, hi, line, n_lines):  # pragma: no cover - compiled
     return out_q[:m], out_l[:m]
 
 
+@numba.njit(cache=True, nogil=True)
+def _segment_cells_nb(p1, p2, ids, cell):  # pragma: no cover - compiled; see _SegmentGrid
+    # The (cell key, line) entries of _SegmentGrid: samples as _sample_segments takes them
+    # (spacing cell / 2, both ends), sorted stably by key (counting sort on a dense rectangle
+    # of cells, else a merge sort), repeats of a (key, line) dropped.
+    step = cell / 2
+    total = 0
+    ns = np.empty(len(ids), np.int64)
+    for k in range(len(ids)):
+        i = ids[k]
+        ns[k] = int(math.ceil(math.hypot(p2[i, 0] - p1[i, 0], p2[i, 1] - p1[i, 1]) / step)) + 1
+        total += ns[k]
+    cx = np.empty(total, np.int64)
+    cy = np.empty(total, np.int64)
+    ln = np.empty(total, np.int64)
+    m = 0
+    for k in range(len(ids)):
+        i = ids[k]
+        dx = p2[i, 0] - p1[i, 0]
+        dy = p2[i, 1] - p1[i, 1]
+        den = max(ns[k] - 1, 1)
+        for s in range(ns[k]):
+            t = s / den
+            cx[m] = int(math.floor((p1[i, 0] + t * dx) / cell))
+            cy[m] = int(math.floor((p1[i, 1] + t * dy) / cell))
+            ln[m] = i
+            m += 1
+    keys = cx * (1 << 32) + (cy + (1 << 31))
+    if total == 0:
+        return keys, ln
+    x0 = cx.min()
+    y0 = cy.min()
+    nx = cx.max() - x0 + 1
+    ny = cy.max() - y0 + 1
+    if nx * ny <= 4 * total + 65536:
+        start = np.zeros(nx * ny + 1, np.int64)
+        for k in range(total):
+            start[(cx[k] - x0) * ny + (cy[k] - y0) + 1] += 1
+        for c in range(nx * ny):
+            start[c + 1] += start[c]
+        order = np.empty(total, np.int64)
+        for k in range(total):
+            f = (cx[k] - x0) * ny + (cy[k] - y0)
+            order[start[f]] = k
+            start[f] += 1
+    else:
+        order = np.argsort(keys, kind="mergesort")
+    out_k = np.empty(total, np.int64)
+    out_l = np.empty(total, np.int64)
+    n = 0
+    for j in range(total):
+        k = order[j]
+        if n == 0 or keys[k] != out_k[n - 1] or ln[k] != out_l[n - 1]:
+            out_k[n] = keys[k]
+            out_l[n] = ln[k]
+            n += 1
+    return out_k[:n], out_l[:n]
+
+
 class _SegmentGrid:
     """Grid hash of line segments: which lines pass within ``cell / 2`` of a query segment.
 
@@ -897,19 +956,26 @@ class _SegmentGrid:
     def __init__(self, L: _Lines, cell: float, ids: np.ndarray | None = None):
         self.cell = float(cell)
         ids = np.flatnonzero(L.valid) if ids is None else ids[L.valid[ids]]
-        owner, pts = _sample_segments(L.p1[ids], L.p2[ids], self.cell / 2)
-        keys = self._keys(np.floor(pts / self.cell).astype(np.int64))
-        line = ids[owner]
-        # Samples come in line order: a stable sort by cell gives (cell, line) order.
-        order = np.argsort(keys, kind="stable")
-        keys, line = keys[order], line[order]
-        keep = np.r_[True, (keys[1:] != keys[:-1]) | (line[1:] != line[:-1])]
-        self.keys, self.line, self.n = keys[keep], line[keep], len(L)
+        # Samples come in line order: a stable sort by cell gives (cell, line) order (a compiled
+        # kernel; _grid_entries_py is the numpy version).
+        self.keys, self.line = _segment_cells_nb(L.p1, L.p2, ids.astype(np.int64), self.cell)
+        self.n = len(L)
         self._table = None  # dense cell table, built on the first query (see _ranges)
 
     @staticmethod
     def _keys(c: np.ndarray) -> np.ndarray:
         return c[..., 0] * (1 << 32) + (c[..., 1] + (1 << 31))
+
+    @classmethod
+    def _grid_entries_py(cls, L: _Lines, cell: float, ids: np.ndarray):
+        """Reference for :func:`_segment_cells_nb` (numpy)."""
+        owner, pts = _sample_segments(L.p1[ids], L.p2[ids], cell / 2)
+        keys = cls._keys(np.floor(pts / cell).astype(np.int64))
+        line = ids[owner]
+        order = np.argsort(keys, kind="stable")
+        keys, line = keys[order], line[order]
+        keep = np.r_[True, (keys[1:] != keys[:-1]) | (line[1:] != line[:-1])]
+        return keys[keep], line[keep]
 
     def _ranges(self, c: np.ndarray, off: np.ndarray, keys: np.ndarray):
         """[lo, hi) of each of the 3 x 3 cells around the query cells ``c`` in the sorted keys:

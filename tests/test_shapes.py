@@ -1068,3 +1068,19 @@ def test_block_off_kernel_matches_reference():
         got, ref = _block_off(L, C, prm), _block_off_py(L, C, prm)
         np.testing.assert_array_equal(got, ref)
         assert 20 < ref.sum() < len(ref)
+
+
+def test_segment_grid_entries_kernel_matches_reference():
+    from pipeline.shapes import _prepare, _segment_cells_nb, _SegmentGrid
+
+    rng = np.random.default_rng(31)
+    for spread in (800.0, 5e6):  # a dense rectangle of cells (counting sort) and a sparse one
+        c = rng.uniform(-spread, spread, (2000, 2))
+        L = _prepare(SimpleNamespace(p1=c, p2=c + rng.normal(0, 40, (2000, 2))))
+        ids = np.flatnonzero(L.valid)[::2]
+        for cell in (12.0, 32.0):
+            got = _segment_cells_nb(L.p1, L.p2, ids, cell)
+            ref = _SegmentGrid._grid_entries_py(L, cell, ids)
+            np.testing.assert_array_equal(got[0], ref[0])
+            np.testing.assert_array_equal(got[1], ref[1])
+    assert len(_segment_cells_nb(L.p1, L.p2, ids[:0], 32.0)[0]) == 0
