@@ -14,7 +14,8 @@ maximum, not the partial distance) called per offset, timed on a sample of offse
 to the whole window, against the branch and bound's search time (``search_bnb`` on the very inputs
 of the match, :func:`pipeline.matching.match_problem`; its distance transform is reported apart).
 The exhaustive check scores every offset of the window with the same objective and compares its
-optimum with the branch and bound's. Without a guess, the match also runs with the other setting
+optimum with the branch and bound's; the full search is also timed without the witnesses of the
+runner-up phase (``search_bnb(witnesses=False)``, the same answer) for the before / after. Without a guess, the match also runs with the other setting
 of the cursory step (``match_use_parallelograms``, off by default) to show what the line and
 shape extraction buys.
 Wall and CPU (``time.process_time``) times are both printed, and the load average.
@@ -235,8 +236,14 @@ def exhaustive_check(em, model, guess, params, seed):
     runs1 = [timed(lambda: M.search_bnb(df, s, win, k, **kw1)) for _ in range(3)]
     (c1, _, ex1), t_opt, _ = min(runs1, key=lambda r: r[1])
     same = same and bool(ex1 and c1[0, 0] == offs[best, 0] and c1[0, 1] == offs[best, 1])
+    # The full search without the witnesses' lower runner-up threshold (the previous search):
+    # the same answer, for the before / after of its time.
+    kw0 = dict(kw, witnesses=False)
+    runs0 = [timed(lambda: M.search_bnb(df, s, win, k, **kw0)) for _ in range(3)]
+    (c0, _, ex0), t_nowit, _ = min(runs0, key=lambda r: r[1])
+    same = same and bool(ex0 and np.array_equal(c0, cands))
     per, ns, ni = competitor(s[:, :2], em.mask, (guess.u0, guess.v0), seed=seed)
-    return dict(same=same, n_off=len(offs), t_exh=t_exh, t_bnb=t_bnb, c_bnb=c_bnb, t_df=t_df, t_opt=t_opt,
+    return dict(same=same, n_off=len(offs), t_exh=t_exh, t_bnb=t_bnb, c_bnb=c_bnb, t_df=t_df, t_opt=t_opt, t_nowit=t_nowit,
                 t_scipy_offset=per * 1e3, t_scipy_all=per * len(offs) * 1e3, n_samples=ns,
                 n_img=ni, evals=evals)
 
@@ -292,7 +299,7 @@ def summary(rows, ng_rows, comp, params):
               "note: it is the plain max, not the partial distance) ==")
         print(f"{'scene':>6} {'tris':>5} {'offsets':>8} {'samples':>8} {'img px':>7} {'scipy/off ms':>12} "
               f"{'scipy all s':>11} {'exh ms':>8} {'DT ms':>6} {'B&B ms':>7} {'B&B cpu':>7} "
-              f"{'evals':>6} {'x scipy':>9} {'x incl DT':>9} {'x exh':>6} {'same opt':>8} {'opt ms':>7} {'x opt':>7}")
+              f"{'evals':>6} {'x scipy':>9} {'x incl DT':>9} {'x exh':>6} {'same opt':>8} {'opt ms':>7} {'x opt':>7} {'no-wit ms':>9} {'x no-wit':>8}")
         for c in comp:
             print(f"{c['seed']:6d} {c['tris']:5d} {c['n_off']:8d} {c['n_samples']:8d} {c['n_img']:7d} {c['t_scipy_offset']:12.2f} "
                   f"{c['t_scipy_all'] / 1e3:11.1f} {c['t_exh']:8.1f} {c['t_df']:6.1f} "
@@ -300,7 +307,8 @@ def summary(rows, ng_rows, comp, params):
                   f"{c['t_scipy_all'] / c['t_bnb']:9.0f} "
                   f"{c['t_scipy_all'] / (c['t_bnb'] + c['t_df']):9.0f} "
                   f"{c['t_exh'] / c['t_bnb']:6.1f} {str(c['same']):>8} {c['t_opt']:7.1f} "
-                  f"{c['t_scipy_all'] / c['t_opt']:7.0f}")
+                  f"{c['t_scipy_all'] / c['t_opt']:7.0f} {c['t_nowit']:9.1f} "
+                  f"{c['t_scipy_all'] / c['t_nowit']:8.0f}")
         ratio = np.array([c["t_scipy_all"] / c["t_bnb"] for c in comp])
         ratio_df = np.array([c["t_scipy_all"] / (c["t_bnb"] + c["t_df"]) for c in comp])
         ratio_cpu = np.array([c["t_scipy_all"] / c["c_bnb"] for c in comp])
@@ -316,6 +324,10 @@ def summary(rows, ng_rows, comp, params):
         ropt = np.array([c["t_scipy_all"] / c["t_opt"] for c in comp])
         print(f"  the optimum alone (no runner-up proof for the confidence; what scoring every "
               f"offset gives): median {np.median(ropt):.0f}x, min {ropt.min():.0f}x")
+        r0 = np.array([c["t_scipy_all"] / c["t_nowit"] for c in comp])
+        print(f"  the full search without the witnesses (search_bnb(witnesses=False), same "
+              f"answer): median {np.median(r0):.0f}x, min {r0.min():.0f}x; scenes below 10,000x: "
+              f"{int((r0 < 1e4).sum())} of {len(comp)}")
     print(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
 
 

@@ -54,6 +54,15 @@ distance, as the paper does. What this module adds to the paper, and why:
      four children of a cell are scored in one pass (their codes share cache lines), the
      counting is branch-free, a code's 2-bit field goes to the two counter halves by one L1
      table lookup (the kernels are compute-bound: ~15-20 % of the search time).
+   - *witnesses for the runner-ups*: after the optimum the search prunes at its confidence
+     margin, until the leaves it has scored prove every basin still to be found is lower (``r``
+     leaves outside the found basins, pairwise more than two basin radii apart: no basin to
+     come scores above the ``r``-th); it then prunes there. On periodic layouts (runner-ups at
+     ``h2 = 5`` or ``8`` against the threshold 9) that is ~15-20 % less search time; the
+     answer is the same. What it cannot remove: box bounds of 8 px cells are weak on these
+     dense tiles (on bench scene 5003, 144 of the 224 such cells have a box bound <= 5), so a
+     runner-up proof at ``h2 = 5`` still bounds ~600 cells of 4 px, each a pass over most
+     samples (a pruned cell needs ``n - k + 1`` of them above the threshold).
 
 4. **Sub-pixel refinement** of the grid optimum by a quadratic fit of a smooth surrogate (the
    trimmed mean of bilinearly interpolated DT values), and a **confidence** from how much better
