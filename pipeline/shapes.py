@@ -3062,8 +3062,46 @@ def _attached(V: np.ndarray, vp: np.ndarray, facade: np.ndarray, first_vertical:
 # --------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True, nogil=True)
+def _bbox_pairs_nb(order, lo, hi):  # pragma: no cover - compiled; checked against _bbox_pairs_py
+    # Sweep along x in `order` (boxes by lo x): pairs (order[a], order[b]), a < b, whose x- and
+    # y-extents overlap, in the order of a then b (as _bbox_pairs_py lists them).
+    n = len(order)
+    cap = 4 * n + 16
+    oi = np.empty(cap, np.int64)
+    oj = np.empty(cap, np.int64)
+    m = 0
+    for a in range(n):
+        i = order[a]
+        for b in range(a + 1, n):
+            j = order[b]
+            if lo[j, 0] > hi[i, 0]:
+                break
+            if lo[i, 1] <= hi[j, 1] and lo[j, 1] <= hi[i, 1]:
+                if m == cap:
+                    cap *= 2
+                    t1 = np.empty(cap, np.int64)
+                    t2 = np.empty(cap, np.int64)
+                    t1[:m] = oi[:m]
+                    t2[:m] = oj[:m]
+                    oi = t1
+                    oj = t2
+                oi[m] = i
+                oj[m] = j
+                m += 1
+    return oi[:m], oj[:m]
+
+
 def _bbox_pairs(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs of polygons whose bounding boxes overlap (sweep along x)."""
+    """Pairs of polygons whose bounding boxes overlap (sweep along x, a compiled kernel)."""
+    lo = np.ascontiguousarray(V.min(axis=1))
+    hi = np.ascontiguousarray(V.max(axis=1))
+    order = np.argsort(lo[:, 0], kind="stable")
+    return _bbox_pairs_nb(order.astype(np.int64), lo, hi)
+
+
+def _bbox_pairs_py(V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reference for :func:`_bbox_pairs` (numpy)."""
     lo = V.min(axis=1)
     hi = V.max(axis=1)
     order = np.argsort(lo[:, 0], kind="stable")

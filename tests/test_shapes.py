@@ -1084,3 +1084,16 @@ def test_segment_grid_entries_kernel_matches_reference():
             np.testing.assert_array_equal(got[0], ref[0])
             np.testing.assert_array_equal(got[1], ref[1])
     assert len(_segment_cells_nb(L.p1, L.p2, ids[:0], 32.0)[0]) == 0
+
+
+def test_bbox_pairs_kernel_matches_reference():
+    from pipeline.shapes import _bbox_pairs, _bbox_pairs_py
+
+    rng = np.random.default_rng(32)
+    c = np.round(rng.uniform(0, 500, (700, 1, 2)))
+    V = c + np.round(rng.uniform(0, 40, (700, 4, 2)))  # integer boxes: touching edges occur
+    got, ref = _bbox_pairs(V), _bbox_pairs_py(V)
+    np.testing.assert_array_equal(got[0], ref[0])
+    np.testing.assert_array_equal(got[1], ref[1])
+    assert len(ref[0]) > 500
+    assert len(_bbox_pairs(V[:0])[0]) == 0
