@@ -2087,6 +2087,27 @@ def _support_bounded(gx, gy, ax, ay, bx, by, trim, band, tau, c2, need, strict):
 
 
 @numba.njit(cache=True, nogil=True)
+def _group_max_support_nb(gx, gy, A, B, group, trim, band, tau, cos_min, tie):
+    # pragma: no cover - compiled; checked against Evidence.support
+    # Supports of segments A -> B in consecutive groups of `group`, each sampled (as
+    # Evidence.support, 0 outside the image) only while it can reach the group's best so far
+    # minus `tie`: exact for every segment within `tie` of its group's maximum, some value
+    # below (maximum - tie) for the others.
+    n = len(A)
+    c2 = cos_min * cos_min
+    out = np.empty(n)
+    for g0 in range(0, n, group):
+        best = -np.inf
+        for c in range(g0, min(g0 + group, n)):
+            v = _support_bounded(gx, gy, A[c, 0], A[c, 1], B[c, 0], B[c, 1], trim, band, tau,
+                                 c2, best - tie, False)
+            out[c] = v
+            if v > best:
+                best = v
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _best_bottoms_nb(gx, gy, A, B, owner, s_v, lean, trim, band, tau, cos_min, floor):
     # pragma: no cover - compiled; checked against _best_bottoms_py
     # Candidates grouped by owner (ascending): per owner the candidate of largest
@@ -2926,8 +2947,12 @@ def _place_complements(V: np.ndarray, bel: np.ndarray, lines4: np.ndarray,
         span = np.arange(1 - st, 2 * int(ev.band) + 3, dtype=np.float64)
         kk = np.repeat(k, len(span))
         ss = (s[:, None] + span[None, :]).ravel()
-        sup2 = np.nan_to_num(ev.support(Q[kk, 3] + ss[:, None] * uc[kk],
-                                        Q[kk, 0] + ss[:, None] * ua[kk]), nan=0.0)
+        # Only the best support and those within 1e-9 of it matter: each position is sampled
+        # only while it can still reach the best so far (_group_max_support_nb).
+        sup2 = _group_max_support_nb(
+            ev.gx, ev.gy, np.ascontiguousarray(Q[kk, 3] + ss[:, None] * uc[kk]),
+            np.ascontiguousarray(Q[kk, 0] + ss[:, None] * ua[kk]), len(span), 2.0,
+            int(ev.band), float(ev.tau), float(ev.cos_min), 1e-9)
         sup2 = sup2.reshape(len(k), len(span))
         best = sup2.max(axis=1, keepdims=True)
         at = sup2 >= best - 1e-9

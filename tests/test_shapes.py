@@ -1097,3 +1097,28 @@ def test_bbox_pairs_kernel_matches_reference():
     np.testing.assert_array_equal(got[1], ref[1])
     assert len(ref[0]) > 500
     assert len(_bbox_pairs(V[:0])[0]) == 0
+
+
+def test_group_max_support_kernel_is_exact_near_each_groups_best():
+    from pipeline.shapes import _group_max_support_nb
+
+    rng = np.random.default_rng(33)
+    img = render((120, 150), [(rotated_rect(np.array([75.0, 60.0]), 90, 60, 0), 190)])
+    g = gradients(img, 0.7)
+    g.gx += rng.normal(0, 1.5, g.gx.shape).astype(np.float32)
+    # groups of 8 parallel sides 1 px apart across the rectangle's top edge, and random ones
+    off = np.arange(-4, 4, dtype=np.float64)
+    x0 = rng.uniform(20, 40, 30)
+    A = np.column_stack([np.repeat(x0, 8), 30.0 + np.tile(off, 30) + np.repeat(rng.normal(0, 2, 30), 8)])
+    B = A + np.column_stack([np.repeat(rng.uniform(40, 90, 30), 8), np.zeros(240)])
+    A = np.r_[A, rng.uniform(-20, 170, (80, 2))]
+    B = np.r_[B, A[240:] + rng.normal(0, 40, (80, 2))]
+    ev = _Evidence(g.gx, g.gy, 2.0, 0.95, 1)
+    ref = np.nan_to_num(ev.support(A, B), nan=0.0).reshape(-1, 8)
+    got = _group_max_support_nb(g.gx, g.gy, A, B, 8, 2.0, 1, 2.0, 0.95, 1e-9).reshape(-1, 8)
+    best = ref.max(axis=1, keepdims=True)
+    near = ref >= best - 1e-9
+    np.testing.assert_allclose(got[near], ref[near], rtol=0, atol=1e-12)
+    assert (got[~near] < np.broadcast_to(best, got.shape)[~near] - 1e-9).all()
+    assert (got[~near] >= ref[~near] - 1e-12).all() and (~near).sum() > 100
+    assert (best[:30] > 0.9).sum() > 20
