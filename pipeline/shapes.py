@@ -2559,7 +2559,7 @@ def _collinear_chains(L: _Lines, ids: np.ndarray, prm: "ShapeParams", flag: np.n
 
 
 def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
-             top_ok: np.ndarray | None = None):
+             top_ok: np.ndarray | None = None, dev: np.ndarray | None = None):
     """Facade quads hanging from horizontal lines (departure from the paper, see the module
     docstring): top side a line, vertical sides on the rays from its ends to the vanishing
     point, bottom side parallel to the top where the vertical edges end.
@@ -2575,7 +2575,8 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     """
     e = np.zeros(0, np.int64)
     empty = np.zeros((0, 4, 2)), np.zeros(0), e, (e, np.zeros((0, 2)), np.zeros((0, 2)))
-    dev = _ray_deviation_deg(L.mid, L.u, vp)
+    if dev is None:  # (organise passes the lines' deviations, computed once)
+        dev = _ray_deviation_deg(L.mid, L.u, vp)
     ids = np.flatnonzero(L.valid & (L.length >= prm.facade_min_top_px)
                          & (dev >= prm.facade_horizontal_min_deg))
     if len(ids) == 0:
@@ -2987,7 +2988,8 @@ def _facade_top_side(V: np.ndarray, vp: np.ndarray, first_vertical: np.ndarray) 
     return np.where(dist[r, h1] >= dist[r, h2], h1, h2)
 
 
-def _roof_corner_lines(L: "_Lines", C: "_CornerSet", vp: np.ndarray, prm: "ShapeParams"):
+def _roof_corner_lines(L: "_Lines", C: "_CornerSet", vp: np.ndarray, prm: "ShapeParams",
+                       dev: np.ndarray | None = None):
     """True for lines that form a corner with a horizontal line (not on a ray to the vanishing
     point) reaching away from the vanishing point: the line could be a roof's edge, with the
     roof beyond it. A window row or a kerb inside a facade or on the ground has no such corner
@@ -2995,7 +2997,8 @@ def _roof_corner_lines(L: "_Lines", C: "_CornerSet", vp: np.ndarray, prm: "Shape
     out = np.zeros(len(L), bool)
     if len(C.belief) == 0:
         return out
-    dev = _ray_deviation_deg(L.mid, L.u, vp)
+    if dev is None:
+        dev = _ray_deviation_deg(L.mid, L.u, vp)
     for x, y, ey in ((C.a, C.b, C.end_b), (C.b, C.a, C.end_a)):
         far = np.where((ey == 0)[:, None], L.p2[y], L.p1[y])
         sf = np.sign(_dot(far - C.vertex, L.n[x]))
@@ -3340,13 +3343,14 @@ def organise(
         vp, _ = _vanishing_point(L, image_shape, params)
     rc = None
     if ev is not None and vp is not None:
-        rc = _roof_corner_lines(L, C, vp, params)
+        dev = _ray_deviation_deg(L.mid, L.u, vp)  # per line, used twice below
+        rc = _roof_corner_lines(L, C, vp, params, dev)
     tops = None
     if ev is not None and vp is not None and params.facades:
         # Tops: lines forming a roof corner, or sides of the paper's parallelograms (roofs).
         top_ok = rc.copy()
         top_ok[lines4[lines4 >= 0]] = True
-        Vf, bf, lf, tops = _facades(L, vp, ev, params, top_ok)
+        Vf, bf, lf, tops = _facades(L, vp, ev, params, top_ok, dev)
         V = np.concatenate([V, Vf])
         bel = np.concatenate([bel, bf.astype(np.float32)])
         lines4 = np.concatenate([lines4, np.column_stack([lf, np.full((len(lf), 3), -1)])])
