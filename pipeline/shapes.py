@@ -34,12 +34,14 @@ Line segments are grouped bottom-up, as the paper's Figure 3 describes:
    neighbour-absorb (on complemented sides), outer contour and higher belief (on parallelograms).
 
 Grouping goes through spatial indices, never over all pairs of lines: corner candidates are pairs
-of end points close enough for a belief above ``corner_belief_min`` (k-d tree; a k-nearest query
-bounds the work in dense clutter); block-off, U-shapes and parallelograms are pairs within small
-groups (sort by key, pairs within runs); lines near a complemented side (absorbers) and, when
-enabled, T-junction stems come from a grid hash of the segments; overlapping parallelograms from a
-sweep over their bounding boxes. Inherently sequential steps (greedy suppression by belief, convex
-clipping) are numba kernels, each with a plain-Python reference the tests compare against.
+of end points close enough for a belief above ``corner_belief_min`` (a uniform grid of end
+points; in dense clutter a k-d tree's k-nearest query bounds the work); block-off, U-shapes and
+parallelograms are pairs within small groups (sort by key, pairs within runs); lines near a
+complemented side (absorbers) and, when enabled, T-junction stems come from a grid hash of the
+segments; overlapping parallelograms from a sweep over their bounding boxes. Inherently
+sequential steps (greedy suppression by belief, convex clipping, the grids, the per-candidate
+tests of corners, block-off and absorb, edge sampling) are numba kernels, each with a
+plain-Python / numpy reference the tests compare against.
 
 Departures from the paper, and why. Numbers are from ``bench/bench_shapes.py`` (16 simulated
 1024^2 tiles, 583 true roof and wall outlines, recall / precision at IoU 0.5) at the time of
@@ -148,15 +150,22 @@ the commit log):
   make most of them (precision 0.432 -> 0.515 for 0.01 of recall).
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
-  a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`).
+  a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;
+  also the shared-lean bottoms and, by :func:`_group_max_support_nb`, the swept side's final
+  positions); a ray's start window only while it can still pass.
 
-With the defaults, on the 16 training tiles: recall 0.686 (roofs 0.77, walls 0.66), precision
-0.517 strict / 0.632 don't-care (see ``bench/bench_shapes.py``); on 32 held-out tiles (seeds
-101-116): recall 0.580 (roofs 0.71, walls 0.54), precision 0.409 / 0.494 (before these steps:
-0.542, 0.357 / 0.421; the paper's grouping alone: 0.386, 0.202 / 0.236). Walls thinner than
-10 px (area / longest side) stay out of reach (held-out recall 0.13). On the simulated 4096^2
-tile of ``bench/bench_features.py`` (33,311 lines) ``organise`` takes ~480 ms of CPU (minimum
-of 7 on a loaded machine; the code before these steps took ~700 ms in the same runs).
+With the defaults, on the 16 training tiles: recall 0.676 (roofs 0.73, walls 0.66), precision
+0.542 strict / 0.662 don't-care (see ``bench/bench_shapes.py``); on 32 held-out tiles (seeds
+101-116): recall 0.559 (roofs 0.67, walls 0.53), precision 0.434 / 0.525. With
+``complement_belief_min`` 0.6 instead of 0.75 (the previous default; 0.75 is the knee of 0.6-0.8
+on the training tiles): train 0.686, 0.517 / 0.632, held-out 0.580 (roofs 0.71), 0.409 / 0.494
+(before the further evidence steps: 0.542, 0.357 / 0.421; the paper's grouping alone: 0.386,
+0.202 / 0.236). Walls thinner than 10 px (area / longest side) stay out of reach (held-out
+recall 0.13). On the simulated 4096^2 tile of ``bench/bench_features.py`` (33,311 lines)
+``organise`` takes ~260 ms of CPU (minimum of 9 on a loaded machine, against ~470 ms for the
+code before the compiled kernels of 2026-12-13 in the same runs: with complement_belief_min
+0.6 both give the same output; ~60 % of the rest is edge sampling: facade rays ~60 ms, facade
+bottoms ~45 ms).
 """
 from __future__ import annotations
 
@@ -240,7 +249,8 @@ class ShapeParams:
         ge=0.0, lt=1.0)
     complement_belief_min: float = param(
         0.75, "a U-shape with no closed parallelogram is complemented if its belief (and its "
-             "arms' length agreement) is greater than this; 1 disables complementation",
+             "arms' length agreement) is greater than this; 1 disables complementation (0.6 "
+             "keeps ~0.01-0.02 more recall for ~0.03 less precision on the bench)",
         ge=0.0, le=1.0)
     complement_agreement_weight: float = param(
         0.25, "how much unequal arms lower a complemented parallelogram's belief: the belief is "
