@@ -1229,6 +1229,10 @@ def _spread_table() -> np.ndarray:
 
 _SPREAD = _spread_table()
 
+#: The runner-up phase switches to the witnesses' pruning threshold only while at least this many
+#: cells with a bound within the current threshold are left (see :func:`_witness_switch`).
+WITNESS_MIN_CELLS = 64
+
 #: The bound kernels test for their early exit every this many points.
 EXIT_EVERY = 32
 
@@ -1991,6 +1995,25 @@ def _witness_bound_reference(leaves, cands, rho2: float, r: int) -> int:
 
 
 @numba.njit(cache=True, nogil=True)
+def _witness_switch(K, size, t2, w, wst):
+    """``w`` if the switch to codes pruning at ``w`` is worth it, else -1 (and no more tries).
+
+    New codes cost about a pass over the frame plus the re-bounds they cause; they pay only
+    while many cells are left to bound: at least ``wst[4]`` inner cells with a key <= ``t2``
+    (bench_match: 225 and 154 left on 5003 and 5007, where the switch saved 15-20 % of the
+    search; 46 on 5013, where it cost ~3 %). A later witness would come later still.
+    """
+    left = 0
+    for i in range(size):
+        if K[i, 4] < 0 and K[i, 0] <= t2:
+            left += 1
+    if left >= wst[4]:
+        return w
+    wst[1] = 0
+    return -1
+
+
+@numba.njit(cache=True, nogil=True)
 def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, SP, sp0, nstrips,
              xmin, n, pad, my, mx, cap2, k, LB, cls_out, gen, grade_limit, assume,
              umin, vmin, nu, nv, use_disc, gu, gv, r2, margin, rho2, K, size, cands, nc, inc, t2,
@@ -2013,9 +2036,10 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
     and pushed back if the bound rose.
 
     After the optimum, the leaves scored outside the basins found go to the witness list ``W``
-    (``wst = [length, on, rebound_top, limit]``); as soon as they prove every basin still to be
-    found scores at most some ``h2 <= limit`` (:func:`_witness_bound`) the stretch returns for
-    codes that prune there (status 5, ``top_h2`` = that ``h2``). With ``rebound_top`` 0 a cell of the top
+    (``wst = [length, on, rebound_top, limit, min_cells]``); as soon as they prove every basin
+    still to be found scores at most some ``h2 <= limit`` (:func:`_witness_bound`) the stretch
+    returns for codes that prune there (status 5, ``top_h2`` = that ``h2``), if enough cells are
+    left for new codes to pay (:func:`_witness_switch`). With ``rebound_top`` 0 a cell of the top
     scored level bounded with older codes is split at once instead of re-bounded first (its
     children are bounded with the current codes: the same cells survive, at one pass less).
 
@@ -2112,7 +2136,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
                         wst[0] = _witness_add(W, wst[0], u, v, a, b, cands, nc, rho2)
                         w = _witness_bound(W, wst[0], cands, nc, rho2, max_cands - nc)
                         if 0 <= w <= wst[3]:
-                            lower = w
+                            lower = _witness_switch(K, size, t2, w, wst)
                 elif defer:
                     size = _heap_push(K, size, t2 + 1, 0, v, u, 0, -1)
                 continue
@@ -2210,7 +2234,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
                         wst[0] = _witness_add(W, wst[0], cu, cv, a, b, cands, nc, rho2)
                         w = _witness_bound(W, wst[0], cands, nc, rho2, max_cands - nc)
                         if 0 <= w <= wst[3]:
-                            lower = w
+                            lower = _witness_switch(K, size, t2, w, wst)
             continue
         if clev > top_eval:
             for q in range(4):
@@ -2443,9 +2467,9 @@ def search_bnb(
     cands = np.zeros((int(max_candidates), 4), np.int64)
     nc = 0
     # witness list of phase 2: the best leaves outside the basins found, (u, v, h2, T); its
-    # state [length, on, re-bound the top level's old cells, switch limit]
+    # state [length, on, re-bound the top level's old cells, switch limit, cells left to switch]
     W = np.zeros((32, 4), np.int64)
-    wst = np.array([0, int(bool(witnesses)), 1, -1], np.int64)
+    wst = np.array([0, int(bool(witnesses)), 1, -1, WITNESS_MIN_CELLS], np.int64)
     rho2 = float(basin_radius) ** 2
     common = (levels, top, LK, SIDE, GSET, PIP, ps.PX, ps.PY, ps.PP, ps.PW, ps.PWC, ps.SP,
               ps.sp0, ps.nstrips, ps.xmin, n, df.pad, my, mx, cap2, int(k))

@@ -314,7 +314,8 @@ def _periodic_case(rng, pitch=20, rows=3, cols=8):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_branch_and_bound_equals_exhaustive_with_runner_ups_inside_the_margin(seed):
+def test_branch_and_bound_equals_exhaustive_with_runner_ups_inside_the_margin(seed,
+                                                                             monkeypatch):
     rng = np.random.default_rng(400 + seed)
     mask, samples, true = _periodic_case(rng)
     df = M.distance_field(mask, 8.0, planes=4)
@@ -325,12 +326,14 @@ def test_branch_and_bound_equals_exhaustive_with_runner_ups_inside_the_margin(se
         ref, _ = M.search_exhaustive(df, samples, win, k, margin=2.0, basin_radius=rho,
                                      max_candidates=mc)
         assert ref[0, 2] == 0 and len(ref) == mc and ref[1:, 2].max() <= 2  # within the margin
-        for group_from in (4, 2):
+        for group_from, min_cells in ((4, M.WITNESS_MIN_CELLS), (4, 0), (2, 0)):
+            # (min_cells 0: switch whenever the witnesses allow, however few cells are left)
+            monkeypatch.setattr(M, "WITNESS_MIN_CELLS", min_cells)
             got, evals, exact = M.search_bnb(df, samples, win, k, margin=2.0, basin_radius=rho,
                                              max_candidates=mc, group_from=group_from)
             assert exact
             np.testing.assert_array_equal(got, ref)
-            if mc == 3:
+            if mc == 3 and min_cells == 0:
                 # the runner-ups' witnesses lowered the pruning threshold below the margin's 4
                 assert M.search_bnb.last_switches and M.search_bnb.last_switches[-1][0] <= 2
             plain, evals0, _ = M.search_bnb(df, samples, win, k, margin=2.0, basin_radius=rho,
