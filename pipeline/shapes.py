@@ -1866,13 +1866,18 @@ def _segment_support_nb(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
         ny = ux
         span = max(ln - 2.0 * trim, 0.0)
         n = counts[i]
-        ni = 0  # samples inside the image (cheap: no pixel reads)
-        for s in range(n):
-            t = trim + (s + 0.5) * span / n
-            px = A[i, 0] + t * ux
-            py = A[i, 1] + t * uy
-            if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
-                ni += 1
+        # samples inside the image (cheap: no pixel reads; all of them when both ends lie a
+        # pixel inside, as the samples lie between them)
+        if _well_inside(A[i, 0], A[i, 1], B[i, 0], B[i, 1], w, h, trim):
+            ni = n
+        else:
+            ni = 0
+            for s in range(n):
+                t = trim + (s + 0.5) * span / n
+                px = A[i, 0] + t * ux
+                py = A[i, 1] + t * uy
+                if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+                    ni += 1
         if ni == 0:
             continue
         miss_max = (1.0 - floor) * ni  # more misses than this: fraction <= floor
@@ -1919,6 +1924,16 @@ def _segment_support_py(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
     ni = np.bincount(owner, weights=inside, minlength=len(counts))
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(ni > 0, nh / ni, np.nan)
+
+
+@numba.njit(cache=True, nogil=True)
+def _well_inside(ax, ay, bx, by, w, h, trim):  # pragma: no cover - compiled
+    # Both ends at least trim + 1 px inside the pixel-centre box: every sample (between the
+    # ends, or within trim of an end on a segment shorter than 2 trim; off it by rounding
+    # only, ~1e-13 px) passes the samplers' in-image test.
+    m = max(trim, 0.0) + 1.0
+    return (min(ax, bx) >= m - 0.5 and max(ax, bx) <= w - 0.5 - m
+            and min(ay, by) >= m - 0.5 and max(ay, by) <= h - 0.5 - m)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -2069,13 +2084,16 @@ def _support_bounded(gx, gy, ax, ay, bx, by, trim, band, tau, c2, need, strict):
     ux = dx / ln
     uy = dy / ln
     span = max(ln - 2.0 * trim, 0.0)
-    ni = 0
-    for s in range(n):
-        t = trim + (s + 0.5) * span / n
-        px = ax + t * ux
-        py = ay + t * uy
-        if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
-            ni += 1
+    if _well_inside(ax, ay, bx, by, w, h, trim):  # all samples inside (they lie between the ends)
+        ni = n
+    else:
+        ni = 0
+        for s in range(n):
+            t = trim + (s + 0.5) * span / n
+            px = ax + t * ux
+            py = ay + t * uy
+            if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+                ni += 1
     if ni == 0:
         return 0.0
     nh = 0
