@@ -2132,7 +2132,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
                         inc[2] = u
                         inc[3] = v
                     size = _heap_push(K, size, a, b, v, u, 0, gen)
-                    if nc > 0 and wst[1]:
+                    if nc > 0 and wst[1] and a <= wst[3]:  # (a higher leaf cannot lower it)
                         wst[0] = _witness_add(W, wst[0], u, v, a, b, cands, nc, rho2)
                         w = _witness_bound(W, wst[0], cands, nc, rho2, max_cands - nc)
                         if 0 <= w <= wst[3]:
@@ -2230,7 +2230,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
                     cbad = _cbad(LB, t2)
                 if a <= t2:
                     size = _heap_push(K, size, a, b, cv, cu, 0, gen)
-                    if nc > 0 and wst[1]:
+                    if nc > 0 and wst[1] and a <= wst[3]:
                         wst[0] = _witness_add(W, wst[0], cu, cv, a, b, cands, nc, rho2)
                         w = _witness_bound(W, wst[0], cands, nc, rho2, max_cands - nc)
                         if 0 <= w <= wst[3]:
@@ -2552,9 +2552,10 @@ def search_bnb(
         L = K[:size]
         L = L[(L[:, 4] == 0) & (L[:, 5] >= 0)]
         L = L[((L[:, 3] - cands[0, 0]) ** 2 + (L[:, 2] - cands[0, 1]) ** 2) > rho2]
+        wst[3] = switch_limit(_thr2(int(cands[0, 2]), margin, cap2))
+        L = L[L[:, 0] <= wst[3]]
         for row in L[np.lexsort((L[:, 1], L[:, 0]))][: len(W)]:
             wst[0] = _witness_add(W, wst[0], row[3], row[2], row[0], row[1], cands, nc, rho2)
-        wst[3] = switch_limit(_thr2(int(cands[0, 2]), margin, cap2))
         w = int(_witness_bound(W, wst[0], cands, nc, rho2, len(cands) - nc))
         if 0 <= w <= wst[3]:
             status, top_h2 = 5, w
