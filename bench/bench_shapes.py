@@ -262,6 +262,204 @@ def evaluate(scenes, params: ShapeParams, thr: float, evidence: bool = True,
     return tot
 
 
+#: ``--why`` diagnosis: a line lies on a truth side when within this distance (px) of it,
+#: within ``WHY_ANGLE_DEG`` of its direction; the side has lines when they cover ``WHY_COVER``
+#: of its length. A detection at IoU ``WHY_IOU_LO``-thr with a missed quad is a localisation miss.
+WHY_DIST_PX = 3.0
+WHY_ANGLE_DEG = 10.0
+WHY_COVER = 0.3
+WHY_IOU_LO = 0.3
+WHY_CLASSES = ("a IoU 0.3-0.5", "b lines >=3 sides", "c lines 2 sides", "d lines <2 sides")
+
+
+def _sides_with_lines(quad: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """(4,) bool: does each side of ``quad`` have lines covering WHY_COVER of its length?"""
+    lo, hi = quad.min(0) - 2 * WHY_DIST_PX, quad.max(0) + 2 * WHY_DIST_PX
+    near = ((np.minimum(p1, p2) <= hi) & (np.maximum(p1, p2) >= lo)).all(axis=1)
+    a, b = p1[near], p2[near]
+    out = np.zeros(4, bool)
+    if not len(a):
+        return out
+    ld = b - a
+    ll = np.hypot(*ld.T)
+    cos_min = np.cos(np.radians(WHY_ANGLE_DEG))
+    for k in range(4):
+        s0, s1 = quad[k], quad[(k + 1) % 4]
+        L = float(np.hypot(*(s1 - s0)))
+        if L < 1e-9:
+            continue
+        t = (s1 - s0) / L
+        n = np.array([-t[1], t[0]])
+        par = np.abs(ld @ t) >= cos_min * np.maximum(ll, 1e-9)
+        ta, tb = (a - s0) @ t, (b - s0) @ t
+        da, db = (a - s0) @ n, (b - s0) @ n
+        lo_t, hi_t = np.minimum(ta, tb), np.maximum(ta, tb)
+        c0, c1 = np.clip(lo_t, 0, L), np.clip(hi_t, 0, L)
+        # distance at the overlap's ends (the line is straight: linear in t)
+        span = np.maximum(hi_t - lo_t, 1e-9)
+        f0, f1 = (c0 - lo_t) / span, (c1 - lo_t) / span
+        d_lo = np.where(ta <= tb, da, db)
+        d_hi = np.where(ta <= tb, db, da)
+        e0 = d_lo + (d_hi - d_lo) * f0
+        e1 = d_lo + (d_hi - d_lo) * f1
+        ok = par & (c1 > c0) & (np.maximum(np.abs(e0), np.abs(e1)) <= WHY_DIST_PX)
+        if not ok.any():
+            continue
+        iv = np.column_stack([c0[ok], c1[ok]])
+        iv = iv[np.argsort(iv[:, 0])]
+        cover, end = 0.0, 0.0
+        for x0, x1 in iv:  # union of a few intervals on one side
+            x0 = max(x0, end)
+            if x1 > x0:
+                cover += x1 - x0
+                end = x1
+        out[k] = cover >= WHY_COVER * L
+    return out
+
+
+def _side_labels(quad: np.ndarray, kind: str, nadir) -> list[str]:
+    """Wall sides: ``vertical`` (on a ray to the nadir), ``top`` (the horizontal side farther
+    from the nadir: the roof edge), ``bottom``; roof sides: ``near`` / ``far`` (nadir-facing or
+    not) -- what the localisation is off on."""
+    c = quad.mean(0)
+    lab = []
+    for k in range(4):
+        s0, s1 = quad[k], quad[(k + 1) % 4]
+        m = 0.5 * (s0 + s1)
+        t = (s1 - s0) / max(np.hypot(*(s1 - s0)), 1e-9)
+        r = m - np.asarray(nadir)
+        r = r / max(np.hypot(*r), 1e-9)
+        out_n = np.array([-t[1], t[0]])
+        if out_n @ (m - c) < 0:
+            out_n = -out_n
+        if kind == "wall" and abs(t @ r) > np.cos(np.radians(15)):
+            lab.append("vertical")
+        elif kind == "wall":
+            lab.append("top" if out_n @ r > 0 else "bottom")
+        else:
+            lab.append("far" if out_n @ r > 0 else "near")
+    return lab
+
+
+def _side_offsets(truth: np.ndarray, det: np.ndarray) -> np.ndarray:
+    """(4,) signed offset (px, + outwards) of the detection's side nearest each truth side
+    (among those within 20 degrees of its direction; nan when none)."""
+    c = truth.mean(0)
+    dt = [(det[(j + 1) % 4] - det[j]) for j in range(4)]
+    out = np.full(4, np.nan)
+    for k in range(4):
+        s0, s1 = truth[k], truth[(k + 1) % 4]
+        m = 0.5 * (s0 + s1)
+        t = (s1 - s0) / max(np.hypot(*(s1 - s0)), 1e-9)
+        n = np.array([-t[1], t[0]])
+        if n @ (m - c) < 0:
+            n = -n
+        best = np.inf
+        for j in range(4):
+            u = dt[j] / max(np.hypot(*dt[j]), 1e-9)
+            if abs(u @ t) < np.cos(np.radians(20)):
+                continue
+            # the detection side's line, at the truth side's midpoint, measured along n
+            un = np.array([-u[1], u[0]])
+            denom = un @ n
+            if abs(denom) < 1e-9:
+                continue
+            off = ((det[j] - m) @ un) / denom
+            if abs(off) < abs(best):
+                best = off
+        out[k] = best if np.isfinite(best) else np.nan
+    return out
+
+
+def why(scenes, params: ShapeParams, thr: float) -> str:
+    """Why true quads are missed (``--why``): per kind, each missed quad in one class of
+    WHY_CLASSES (a: a detection at IoU WHY_IOU_LO-thr, with which side is off and by how much;
+    else by the number of its sides with lines on them), evidence mode, estimated VP."""
+    cls = {k: np.zeros(len(WHY_CLASSES), int) for k in ("roof", "wall")}
+    tot = {k: 0 for k in cls}
+    offs = {k: {} for k in cls}
+    worst = {k: {} for k in cls}
+    missing = {k: {} for k in cls}
+    thin = np.zeros(len(WHY_CLASSES), int)
+    # where the (b) ones are lost: no candidate at IoU >= thr among all parallelograms made,
+    # one made but killed by the evidence / size rules, or one alive until the conflict rules
+    fate = {k: {"none": 0, "evidence": 0, "conflict": 0} for k in cls}
+    import pipeline.shapes as shp
+
+    seen = {}
+    orig = shp._within_pair_budget
+
+    def spy(V, bel, alive):  # the candidates before the conflict rules (bench-only wrapper)
+        seen["V"], seen["alive"] = V.copy(), alive.copy()
+        return orig(V, bel, alive)
+
+    shp._within_pair_budget = spy
+    try:
+        out = _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate, seen)
+    finally:
+        shp._within_pair_budget = orig
+    return out
+
+
+def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate, seen) -> str:
+    for sc in scenes:
+        gray, lines, quads, kinds = sc["gray"], sc["lines"], sc["quads"], sc["kinds"]
+        sh = organise(lines, params, image_shape=gray.shape, edges=sc["edges"])
+        Mc = iou_matrix(seen["V"], quads, gray.shape)
+        alive_c = seen["alive"]
+        P = sh.parallelograms
+        M = iou_matrix(P.vertices, quads, gray.shape)
+        dm, tm = match(P.vertices, quads, thr, gray.shape)
+        thick = _thickness(quads, sc["quad_px"])
+        for q in np.flatnonzero(~tm):
+            kind = str(kinds[q])
+            if kind not in cls:
+                continue
+            tot[kind] += 1
+            lab = _side_labels(quads[q], kind, sc["nadir"])
+            best = M[:, q].max() if len(P) else 0.0
+            if best >= WHY_IOU_LO:
+                c = 0
+                o = _side_offsets(quads[q], P.vertices[int(M[:, q].argmax())])
+                for k in range(4):
+                    offs[kind].setdefault(lab[k], []).append(o[k])
+                if np.isfinite(o).any():
+                    k = int(np.nanargmax(np.abs(o)))
+                    key = f"{lab[k]} {'out' if o[k] > 0 else 'in'}"
+                    worst[kind].setdefault(key, []).append(abs(o[k]))
+            else:
+                has = _sides_with_lines(quads[q], lines.p1, lines.p2)
+                n = int(has.sum())
+                c = 1 if n >= 3 else 2 if n == 2 else 3
+                if c == 1:
+                    made = Mc[:, q] >= thr
+                    fate[kind]["none" if not made.any() else "conflict"
+                               if (made & alive_c).any() else "evidence"] += 1
+                for k in np.flatnonzero(~has):
+                    missing[kind][lab[k]] = missing[kind].get(lab[k], 0) + 1
+            cls[kind][c] += 1
+            if kind == "wall" and thick[q] < THICK_EDGES[0]:
+                thin[c] += 1
+    rows = []
+    for kind in cls:
+        rows.append(f"  {kind}: {tot[kind]} missed: " + ", ".join(
+            f"{n} {v} ({v / max(tot[kind], 1):.0%})" for n, v in zip(WHY_CLASSES, cls[kind])))
+        rows.append("    (a) worst side (count, median |offset| px): " + ", ".join(
+            f"{k} {len(v)} {np.median(v):.1f}" for k, v in sorted(worst[kind].items(),
+                                                                   key=lambda x: -len(x[1]))))
+        rows.append("    (a) signed offset per side (median, 10-90 %): " + ", ".join(
+            f"{k} {np.nanmedian(v):+.1f} [{np.nanpercentile(v, 10):+.1f}, "
+            f"{np.nanpercentile(v, 90):+.1f}]" for k, v in sorted(offs[kind].items())
+            if np.isfinite(v).any()))
+        rows.append("    (b-d) sides without lines: " + ", ".join(
+            f"{k} {v}" for k, v in sorted(missing[kind].items())))
+        rows.append("    (b) candidate at IoU >= thr: " + ", ".join(
+            f"{k} {v}" for k, v in fate[kind].items()))
+    rows.append("  walls < 10 px missed: " + ", ".join(
+        f"{n} {v}" for n, v in zip(WHY_CLASSES, thin)))
+    return "\n".join(rows)
+
+
 def fmt(tot: dict) -> str:
     rec = tot["truth_ok"] / max(tot["truth"], 1)
     prec = tot["det_ok"] / max(tot["det"], 1)
@@ -332,6 +530,9 @@ def main(argv=None) -> int:
                          "mode, train and held-out)")
     ap.add_argument("--timing", type=int, default=20000, help="random segments to time (0: skip)")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--why", action="store_true",
+                    help="why missed truth quads are missed (evidence mode, per kind): a "
+                         "detection at IoU 0.3-thr, else lines on >= 3 / 2 / fewer sides")
     args = ap.parse_args(argv)
     offsets = [tuple(float(v) for v in o.split(",")) for o in args.offset]
 
@@ -351,6 +552,10 @@ def main(argv=None) -> int:
     for mode in args.mode:
         for name, scenes in sets:
             print(f"{mode:>15} {name:>8}:", fmt(evaluate(scenes, base, args.iou, *modes[mode])))
+    if args.why:
+        for name, scenes in sets:
+            print(f"why {name}:")
+            print(why(scenes, base, args.iou))
     if args.sweep:
         grid = [(k, [_value(base, k, v) for v in vals.split(",")])
                 for k, vals in (a.split("=") for a in args.sweep)]
