@@ -530,6 +530,9 @@ def main(argv=None) -> int:
                          "mode, train and held-out)")
     ap.add_argument("--timing", type=int, default=20000, help="random segments to time (0: skip)")
     ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--set", nargs="+", metavar="NAME=V", default=[],
+                    help="ShapeParams overrides of the base parameters (every mode, --why, "
+                         "--sweep)")
     ap.add_argument("--why", action="store_true",
                     help="why missed truth quads are missed (evidence mode, per kind): a "
                          "detection at IoU 0.3-thr, else lines on >= 3 / 2 / fewer sides")
@@ -546,6 +549,7 @@ def main(argv=None) -> int:
               f"{sum(len(sc['lines']) for sc in scenes)} lines, "
               f"{sum(len(sc['quads']) for sc in scenes)} true quads")
     base = ShapeParams()
+    base = replace(base, **{k: _value(base, k, v) for k, v in (a.split("=") for a in args.set)})
     organise(sets[0][1][0]['lines'], base, edges=sets[0][1][0]['edges'])  # warm the numba kernels
     modes = {"paper": (False, "estimate"), "evidence": (True, "estimate"),
              "evidence-truevp": (True, "truth")}
