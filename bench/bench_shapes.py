@@ -381,16 +381,17 @@ def why(scenes, params: ShapeParams, thr: float) -> str:
     worst = {k: {} for k in cls}
     missing = {k: {} for k in cls}
     thin = np.zeros(len(WHY_CLASSES), int)
-    # where the (b) ones are lost: no candidate at IoU >= thr among all parallelograms made,
-    # one made but killed by the evidence / size rules, or one alive until the conflict rules
-    fate = {k: {"none": 0, "evidence": 0, "conflict": 0} for k in cls}
+    # where the (b-d) ones are lost: no candidate at IoU >= thr among all parallelograms made,
+    # one made but killed (by the reason read off the most believed such candidate), or one
+    # alive until the conflict rules; per class b, c, d
+    fate = {k: {} for k in cls}
     import pipeline.shapes as shp
 
     seen = {}
     orig = shp._within_pair_budget
 
     def spy(V, bel, alive):  # the candidates before the conflict rules (bench-only wrapper)
-        seen["V"], seen["alive"] = V.copy(), alive.copy()
+        seen["V"], seen["alive"], seen["bel"] = V.copy(), alive.copy(), bel.copy()
         return orig(V, bel, alive)
 
     shp._within_pair_budget = spy
@@ -399,6 +400,24 @@ def why(scenes, params: ShapeParams, thr: float) -> str:
     finally:
         shp._within_pair_budget = orig
     return out
+
+
+def _fate(made: np.ndarray, alive: np.ndarray, bel: np.ndarray, params: ShapeParams) -> str:
+    """What became of the candidates ``made`` (indices) at IoU >= thr with a missed quad: none
+    made; one alive until the conflict rules (lost there); else, by the most believed one, killed
+    by a semantic cap (belief at mixed_belief or at an unattached cap), by its edge support
+    (belief below evidence_belief_min otherwise) or by the later rules (size, facade contour)."""
+    if len(made) == 0:
+        return "none made"
+    if alive[made].any():
+        return "lost in conflicts"
+    b = float(bel[made].max())
+    caps = (params.mixed_belief, params.unattached_belief, params.unattached_facade_belief)
+    if any(abs(b - c) < 1e-3 for c in caps):
+        return "killed: semantic cap"
+    if b <= params.evidence_belief_min:
+        return "killed: edge support"
+    return "killed: size / contour"
 
 
 def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate, seen) -> str:
@@ -431,10 +450,9 @@ def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate,
                 has = _sides_with_lines(quads[q], lines.p1, lines.p2)
                 n = int(has.sum())
                 c = 1 if n >= 3 else 2 if n == 2 else 3
-                if c == 1:
-                    made = Mc[:, q] >= thr
-                    fate[kind]["none" if not made.any() else "conflict"
-                               if (made & alive_c).any() else "evidence"] += 1
+                made = np.flatnonzero(Mc[:, q] >= thr)
+                key = f"{'bcd'[c - 1]} {_fate(made, alive_c, seen['bel'], params)}"
+                fate[kind][key] = fate[kind].get(key, 0) + 1
                 for k in np.flatnonzero(~has):
                     missing[kind][lab[k]] = missing[kind].get(lab[k], 0) + 1
             cls[kind][c] += 1
@@ -453,8 +471,8 @@ def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate,
             if np.isfinite(v).any()))
         rows.append("    (b-d) sides without lines: " + ", ".join(
             f"{k} {v}" for k, v in sorted(missing[kind].items())))
-        rows.append("    (b) candidate at IoU >= thr: " + ", ".join(
-            f"{k} {v}" for k, v in fate[kind].items()))
+        rows.append("    (b-d) a candidate at IoU >= thr? " + ", ".join(
+            f"{k} {v}" for k, v in sorted(fate[kind].items())))
     rows.append("  walls < 10 px missed: " + ", ".join(
         f"{n} {v}" for n, v in zip(WHY_CLASSES, thin)))
     return "\n".join(rows)
