@@ -1122,3 +1122,29 @@ def test_group_max_support_kernel_is_exact_near_each_groups_best():
     assert (got[~near] < np.broadcast_to(best, got.shape)[~near] - 1e-9).all()
     assert (got[~near] >= ref[~near] - 1e-12).all() and (~near).sum() > 100
     assert (best[:30] > 0.9).sum() > 20
+
+
+def test_bench_why_sides_with_lines_and_offsets():
+    """The bench's --why diagnosis: lines on a truth quad's sides (within 3 px, 10 degrees,
+    covering 30 %), and the signed offset (+ outwards) of a detection's sides."""
+    from bench.bench_shapes import _side_labels, _side_offsets, _sides_with_lines
+
+    sq = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 160.0], [100.0, 160.0]])
+    # top: a full line 1 px off; right: a 40 % piece; bottom: two 20 % pieces (40 % together);
+    # left: a line 6 px away (too far) and one at 30 degrees (too steep).
+    p1 = np.array([[95.0, 101.0], [201.0, 110.0], [110.0, 160.5], [150.0, 159.5],
+                   [94.0, 100.0], [100.0, 120.0]])
+    p2 = np.array([[205.0, 101.0], [201.0, 134.0], [130.0, 160.5], [170.0, 159.5],
+                   [94.0, 160.0], [100.0 + 20 * math.tan(math.radians(30)), 140.0]])
+    np.testing.assert_array_equal(_sides_with_lines(sq, p1, p2), [True, True, True, False])
+    # one 25 % piece is not enough
+    assert not _sides_with_lines(sq, p1[2:3], p2[2:3])[2]
+
+    # a detection whose right side is 8 px inside and bottom 5 px outside
+    det = sq + np.array([[0, 0], [-8, 0], [-8, 5], [0, 5]], float)
+    np.testing.assert_allclose(_side_offsets(sq, det), [0.0, -8.0, 5.0, 0.0], atol=1e-9)
+
+    # a wall seen from a vanishing point far below: the side farther from it is the top
+    lab = _side_labels(np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 30.0], [0.0, 30.0]]), "wall",
+                       (50.0, 5000.0))
+    assert lab == ["top", "vertical", "bottom", "vertical"]
