@@ -8,6 +8,7 @@ Command (from the repository root)::
     .venv/bin/python -m bench.bench_shapes --sweep facade_start_px=10,14 evidence_band_px=1,2
     .venv/bin/python -m bench.bench_shapes --mode evidence-truevp   # the true nadir as the VP
     .venv/bin/python -m bench.bench_shapes --timing 0         # skip the 20,000-segment timing
+    .venv/bin/python -m bench.bench_shapes --why --set hanging_vertical_px=6   # why quads are missed
 
 1. Scenes come from :func:`pipeline.simulate.simulate_scene` (procedural city, ADS40 camera,
    shadows, clutter, sensor noise; 1024 x 1024 px by default, ``--offset`` px from the nadir so
@@ -46,7 +47,16 @@ Command (from the repository root)::
      bounding box clipped to the tile.
 
    Detections are split into closed, complemented and facade parallelograms (TP / all).
-4. Timing: ``organise`` on 20,000 random segments (10-120 px) in a 4096^2 tile, single thread,
+4. ``--why`` (evidence mode, per kind): each missed truth quad falls in one class: (a) a
+   detection at IoU 0.3-thr (which side of the truth is off, + outwards, and by how much:
+   walls' top / bottom / vertical sides, roofs' near / far sides as seen from the nadir); else
+   by its sides with lines on them (within 3 px and 10 degrees, covering 30 % of the side): (b)
+   >= 3, (c) 2, (d) fewer; and for (b-d) whether a candidate at IoU >= thr was made at all
+   (among every parallelogram before the conflict rules, read by wrapping
+   ``pipeline.shapes._within_pair_budget`` in the bench) and what killed it. Thin walls satisfy
+   "lines on >= 3 sides" with one line (their sides lie within 3 px of each other).
+   ``--set NAME=V`` overrides the base parameters.
+5. Timing: ``organise`` on 20,000 random segments (10-120 px) in a 4096^2 tile, single thread,
    minimum of ``--repeat`` runs, wall and CPU time (numba kernels warmed up first). No image:
    the paper's grouping (the evidence stage's cost is in the ``organise ... ms`` of each line).
 """
