@@ -8,7 +8,7 @@ Command (from the repository root)::
     .venv/bin/python -m bench.bench_shapes --sweep facade_start_px=10,14 evidence_band_px=1,2
     .venv/bin/python -m bench.bench_shapes --mode evidence-truevp   # the true nadir as the VP
     .venv/bin/python -m bench.bench_shapes --timing 0         # skip the 20,000-segment timing
-    .venv/bin/python -m bench.bench_shapes --why --set hanging_vertical_px=6   # why quads are missed
+    .venv/bin/python -m bench.bench_shapes --why --set unattached_belief=0.55  # why quads are missed
 
 1. Scenes come from :func:`pipeline.simulate.simulate_scene` (procedural city, ADS40 camera,
    shadows, clutter, sensor noise; 1024 x 1024 px by default, ``--offset`` px from the nadir so
