@@ -65,7 +65,7 @@ SHARED_MODELS = ROOT.parent / "shared" / "data" / "models"
 
 def load_scene(name: str, use_cache: bool = True) -> dict:
     """The scene's image, 16-bit image, camera, model and ground-truth z-buffer (cached)."""
-    path = CACHE / f"{name}.pkl"
+    path = CACHE / f"{name}.v2.pkl"  # v2: CityModel gained its array cache (old pickles lack it)
     if use_cache and path.exists():
         with path.open("rb") as fh:
             return pickle.load(fh)
