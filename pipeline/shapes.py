@@ -139,6 +139,13 @@ the commit log):
   gives a too narrow facade; the top of an accepted facade is followed along its own edge
   evidence (``facade_extend_px``) and the wider facade, same lean, competes. 0.648 -> 0.674,
   precision up as well (the narrow one was a false positive).
+* **One vertical line** (:func:`_vertical_line_facades`). Of the walls that never got a
+  candidate most have a line on the roof edge and at most one on a vertical edge. A top whose
+  end meets a line pointing to the vanishing point (``vline_*``) is hung with that line's
+  lean; the far vertical and the bottom are synthesised and believed by
+  ``min(vertical, max(bottom, far vertical))``, together with the ray-run facades (same
+  semantics and conflicts). Recall 0.676 -> 0.686 (held-out 0.559 -> 0.573, don't-care
+  precision 0.662 -> 0.655, held-out 0.525 -> 0.524), ~20 ms on the dense tile.
 * **Swept synthetic sides** (:func:`_place_complements`). A complemented side without edge
   support (the arms were truncated, on tuning by 13-77 px) is swept outwards along the arms to
   the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
@@ -154,15 +161,19 @@ the commit log):
   also the shared-lean bottoms and, by :func:`_group_max_support_nb`, the swept side's final
   positions); a ray's start window only while it can still pass.
 
-With the defaults, on the 16 training tiles: recall 0.676 (roofs 0.73, walls 0.66), precision
-0.542 strict / 0.662 don't-care (see ``bench/bench_shapes.py``); on 32 held-out tiles (seeds
-101-116): recall 0.559 (roofs 0.67, walls 0.53), precision 0.434 / 0.525. With
+With the defaults, on the 16 training tiles: recall 0.686 (roofs 0.73, walls 0.67), precision
+0.540 strict / 0.655 don't-care (see ``bench/bench_shapes.py``); on 32 held-out tiles (seeds
+101-116): recall 0.573 (roofs 0.67, walls 0.55), precision 0.436 / 0.524 (without the
+vertical-line facades: 0.676, 0.542 / 0.662; held-out 0.559, 0.434 / 0.525). With
 ``complement_belief_min`` 0.6 instead of 0.75 (the previous default; 0.75 is the knee of 0.6-0.8
 on the training tiles): train 0.686, 0.517 / 0.632, held-out 0.580 (roofs 0.71), 0.409 / 0.494
 (before the further evidence steps: 0.542, 0.357 / 0.421; the paper's grouping alone: 0.386,
 0.202 / 0.236). Walls thinner than 10 px (area / longest side) stay out of reach (held-out
 recall 0.13). On the simulated 4096^2 tile of ``bench/bench_features.py`` (33,311 lines)
-``organise`` takes ~260 ms of CPU (minimum of 9 on a loaded machine, against ~470 ms for the
+``organise`` took ~260 ms of CPU before the vertical-line facades, ~285 ms with them (the
+``shapes`` stage time of ``extract_features``, minimum of 7: 259 against 282-287 ms in the same
+runs; earlier: minimum of 9 on a loaded machine, against
+~470 ms for the
 code before the compiled kernels of 2026-12-13 in the same runs: with complement_belief_min
 0.6 both give the same output; ~60 % of the rest is edge sampling: facade rays ~60 ms, facade
 bottoms ~45 ms).
@@ -382,6 +393,29 @@ class ShapeParams:
     shared_search_px: int = param(
         2, "shared lean: the lean at the corner is refined within +-this (px) on the bottom's "
            "edge support", ge=0, le=16)
+    vline_facades: bool = param(
+        True, "with a vanishing point: hang further facades from a top and ONE vertical line "
+              "(a line towards the vanishing point starting at an end of the top): the line "
+              "gives the lean, the far vertical and the bottom are synthesised and verified "
+              "by edge support")
+    vline_corner_px: float = param(
+        6.0, "vertical-line facades: the top's end lies within this (px) of the "
+             "intersection of the top and the vertical line", ge=0.0, le=64.0)
+    vline_gap_px: float = param(
+        16.0, "vertical-line facades: ... and the vertical line's upper end within this (px) of "
+             "it (vertical edges break up where the roof edge's contrast takes over)",
+        ge=0.0, le=64.0)
+    vline_min_px: float = param(
+        60.0, "vertical-line facades: shortest vertical line used (px; on tuning 25 and 40 "
+              "px added more false facades than true ones)", ge=1.0)
+    vline_search_px: int = param(
+        3, "vertical-line facades: the lean at the line's end is refined within +-this (px) on "
+           "the bottom's edge support", ge=0, le=16)
+    vline_sides: str = param(
+        "max", "vertical-line facades: how the supports of the two synthesised sides (bottom, "
+               "far vertical) combine before the min with the vertical line's own support "
+               "(max: one suffices, as for the shared lean; min gained a third of the recall)",
+        choices=("min", "max", "mean"))
     complement_min_side_px: float = param(
         30.0, "with edges: a complemented parallelogram with a side shorter than this (px) is "
               "dropped", ge=0.0)
@@ -2842,6 +2876,106 @@ def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
     return Vn, bel, tid[t[own]]
 
 
+def _vertical_line_facades(L: _Lines, tops, donor_lines: np.ndarray, vp: np.ndarray,
+                           dev: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
+    """Facades hung from a top and ONE vertical line (beyond the paper).
+
+    On the bench (``--why``, seeds 1-8) most missed walls have a line on their top (the roof
+    edge) but on at most one vertical edge and none on the bottom; the ray runs of
+    :func:`_hang_facades` start at the top's ends and miss a vertical edge whose upper px are
+    hidden or fused with the roof edge's contrast. Here a line pointing to the vanishing point
+    (within ``facade_ray_tolerance_deg``, at least ``vline_min_px`` long) is the wall's vertical
+    edge when the top's end lies within ``vline_corner_px`` of the intersection C of the two
+    lines and the vertical line's upper end (the one farther from the vanishing point) within
+    ``vline_gap_px`` of C. Its lower end projected on the ray C -> vanishing point gives the
+    lean (relief displacement) at C; the far vertical is the top's other end swept towards the
+    vanishing point by the homothetic lean, the bottom the top's homothety about the vanishing
+    point (one ratio: both vertical edges end at the ground). The lean is refined within
+    +-``vline_search_px`` (1 px steps) on the bottom's support (lines stop a few px short).
+    The belief is ``min(vertical at C, combine(bottom, far vertical))`` of edge support
+    (``vline_sides``); the semantic caps and the conflict rules then treat it like any facade.
+    Tops whose line is flagged in ``donor_lines`` are skipped.
+
+    Returns ``(V, belief, line_id)`` as :func:`_facades`: V ordered C, far top end, far
+    bottom, bottom under C; the line id is the top's.
+    """
+    e = np.zeros(0, np.int64)
+    empty = np.zeros((0, 4, 2)), np.zeros(0), e
+    tid, T1, T2 = tops
+    keep = ~donor_lines[tid]
+    tid, T1, T2 = tid[keep], T1[keep], T2[keep]
+    vid = np.flatnonzero(L.valid & (L.length >= prm.vline_min_px)
+                         & (dev <= prm.facade_ray_tolerance_deg))
+    if len(tid) == 0 or len(vid) == 0:
+        return empty
+    # The vertical line's upper end is the one farther from the vanishing point.
+    a, b = L.p1[vid], L.p2[vid]
+    far_a = np.hypot(*(a - vp).T) >= np.hypot(*(b - vp).T)
+    VU = np.where(far_a[:, None], a, b)
+    VL = np.where(far_a[:, None], b, a)
+    R = prm.vline_corner_px
+    ends = np.concatenate([T1, T2])
+    G = prm.vline_gap_px
+    sd = cKDTree(VU).sparse_distance_matrix(cKDTree(ends), R + G, output_type="ndarray")
+    if len(sd) == 0:
+        return empty
+    o = np.lexsort((sd["i"], sd["j"]))  # by top end, then vertical line: deterministic
+    q = sd["j"][o].astype(np.int64)
+    m = sd["i"][o].astype(np.int64)
+    t, j = q % len(tid), q // len(tid)  # j: which end of the top is at the corner (0: T1)
+    tu = T2[t] - T1[t]
+    tu = tu / np.maximum(np.hypot(tu[:, 0], tu[:, 1]), 1e-12)[:, None]
+    vu = VL[m] - VU[m]
+    vu = vu / np.maximum(np.hypot(vu[:, 0], vu[:, 1]), 1e-12)[:, None]
+    ok = np.abs(_cross(tu, vu)) >= math.sin(math.radians(prm.corner_min_angle_deg))
+    t, j, m, tu, vu = t[ok], j[ok], m[ok], tu[ok], vu[ok]
+    if len(t) == 0:
+        return empty
+    C = _intersect_lines(T1[t], tu, VU[m], vu)
+    Ej = np.where((j == 0)[:, None], T1[t], T2[t])
+    Ef = np.where((j == 0)[:, None], T2[t], T1[t])  # the top's far end
+    ok = (np.hypot(*(C - Ej).T) <= R) & (np.hypot(*(C - VU[m]).T) <= G)
+    ok &= np.hypot(*(Ef - C).T) >= prm.facade_min_top_px
+    # The lean at C: the vertical line's lower end projected on the ray C -> vanishing point.
+    dC = np.hypot(*(vp - C).T)
+    dF = np.hypot(*(vp - Ef).T)
+    rC = (vp - C) / np.maximum(dC, 1e-12)[:, None]
+    lean0 = _dot(VL[m] - C, rC)
+    ok &= np.isfinite(lean0)
+    t, m, C, Ef, dC, dF, lean0 = t[ok], m[ok], C[ok], Ef[ok], dC[ok], dF[ok], lean0[ok]
+    if len(t) == 0:
+        return empty
+    steps = _symmetric_steps(prm.vline_search_px, 1)
+    lean = (lean0[:, None] + steps[None, :]).ravel()
+    own = np.repeat(np.arange(len(t)), len(steps))
+    lmax = np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(dC, dF))[own]
+    ok = (lean >= prm.facade_min_lean_px) & (lean <= lmax)
+    own, lean = own[ok], lean[ok]
+    if len(own) == 0:
+        return empty
+    k = 1.0 - lean / dC[own]
+    bC = vp + k[:, None] * (C[own] - vp)
+    bF = vp + k[:, None] * (Ef[own] - vp)
+    # Best bottom per hypothesis (no cap, no floor: the verticals are checked below).
+    o, s_bot = _best_bottoms_nb(ev.gx, ev.gy, np.ascontiguousarray(bF), np.ascontiguousarray(bC),
+                                own.astype(np.int64), np.full(len(own), np.inf),
+                                np.zeros(len(own)), 2.0, int(ev.band), float(ev.tau),
+                                float(ev.cos_min), -1.0)
+    own, bC, bF = own[o], bC[o], bF[o]
+    floor = prm.evidence_belief_min
+    s_far = np.nan_to_num(ev.support_above(Ef[own], bF, floor), nan=0.0)
+    s_cor = np.nan_to_num(ev.support_above(C[own], bC, floor), nan=0.0)
+    if prm.vline_sides == "min":
+        s_syn = np.minimum(s_bot, s_far)
+    elif prm.vline_sides == "max":
+        s_syn = np.maximum(s_bot, s_far)
+    else:
+        s_syn = 0.5 * (s_bot + s_far)
+    bel = np.minimum(s_cor, s_syn)
+    Vn = np.stack([C[own], Ef[own], bF, bC], axis=1)
+    return Vn, bel, tid[t[own]]
+
+
 def _extended_facades(V: np.ndarray, lines4: np.ndarray, source: np.ndarray,
                       accepted: np.ndarray, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
     """Accepted facades with their top extended along its line (beyond the paper).
@@ -3379,6 +3513,17 @@ def organise(
         top_ok = rc.copy()
         top_ok[lines4[lines4 >= 0]] = True
         Vf, bf, lf, tops = _facades(L, vp, ev, params, top_ok, dev)
+        if params.vline_facades:
+            # With the other facades, so that the semantic caps, the facade contour rule and
+            # the conflicts judge them alike. On tuning (seeds 1-8), making them only for tops
+            # with no accepted facade (after the semantics), or only for tops whose ray runs
+            # gave no facade, did 0.005-0.01 worse in recall at the same precision: where a
+            # vertical line is there, the ray runs' lean is often the wrong one.
+            Vv, bv, lv = _vertical_line_facades(L, tops, np.zeros(len(L), bool), vp, dev, ev,
+                                                params)
+            Vf = np.concatenate([Vf, Vv])
+            bf = np.concatenate([bf, bv])
+            lf = np.concatenate([lf, lv])
         V = np.concatenate([V, Vf])
         bel = np.concatenate([bel, bf.astype(np.float32)])
         lines4 = np.concatenate([lines4, np.column_stack([lf, np.full((len(lf), 3), -1)])])

@@ -832,6 +832,52 @@ def test_shared_lean_hypothesis_needs_edges_of_its_own():
     assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
 
 
+
+def _vertical_edges(roof, f, lean):
+    """(top, bottom) of each vertical edge of the hanging facade f (top on a roof corner)."""
+    out = []
+    for a in roof:
+        if np.linalg.norm(f - a, axis=1).min() < 1e-6:
+            out.append((a, VP + (1 - lean / np.linalg.norm(VP - a)) * (a - VP)))
+    return out
+
+
+def test_wall_hung_from_its_top_and_one_vertical_line():
+    # Discs over the upper end of every vertical edge: no ray run starts at any top end (and
+    # no hanging vertical proves the roof), so neither the facade stage nor the shared lean
+    # finds a wall. One extracted vertical line on facade 0's outer edge, starting 12 px below
+    # the corner, gives the lean: facade 0 is hung from it, facade 1 then shares its lean.
+    lean = 90.0
+    roof, (f0, f1) = building(lean=lean)
+    faces = [(f0, 125), (f1, 95), (roof, 205)]
+    v0, v1 = _vertical_edges(roof, f0, lean), _vertical_edges(roof, f1, lean)
+    for a, b in v0 + v1:
+        u = (b - a) / np.linalg.norm(b - a)
+        t = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+        faces.append((a + 8 * u + 7 * np.column_stack([np.cos(t), np.sin(t)]), 160))
+    g = gradients(render((520, 600), faces))
+    shared = {tuple(np.round(a, 6)) for a, _ in v1}
+    (a, b), = [(a, b) for a, b in v0 if tuple(np.round(a, 6)) not in shared]
+    u = (b - a) / np.linalg.norm(b - a)
+    lines = join(polygon_lines(roof, shrink=2.0), segs((*(a + 12 * u), *(b - 2 * u))))
+    P = organise(lines, replace(P0, vline_facades=False), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, f0) < 0.5 and best_iou(P, f1) < 0.5
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, roof) > 0.98 and best_iou(P, f0) > 0.9 and best_iou(P, f1) > 0.9
+    k = int(np.argmax([iou(v, f0) for v in P.vertices]))
+    assert P.source[k] == SOURCE_FACADE and len(P.lines[k]) == 1
+    check_side_convention(P, lines, k)
+    # a vertical line shorter than vline_min_px is not used
+    P = organise(lines, replace(P0, vline_min_px=100.0), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, f0) < 0.5
+    # the wall must show in the image: a facade of the ground's colour has no edges
+    faces[0] = (f0, 60)
+    g = gradients(render((520, 600), faces))
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, f0) < 0.5
+
 def test_sweep_side_kernel_matches_reference():
     rng = np.random.default_rng(21)
     img = render((160, 200), [(RECT, 180), (rotated_rect(np.array([120.0, 60.0]), 50, 30, 10),
