@@ -2844,19 +2844,40 @@ def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
     # Leans at the corner around the donor's, refined on the bottom's support.
     dC = np.hypot(*(vp - C).T)
     dF = np.hypot(*(vp - Ef).T)
-    steps = _symmetric_steps(prm.shared_search_px, 1)
-    lean = ((1.0 - dk[f])[:, None] * dC[:, None] + steps[None, :]).ravel()
-    own = np.repeat(np.arange(len(t)), len(steps))
+    hyp = _lean_walls(C, Ef, dC, dF, (1.0 - dk[f]) * dC, prm.shared_search_px, vp, ev, prm)
+    if hyp is None:
+        return empty
+    own, Vn, s_bot, s_cor, s_far = hyp
+    # The shared vertical edge must be there (it is the neighbour's, seen from this side too);
+    # of the two sides only this wall has, one suffices (the far vertical edge is often
+    # against a same-coloured neighbour, the bottom behind a car or a hedge).
+    bel = np.minimum(s_cor, np.maximum(s_bot, s_far))
+    return Vn, bel, tid[t[own]]
+
+
+def _lean_walls(C, Ef, dC, dF, lean0, search_px, vp, ev: _Evidence, prm: "ShapeParams"):
+    """Walls under tops ``C -> Ef`` with leans ``lean0 +- search_px`` at C (1 px steps).
+
+    Each lean in ``[facade_min_lean_px, min(facade_max_lean_px, half the distance to the
+    vanishing point)]`` gives a bottom (the top's homothety about the vanishing point); per top
+    the best-supported bottom is kept (on ties the first). Returns ``(own, V, s_bot, s_cor,
+    s_far)`` -- the top each hypothesis hangs from, its quad ``(C, Ef, bottom at Ef, bottom at
+    C)`` and the edge support of its bottom, its vertical at C and its far vertical -- or None
+    when no lean is in range. Shared by the shared-lean and the one-vertical-line facades.
+    """
+    steps = _symmetric_steps(search_px, 1)
+    lean = (lean0[:, None] + steps[None, :]).ravel()
+    own = np.repeat(np.arange(len(C)), len(steps))
     lmax = np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(dC, dF))[own]
     ok = (lean >= prm.facade_min_lean_px) & (lean <= lmax)
     own, lean = own[ok], lean[ok]
     if len(own) == 0:
-        return empty
+        return None
     k = 1.0 - lean / dC[own]
     bC = vp + k[:, None] * (C[own] - vp)
     bF = vp + k[:, None] * (Ef[own] - vp)
-    # Best bottom per hypothesis (on ties the first): the bottoms' kernel with no vertical cap
-    # and no floor samples a bottom only while it can beat the hypothesis' best so far.
+    # Best bottom per hypothesis: the bottoms' kernel with no vertical cap and no floor samples
+    # a bottom only while it can beat the hypothesis' best so far.
     o, s_bot = _best_bottoms_nb(ev.gx, ev.gy, np.ascontiguousarray(bF), np.ascontiguousarray(bC),
                                 own.astype(np.int64), np.full(len(own), np.inf),
                                 np.zeros(len(own)), 2.0, int(ev.band), float(ev.tau),
@@ -2868,12 +2889,7 @@ def _shared_lean_facades(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray,
     floor = prm.evidence_belief_min
     s_far = np.nan_to_num(ev.support_above(Ef[own], bF, floor), nan=0.0)
     s_cor = np.nan_to_num(ev.support_above(C[own], bC, floor), nan=0.0)
-    # The shared vertical edge must be there (it is the neighbour's, seen from this side too);
-    # of the two sides only this wall has, one suffices (the far vertical edge is often
-    # against a same-coloured neighbour, the bottom behind a car or a hedge).
-    bel = np.minimum(s_cor, np.maximum(s_bot, s_far))
-    Vn = np.stack([C[own], Ef[own], bF, bC], axis=1)
-    return Vn, bel, tid[t[own]]
+    return own, np.stack([C[own], Ef[own], bF, bC], axis=1), s_bot, s_cor, s_far
 
 
 def _vertical_line_facades(L: _Lines, tops, donor_lines: np.ndarray, vp: np.ndarray,
@@ -2945,26 +2961,10 @@ def _vertical_line_facades(L: _Lines, tops, donor_lines: np.ndarray, vp: np.ndar
     t, m, C, Ef, dC, dF, lean0 = t[ok], m[ok], C[ok], Ef[ok], dC[ok], dF[ok], lean0[ok]
     if len(t) == 0:
         return empty
-    steps = _symmetric_steps(prm.vline_search_px, 1)
-    lean = (lean0[:, None] + steps[None, :]).ravel()
-    own = np.repeat(np.arange(len(t)), len(steps))
-    lmax = np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(dC, dF))[own]
-    ok = (lean >= prm.facade_min_lean_px) & (lean <= lmax)
-    own, lean = own[ok], lean[ok]
-    if len(own) == 0:
+    hyp = _lean_walls(C, Ef, dC, dF, lean0, prm.vline_search_px, vp, ev, prm)
+    if hyp is None:
         return empty
-    k = 1.0 - lean / dC[own]
-    bC = vp + k[:, None] * (C[own] - vp)
-    bF = vp + k[:, None] * (Ef[own] - vp)
-    # Best bottom per hypothesis (no cap, no floor: the verticals are checked below).
-    o, s_bot = _best_bottoms_nb(ev.gx, ev.gy, np.ascontiguousarray(bF), np.ascontiguousarray(bC),
-                                own.astype(np.int64), np.full(len(own), np.inf),
-                                np.zeros(len(own)), 2.0, int(ev.band), float(ev.tau),
-                                float(ev.cos_min), -1.0)
-    own, bC, bF = own[o], bC[o], bF[o]
-    floor = prm.evidence_belief_min
-    s_far = np.nan_to_num(ev.support_above(Ef[own], bF, floor), nan=0.0)
-    s_cor = np.nan_to_num(ev.support_above(C[own], bC, floor), nan=0.0)
+    own, Vn, s_bot, s_cor, s_far = hyp
     if prm.vline_sides == "min":
         s_syn = np.minimum(s_bot, s_far)
     elif prm.vline_sides == "max":
@@ -2972,7 +2972,6 @@ def _vertical_line_facades(L: _Lines, tops, donor_lines: np.ndarray, vp: np.ndar
     else:
         s_syn = 0.5 * (s_bot + s_far)
     bel = np.minimum(s_cor, s_syn)
-    Vn = np.stack([C[own], Ef[own], bF, bC], axis=1)
     return Vn, bel, tid[t[own]]
 
 
