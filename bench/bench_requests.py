@@ -28,8 +28,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -37,13 +35,9 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+from bench.load import live_server
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _inputs(buildings: int, seed: int):
@@ -81,21 +75,8 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
 
     png, dxf, cam, tris = _inputs(a.buildings, a.seed)
-    port = _free_port()
-    env = {**os.environ, "SIDEVIEW_LOG_LEVEL": "WARNING"}
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "uvicorn", "service.app:app", "--host", "127.0.0.1", "--port", str(port),
-         "--workers", "1", "--log-level", "warning", "--no-access-log"],
-        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}"
     rows = []
-    try:
-        for _ in range(300):
-            try:
-                if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
+    with live_server(1) as (url, _):
         guess = _camera_json(cam, 20.0, -15.0)
         exact = _camera_json(cam, 0.0, 0.0)
         noguess = _camera_json(cam, None, None)
@@ -131,9 +112,6 @@ def main(argv=None) -> int:
                 t = np.array(times)
                 rows.append((name, np.median(t), np.percentile(t, 90), t.max(), size,
                              max(errs) if errs else None))
-    finally:
-        proc.terminate()
-        proc.wait(10)
 
     print(f"1024^2 simulated tile (PNG {len(png) / 1e6:.1f} MB), procedural city of {a.buildings} "
           f"buildings, {tris} triangles, DXF {len(dxf) / 1e6:.2f} MB; one uvicorn worker, "

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import socket
@@ -105,7 +106,12 @@ async def _drive(url: str, clients: int, seconds: float, png: bytes, dxf: bytes,
     return lat, errors
 
 
-def run(workers: int, clients: int, seconds: float, inputs) -> dict:
+@contextlib.contextmanager
+def live_server(workers: int):
+    """A real uvicorn with ``workers`` processes on a free loopback port, answering /healthz.
+
+    Yields ``(url, process)``; the server is terminated (killed after 20 s) on exit.
+    """
     port = _free_port()
     env = {**os.environ, "SIDEVIEW_LOG_LEVEL": "WARNING"}
     proc = subprocess.Popen(
@@ -121,6 +127,17 @@ def run(workers: int, clients: int, seconds: float, inputs) -> dict:
                     break
             except httpx.HTTPError:
                 time.sleep(0.2)
+        yield url, proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def run(workers: int, clients: int, seconds: float, inputs) -> dict:
+    with live_server(workers) as (url, proc):
         png, dxf, camera = inputs
         # Warm up every worker (numba caches, first imports) outside the measurement.
         with httpx.Client(base_url=url, timeout=120) as c:
@@ -146,12 +163,6 @@ def run(workers: int, clients: int, seconds: float, inputs) -> dict:
         t0 = time.perf_counter()
         lat, errors = asyncio.run(main())
         wall = time.perf_counter() - t0
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
     q = max(1, len(rss) // 4)
     first = np.mean([r for _, r in rss[:q]]) if rss else 0
     last = np.mean([r for _, r in rss[-q:]]) if rss else 0
