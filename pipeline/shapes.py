@@ -155,6 +155,16 @@ the commit log):
   smaller than ``facade_min_area_px``, and complemented parallelograms with a side under
   ``complement_min_side_px``, are dropped: kerbs, crosswalk ends, cars and parking stalls
   make most of them (precision 0.432 -> 0.515 for 0.01 of recall).
+* **The interior** (:func:`_row_texture`, :func:`_clutter`). A facade believed for the roof
+  corner at its top alone (no accepted roof quad above it) must also show edges parallel to
+  its top over ``facade_texture_min`` of its interior (window rows, floor lines): on the train
+  tiles most false facades were strips of ground between kerbs, lane lines or car rows running
+  along the rays (where a street family runs nearly along them). And a horizontal quad with no
+  facade or vertical edge hanging from it is believed up to ``smooth_roof_belief`` instead of
+  ``unattached_belief`` when its interior is smooth (``roof_clutter_*``: a roof whose walls
+  were not found, not a parking lot, a yard or a street block). Seeds 1-12: recall 0.685 ->
+  0.693 (roofs 0.73 -> 0.78), precision 0.537 / 0.645 -> 0.561 / 0.678 (the texture rule
+  alone: 0.681, 0.570 / 0.691); held-out 0.573 -> 0.578, 0.436 / 0.524 -> 0.457 / 0.556.
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;
@@ -436,6 +446,34 @@ class ShapeParams:
     attach_min_overlap: float = param(
         0.5, "semantics: ... and overlaps this fraction of the shorter of the two",
         gt=0.0, le=1.0)
+    smooth_roof_belief: float = param(
+        0.6, "semantics: belief cap of a horizontal parallelogram with no facade or vertical "
+             "edge hanging from it (capped at unattached_belief otherwise) whose interior is "
+             "smooth (roof_clutter_max): a roof is one surface with a few fixtures, a piece of "
+             "ground (parking lot, street block, yard) is cluttered with cars, trees and "
+             "markings", ge=0.0, le=1.0)
+    roof_clutter_max: float = param(
+        0.2, "semantics: ... smooth: at most this fraction of its interior samples (a lattice "
+             "of up to 16 x 16, one per ~4 px, 5 %% of each side left out) has a gradient of "
+             "at least roof_clutter_gradient", ge=0.0, le=1.0)
+    roof_clutter_gradient: float = param(
+        4.0, "semantics: ... grey levels per px (Sobel/8, as evidence_gradient_min)", gt=0.0)
+    facade_texture_min: float = param(
+        0.25, "semantics: a facade that hangs from no accepted roof quad (believed for the roof "
+              "corner at its top alone) needs at least this fraction of its interior samples on "
+              "an edge parallel to its top (window rows, floor lines; a strip of ground between "
+              "kerbs or car rows running along the rays has few; 0: off)", ge=0.0, le=1.0)
+    facade_texture_angle_deg: float = param(
+        25.0, "semantics: ... an interior sample is on such an edge if its gradient, of at least "
+              "evidence_gradient_min, lies within this angle of the top's normal, degrees",
+        gt=0.0, le=90.0)
+    facade_texture_column_px: float = param(
+        4.0, "semantics: ... the interior is sampled along lines from the top to the bottom, "
+             "one per this many px of the top (at least 2, at most 16)", gt=0.0)
+    facade_texture_samples: int = param(
+        512, "semantics: ... each line with 1 sample per px but at most this / 16 samples, "
+             "evenly spread (the fraction needs no more; bounds the work on tall facades)",
+        ge=64)
 
 
 SHAPE_PARAM_CLASSES = (ShapeParams,)
@@ -3193,6 +3231,159 @@ def _hanging_verticals(V: np.ndarray, vp: np.ndarray, ev: "_Evidence", prm: "Sha
     return ok.reshape(P, 4).any(axis=1)
 
 
+@numba.njit(cache=True, nogil=True)
+def _row_texture_nb(gx, gy, A0, A1, B0, B1, ncols, nmax, trim, tau, cos_min):
+    # pragma: no cover - compiled; checked against _row_texture_py
+    # For each quad with top A0 -> A1 and bottom B0 -> B1 (B0 under A0): ncols[i] sample lines
+    # from the top to the bottom at fractions (j + 0.5) / ncols[i] of the top, 1 sample per px
+    # (at most nmax, evenly spread) with trim px left out at both ends (the top's and bottom's
+    # own edges); the fraction of the
+    # samples inside the image whose nearest pixel has a gradient across the TOP's direction
+    # of at least tau and within acos(cos_min) of its normal. NaN when no sample lies inside.
+    h, w = gx.shape
+    out = np.full(len(ncols), np.nan)
+    c2 = cos_min * cos_min
+    for i in range(len(ncols)):
+        tx = A1[i, 0] - A0[i, 0]
+        ty = A1[i, 1] - A0[i, 1]
+        tl = math.sqrt(tx * tx + ty * ty)
+        if tl <= 0.0:
+            continue
+        nx = -ty / tl
+        ny = tx / tl
+        nh = 0
+        ni = 0
+        nc = ncols[i]
+        for j in range(nc):
+            f = (j + 0.5) / nc
+            px0 = A0[i, 0] + f * tx
+            py0 = A0[i, 1] + f * ty
+            dx = B0[i, 0] + f * (B1[i, 0] - B0[i, 0]) - px0
+            dy = B0[i, 1] + f * (B1[i, 1] - B0[i, 1]) - py0
+            ln = math.sqrt(dx * dx + dy * dy)
+            span = ln - 2.0 * trim
+            n = min(int(math.floor(span)), nmax)
+            for s in range(max(n, 0)):
+                t = (trim + (s + 0.5) * span / n) / ln
+                qx = int(math.floor(px0 + t * dx + 0.5))
+                qy = int(math.floor(py0 + t * dy + 0.5))
+                if qx < 0 or qy < 0 or qx >= w or qy >= h:
+                    continue
+                ni += 1
+                g0 = gx[qy, qx]
+                g1 = gy[qy, qx]
+                c = abs(g0 * nx + g1 * ny)
+                if c >= tau and c * c >= c2 * (g0 * g0 + g1 * g1):
+                    nh += 1
+        if ni > 0:
+            out[i] = nh / ni
+    return out
+
+
+def _row_texture_py(gx, gy, A0, A1, B0, B1, ncols, nmax, trim, tau, cos_min):
+    """Reference for :func:`_row_texture_nb` (numpy, per quad)."""
+    h, w = gx.shape
+    out = np.full(len(ncols), np.nan)
+    for i in range(len(ncols)):
+        t = A1[i] - A0[i]
+        tl = float(np.hypot(*t))
+        if tl <= 0.0:
+            continue
+        nrm = np.array([-t[1], t[0]]) / tl
+        f = (np.arange(ncols[i]) + 0.5) / ncols[i]
+        P = A0[i] + f[:, None] * t
+        D = B0[i] + f[:, None] * (B1[i] - B0[i]) - P
+        ln = np.hypot(D[:, 0], D[:, 1])
+        span = ln - 2 * trim
+        n = np.minimum(np.floor(span), nmax).astype(np.int64)
+        pts = [P[j] + ((trim + (np.arange(max(n[j], 0)) + 0.5) * span[j] / max(n[j], 1))
+                       / ln[j])[:, None] * D[j] for j in range(len(f))]
+        q = np.floor(np.concatenate(pts + [np.zeros((0, 2))]) + 0.5).astype(np.int64)
+        q = q[(q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < w) & (q[:, 1] < h)]
+        if len(q) == 0:
+            continue
+        g0, g1 = gx[q[:, 1], q[:, 0]], gy[q[:, 1], q[:, 0]]
+        c = np.abs(g0 * nrm[0] + g1 * nrm[1])
+        out[i] = np.mean((c >= tau) & (c * c >= cos_min ** 2 * (g0 * g0 + g1 * g1)))
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _clutter_nb(gx, gy, V, n, margin, tau):
+    # pragma: no cover - compiled; checked against _clutter_py
+    # Fraction of an n[i] x n[i] lattice in quad i (bilinear in its vertices 0..3, fractions
+    # margin + (1 - 2 margin) (k + 0.5) / n) whose nearest pixel has a gradient >= tau; NaN
+    # when no sample lies in the image.
+    h, w = gx.shape
+    out = np.full(len(n), np.nan)
+    t2 = tau * tau
+    for i in range(len(n)):
+        nh = 0
+        ni = 0
+        for a in range(n[i]):
+            fa = margin + (1.0 - 2.0 * margin) * (a + 0.5) / n[i]
+            for b in range(n[i]):
+                fb = margin + (1.0 - 2.0 * margin) * (b + 0.5) / n[i]
+                px = ((1 - fa) * (1 - fb) * V[i, 0, 0] + fa * (1 - fb) * V[i, 1, 0]
+                      + fa * fb * V[i, 2, 0] + (1 - fa) * fb * V[i, 3, 0])
+                py = ((1 - fa) * (1 - fb) * V[i, 0, 1] + fa * (1 - fb) * V[i, 1, 1]
+                      + fa * fb * V[i, 2, 1] + (1 - fa) * fb * V[i, 3, 1])
+                qx = int(math.floor(px + 0.5))
+                qy = int(math.floor(py + 0.5))
+                if qx < 0 or qy < 0 or qx >= w or qy >= h:
+                    continue
+                ni += 1
+                if gx[qy, qx] * gx[qy, qx] + gy[qy, qx] * gy[qy, qx] >= t2:
+                    nh += 1
+        if ni > 0:
+            out[i] = nh / ni
+    return out
+
+
+def _clutter_py(gx, gy, V, n, margin, tau):
+    """Reference for :func:`_clutter_nb` (numpy, per quad)."""
+    h, w = gx.shape
+    out = np.full(len(n), np.nan)
+    for i in range(len(n)):
+        f = margin + (1.0 - 2.0 * margin) * (np.arange(n[i]) + 0.5) / n[i]
+        fa, fb = (x.ravel()[:, None] for x in np.meshgrid(f, f, indexing="ij"))
+        p = ((1 - fa) * (1 - fb) * V[i, 0] + fa * (1 - fb) * V[i, 1] + fa * fb * V[i, 2]
+             + (1 - fa) * fb * V[i, 3])
+        q = np.floor(p + 0.5).astype(np.int64)
+        q = q[(q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] < w) & (q[:, 1] < h)]
+        if len(q):
+            out[i] = np.mean(np.hypot(gx[q[:, 1], q[:, 0]], gy[q[:, 1], q[:, 0]]) >= tau)
+    return out
+
+
+def _clutter(V: np.ndarray, prm: "ShapeParams", ev: "_Evidence") -> np.ndarray:
+    """Fraction of a quad's interior with a gradient of at least ``roof_clutter_gradient``
+    (``roof_clutter_max``): low on a roof, high on a parking lot or a street block."""
+    V = np.ascontiguousarray(V, np.float64).reshape(-1, 4, 2)
+    side = np.sqrt(np.abs(_shoelace(V)))
+    n = np.clip(np.round(side / 4.0), 4, 16).astype(np.int64)
+    return _clutter_nb(ev.gx, ev.gy, V, n, 0.05, float(prm.roof_clutter_gradient))
+
+
+def _row_texture(V: np.ndarray, top: np.ndarray, ev: "_Evidence", prm: "ShapeParams"):
+    """Fraction of a facade's interior on edges parallel to its top (``facade_texture_*``):
+    a wall's window rows and floor lines run parallel to the roof edge, whereas a strip of
+    ground that the facade hypothesis mistook for a wall (between kerbs, lane lines or car
+    rows running along the rays) is textured along its 'vertical' sides. V (F, 4, 2), ``top``
+    (F,) the index of the top side; the bottom is the opposite side."""
+    r = np.arange(len(V))
+    A0, A1 = V[r, top], V[r, (top + 1) % 4]
+    B0, B1 = V[r, (top + 3) % 4], V[r, (top + 2) % 4]
+    tl = np.hypot(*(A1 - A0).T)
+    ncols = np.clip(np.round(tl / prm.facade_texture_column_px), 2, 16).astype(np.int64)
+    # A fraction: a few hundred samples estimate it well (bounded work on tall facades).
+    nmax = max(prm.facade_texture_samples // 16, 4)
+    c = lambda x: np.ascontiguousarray(x, np.float64)  # noqa: E731
+    return _row_texture_nb(ev.gx, ev.gy, c(A0), c(A1), c(B0), c(B1), ncols, nmax, 3.0,
+                           float(ev.tau),
+                           math.cos(math.radians(prm.facade_texture_angle_deg)))
+
+
 def _attached(V: np.ndarray, vp: np.ndarray, facade: np.ndarray, first_vertical: np.ndarray,
               horizontal: np.ndarray, prm: "ShapeParams") -> tuple[np.ndarray, np.ndarray]:
     """Roof-facade pairs. True for horizontal quads with a facade hanging from one of their
@@ -3663,15 +3854,30 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
         good = out[idx] > prm.evidence_belief_min
         att, att_f = _attached(V[idx], vp, facade & good, first, horizontal & good, prm)
         if roof_corner is not None:  # the top side's line forms a roof corner
-            top_line = np.take_along_axis(lines4[idx], _facade_top_side(V[idx], vp, first)[:, None],
-                                          axis=1)[:, 0]
-            att_f |= facade & (top_line >= 0) & roof_corner[np.maximum(top_line, 0)]
+            top_side = _facade_top_side(V[idx], vp, first)
+            top_line = np.take_along_axis(lines4[idx], top_side[:, None], axis=1)[:, 0]
+            corner = facade & good & ~att_f & (top_line >= 0) & roof_corner[np.maximum(top_line, 0)]
+            if prm.facade_texture_min > 0:
+                # A roof corner alone is weak evidence (kerbs, crosswalks and parking rows make
+                # corners everywhere): such a facade must also show rows parallel to its top.
+                # On tuning (seeds 1-12), of the accepted facades believed for a corner alone,
+                # texture < 0.25 marked 48 of 296 false ones and 5 of 438 correct ones.
+                c = np.flatnonzero(corner)
+                tex = _row_texture(V[idx][c], top_side[c], ev, prm)
+                corner[c[~(tex >= prm.facade_texture_min)]] = False
+            att_f |= corner
         # Hanging verticals only where they can still change the outcome.
         hv = np.flatnonzero(horizontal & good & ~att)
         att[hv] |= _hanging_verticals(V[idx][hv], vp, ev, prm)
+        cap_h = np.full(len(idx), prm.unattached_belief)
+        if prm.smooth_roof_belief > prm.unattached_belief:
+            # An unattached horizontal quad may still be a roof whose walls were not found:
+            # believed (less) if its interior is smooth.
+            hs = np.flatnonzero(horizontal & good & ~att)
+            smooth = _clutter(V[idx][hs], prm, ev) <= prm.roof_clutter_max
+            cap_h[hs[smooth]] = prm.smooth_roof_belief
         sem = np.where(facade, np.where(att_f, 1.0, prm.unattached_facade_belief),
-                       np.where(horizontal, np.where(att, 1.0, prm.unattached_belief),
-                                prm.mixed_belief))
+                       np.where(horizontal, np.where(att, 1.0, cap_h), prm.mixed_belief))
         out[idx] = np.minimum(out[idx], sem)
         facade_all[idx] = facade
     return out.astype(np.float32), facade_all

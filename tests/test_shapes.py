@@ -699,10 +699,24 @@ def test_facades_hang_from_the_roof_with_image_evidence():
     assert P.source[roof_k] == SOURCE_CLOSED and sorted(P.lines[roof_k]) == [0, 1, 2, 3]
 
 
+def parked_cars(lot_c, deg, rows=2, per_row=7, pitch=15.0, spacing=26.0):
+    """Dark and bright car-sized rectangles in rows inside a lot (clutter, no lines)."""
+    a = math.radians(deg)
+    u, v = np.array([math.cos(a), math.sin(a)]), np.array([-math.sin(a), math.cos(a)])
+    cars = []
+    for r in range(rows):
+        for k in range(per_row):
+            c = lot_c + (k - (per_row - 1) / 2) * pitch * u + (r - (rows - 1) / 2) * spacing * v
+            cars.append((rotated_rect(c, 9, 18, deg), 30 if (r + k) % 2 else 190))
+    return cars
+
+
 def test_horizontal_parallelogram_without_facade_is_ground():
     roof, facades = building()
-    lot = rotated_rect(np.array([320.0, 90.0]), 120, 60, 30)  # a lot on the ground, no walls
-    img = render((520, 600), [(lot, 100), (facades[0], 125), (facades[1], 95), (roof, 205)])
+    lot_c = np.array([320.0, 90.0])
+    lot = rotated_rect(lot_c, 120, 60, 30)  # a parking lot on the ground, no walls
+    img = render((520, 600), [(lot, 100), *parked_cars(lot_c, 30), (facades[0], 125),
+                              (facades[1], 95), (roof, 205)])
     g = gradients(img)
     lines = join(polygon_lines(roof, shrink=2.0), polygon_lines(lot, shrink=2.0))
     assert best_iou(organise(lines).parallelograms, lot) > 0.98  # the paper keeps it
@@ -711,6 +725,44 @@ def test_horizontal_parallelogram_without_facade_is_ground():
     P = organise(lines, replace(P0, unattached_belief=1.0), edges=g,
                  vanishing_point=VP).parallelograms
     assert best_iou(P, lot) > 0.98
+
+
+def test_smooth_horizontal_parallelogram_without_facade_may_be_a_roof():
+    # The same quad, but smooth inside (a roof whose walls were not found, or a bare lot): it
+    # is kept, believed at most smooth_roof_belief; with clutter inside it is not (above).
+    roof, facades = building()
+    lot_c = np.array([320.0, 90.0])
+    lot = rotated_rect(lot_c, 120, 60, 30)
+    img = render((520, 600), [(lot, 150), (facades[0], 125), (facades[1], 95), (roof, 205)])
+    g = gradients(img)
+    lines = join(polygon_lines(roof, shrink=2.0), polygon_lines(lot, shrink=2.0))
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    k = int(np.argmax([iou(v, lot) for v in P.vertices]))
+    assert iou(P.vertices[k], lot) > 0.98 and P.belief[k] == pytest.approx(P0.smooth_roof_belief)
+    assert best_iou(P, roof) > 0.98
+    k = int(np.argmax([iou(v, roof) for v in P.vertices]))
+    assert P.belief[k] > P0.smooth_roof_belief  # the attached roof is believed more
+    off = replace(P0, smooth_roof_belief=0.0)
+    assert best_iou(organise(lines, off, edges=g, vanishing_point=VP).parallelograms, lot) < 0.5
+
+
+def test_clutter_kernel_matches_reference_and_measures_edges_inside():
+    from pipeline.shapes import _clutter_nb, _clutter_py
+    lot_c = np.array([100.0, 80.0])
+    lot = rotated_rect(lot_c, 120, 60, 30)
+    busy = gradients(render((170, 220), [(lot, 100), *parked_cars(lot_c, 30)]))
+    flat = gradients(render((170, 220), [(lot, 100)]))
+    rng = np.random.default_rng(21)
+    V = np.concatenate([lot[None], rng.uniform(-30, 250, (60, 4, 2))])
+    n = rng.integers(1, 17, len(V)).astype(np.int64)
+    n[0] = 16
+    for g in (busy, flat):
+        got = _clutter_nb(g.gx, g.gy, V, n, 0.05, 4.0)
+        ref = _clutter_py(g.gx, g.gy, V, n, 0.05, 4.0)
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+        np.testing.assert_allclose(got[~np.isnan(ref)], ref[~np.isnan(ref)], atol=1e-12)
+    assert _clutter_nb(busy.gx, busy.gy, V[:1], n[:1], 0.05, 4.0)[0] > 0.3  # the cars
+    assert _clutter_nb(flat.gx, flat.gy, V[:1], n[:1], 0.05, 4.0)[0] < 0.02  # noise only
 
 
 def test_complemented_side_needs_edge_evidence():
@@ -1194,3 +1246,65 @@ def test_bench_why_sides_with_lines_and_offsets():
     lab = _side_labels(np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 30.0], [0.0, 30.0]]), "wall",
                        (50.0, 5000.0))
     assert lab == ["top", "vertical", "bottom", "vertical"]
+
+
+def _bilinear(q, s0, s1, t0, t1) -> np.ndarray:
+    """The sub-quad [s0, s1] x [t0, t1] of quad q (s along q[0] -> q[1], t towards q[3])."""
+    def at(s, t):
+        return (1 - s) * (1 - t) * q[0] + s * (1 - t) * q[1] + s * t * q[2] + (1 - s) * t * q[3]
+    return np.array([at(s0, t0), at(s1, t0), at(s1, t1), at(s0, t1)])
+
+
+def _corner_only_facade(texture: str):
+    """A facade under a roof edge whose roof was not closed (two roof lines forming a corner,
+    the roof corner rule alone believes the facade), with window rows or with stripes along
+    the rays (a strip of ground between kerbs) inside."""
+    roof, facades = building()
+    f = facades[0]
+    k = next(k for k in range(4) if iou(hanging_facade(roof[k], roof[(k + 1) % 4], 45.0), f)
+             > 0.99)
+    top_a, top_b = roof[k], roof[(k + 1) % 4]
+    kk = 1 - 45.0 / np.linalg.norm(VP - top_a)  # q: top a -> b, bottom under b, under a
+    q = np.array([top_a, top_b, VP + kk * (top_b - VP), VP + kk * (top_a - VP)])
+    faces = [(f, 125)]
+    if texture == "windows":
+        for r in range(3):
+            for c in range(6):
+                faces.append((_bilinear(q, 0.06 + c / 6.3, 0.06 + c / 6.3 + 0.09,
+                                        0.15 + r * 0.27, 0.15 + r * 0.27 + 0.14), 60))
+    else:
+        for c in range(5):
+            faces.append((_bilinear(q, 0.1 + c / 5.5, 0.1 + c / 5.5 + 0.04, 0.0, 1.0), 200))
+    img = render((520, 600), faces + [(roof, 205)])
+    lines = polygon_lines(roof, shrink=2.0)
+    two = SimpleNamespace(p1=lines.p1[[k, (k + 1) % 4]], p2=lines.p2[[k, (k + 1) % 4]])
+    return two, gradients(img), f, q
+
+
+def test_row_texture_kernel_matches_reference():
+    from pipeline.shapes import _row_texture_nb, _row_texture_py
+    _, g, _, q = _corner_only_facade("windows")
+    rng = np.random.default_rng(22)
+    V = np.concatenate([q[None], rng.uniform(-30, 630, (60, 4, 2))])
+    ncols = rng.integers(2, 17, len(V)).astype(np.int64)
+    for nmax in (4, 32, 1000):
+        args = (V[:, 0].copy(), V[:, 1].copy(), V[:, 3].copy(), V[:, 2].copy(), ncols, nmax,
+                3.0, 2.0, math.cos(math.radians(25)))
+        got = _row_texture_nb(g.gx, g.gy, *args)
+        ref = _row_texture_py(g.gx, g.gy, *args)
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+        np.testing.assert_allclose(got[~np.isnan(ref)], ref[~np.isnan(ref)], atol=1e-12)
+
+
+def test_facade_believed_for_a_roof_corner_alone_needs_rows_parallel_to_its_top():
+    from pipeline.shapes import _Evidence, _row_texture
+    for texture, kept in (("windows", True), ("stripes", False)):
+        lines, g, f, q = _corner_only_facade(texture)
+        ev = _Evidence(g.gx, g.gy, P0.evidence_gradient_min, 0.98, 2)
+        tex = _row_texture(q[None], np.zeros(1, np.int64), ev, P0)[0]
+        assert (tex > 0.3) if kept else (tex < 0.15)
+        P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+        assert (best_iou(P, f) > 0.9) == kept
+        off = replace(P0, facade_texture_min=0.0)  # the roof corner alone: both kept
+        assert best_iou(organise(lines, off, edges=g, vanishing_point=VP).parallelograms,
+                        f) > 0.8
