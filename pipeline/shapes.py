@@ -359,8 +359,10 @@ class ShapeParams:
         24.0, "facades: collinear fragments of a top line whose ends are this close (px) also "
               "make one top spanning them (0: off)", ge=0.0)
     facade_min_lean_px: float = param(
-        12.0, "facades: smallest height of a facade in the image (px; thinner walls are not "
-             "resolved and their outlines are mostly noise)", ge=1.0)
+        8.0, "facades: smallest height of a facade in the image (px; thinner walls are not "
+             "resolved and their outlines are mostly noise; also the length of the vertical "
+             "edge a roof corner must hang. With the interior evidence, 8 instead of 12 found "
+             "4 more true walls on seeds 1-12 for 1 more false detection)", ge=1.0)
     facade_max_lean_px: float = param(
         300.0, "facades: largest height in the image (px; a 150 m tower 4,000 px from the "
                "nadir leans ~310 px)", ge=2.0)
