@@ -162,7 +162,15 @@ the commit log):
   along the rays (where a street family runs nearly along them). And a horizontal quad with no
   facade or vertical edge hanging from it is believed up to ``smooth_roof_belief`` instead of
   ``unattached_belief`` when its interior is smooth (``roof_clutter_*``: a roof whose walls
-  were not found, not a parking lot, a yard or a street block). Seeds 1-12: recall 0.685 ->
+  were not found, not a parking lot, a yard or a street block), and one with more clutter
+  than ``roof_clutter_ground`` is ground even with a facade or vertical edge hanging from it
+  (a kerb, a car or a tree on a lot), nor does it make the facades hanging from it believed:
+  train precision 0.562 / 0.679 -> 0.575 / 0.697 for no recall, held-out 0.455 / 0.554 ->
+  0.473 / 0.582 (+0.002 recall). That precision pays for facades with no roof above them at
+  all (no roof quad, no roof corner) believed up to ``textured_facade_belief`` when their
+  rows are clear (``textured_facade_min``): train recall 0.697 -> 0.704, held-out 0.582 ->
+  0.584 (precision 0.565 / 0.686 and 0.458 / 0.562; ~+12 ms on the dense tile, mostly the
+  later facade steps on the facades it adds). Seeds 1-12: recall 0.685 ->
   0.693 (roofs 0.73 -> 0.78), precision 0.537 / 0.645 -> 0.561 / 0.678 (the texture rule
   alone: 0.681, 0.570 / 0.691); held-out 0.573 -> 0.578, 0.436 / 0.524 -> 0.457 / 0.556.
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
@@ -230,6 +238,8 @@ _MAX_CONFLICT_PAIRS = 2_000_000
 _VP_HYPOTHESES = 512
 _VP_MAX_LINES = 2000
 
+#: Interior clutter (roof_clutter_*): at most this many samples along each side of the lattice.
+_CLUTTER_N = 16
 #: Where a parallelogram comes from (``Parallelograms.source``).
 SOURCE_CLOSED, SOURCE_COMPLEMENTED, SOURCE_FACADE = 0, 1, 2
 
@@ -448,6 +458,14 @@ class ShapeParams:
     attach_min_overlap: float = param(
         0.5, "semantics: ... and overlaps this fraction of the shorter of the two",
         gt=0.0, le=1.0)
+    textured_facade_belief: float = param(
+        0.6, "semantics: belief cap of a facade with no roof above it (no roof quad, no roof "
+             "corner) whose interior shows rows parallel to its top (textured_facade_min); "
+             "unattached_facade_belief otherwise (not above it: off)", ge=0.0, le=1.0)
+    textured_facade_min: float = param(
+        0.35, "semantics: ... those rows: at least this fraction of the interior samples (as "
+              "facade_texture_min, stricter: the rows are the only evidence of a roof)",
+        ge=0.0, le=1.0)
     smooth_roof_belief: float = param(
         0.6, "semantics: belief cap of a horizontal parallelogram with no facade or vertical "
              "edge hanging from it (capped at unattached_belief otherwise) whose interior is "
@@ -456,8 +474,12 @@ class ShapeParams:
              "markings", ge=0.0, le=1.0)
     roof_clutter_max: float = param(
         0.2, "semantics: ... smooth: at most this fraction of its interior samples (a lattice "
-             "of up to 16 x 16, one per ~4 px, 5 %% of each side left out) has a gradient of "
+             "of up to 16 x 16, one per ~4 px, 5 % of each side left out) has a gradient of "
              "at least roof_clutter_gradient", ge=0.0, le=1.0)
+    roof_clutter_ground: float = param(
+        0.25, "semantics: a horizontal parallelogram with more clutter than this (the fraction "
+             "of roof_clutter_max) is ground even with a facade or vertical edge hanging from "
+             "it (capped at unattached_belief; 1: off)", ge=0.0, le=1.0)
     roof_clutter_gradient: float = param(
         4.0, "semantics: ... grey levels per px (Sobel/8, as evidence_gradient_min)", gt=0.0)
     facade_texture_min: float = param(
@@ -473,7 +495,7 @@ class ShapeParams:
         4.0, "semantics: ... the interior is sampled along lines from the top to the bottom, "
              "one per this many px of the top (at least 2, at most 16)", gt=0.0)
     facade_texture_samples: int = param(
-        512, "semantics: ... each line with 1 sample per px but at most this / 16 samples, "
+        128, "semantics: ... each line with 1 sample per px but at most this / 16 samples, "
              "evenly spread (the fraction needs no more; bounds the work on tall facades)",
         ge=64)
 
@@ -3363,7 +3385,7 @@ def _clutter(V: np.ndarray, prm: "ShapeParams", ev: "_Evidence") -> np.ndarray:
     (``roof_clutter_max``): low on a roof, high on a parking lot or a street block."""
     V = np.ascontiguousarray(V, np.float64).reshape(-1, 4, 2)
     side = np.sqrt(np.abs(_shoelace(V)))
-    n = np.clip(np.round(side / 4.0), 4, 16).astype(np.int64)
+    n = np.clip(np.round(side / 4.0), 4, _CLUTTER_N).astype(np.int64)
     return _clutter_nb(ev.gx, ev.gy, V, n, 0.05, float(prm.roof_clutter_gradient))
 
 
@@ -3854,31 +3876,48 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
         facade, horizontal, first = _quad_classes(V[idx], vp, prm.facade_ray_tolerance_deg)
         facade |= source[idx] == SOURCE_FACADE
         good = out[idx] > prm.evidence_belief_min
-        att, att_f = _attached(V[idx], vp, facade & good, first, horizontal & good, prm)
+        # The interior of the horizontal quads (roof_clutter_*): a cluttered one is ground,
+        # whatever hangs from it (a kerb, a car, a tree), and a smooth one may be a roof whose
+        # walls were not found.
+        smooth_on = prm.smooth_roof_belief > prm.unattached_belief
+        ground_on = prm.roof_clutter_ground < 1.0
+        clut = np.full(len(idx), np.nan)
+        if smooth_on or ground_on:
+            hs = np.flatnonzero(horizontal & good)
+            clut[hs] = _clutter(V[idx][hs], prm, ev)
+        cluttered = clut > prm.roof_clutter_ground if ground_on else np.zeros(len(idx), bool)
+        att, att_f = _attached(V[idx], vp, facade & good, first, horizontal & good & ~cluttered,
+                               prm)
         if roof_corner is not None:  # the top side's line forms a roof corner
             top_side = _facade_top_side(V[idx], vp, first)
             top_line = np.take_along_axis(lines4[idx], top_side[:, None], axis=1)[:, 0]
             corner = facade & good & ~att_f & (top_line >= 0) & roof_corner[np.maximum(top_line, 0)]
+            rows = np.zeros(len(idx), bool)
             if prm.facade_texture_min > 0:
                 # A roof corner alone is weak evidence (kerbs, crosswalks and parking rows make
                 # corners everywhere): such a facade must also show rows parallel to its top.
                 # On tuning (seeds 1-12), of the accepted facades believed for a corner alone,
                 # texture < 0.25 marked 48 of 296 false ones and 5 of 438 correct ones.
-                c = np.flatnonzero(corner)
+                # With textured_facade_belief, the rows alone also lend some belief (a wall
+                # whose roof and roof corner were not found).
+                alone = prm.textured_facade_belief > prm.unattached_facade_belief
+                c = np.flatnonzero((facade & good & ~att_f) if alone else corner)
                 tex = _row_texture(V[idx][c], top_side[c], ev, prm)
-                corner[c[~(tex >= prm.facade_texture_min)]] = False
+                rows[c[tex >= prm.facade_texture_min]] = True
+                corner &= rows
+                rows[c[tex < prm.textured_facade_min]] = False
             att_f |= corner
         # Hanging verticals only where they can still change the outcome.
-        hv = np.flatnonzero(horizontal & good & ~att)
+        hv = np.flatnonzero(horizontal & good & ~att & ~cluttered)
         att[hv] |= _hanging_verticals(V[idx][hv], vp, ev, prm)
+        att &= ~cluttered
         cap_h = np.full(len(idx), prm.unattached_belief)
-        if prm.smooth_roof_belief > prm.unattached_belief:
-            # An unattached horizontal quad may still be a roof whose walls were not found:
-            # believed (less) if its interior is smooth.
-            hs = np.flatnonzero(horizontal & good & ~att)
-            smooth = _clutter(V[idx][hs], prm, ev) <= prm.roof_clutter_max
-            cap_h[hs[smooth]] = prm.smooth_roof_belief
-        sem = np.where(facade, np.where(att_f, 1.0, prm.unattached_facade_belief),
+        if smooth_on:
+            cap_h[~att & (clut <= prm.roof_clutter_max)] = prm.smooth_roof_belief
+        cap_f = np.full(len(idx), prm.unattached_facade_belief)
+        if roof_corner is not None and prm.facade_texture_min > 0:
+            cap_f[rows & ~att_f] = max(prm.textured_facade_belief, prm.unattached_facade_belief)
+        sem = np.where(facade, np.where(att_f, 1.0, cap_f),
                        np.where(horizontal, np.where(att, 1.0, cap_h), prm.mixed_belief))
         out[idx] = np.minimum(out[idx], sem)
         facade_all[idx] = facade

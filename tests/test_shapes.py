@@ -1308,3 +1308,40 @@ def test_facade_believed_for_a_roof_corner_alone_needs_rows_parallel_to_its_top(
         off = replace(P0, facade_texture_min=0.0)  # the roof corner alone: both kept
         assert best_iou(organise(lines, off, edges=g, vanishing_point=VP).parallelograms,
                         f) > 0.8
+
+
+def test_cluttered_horizontal_parallelogram_is_ground_even_with_a_facade_hanging():
+    # A box whose top is cluttered like a parking lot (cars, no lines): the walls hanging from
+    # it do not make it a roof (roof_clutter_ground); without the rule it is one.
+    roof, facades = building()
+    c = roof.mean(axis=0)
+    img = render((520, 600), [(facades[0], 125), (facades[1], 95), (roof, 150),
+                              *parked_cars(c, 30, rows=3, per_row=6, spacing=22.0)])
+    g = gradients(img)
+    lines = polygon_lines(roof, shrink=2.0)
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, roof) < 0.5
+    off = replace(P0, roof_clutter_ground=1.0)
+    assert best_iou(organise(lines, off, edges=g, vanishing_point=VP).parallelograms, roof) > 0.98
+
+
+def test_facade_with_no_roof_above_is_believed_a_little_for_its_rows():
+    # A facade hypothesis (belief 0.9 from its sides' evidence) whose top line has no roof quad
+    # and no roof corner: window rows make it believed up to textured_facade_belief, stripes
+    # along the rays leave it at unattached_facade_belief (not accepted).
+    from pipeline.shapes import _evidence_beliefs, _make_evidence
+    got = {}
+    for texture in ("windows", "stripes"):
+        _, g, _, q = _corner_only_facade(texture)
+        ev = _make_evidence(g, P0)
+        for name, prm in (("on", P0), ("off", replace(P0, textured_facade_belief=0.0))):
+            bel, fac = _evidence_beliefs(q[None].copy(), np.array([0.9], np.float32),
+                                         np.array([[0, -1, -1, -1]]),
+                                         np.array([SOURCE_FACADE], np.int8), np.array([True]),
+                                         ev, VP, prm, np.array([False]))
+            assert fac[0]
+            got[texture, name] = float(bel[0])
+    assert got["windows", "on"] == pytest.approx(P0.textured_facade_belief)
+    assert got["stripes", "on"] == pytest.approx(P0.unattached_facade_belief)
+    assert got["windows", "off"] == pytest.approx(P0.unattached_facade_belief)
+    assert P0.textured_facade_belief > P0.evidence_belief_min >= P0.unattached_facade_belief
