@@ -173,6 +173,15 @@ the commit log):
   later facade steps on the facades it adds). Seeds 1-12: recall 0.685 ->
   0.693 (roofs 0.73 -> 0.78), precision 0.537 / 0.645 -> 0.561 / 0.678 (the texture rule
   alone: 0.681, 0.570 / 0.691); held-out 0.573 -> 0.578, 0.436 / 0.524 -> 0.457 / 0.556.
+* **Believed facade contour** (:func:`_facade_contour`). A facade with half its area inside a
+  larger accepted facade that is believed at least as much, and under 0.6 of its area
+  (``facade_contain_*``), is the same wall hung from a window row or a fragment of the roof
+  edge (or a stretch of ground in front of it): it goes. That precision pays for smaller and
+  thinner facades (``facade_min_area_px`` 500 -> 300, ``facade_min_thickness_px`` 6 -> 5):
+  train recall 0.704 -> 0.711 (walls < 10 px 0.30 -> 0.34), precision 0.565 / 0.686 -> 0.567
+  / 0.689; held-out 0.584 -> 0.593 (walls < 10 px 0.13 -> 0.18), 0.458 / 0.562 -> 0.461 /
+  0.566. With the interior evidence and these, the dense tile's ``organise`` takes ~11 ms
+  more CPU than with all of them off (297 against 286 ms, minimum of 6, same run).
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;
@@ -442,10 +451,12 @@ class ShapeParams:
         30.0, "with edges: a complemented parallelogram with a side shorter than this (px) is "
               "dropped", ge=0.0)
     facade_min_area_px: float = param(
-        500.0, "facades: a facade smaller than this (px^2) is dropped (on tuning 38 of the 45 "
-               "accepted ones under 500 px^2 were false)", ge=0.0)
+        300.0, "facades: a facade smaller than this (px^2) is dropped (before the interior "
+               "evidence and the believed facade contour, 38 of the 45 accepted ones under "
+               "500 px^2 were false; with them 300 px^2 and 5 px below find more thin walls)",
+        ge=0.0)
     facade_min_thickness_px: float = param(
-        6.0, "facades: a facade thinner than this (area / longest side, px) is dropped", ge=0.0)
+        5.0, "facades: a facade thinner than this (area / longest side, px) is dropped", ge=0.0)
     facade_extend_px: int = param(
         100, "facades: an accepted facade's top is extended along its line while the edge "
            "evidence of the top continues, up to this (px) at each end, and the facade with "
@@ -466,6 +477,13 @@ class ShapeParams:
         0.35, "semantics: ... those rows: at least this fraction of the interior samples (as "
               "facade_texture_min, stricter: the rows are the only evidence of a roof)",
         ge=0.0, le=1.0)
+    facade_contain_believed_fraction: float = param(
+        0.5, "outer contour rule for facades: a facade with at least this fraction of its "
+             "area inside a larger accepted facade believed at least as much is deleted (1: "
+             "only the contain_min_fraction rule)", gt=0.0, le=1.0)
+    facade_contain_area_ratio: float = param(
+        0.6, "outer contour rule for facades: ... and at most this fraction of its area",
+        gt=0.0, le=1.0)
     smooth_roof_belief: float = param(
         0.6, "semantics: belief cap of a horizontal parallelogram with no facade or vertical "
              "edge hanging from it (capped at unattached_belief otherwise) whose interior is "
@@ -3941,5 +3959,13 @@ def _facade_contour(V, area, bel, facade, prm: ShapeParams) -> np.ndarray:
     big = np.where(small_i, j, i)
     inter = quad_intersection_areas(V[s], V[big])
     ok = inter >= prm.contain_min_fraction * area[s]
+    # A facade mostly inside a clearly larger one believed at least as much is the same wall
+    # hung from a window row or a fragment of the roof edge, or a stretch of ground in front
+    # of the wall: on tuning (seeds 1-12), of the accepted facades with half their area inside
+    # a larger, no less believed facade, 63 were false and 3 correct (against 11 correct and
+    # 13 false among the more believed ones, which stay). Of about the same size (thin walls
+    # hung with two leans a few px apart) the higher belief rule decides.
+    ok |= ((inter >= prm.facade_contain_believed_fraction * area[s]) & (bel[s] <= bel[big])
+           & (area[s] < prm.facade_contain_area_ratio * area[big]))
     inner[s[ok]] = True
     return inner

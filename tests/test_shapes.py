@@ -1345,3 +1345,21 @@ def test_facade_with_no_roof_above_is_believed_a_little_for_its_rows():
     assert got["stripes", "on"] == pytest.approx(P0.unattached_facade_belief)
     assert got["windows", "off"] == pytest.approx(P0.unattached_facade_belief)
     assert P0.textured_facade_belief > P0.evidence_belief_min >= P0.unattached_facade_belief
+
+
+def test_facade_inside_a_larger_facade_believed_as_much_is_deleted():
+    from pipeline.shapes import _facade_contour
+    wall = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 160.0], [100.0, 160.0]])
+    # hung from a window row: 75 % inside the wall, 0.4 of its area
+    row = np.array([[120.0, 130.0], [180.0, 130.0], [180.0, 170.0], [120.0, 170.0]])
+    # the same wall hung 12 px lower: 86 % inside, 0.93 of its area (the higher belief decides)
+    lean = np.array([[100.0, 112.0], [200.0, 112.0], [200.0, 168.0], [100.0, 168.0]])
+    for inner, b_inner, deleted in ((row, 0.6, True), (row, 0.7, True), (row, 0.8, False),
+                                    (lean, 0.6, False)):
+        V = np.stack([wall, inner])
+        area = np.abs(np.array([shoelace(wall), shoelace(inner)]))
+        got = _facade_contour(V, area, np.array([0.7, b_inner]), np.array([True, True]), P0)
+        assert not got[0] and got[1] == deleted
+        off = replace(P0, facade_contain_believed_fraction=1.0)
+        assert not _facade_contour(V, area, np.array([0.7, b_inner]), np.array([True, True]),
+                                   off).any()
