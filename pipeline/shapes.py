@@ -146,6 +146,15 @@ the commit log):
   ``min(vertical, max(bottom, far vertical))``, together with the ray-run facades (same
   semantics and conflicts). Recall 0.676 -> 0.686 (held-out 0.559 -> 0.573, don't-care
   precision 0.662 -> 0.655, held-out 0.525 -> 0.524), ~20 ms on the dense tile.
+* **Roof walls** (:func:`_roof_walls`). The walls of a flat roof share one relief
+  displacement, and a roof candidate's sides are tops even where no line lies on them (a
+  complemented roof's synthetic side). Each horizontal candidate that passed geometry and
+  edge support (also one the semantic caps hold back) gets one lean, from an accepted facade
+  hanging from it or from the vertical edges hanging from its visible sides' ends, chosen by
+  the joint bottom support of all its visible sides (:func:`_roof_leans_nb`); its walls are
+  believed like the line facades' and make the roof attached. On the 24 training tiles
+  (seeds 1-12, two offsets): recall 0.685 -> 0.696, precision 0.537 / 0.645 -> 0.534 /
+  0.640; held-out 0.573 -> 0.581, 0.436 / 0.524 -> 0.432 / 0.519; ~9 ms on the dense tile.
 * **Swept synthetic sides** (:func:`_place_complements`). A complemented side without edge
   support (the arms were truncated, on tuning by 13-77 px) is swept outwards along the arms to
   the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
@@ -416,6 +425,18 @@ class ShapeParams:
                "far vertical) combine before the min with the vertical line's own support "
                "(max: one suffices, as for the shared lean; min gained a third of the recall)",
         choices=("min", "max", "mean"))
+    roof_walls: bool = param(
+        True, "with a vanishing point: hang walls from the visible sides of roof candidates "
+              "(also sides with no line), one lean per roof (the walls of a flat roof share "
+              "one relief displacement): an accepted facade's, or one offered by the vertical "
+              "edges at the sides' ends, chosen on the joint bottom support")
+    roof_wall_roofs: str = param(
+        "all", "roof walls: which roof candidates: 'all' horizontal ones passing geometry and "
+               "edge support, also those capped for lack of a facade, or 'accepted' ones only",
+        choices=("all", "accepted"))
+    roof_wall_search_px: int = param(
+        2, "roof walls: a lean offered by a vertical edge's end is refined within +-this (px, "
+           "at the roof's farthest visible corner) on the joint bottom support", ge=0, le=16)
     complement_min_side_px: float = param(
         30.0, "with edges: a complemented parallelogram with a side shorter than this (px) is "
               "dropped", ge=0.0)
@@ -2975,6 +2996,280 @@ def _vertical_line_facades(L: _Lines, tops, donor_lines: np.ndarray, vp: np.ndar
     return Vn, bel, tid[t[own]]
 
 
+@numba.njit(cache=True, nogil=True)
+def _joint_support_nb(gx, gy, SA, SB, w, s0, ns, t, vp, trim, band, tau, c2, need, strict):
+    # pragma: no cover - compiled; see _roof_leans_py
+    # Length-weighted edge support of the bottoms of sides s0 .. s0 + ns (each side SA -> SB
+    # scaled about vp by 1 - t, sampled B -> A as Evidence.support does, 0 outside the
+    # image); sampling stops once the score cannot reach `need` (cannot exceed it when
+    # `strict`), returning -1 then.
+    W = 0.0
+    for i in range(s0, s0 + ns):
+        W += w[i]
+    done = 0.0
+    rest = W
+    k = 1.0 - t
+    for i in range(s0, s0 + ns):
+        rest -= w[i]
+        ax = vp[0] + k * (SB[i, 0] - vp[0])
+        ay = vp[1] + k * (SB[i, 1] - vp[1])
+        bx = vp[0] + k * (SA[i, 0] - vp[0])
+        by = vp[1] + k * (SA[i, 1] - vp[1])
+        # What this side must reach for the whole to reach `need`, with 1e-9 of slack for
+        # rounding (scores closer than that to `need` count as ties: they do not beat it).
+        if i == s0 + ns - 1:
+            rest = 0.0
+        ni = (need * W - done - rest) / w[i]
+        if strict:
+            s = _support_bounded(gx, gy, ax, ay, bx, by, trim, band, tau, c2, ni + 1e-9, True)
+            if s <= ni + 1e-9:
+                return -1.0
+        else:
+            s = _support_bounded(gx, gy, ax, ay, bx, by, trim, band, tau, c2, ni - 1e-9, False)
+            if s < ni - 1e-9:
+                return -1.0
+        done += w[i] * s
+    return done / W
+
+
+@numba.njit(cache=True, nogil=True)
+def _roof_leans_nb(gx, gy, SA, SB, w, first, nside, cfirst, ncand, tc, vp, trim, band, tau,
+                   cos_min):  # pragma: no cover - compiled; checked against _roof_leans_py
+    # Per roof r (sides first[r] .. + nside[r], candidate ratios tc[cfirst[r] .. + ncand[r]]
+    # in decreasing order): the candidate of largest joint bottom support, on ties the first
+    # (the longest lean); each candidate is sampled only while it can beat the best so far
+    # (by more than 1e-9: closer scores are ties).
+    # Returns (index into tc or -1, score).
+    n = len(first)
+    pick = np.full(n, -1, np.int64)
+    score = np.full(n, -1.0)
+    c2 = cos_min * cos_min
+    for r in range(n):
+        best = -1.0
+        bj = -1
+        for j in range(cfirst[r], cfirst[r] + ncand[r]):
+            s = _joint_support_nb(gx, gy, SA, SB, w, first[r], nside[r], tc[j], vp, trim, band,
+                                  tau, c2, max(best, 0.0), bj >= 0)
+            if s > best:
+                best = s
+                bj = j
+        pick[r] = bj
+        score[r] = best
+    return pick, score
+
+
+def _roof_leans_py(gx, gy, SA, SB, w, first, nside, cfirst, ncand, tc, vp, trim, band, tau,
+                   cos_min):
+    """Reference for :func:`_roof_leans_nb`: exact joint supports of every candidate (numpy
+    sampling), then the first maximum per roof."""
+    vp = np.asarray(vp, np.float64)
+    pick = np.full(len(first), -1, np.int64)
+    score = np.full(len(first), -1.0)
+    for r in range(len(first)):
+        sl = slice(first[r], first[r] + nside[r])
+        best, bj = -1.0, -1
+        for j in range(cfirst[r], cfirst[r] + ncand[r]):
+            A = vp + (1.0 - tc[j]) * (SB[sl] - vp)
+            B = vp + (1.0 - tc[j]) * (SA[sl] - vp)
+            ln = np.hypot(*(B - A).T)
+            m = np.maximum(np.ceil(ln - 2.0 * trim), 1).astype(np.int64)
+            s = np.nan_to_num(_segment_support_py(gx, gy, A, B, m, trim, band, tau, cos_min,
+                                                  -1.0), nan=0.0)
+            v = float(np.sum(w[sl] * np.where(ln > 0, s, 0.0)) / np.sum(w[sl]))
+            if bj < 0 or v > best + 1e-9:  # (the kernel's slack for rounding)
+                best, bj = v, j
+        pick[r], score[r] = bj, best
+    return pick, score
+
+
+def _roof_walls(VR: np.ndarray, roof_ok: np.ndarray, lines4R: np.ndarray, V: np.ndarray,
+                donor: np.ndarray, lines4: np.ndarray, source: np.ndarray, vp: np.ndarray,
+                ev: _Evidence, prm: "ShapeParams"):
+    """Walls hung from the roof candidates' sides with one lean per roof (beyond the paper).
+
+    Under the camera of CONVENTIONS.md every wall of a flat-roofed building ends on the ground,
+    so the bottoms of all its visible walls are the roof outline's homothety about the
+    vanishing point with ONE ratio ``k = 1 - t`` (the lean at a point P is ``t |P - vp|``); the
+    visible walls hang from the roof sides with the vanishing point on their outer side. The
+    line facades need a line on the top, and a roof closed by complementation (or whose edge
+    line is broken) has none on some sides; but the roof itself is a candidate. For each
+    horizontal candidate in ``roof_ok`` (geometry and edge support passed; with
+    ``roof_wall_roofs`` 'all' also those the semantic caps hold back for lack of a facade):
+
+    * sides that an accepted facade already hangs from need no wall, and that facade gives the
+      roof's lean (candidates within +-``shared_search_px`` at the farthest visible corner);
+    * otherwise the vertical edges hanging from the visible sides' ends are followed along
+      their edge evidence (the ray-run kernel of the line facades) and where each ends is a
+      candidate lean (+-``roof_wall_search_px``);
+    * of a roof's candidates, the one with the best length-weighted edge support of all its
+      visible sides' bottoms wins (on ties the longest lean: window rows are parallel to the
+      bottom, the ground line is the lowest), :func:`_roof_leans_nb`.
+
+    Each visible side then gives a wall believed by ``min(bottom, better vertical edge)`` of
+    edge support, as the line facades are (on tuning, the bottom alone, or ``max(bottom, worse
+    vertical)``, gave 0.09-0.10 less recall: walls of false roofs displace true facades in the
+    conflicts; a joint search over the whole lean range at 1 px steps found 0.006 more recall,
+    candidates from lines parallel to the sides 0.001, each at 10-20x the time).
+
+    Returns ``(V, belief, line_id, held)``: the walls (top first, clockwise), their beliefs,
+    the roof side's line id (-1 for a synthetic side) and, per candidate of ``VR``, whether a
+    facade or a wall with a belief above ``evidence_belief_min`` hangs from it (the roof is
+    then attached).
+    """
+    e = np.zeros(0, np.int64)
+    held = np.zeros(len(VR), bool)
+    empty = np.zeros((0, 4, 2)), np.zeros(0), e, held
+    R = np.flatnonzero(roof_ok)
+    if len(R) == 0:
+        return empty
+    _, horiz, _ = _quad_classes(VR[R], vp, prm.facade_ray_tolerance_deg)
+    R = R[horiz]
+    if len(R) == 0:
+        return empty
+    Q = VR[R]
+    A, B = Q, np.roll(Q, -1, axis=1)
+    mid = 0.5 * (A + B)
+    d = B - A
+    ln = np.hypot(d[..., 0], d[..., 1])
+    nrm = np.stack([-d[..., 1], d[..., 0]], axis=-1) / np.maximum(ln, 1e-12)[..., None]
+    nrm *= np.sign(np.sum(nrm * (mid - Q.mean(axis=1)[:, None]), axis=-1))[..., None]
+    dA = np.hypot(*(A - vp).transpose(2, 0, 1))
+    dB = np.hypot(*(B - vp).transpose(2, 0, 1))
+    # Visible sides: the vanishing point beyond them (seen from the roof), long enough, not on
+    # a ray (a wall seen edge-on).
+    vis = (np.sum(nrm * (vp - mid), axis=-1) > 0) & (ln >= prm.facade_min_top_px)
+    vis &= _ray_deviation_deg(mid.reshape(-1, 2), d.reshape(-1, 2), vp).reshape(-1, 4) \
+        >= prm.facade_horizontal_min_deg
+    # The lean range (as for the line facades): t * dmin >= facade_min_lean_px, t * dmax <=
+    # facade_max_lean_px and never beyond half-way to the vanishing point.
+    dmax = np.where(vis, np.maximum(dA, dB), 0.0).max(axis=1)
+    dmin = np.where(vis, np.minimum(dA, dB), np.inf).min(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tlo = prm.facade_min_lean_px / dmin
+        thi = np.minimum(prm.facade_max_lean_px / dmax, 0.5)
+        ok = vis.any(axis=1) & (thi >= tlo)
+    R, A, B, ln, vis, dmax, tlo, thi = R[ok], A[ok], B[ok], ln[ok], vis[ok], dmax[ok], \
+        tlo[ok], thi[ok]
+    if len(R) == 0:
+        return empty
+    # Sides already carrying an accepted facade need no wall; a roof with one has its lean.
+    r0, k0 = np.nonzero(vis)
+    sd, dt = _sides_with_donors(A[r0, k0], B[r0, k0], V, donor, lines4, source, vp, prm)
+    vis[r0[sd], k0[sd]] = False
+    tdon = np.full(len(R), np.nan)
+    tdon[r0[sd]] = dt  # (any one of them: a roof's facades share the lean)
+    c = np.isfinite(tdon)
+    held[R[c]] = True
+    ok = vis.any(axis=1)
+    R, A, B, ln, vis, dmax, tlo, thi, tdon, c = R[ok], A[ok], B[ok], ln[ok], vis[ok], \
+        dmax[ok], tlo[ok], thi[ok], tdon[ok], c[ok]
+    if len(R) == 0:
+        return np.zeros((0, 4, 2)), np.zeros(0), e, held
+    # Candidate leans as ratios t = j / dmax, j integer (1 px steps at the farthest corner).
+    r, k = np.nonzero(vis)  # row-major: each roof's sides are consecutive
+    SA, SB = A[r, k], B[r, k]
+    S = prm.shared_search_px
+    cr = [np.repeat(np.flatnonzero(c), 2 * S + 1)]
+    cj = [(np.round(tdon[c] * dmax[c])[:, None] + np.arange(-S, S + 1)[None, :]).ravel()]
+    # Roofs without a facade: the vertical edges hanging from the visible sides' ends.
+    on = ~c[r]
+    E = np.concatenate([SA[on], SB[on]])
+    er = np.concatenate([r[on], r[on]])
+    dE = np.hypot(*(vp - E).T)
+    Ru = (vp - E) / np.maximum(dE, 1e-12)[:, None]
+    end, _ = _ray_runs_nb(ev.gx, ev.gy, np.ascontiguousarray(E), np.ascontiguousarray(Ru),
+                          np.floor(thi[er] * dE).astype(np.int64), int(ev.band), float(ev.tau),
+                          float(ev.cos_min), int(prm.facade_start_px), 0.6,
+                          int(prm.facade_gap_px))
+    f = end >= prm.facade_min_lean_px
+    G = prm.roof_wall_search_px
+    cr.append(np.repeat(er[f], 2 * G + 1))
+    cj.append((np.round(end[f] / dE[f] * dmax[er[f]])[:, None]
+               + np.arange(-G, G + 1)[None, :]).ravel())
+    cr, cj = np.concatenate(cr).astype(np.int64), np.concatenate(cj).astype(np.int64)
+    m = (cj >= np.ceil(tlo * dmax - 1e-9)[cr]) & (cj <= np.floor(thi * dmax + 1e-9)[cr])
+    # Unique, by roof, j decreasing (the kernel keeps the first of equal scores: the longest).
+    key = _unique_int(cr[m] * (1 << 20) + ((1 << 20) - 1 - cj[m]))
+    cr = key >> 20
+    tc = ((1 << 20) - 1 - (key & ((1 << 20) - 1))) / dmax[cr]
+    first = np.searchsorted(r, np.arange(len(R))).astype(np.int64)
+    nside = np.bincount(r, minlength=len(R)).astype(np.int64)
+    cfirst = np.searchsorted(cr, np.arange(len(R))).astype(np.int64)
+    ncand = np.bincount(cr, minlength=len(R)).astype(np.int64)
+    pick, _ = _roof_leans_nb(ev.gx, ev.gy, np.ascontiguousarray(SA), np.ascontiguousarray(SB),
+                             np.ascontiguousarray(ln[r, k]), first, nside, cfirst, ncand,
+                             np.ascontiguousarray(tc, np.float64),
+                             np.ascontiguousarray(vp, np.float64), 2.0, int(ev.band),
+                             float(ev.tau), float(ev.cos_min))
+    found = pick >= 0
+    w = np.flatnonzero(found[r])
+    if len(w) == 0:
+        return np.zeros((0, 4, 2)), np.zeros(0), e, held
+    # The walls of the chosen lean.
+    r, k, a, b = r[w], k[w], SA[w], SB[w]
+    kk = 1.0 - tc[pick[r]]
+    ba = vp + kk[:, None] * (a - vp)
+    bb = vp + kk[:, None] * (b - vp)
+    # Only beliefs above evidence_belief_min are kept: supports exact above it suffice, and
+    # the verticals matter only where the bottom passes.
+    floor = prm.evidence_belief_min
+    s_bot = np.nan_to_num(ev.support_above(bb, ba, floor), nan=0.0)
+    p = s_bot > floor
+    s_v = np.zeros(len(w))
+    s_v[p] = np.maximum(np.nan_to_num(ev.support_above(a[p], ba[p], floor), nan=0.0),
+                        np.nan_to_num(ev.support_above(b[p], bb[p], floor), nan=0.0))
+    bel = np.minimum(s_bot, s_v)
+    Vn = np.stack([a, b, bb, ba], axis=1)
+    # Clockwise with the top first (the output keeps a facade's top side first).
+    rev = _shoelace(Vn) < 0
+    Vn[rev] = Vn[rev][:, [1, 0, 3, 2]]
+    held[R[r[bel > floor]]] = True
+    return Vn, bel, lines4R[R[r], k], held
+
+
+def _sides_with_donors(SA, SB, V, donor, lines4, source, vp, prm: "ShapeParams"):
+    """Sides ``SA -> SB`` that an accepted facade (``donor``) hangs from: its top lies within
+    ``attach_distance_px`` of the side, at most ``attach_max_angle_deg`` from it, overlapping
+    ``attach_min_overlap`` of the shorter (the test of :func:`_attached`). Returns (side
+    index, the donor's lean ratio t = 1 - k), one row per side (the first donor found)."""
+    e = np.zeros(0, np.int64)
+    d = np.flatnonzero(donor)
+    if len(d) == 0 or len(SA) == 0:
+        return e, np.zeros(0)
+    DA, DB, _, dk = _donor_leans(V[d], lines4[d], source[d], vp, prm)
+    tol = prm.attach_distance_px
+    # Overlapping segments have midpoints within half their lengths' sum: one tree-tree query.
+    ls = np.hypot(*(SB - SA).T)
+    ld = np.hypot(*(DB - DA).T)
+    R = 0.5 * (ls.max() + ld.max()) + tol
+    sd = cKDTree(0.5 * (SA + SB)).sparse_distance_matrix(cKDTree(0.5 * (DA + DB)), R,
+                                                         output_type="ndarray")
+    s, f = sd["i"].astype(np.int64), sd["j"].astype(np.int64)
+    keep = sd["v"] <= 0.5 * (ls[s] + ld[f]) + tol
+    s, f = s[keep], f[keep]
+    if len(s) == 0:
+        return e, np.zeros(0)
+    a, b = SA[s], SB[s]
+    dd = b - a
+    ln = np.hypot(dd[:, 0], dd[:, 1])
+    u = dd / np.maximum(ln, 1e-12)[:, None]
+    n = np.column_stack([-u[:, 1], u[:, 0]])
+    td = DB[f] - DA[f]
+    tl = np.hypot(td[:, 0], td[:, 1])
+    ok = np.abs(_cross(u, td / np.maximum(tl, 1e-12)[:, None])) <= math.sin(
+        math.radians(prm.attach_max_angle_deg))
+    ok &= (np.abs(_dot(DA[f] - a, n)) <= tol) & (np.abs(_dot(DB[f] - a, n)) <= tol)
+    t1, t2 = _dot(DA[f] - a, u), _dot(DB[f] - a, u)
+    ov = np.minimum(np.maximum(t1, t2), ln) - np.maximum(np.minimum(t1, t2), 0.0)
+    ok &= (ov >= prm.attach_min_overlap * np.minimum(ln, tl)) & np.isfinite(dk[f])
+    # The facade hangs on the vanishing point's side (the visible sides face it).
+    ok &= np.sign(_dot(V[d[f]].mean(axis=1) - a, n)) == np.sign(_dot(vp - a, n))
+    s, f = s[ok], f[ok]
+    o = np.lexsort((f, s))
+    o = o[np.r_[True, s[o][1:] != s[o][:-1]]] if len(o) else o
+    return s[o], 1.0 - dk[f[o]]
+
+
 def _extended_facades(V: np.ndarray, lines4: np.ndarray, source: np.ndarray,
                       accepted: np.ndarray, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
     """Accepted facades with their top extended along its line (beyond the paper).
@@ -3546,14 +3841,25 @@ def organise(
         area, _, convex = _orient(V)
         alive &= convex & inside(V).all(axis=1) & (area > 0)
         area = np.abs(area)
-        bel, facade = _evidence_beliefs(V, bel, lines4, source, alive, ev, vp, params, rc)
+        bel, facade, pre = _evidence_beliefs(V, bel, lines4, source, alive, ev, vp, params, rc,
+                                             with_edge=True)
+        roof_ok = alive & ~facade & (pre > params.evidence_belief_min)
         alive &= bel > params.evidence_belief_min
-        for stage in ("shared", "extend"):
+        if params.roof_wall_roofs == "accepted":
+            roof_ok &= alive
+        for stage in ("shared", "roof", "extend"):
             if vp is None or not params.facades:
                 break
             if stage == "shared" and params.shared_lean:
                 Vn, bn, ln = _shared_lean_facades(L, tops, V, lines4, source, alive & facade,
                                                   vp, ev, params)
+            elif stage == "roof" and params.roof_walls:
+                n0 = len(roof_ok)
+                Vn, bn, ln, held = _roof_walls(V[:n0], roof_ok, lines4[:n0], V, alive & facade,
+                                               lines4, source, vp, ev, params)
+                # A roof carrying a believed wall is attached: its semantic cap goes.
+                bel[:n0][held] = np.maximum(bel[:n0][held], pre[held])
+                alive[:n0] |= held & (pre > params.evidence_belief_min)
             elif stage == "extend" and params.facade_extend_px > 0:
                 Vn, bn, ln = _extended_facades(V, lines4, source, alive & facade, vp, ev,
                                                params)
@@ -3621,14 +3927,17 @@ def organise(
 
 
 def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: ShapeParams,
-                      roof_corner: np.ndarray | None = None):
+                      roof_corner: np.ndarray | None = None, with_edge: bool = False):
     """Combined belief with image evidence: min of the geometric belief, the edge support of
     the sides (all of them, or only the synthetic ones) and, with a vanishing point, the
-    facade / roof semantics."""
+    facade / roof semantics. With ``with_edge`` also the belief before the semantic caps
+    (geometry and edge support only; for :func:`_roof_walls`)."""
     out = bel.astype(np.float64).copy()
     facade_all = np.zeros(len(bel), bool)
     idx = np.flatnonzero(alive)
     if len(idx) == 0:
+        if with_edge:
+            return out.astype(np.float32), facade_all, out.astype(np.float32)
         return out.astype(np.float32), facade_all
     # Support only of the sides that can lower the belief (a facade's belief is already its
     # evidence; a side's support only matters where the belief could still pass the floor),
@@ -3657,6 +3966,7 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
     # A facade's belief is already the evidence of its synthetic sides.
     edge = np.where(source[idx] == SOURCE_FACADE, 1.0, edge)
     out[idx] = np.minimum(out[idx], edge)
+    pre = out.astype(np.float32)
     if vp is not None:
         facade, horizontal, first = _quad_classes(V[idx], vp, prm.facade_ray_tolerance_deg)
         facade |= source[idx] == SOURCE_FACADE
@@ -3674,6 +3984,8 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
                                 prm.mixed_belief))
         out[idx] = np.minimum(out[idx], sem)
         facade_all[idx] = facade
+    if with_edge:
+        return out.astype(np.float32), facade_all, pre
     return out.astype(np.float32), facade_all
 
 

@@ -31,6 +31,8 @@ from pipeline.shapes import (
     _quad_inter_py,
     _ray_runs_nb,
     _ray_runs_py,
+    _roof_leans_nb,
+    _roof_leans_py,
     _segment_hits_nb,
     _segment_hits_py,
     _segment_support_nb,
@@ -815,9 +817,13 @@ def _occluded_building(f1_value=95.0, nb_value=95.0):
 def test_wall_hung_with_the_lean_of_its_neighbour():
     roof, f0, f1, g = _occluded_building()
     lines = polygon_lines(roof, shrink=2.0)
-    P = organise(lines, replace(P0, shared_lean=False), edges=g, vanishing_point=VP)
+    P = organise(lines, replace(P0, shared_lean=False, roof_walls=False), edges=g,
+                 vanishing_point=VP)
     P = P.parallelograms
     assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
+    # the roof walls alone (the roof's visible side, facade 0's lean) find it too
+    P = organise(lines, replace(P0, shared_lean=False), edges=g, vanishing_point=VP)
+    assert best_iou(P.parallelograms, f1) > 0.9
     P = organise(lines, edges=g, vanishing_point=VP).parallelograms
     assert best_iou(P, f0) > 0.9 and best_iou(P, roof) > 0.98
     k = int(np.argmax([iou(v, f1) for v in P.vertices]))
@@ -877,6 +883,90 @@ def test_wall_hung_from_its_top_and_one_vertical_line():
     g = gradients(render((520, 600), faces))
     P = organise(lines, edges=g, vanishing_point=VP).parallelograms
     assert best_iou(P, f0) < 0.5
+
+def _roof_without_a_line(f0_value=125.0):
+    """The box building with no line on the roof side above facade 1 (the roof is only a
+    complemented parallelogram there, and no line facade can hang from it)."""
+    roof, (f0, f1) = building(lean=50.0)
+    g = gradients(render((520, 600), [(f0, f0_value), (f1, 95), (roof, 205)]))
+    sides = polygon_lines(roof, shrink=2.0)
+    k = int(np.argmin([np.linalg.norm(0.5 * (sides.p1[i] + sides.p2[i]) - f1.mean(0))
+                       for i in range(4)]))
+    keep = [i for i in range(4) if i != k]
+    return roof, f0, f1, g, SimpleNamespace(p1=sides.p1[keep], p2=sides.p2[keep])
+
+
+def test_wall_hung_from_a_roof_side_with_no_line():
+    roof, f0, f1, g, lines = _roof_without_a_line()
+    off = replace(P0, roof_walls=False)
+    P = organise(lines, off, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, roof) > 0.95 and best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
+    # the roof's synthetic side is a top: hung with facade 0's lean (the roof's one ratio)
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, roof) > 0.95 and best_iou(P, f0) > 0.9
+    k = int(np.argmax([iou(v, f1) for v in P.vertices]))
+    # (the roof's synthetic side, hence the wall's top, lies ~1-2 px off the true edge)
+    assert iou(P.vertices[k], f1) > 0.85 and P.source[k] == SOURCE_FACADE
+    assert P.lines[k] == () and shoelace(P.vertices[k]) > 0
+    # its top (vertex 0 -> 1) is the roof side, its bottom the side's homothety
+    top = 0.5 * (P.vertices[k][0] + P.vertices[k][1])
+    assert np.linalg.norm(VP - top) > np.linalg.norm(VP - 0.5 * (P.vertices[k][2]
+                                                                 + P.vertices[k][3]))
+    # facade 0 of the ground's colour: no accepted facade gives the lean; the vertical edges
+    # hanging from the side's ends do (the ray runs)
+    roof, f0, f1, g, lines = _roof_without_a_line(f0_value=60.0)
+    P = organise(lines, off, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, f1) < 0.5
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, roof) > 0.95 and best_iou(P, f1) > 0.85 and best_iou(P, f0) < 0.5
+
+
+def test_roof_wall_needs_edges_of_its_own():
+    # facade 1 of the ground's colour under the line-less side: no bottom edge -> no wall
+    roof, (f0, f1) = building(lean=50.0)
+    g = gradients(render((520, 600), [(f0, 125), (f1, 60), (roof, 205)]))
+    _, _, _, _, lines = _roof_without_a_line()
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
+
+
+def test_roof_leans_kernel_matches_reference():
+    rng = np.random.default_rng(8)
+    roof, (f0, f1) = building(lean=50.0)
+    g = gradients(render((520, 600), [(f0, 125), (f1, 95), (roof, 205)]))
+    # roofs of 1-2 sides: the true visible sides and random ones, with random candidate leans
+    SA, SB, first, nside, cfirst, ncand, tc = [], [], [], [], [], [], []
+    for r in range(40):
+        n = int(rng.integers(1, 3))
+        first.append(len(SA))
+        nside.append(n)
+        for _ in range(n):
+            if rng.random() < 0.5:
+                a = roof[int(rng.integers(0, 4))]
+                b = roof[(int(np.flatnonzero((roof == a).all(1))[0]) + 1) % 4]
+            else:
+                a = rng.uniform(100, 500, 2)
+                b = a + rng.normal(0, 60, 2)
+            SA.append(a)
+            SB.append(b)
+        m = int(rng.integers(0, 12))
+        cfirst.append(len(tc))
+        ncand.append(m)
+        d = np.linalg.norm(VP - np.array(SA[-1]))
+        # decreasing leans, with exact repeats (ties keep the first, the longest lean)
+        j = np.sort(rng.integers(5, 90, m))[::-1]
+        tc.extend(j / d)
+    SA, SB = np.array(SA), np.array(SB)
+    w = np.hypot(*(SB - SA).T)
+    args = (g.gx, g.gy, SA, SB, w, np.array(first), np.array(nside), np.array(cfirst),
+            np.array(ncand), np.array(tc, float), VP, 2.0, 2, 2.0, math.cos(math.radians(10)))
+    got = _roof_leans_nb(*args)
+    ref = _roof_leans_py(*args)
+    assert np.array_equal(got[0], ref[0])
+    found = ref[0] >= 0
+    assert found.sum() > 20
+    assert np.allclose(got[1][found], ref[1][found], atol=1e-12)
+
 
 def test_sweep_side_kernel_matches_reference():
     rng = np.random.default_rng(21)
