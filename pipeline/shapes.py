@@ -154,7 +154,13 @@ the commit log):
   the joint bottom support of all its visible sides (:func:`_roof_leans_nb`); its walls are
   believed like the line facades' and make the roof attached. On the 24 training tiles
   (seeds 1-12, two offsets): recall 0.685 -> 0.696, precision 0.537 / 0.645 -> 0.534 /
-  0.640; held-out 0.573 -> 0.581, 0.436 / 0.524 -> 0.432 / 0.519; ~9 ms on the dense tile.
+  0.640; held-out 0.573 -> 0.581, 0.436 / 0.524 -> 0.432 / 0.519 (sides carrying a facade
+  found by geometry; by line ids, with the joint floor ``roof_wall_joint_min``, ~9 ms).
+* **Lean search under the vertical edges** (:func:`_searched_facades`). A vertical edge
+  often runs on past the wall's bottom (a shadow, a neighbour's edge), and the line facade
+  tried only where it ends; for tops still without a facade every lean up to the shorter run
+  is tried (2 px steps), believed by ``min(bottom, both runs)``. Train 0.696 -> 0.705,
+  0.529 / 0.635; held-out 0.581 -> 0.583, 0.430 / 0.516; ~5 ms (no new ray sampling).
 * **Swept synthetic sides** (:func:`_place_complements`). A complemented side without edge
   support (the arms were truncated, on tuning by 13-77 px) is swept outwards along the arms to
   the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
@@ -425,6 +431,13 @@ class ShapeParams:
                "far vertical) combine before the min with the vertical line's own support "
                "(max: one suffices, as for the shared lean; min gained a third of the recall)",
         choices=("min", "max", "mean"))
+    facade_lean_search: bool = param(
+        True, "with a vanishing point: tops whose line carries no accepted facade are hung with "
+              "every lean (2 px steps) up to where both vertical edges' runs end, the best "
+              "min(bottom, both runs' hit fractions) winning")
+    facade_search_belief_min: float = param(
+        0.6, "lean search: a searched facade needs a belief above this (and above "
+             "evidence_belief_min)", ge=0.0, lt=1.0)
     roof_walls: bool = param(
         True, "with a vanishing point: hang walls from the visible sides of roof candidates "
               "(also sides with no line), one lean per roof (the walls of a flat roof share "
@@ -434,6 +447,14 @@ class ShapeParams:
         "all", "roof walls: which roof candidates: 'all' horizontal ones passing geometry and "
                "edge support, also those capped for lack of a facade, or 'accepted' ones only",
         choices=("all", "accepted"))
+    roof_wall_joint_min: float = param(
+        0.4, "roof walls: a roof's lean needs a joint bottom support (length-weighted over its "
+             "visible sides) above this (-1: none; the kernel then samples the first lean in "
+             "full)", ge=-1.0, lt=1.0)
+    roof_wall_donors: str = param(
+        "lines", "roof walls: a roof side carries an accepted facade when the facade's top is "
+                 "the side's line ('lines') or lies along the side ('geometry', slower)",
+        choices=("lines", "geometry"))
     roof_wall_search_px: int = param(
         2, "roof walls: a lean offered by a vertical edge's end is refined within +-this (px, "
            "at the roof's farthest visible corner) on the joint bottom support", ge=0, le=16)
@@ -2642,7 +2663,8 @@ def _collinear_chains(L: _Lines, ids: np.ndarray, prm: "ShapeParams", flag: np.n
 
 
 def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
-             top_ok: np.ndarray | None = None, dev: np.ndarray | None = None):
+             top_ok: np.ndarray | None = None, dev: np.ndarray | None = None,
+             runs: dict | None = None):
     """Facade quads hanging from horizontal lines (departure from the paper, see the module
     docstring): top side a line, vertical sides on the rays from its ends to the vanishing
     point, bottom side parallel to the top where the vertical edges end.
@@ -2681,14 +2703,17 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     if len(ids) == 0:
         return empty
     tops = (ids, e1, e2)
-    V, bel, lid = _hang_facades(ids, e1, e2, lmax, vp, ev, prm)
+    V, bel, lid = _hang_facades(ids, e1, e2, lmax, vp, ev, prm, runs)
     return V, bel, lid, tops
 
 
-def _hang_facades(ids, e1, e2, lmax, vp, ev: _Evidence, prm: "ShapeParams"):
+def _hang_facades(ids, e1, e2, lmax, vp, ev: _Evidence, prm: "ShapeParams",
+                  runs: dict | None = None):
     """Facades hanging from given tops e1 -> e2 (line ids ``ids``): the vertical edges from
     the ray runs at both ends, the bottom from their ends refined on its support (see
-    :func:`_facades`). Returns ``(V, belief, line_id)``."""
+    :func:`_facades`). Returns ``(V, belief, line_id)``; a dict ``runs`` receives, per top,
+    the chosen (shifted) ends ``e1``, ``e2``, the runs' ends ``end1``, ``end2`` and hits
+    ``nh1``, ``nh2`` (for :func:`_searched_facades`)."""
     e = np.zeros(0, np.int64)
     empty = np.zeros((0, 4, 2)), np.zeros(0), e
     if len(ids) == 0:
@@ -2726,6 +2751,8 @@ def _hang_facades(ids, e1, e2, lmax, vp, ev: _Evidence, prm: "ShapeParams"):
     d1, d2 = np.hypot(*(vp - e1).T), np.hypot(*(vp - e2).T)
     end1, end2 = end[:n_top], end[n_top:]
     nh1, nh2 = nhit[:n_top], nhit[n_top:]
+    if runs is not None:
+        runs.update(e1=e1, e2=e2, end1=end1, end2=end2, nh1=nh1, nh2=nh2)
     # The bottom is the homothety of the top about the vanishing point (both vertical edges
     # end at the same height): a lean l at e1 is l * d2 / d1 at e2. Candidate leans at e1 from
     # either ray's end, each refined by +-facade_search_px (1 px steps) on the bottom's support.
@@ -3034,22 +3061,22 @@ def _joint_support_nb(gx, gy, SA, SB, w, s0, ns, t, vp, trim, band, tau, c2, nee
 
 @numba.njit(cache=True, nogil=True)
 def _roof_leans_nb(gx, gy, SA, SB, w, first, nside, cfirst, ncand, tc, vp, trim, band, tau,
-                   cos_min):  # pragma: no cover - compiled; checked against _roof_leans_py
+                   cos_min, floor):  # pragma: no cover - compiled; checked against _roof_leans_py
     # Per roof r (sides first[r] .. + nside[r], candidate ratios tc[cfirst[r] .. + ncand[r]]
-    # in decreasing order): the candidate of largest joint bottom support, on ties the first
-    # (the longest lean); each candidate is sampled only while it can beat the best so far
-    # (by more than 1e-9: closer scores are ties).
+    # in decreasing order): the candidate of largest joint bottom support above `floor`, on
+    # ties the first (the longest lean); each candidate is sampled only while it can beat the
+    # best so far (by more than 1e-9: closer scores are ties).
     # Returns (index into tc or -1, score).
     n = len(first)
     pick = np.full(n, -1, np.int64)
     score = np.full(n, -1.0)
     c2 = cos_min * cos_min
     for r in range(n):
-        best = -1.0
+        best = floor
         bj = -1
         for j in range(cfirst[r], cfirst[r] + ncand[r]):
             s = _joint_support_nb(gx, gy, SA, SB, w, first[r], nside[r], tc[j], vp, trim, band,
-                                  tau, c2, max(best, 0.0), bj >= 0)
+                                  tau, c2, max(best, 0.0), bj >= 0 or floor >= 0.0)
             if s > best:
                 best = s
                 bj = j
@@ -3059,7 +3086,7 @@ def _roof_leans_nb(gx, gy, SA, SB, w, first, nside, cfirst, ncand, tc, vp, trim,
 
 
 def _roof_leans_py(gx, gy, SA, SB, w, first, nside, cfirst, ncand, tc, vp, trim, band, tau,
-                   cos_min):
+                   cos_min, floor):
     """Reference for :func:`_roof_leans_nb`: exact joint supports of every candidate (numpy
     sampling), then the first maximum per roof."""
     vp = np.asarray(vp, np.float64)
@@ -3076,8 +3103,8 @@ def _roof_leans_py(gx, gy, SA, SB, w, first, nside, cfirst, ncand, tc, vp, trim,
             s = np.nan_to_num(_segment_support_py(gx, gy, A, B, m, trim, band, tau, cos_min,
                                                   -1.0), nan=0.0)
             v = float(np.sum(w[sl] * np.where(ln > 0, s, 0.0)) / np.sum(w[sl]))
-            if bj < 0 or v > best + 1e-9:  # (the kernel's slack for rounding)
-                best, bj = v, j
+            if (bj < 0 and (floor < 0 or v > floor + 1e-9)) or (bj >= 0 and v > best + 1e-9):
+                best, bj = v, j  # (1e-9: the kernel's slack for rounding)
         pick[r], score[r] = bj, best
     return pick, score
 
@@ -3096,14 +3123,16 @@ def _roof_walls(VR: np.ndarray, roof_ok: np.ndarray, lines4R: np.ndarray, V: np.
     horizontal candidate in ``roof_ok`` (geometry and edge support passed; with
     ``roof_wall_roofs`` 'all' also those the semantic caps hold back for lack of a facade):
 
-    * sides that an accepted facade already hangs from need no wall, and that facade gives the
-      roof's lean (candidates within +-``shared_search_px`` at the farthest visible corner);
+    * sides that an accepted facade already hangs from (``roof_wall_donors``: its top is the
+      side's line, or lies along the side) need no wall, and that facade gives the roof's
+      lean (candidates within +-``shared_search_px`` at the farthest visible corner);
     * otherwise the vertical edges hanging from the visible sides' ends are followed along
       their edge evidence (the ray-run kernel of the line facades) and where each ends is a
       candidate lean (+-``roof_wall_search_px``);
     * of a roof's candidates, the one with the best length-weighted edge support of all its
-      visible sides' bottoms wins (on ties the longest lean: window rows are parallel to the
-      bottom, the ground line is the lowest), :func:`_roof_leans_nb`.
+      visible sides' bottoms (above ``roof_wall_joint_min``) wins, on ties the longest lean
+      (window rows are parallel to the bottom, the ground line is the lowest):
+      :func:`_roof_leans_nb`.
 
     Each visible side then gives a wall believed by ``min(bottom, better vertical edge)`` of
     edge support, as the line facades are (on tuning, the bottom alone, or ``max(bottom, worse
@@ -3154,7 +3183,10 @@ def _roof_walls(VR: np.ndarray, roof_ok: np.ndarray, lines4R: np.ndarray, V: np.
         return empty
     # Sides already carrying an accepted facade need no wall; a roof with one has its lean.
     r0, k0 = np.nonzero(vis)
-    sd, dt = _sides_with_donors(A[r0, k0], B[r0, k0], V, donor, lines4, source, vp, prm)
+    if prm.roof_wall_donors == "lines":
+        sd, dt = _sides_with_donor_lines(lines4R[R[r0], k0], V, donor, lines4, source, vp, prm)
+    else:
+        sd, dt = _sides_with_donors(A[r0, k0], B[r0, k0], V, donor, lines4, source, vp, prm)
     vis[r0[sd], k0[sd]] = False
     tdon = np.full(len(R), np.nan)
     tdon[r0[sd]] = dt  # (any one of them: a roof's facades share the lean)
@@ -3173,8 +3205,9 @@ def _roof_walls(VR: np.ndarray, roof_ok: np.ndarray, lines4R: np.ndarray, V: np.
     cj = [(np.round(tdon[c] * dmax[c])[:, None] + np.arange(-S, S + 1)[None, :]).ravel()]
     # Roofs without a facade: the vertical edges hanging from the visible sides' ends.
     on = ~c[r]
-    E = np.concatenate([SA[on], SB[on]])
-    er = np.concatenate([r[on], r[on]])
+    kv = _unique_int(np.r_[r[on] * 4 + k[on], r[on] * 4 + (k[on] + 1) % 4])  # corners, once
+    er = kv // 4
+    E = A[er, kv % 4]
     dE = np.hypot(*(vp - E).T)
     Ru = (vp - E) / np.maximum(dE, 1e-12)[:, None]
     end, _ = _ray_runs_nb(ev.gx, ev.gy, np.ascontiguousarray(E), np.ascontiguousarray(Ru),
@@ -3200,7 +3233,7 @@ def _roof_walls(VR: np.ndarray, roof_ok: np.ndarray, lines4R: np.ndarray, V: np.
                              np.ascontiguousarray(ln[r, k]), first, nside, cfirst, ncand,
                              np.ascontiguousarray(tc, np.float64),
                              np.ascontiguousarray(vp, np.float64), 2.0, int(ev.band),
-                             float(ev.tau), float(ev.cos_min))
+                             float(ev.tau), float(ev.cos_min), float(prm.roof_wall_joint_min))
     found = pick >= 0
     w = np.flatnonzero(found[r])
     if len(w) == 0:
@@ -3227,6 +3260,26 @@ def _roof_walls(VR: np.ndarray, roof_ok: np.ndarray, lines4R: np.ndarray, V: np.
     return Vn, bel, lines4R[R[r], k], held
 
 
+def _sides_with_donor_lines(side_line, V, donor, lines4, source, vp, prm: "ShapeParams"):
+    """:func:`_sides_with_donors` by line ids: sides on a line whose accepted facade's top is
+    that line (a line facade hangs from the line itself). Returns (side index, t = 1 - k)."""
+    e = np.zeros(0, np.int64)
+    d = np.flatnonzero(donor)
+    if len(d) == 0 or len(side_line) == 0:
+        return e, np.zeros(0)
+    _, _, dline, dk = _donor_leans(V[d], lines4[d], source[d], vp, prm)
+    ok = (dline >= 0) & np.isfinite(dk)
+    dline, dk = dline[ok], dk[ok]
+    if len(dline) == 0:
+        return e, np.zeros(0)
+    o = np.argsort(dline, kind="stable")
+    dline, dk = dline[o], dk[o]
+    j = np.searchsorted(dline, side_line)
+    j = np.minimum(j, len(dline) - 1)
+    s = np.flatnonzero((side_line >= 0) & (dline[j] == side_line))
+    return s, 1.0 - dk[j[s]]
+
+
 def _sides_with_donors(SA, SB, V, donor, lines4, source, vp, prm: "ShapeParams"):
     """Sides ``SA -> SB`` that an accepted facade (``donor``) hangs from: its top lies within
     ``attach_distance_px`` of the side, at most ``attach_max_angle_deg`` from it, overlapping
@@ -3238,17 +3291,22 @@ def _sides_with_donors(SA, SB, V, donor, lines4, source, vp, prm: "ShapeParams")
         return e, np.zeros(0)
     DA, DB, _, dk = _donor_leans(V[d], lines4[d], source[d], vp, prm)
     tol = prm.attach_distance_px
-    # Overlapping segments have midpoints within half their lengths' sum: one tree-tree query.
-    ls = np.hypot(*(SB - SA).T)
-    ld = np.hypot(*(DB - DA).T)
-    R = 0.5 * (ls.max() + ld.max()) + tol
-    sd = cKDTree(0.5 * (SA + SB)).sparse_distance_matrix(cKDTree(0.5 * (DA + DB)), R,
-                                                         output_type="ndarray")
-    s, f = sd["i"].astype(np.int64), sd["j"].astype(np.int64)
-    keep = sd["v"] <= 0.5 * (ls[s] + ld[f]) + tol
-    s, f = s[keep], f[keep]
-    if len(s) == 0:
+    # Candidate pairs: points every `step` px along both (a donor top overlapping a side has
+    # one of its points within step / 2 + tol of one of the side's); one tree-tree query.
+    step = 16.0
+    def points(P0, P1):
+        n = np.maximum(np.ceil(np.hypot(*(P1 - P0).T) / step), 1).astype(np.int64)
+        own, j = _expand_ranges(np.zeros(len(n), np.int64), n + 1)
+        f = (j / n[own])[:, None]
+        return P0[own] + f * (P1[own] - P0[own]), own
+    ps, os_ = points(SA, SB)
+    pd, od = points(DA, DB)
+    sd = cKDTree(ps).sparse_distance_matrix(cKDTree(pd), 0.5 * step + tol,
+                                            output_type="ndarray")
+    if len(sd) == 0:
         return e, np.zeros(0)
+    key = _unique_int(os_[sd["i"]].astype(np.int64) * len(DA) + od[sd["j"]])
+    s, f = key // len(DA), key % len(DA)
     a, b = SA[s], SB[s]
     dd = b - a
     ln = np.hypot(dd[:, 0], dd[:, 1])
@@ -3268,6 +3326,69 @@ def _sides_with_donors(SA, SB, V, donor, lines4, source, vp, prm: "ShapeParams")
     o = np.lexsort((f, s))
     o = o[np.r_[True, s[o][1:] != s[o][:-1]]] if len(o) else o
     return s[o], 1.0 - dk[f[o]]
+
+
+def _searched_facades(tops, runs: dict, V: np.ndarray, lines4: np.ndarray, source: np.ndarray,
+                      donor: np.ndarray, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams"):
+    """Facades under tops with no accepted facade, the lean searched below the vertical edges
+    (beyond the paper).
+
+    The line facades try the leans where the vertical edges' runs end (+-facade_search_px);
+    where a vertical edge runs on past the wall's bottom (into a shadow, along a neighbour's
+    edge, a kerb) that is the wrong one. Here, for tops whose line carries no accepted facade
+    after the semantics, every lean from ``facade_min_lean_px`` up to the shorter of the two
+    runs (down from the longest in steps of the evidence band's half-width; both vertical
+    edges reach the bottom) is a hypothesis, believed by ``min(bottom, both runs' hit
+    fractions)``, best per top (on ties the longest lean), kept above
+    ``facade_search_belief_min``. On tuning (train seeds, a 0.5 floor), the better vertical
+    alone, as for the line facades, gave the same recall at precision 0.375 instead of 0.516
+    (strict); per-lean vertical support from prefix counts along both rays, the same recall
+    at ~100x the time. The runs
+    are those of :func:`_hang_facades` (``runs``): no new ray sampling.
+
+    Returns ``(V, belief, line_id)`` as :func:`_facades`.
+    """
+    e = np.zeros(0, np.int64)
+    empty = np.zeros((0, 4, 2)), np.zeros(0), e
+    tid = tops[0]
+    if len(tid) == 0 or not runs:
+        return empty
+    d = np.flatnonzero(donor)
+    has = np.zeros(int(max(tid.max(), lines4.max(initial=-1))) + 1, bool)
+    if len(d):
+        _, _, dline, _ = _donor_leans(V[d], lines4[d], source[d], vp, prm)
+        has[dline[dline >= 0]] = True
+    t = np.flatnonzero(~has[tid])
+    T1, T2 = runs["e1"][t], runs["e2"][t]
+    d1, d2 = np.hypot(*(vp - T1).T), np.hypot(*(vp - T2).T)
+    end1, end2 = runs["end1"][t], runs["end2"][t]
+    f1 = np.where(end1 > 0, runs["nh1"][t] / np.maximum(end1, 1), 0.0)
+    f2 = np.where(end2 > 0, runs["nh2"][t] / np.maximum(end2, 1), 0.0)
+    lmax = np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(d1, d2))
+    reach = np.floor(np.minimum(np.minimum(end1, end2 * d1 / d2), lmax)).astype(np.int64)
+    lo = int(math.ceil(prm.facade_min_lean_px))
+    floor = max(prm.evidence_belief_min, prm.facade_search_belief_min)
+    s_t = np.minimum(f1, f2)
+    # Steps of the evidence band's half-width: a bottom moved by less is seen by the same
+    # edge pixels (the longest lean, at the runs' end, is always tried).
+    st = max(int(ev.band), 1)
+    own, i = _expand_ranges(np.zeros(len(t), np.int64),
+                            (np.maximum(reach - lo, -1) // st + 1) * (s_t > floor))
+    if len(own) == 0:
+        return empty
+    lean = reach[own] - st * i
+    # (longest first: the bottom is most often near the runs' end, and a good bottom found
+    # early lets the kernel stop sampling the others sooner; the choice is the same)
+    lf = lean.astype(np.float64)
+    k = 1.0 - lf / d1[own]
+    b1 = vp + k[:, None] * (T1[own] - vp)
+    b2 = vp + k[:, None] * (T2[own] - vp)
+    pick, bel = _best_bottoms_nb(ev.gx, ev.gy, np.ascontiguousarray(b2), np.ascontiguousarray(b1),
+                                 own.astype(np.int64), np.ascontiguousarray(s_t[own]),
+                                 np.ascontiguousarray(lf), 2.0, int(ev.band), float(ev.tau),
+                                 float(ev.cos_min), float(floor))
+    Vn = np.stack([T1[own[pick]], T2[own[pick]], b2[pick], b1[pick]], axis=1)
+    return Vn, bel, tid[t[own[pick]]]
 
 
 def _extended_facades(V: np.ndarray, lines4: np.ndarray, source: np.ndarray,
@@ -3806,7 +3927,8 @@ def organise(
         # Tops: lines forming a roof corner, or sides of the paper's parallelograms (roofs).
         top_ok = rc.copy()
         top_ok[lines4[lines4 >= 0]] = True
-        Vf, bf, lf, tops = _facades(L, vp, ev, params, top_ok, dev)
+        runs = {}
+        Vf, bf, lf, tops = _facades(L, vp, ev, params, top_ok, dev, runs)
         if params.vline_facades:
             # With the other facades, so that the semantic caps, the facade contour rule and
             # the conflicts judge them alike. On tuning (seeds 1-8), making them only for tops
@@ -3847,7 +3969,7 @@ def organise(
         alive &= bel > params.evidence_belief_min
         if params.roof_wall_roofs == "accepted":
             roof_ok &= alive
-        for stage in ("shared", "roof", "extend"):
+        for stage in ("shared", "roof", "search", "extend"):
             if vp is None or not params.facades:
                 break
             if stage == "shared" and params.shared_lean:
@@ -3860,6 +3982,9 @@ def organise(
                 # A roof carrying a believed wall is attached: its semantic cap goes.
                 bel[:n0][held] = np.maximum(bel[:n0][held], pre[held])
                 alive[:n0] |= held & (pre > params.evidence_belief_min)
+            elif stage == "search" and params.facade_lean_search:
+                Vn, bn, ln = _searched_facades(tops, runs, V, lines4, source, alive & facade,
+                                               vp, ev, params)
             elif stage == "extend" and params.facade_extend_px > 0:
                 Vn, bn, ln = _extended_facades(V, lines4, source, alive & facade, vp, ev,
                                                params)

@@ -930,6 +930,35 @@ def test_roof_wall_needs_edges_of_its_own():
     assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
 
 
+def test_facade_lean_searched_below_vertical_edges_that_run_on():
+    # Under facade 1 a darker strip continues its vertical edges to twice its lean, into a
+    # wider block of the strip's colour: the edges' runs end at no bottom edge, so the line
+    # facade (leans at the runs' end) fails; the lean searched below them finds the bottom.
+    roof, (f0, f1) = building(lean=45.0)
+    a, b = [v for v in f1 if np.linalg.norm(roof - v, axis=1).min() < 1e-6]
+    u = (b - a) / np.linalg.norm(b - a)
+
+    def band(l0, l1, widen=0.0):
+        def at(p, lean):
+            return VP + (1 - lean / np.linalg.norm(VP - a)) * (p - VP)
+        p, q = a - widen * u, b + widen * u
+        return np.array([at(p, l0), at(q, l0), at(q, l1), at(p, l1)])
+
+    g = gradients(render((520, 600), [(band(90, 140, 30.0), 80), (band(45, 90), 80),
+                                      (f0, 125), (f1, 95), (roof, 205)]))
+    lines = polygon_lines(roof, shrink=2.0)
+    # (the shared lean and the roof walls would take facade 0's lean: off here)
+    base = replace(P0, shared_lean=False, roof_walls=False)
+    P = organise(lines, replace(base, facade_lean_search=False), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
+    P = organise(lines, base, edges=g, vanishing_point=VP).parallelograms
+    k = int(np.argmax([iou(v, f1) for v in P.vertices]))
+    assert iou(P.vertices[k], f1) > 0.85 and P.source[k] == SOURCE_FACADE
+    check_side_convention(P, lines, k)
+    assert best_iou(P, f0) > 0.9
+
+
 def test_roof_leans_kernel_matches_reference():
     rng = np.random.default_rng(8)
     roof, (f0, f1) = building(lean=50.0)
@@ -958,14 +987,17 @@ def test_roof_leans_kernel_matches_reference():
         tc.extend(j / d)
     SA, SB = np.array(SA), np.array(SB)
     w = np.hypot(*(SB - SA).T)
-    args = (g.gx, g.gy, SA, SB, w, np.array(first), np.array(nside), np.array(cfirst),
-            np.array(ncand), np.array(tc, float), VP, 2.0, 2, 2.0, math.cos(math.radians(10)))
-    got = _roof_leans_nb(*args)
-    ref = _roof_leans_py(*args)
-    assert np.array_equal(got[0], ref[0])
-    found = ref[0] >= 0
-    assert found.sum() > 20
-    assert np.allclose(got[1][found], ref[1][found], atol=1e-12)
+    for floor in (-1.0, 0.3, 0.6):
+        args = (g.gx, g.gy, SA, SB, w, np.array(first), np.array(nside), np.array(cfirst),
+                np.array(ncand), np.array(tc, float), VP, 2.0, 2, 2.0,
+                math.cos(math.radians(10)), floor)
+        got = _roof_leans_nb(*args)
+        ref = _roof_leans_py(*args)
+        assert np.array_equal(got[0], ref[0])
+        found = ref[0] >= 0
+        assert found.sum() > (20 if floor < 0 else 3)
+        assert np.allclose(got[1][found], ref[1][found], atol=1e-12)
+        assert np.all(ref[1][found] > floor)
 
 
 def test_sweep_side_kernel_matches_reference():
