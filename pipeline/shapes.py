@@ -155,7 +155,8 @@ the commit log):
   believed like the line facades' and make the roof attached. On the 24 training tiles
   (seeds 1-12, two offsets): recall 0.685 -> 0.696, precision 0.537 / 0.645 -> 0.534 /
   0.640; held-out 0.573 -> 0.581, 0.436 / 0.524 -> 0.432 / 0.519 (sides carrying a facade
-  found by geometry; by line ids, with the joint floor ``roof_wall_joint_min``, ~9 ms).
+  found by geometry; by line ids, with the joint floor ``roof_wall_joint_min`` and candidate
+  leans a band's half-width apart, the same on train, ~8 ms).
 * **Lean search under the vertical edges** (:func:`_searched_facades`). A vertical edge
   often runs on past the wall's bottom (a shadow, a neighbour's edge), and the line facade
   tried only where it ends; for tops still without a facade every lean up to the shorter run
@@ -455,6 +456,10 @@ class ShapeParams:
         "lines", "roof walls: a roof side carries an accepted facade when the facade's top is "
                  "the side's line ('lines') or lies along the side ('geometry', slower)",
         choices=("lines", "geometry"))
+    roof_wall_step: str = param(
+        "band", "roof walls: the candidate leans around an offered one are 1 px apart ('px') "
+                "or evidence_band_px apart ('band': a bottom moved by less is seen by the same "
+                "edge pixels)", choices=("band", "px"))
     roof_wall_search_px: int = param(
         2, "roof walls: a lean offered by a vertical edge's end is refined within +-this (px, "
            "at the roof's farthest visible corner) on the joint bottom support", ge=0, le=16)
@@ -3200,9 +3205,12 @@ def _roof_walls(VR: np.ndarray, roof_ok: np.ndarray, lines4R: np.ndarray, V: np.
     # Candidate leans as ratios t = j / dmax, j integer (1 px steps at the farthest corner).
     r, k = np.nonzero(vis)  # row-major: each roof's sides are consecutive
     SA, SB = A[r, k], B[r, k]
-    S = prm.shared_search_px
-    cr = [np.repeat(np.flatnonzero(c), 2 * S + 1)]
-    cj = [(np.round(tdon[c] * dmax[c])[:, None] + np.arange(-S, S + 1)[None, :]).ravel()]
+    # (offsets in steps of the evidence band's half-width, ``roof_wall_step``: a bottom moved
+    # by less is seen by the same edge pixels)
+    st = max(int(ev.band), 1) if prm.roof_wall_step == "band" else 1
+    offS = _symmetric_steps(prm.shared_search_px, st)
+    cr = [np.repeat(np.flatnonzero(c), len(offS))]
+    cj = [(np.round(tdon[c] * dmax[c])[:, None] + offS[None, :]).ravel()]
     # Roofs without a facade: the vertical edges hanging from the visible sides' ends.
     on = ~c[r]
     kv = _unique_int(np.r_[r[on] * 4 + k[on], r[on] * 4 + (k[on] + 1) % 4])  # corners, once
@@ -3215,10 +3223,9 @@ def _roof_walls(VR: np.ndarray, roof_ok: np.ndarray, lines4R: np.ndarray, V: np.
                           float(ev.cos_min), int(prm.facade_start_px), 0.6,
                           int(prm.facade_gap_px))
     f = end >= prm.facade_min_lean_px
-    G = prm.roof_wall_search_px
-    cr.append(np.repeat(er[f], 2 * G + 1))
-    cj.append((np.round(end[f] / dE[f] * dmax[er[f]])[:, None]
-               + np.arange(-G, G + 1)[None, :]).ravel())
+    offG = _symmetric_steps(prm.roof_wall_search_px, st)
+    cr.append(np.repeat(er[f], len(offG)))
+    cj.append((np.round(end[f] / dE[f] * dmax[er[f]])[:, None] + offG[None, :]).ravel())
     cr, cj = np.concatenate(cr).astype(np.int64), np.concatenate(cj).astype(np.int64)
     m = (cj >= np.ceil(tlo * dmax - 1e-9)[cr]) & (cj <= np.floor(thi * dmax + 1e-9)[cr])
     # Unique, by roof, j decreasing (the kernel keeps the first of equal scores: the longest).
