@@ -912,6 +912,11 @@ def test_wall_hung_from_a_roof_side_with_no_line():
     top = 0.5 * (P.vertices[k][0] + P.vertices[k][1])
     assert np.linalg.norm(VP - top) > np.linalg.norm(VP - 0.5 * (P.vertices[k][2]
                                                                  + P.vertices[k][3]))
+    # the same with the facade-to-side test by geometry, 1 px candidate steps, accepted roofs
+    for prm in (replace(P0, roof_wall_donors="geometry"), replace(P0, roof_wall_step="px"),
+                replace(P0, roof_wall_roofs="accepted")):
+        P = organise(lines, prm, edges=g, vanishing_point=VP).parallelograms
+        assert best_iou(P, f1) > 0.85 and best_iou(P, f0) > 0.9
     # facade 0 of the ground's colour: no accepted facade gives the lean; the vertical edges
     # hanging from the side's ends do (the ray runs)
     roof, f0, f1, g, lines = _roof_without_a_line(f0_value=60.0)
