@@ -187,6 +187,8 @@ from typing import Any
 
 import numba
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import InputError
@@ -250,6 +252,18 @@ class ShapeParams:
         2.0, "block-off rule: a line blocks a corner if it crosses the gap between a line's end "
              "and the vertex, reaching it within this tolerance (px); crossings this close to "
              "the vertex do not block", ge=0.0)
+    twin_distance_px: float = param(
+        4.0, "twin sides: near-parallel lines this close (px; the shorter's ends from the "
+             "longer's line) that meet one line's end in corners are one side for block-off, "
+             "U-shapes and closure (a light parapet's inner and outer edge; 0: off)",
+        ge=0.0, le=16.0)
+    twin_max_angle_deg: float = param(
+        3.0, "twin sides: ... at most this angle apart, degrees", gt=0.0, le=15.0)
+    twin_min_length_px: float = param(
+        50.0, "twin sides: both lines at least this long (px; shorter ones are mostly clutter: on tuning 30 px added false closed parallelograms, and time)", ge=0.0)
+    twin_min_overlap: float = param(
+        0.3, "twin sides: ... overlapping along the longer by this fraction of the shorter",
+        ge=0.0, le=1.0)
     parallel_max_angle_deg: float = param(
         15.0, "Angle: largest angle between opposite sides of a parallelogram, degrees "
               "(the parallel belief is 1 - angle / Angle; a facade's vertical edges converge "
@@ -376,6 +390,9 @@ class ShapeParams:
     unattached_belief: float = param(
         0.5, "semantics: belief cap of a horizontal parallelogram (no vertical side) with no "
              "facade hanging from it (ground, not a roof)", ge=0.0, le=1.0)
+    roof_border_facing: bool = param(
+        True, "semantics: a horizontal parallelogram with a nadir-facing side on the tile border "
+              "is not capped at unattached_belief (its facades would lie outside the tile)")
     unattached_facade_belief: float = param(
         0.5, "semantics: belief cap of a facade that hangs from no horizontal parallelogram and "
              "whose top line forms no corner with a line reaching away from the vanishing point "
@@ -1418,7 +1435,7 @@ def _corners_py(L: _Lines, a: np.ndarray, b: np.ndarray, prm: ShapeParams) -> _C
 
 @numba.njit(cache=True, nogil=True)
 def _block_off_nb(order, gkey, line, end, other, sg, corner, vertex, p1, p2, u, d, tol,
-                  sin_min, K):  # pragma: no cover - compiled; checked against _block_off_py
+                  sin_min, K, rep):  # pragma: no cover - compiled; checked against _block_off_py
     # Entries sorted by group key (order); within each group every ordered pair (i, j): the
     # other line of i crossing the bridge of j blocks j's corner (the arithmetic of
     # _block_off_py, pair by pair).
@@ -1445,7 +1462,7 @@ def _block_off_nb(order, gkey, line, end, other, sg, corner, vertex, p1, p2, u, 
             qdy = (vertex[corner[j], 1] - tol * oy) - q1y
             for ii in range(s, e):
                 i = order[ii]
-                if i == j or other[i] == other[j]:
+                if i == j or rep[other[i]] == rep[other[j]]:
                     continue
                 b = other[i]
                 b1x = p1[b, 0] - tol * u[b, 0]
@@ -1467,23 +1484,37 @@ def _block_off_nb(order, gkey, line, end, other, sg, corner, vertex, p1, p2, u, 
     return blocked
 
 
-def _block_off(L: _Lines, C: _CornerSet, prm: ShapeParams) -> np.ndarray:
-    """:func:`_block_off_py` in one compiled pass over the pairs of corners sharing a line end."""
-    K = len(C.belief)
-    if K < 2:
-        return np.zeros(K, bool)
+def _end_groups(C: _CornerSet):
+    """One entry per (corner, line): the line, its end at the corner, the other line, the key
+    ``2 line + end`` and the entries' stable order by it (block-off and twin sides)."""
     line = np.concatenate([C.a, C.b]).astype(np.int64)
     end = np.concatenate([C.end_a, C.end_b])
     gkey = 2 * line + end
-    order = np.argsort(gkey, kind="stable")
-    return _block_off_nb(order, gkey, line, end, np.concatenate([C.b, C.a]).astype(np.int64),
+    return line, end, np.concatenate([C.b, C.a]).astype(np.int64), gkey, \
+        np.argsort(gkey, kind="stable")
+
+
+def _block_off(L: _Lines, C: _CornerSet, prm: ShapeParams,
+               rep: np.ndarray | None = None, groups=None) -> np.ndarray:
+    """:func:`_block_off_py` in one compiled pass over the pairs of corners sharing a line end.
+    With ``rep`` (:func:`_twin_sides`), twin lines do not block each other's corners;
+    ``groups``: :func:`_end_groups` of C when already at hand."""
+    K = len(C.belief)
+    if K < 2:
+        return np.zeros(K, bool)
+    if rep is None:
+        rep = np.arange(len(L), dtype=np.int64)
+    line, end, other, gkey, order = _end_groups(C) if groups is None else groups
+    return _block_off_nb(order, gkey, line, end, other,
                          np.concatenate([C.gap_a, C.gap_b]),
                          np.concatenate([np.arange(K), np.arange(K)]), C.vertex, L.p1, L.p2,
                          L.u, L.d, float(prm.block_tolerance_px),
-                         math.sin(math.radians(prm.corner_min_angle_deg)), K)
+                         math.sin(math.radians(prm.corner_min_angle_deg)), K,
+                         np.asarray(rep, np.int64))
 
 
-def _block_off_py(L: _Lines, C: _CornerSet, prm: ShapeParams) -> np.ndarray:
+def _block_off_py(L: _Lines, C: _CornerSet, prm: ShapeParams,
+                  rep: np.ndarray | None = None) -> np.ndarray:
     """Block-off rule: True for corners (a, c) whose bridged gap is crossed by a line b that
     forms a corner with a at the same end of a (paper: "both a, b and a, c can form a corner
     structure, but b blocks a and c").
@@ -1507,7 +1538,8 @@ def _block_off_py(L: _Lines, C: _CornerSet, prm: ShapeParams) -> np.ndarray:
     i, j = _pairs_within_groups(2 * line.astype(np.int64) + end)
     # Test both directions: the other line of entry `i` against the bridge of entry `j`.
     i, j = np.r_[i, j], np.r_[j, i]
-    ok = (sg[j] > tol) & (other[i] != other[j])
+    g = other if rep is None else np.asarray(rep)[other]
+    ok = (sg[j] > tol) & (g[i] != g[j])
     i, j = i[ok], j[ok]
     if len(i) == 0:
         return blocked
@@ -1535,6 +1567,159 @@ def _block_off_py(L: _Lines, C: _CornerSet, prm: ShapeParams) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # U-shapes and parallelograms
 # --------------------------------------------------------------------------------------------
+
+
+def _on_named_lines(L: _Lines, V: np.ndarray, lines: np.ndarray, closed: bool) -> np.ndarray:
+    """Vertices moved onto the lines they are named by, where they are not (corners found on a
+    twin of a side's line lie 1-4 px off it). Closed: vertex k is the intersection of sides
+    k - 1 and k (``lines`` (P, 4)); else (P, 2) vertices of a chain whose vertex 1 is the
+    intersection of ``lines[:, 0]`` and ``lines[:, 1]`` (vertex 0 is left as it is)."""
+    if len(V) == 0:
+        return V
+    if closed:
+        x, y = np.roll(lines, 1, axis=1), lines
+    else:
+        x, y = lines[:, :1], lines[:, 1:2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        W = _intersect_lines(L.p1[x], L.u[x], L.p1[y], L.u[y])
+    if closed:
+        off = np.isfinite(W).all(axis=-1) & (np.abs(W - V).max(axis=-1) > 1e-6)
+        return np.where(off[..., None], W, V)
+    W = W[:, 0]
+    off = np.isfinite(W).all(axis=-1) & (np.abs(W - V[:, 1]).max(axis=-1) > 1e-6)
+    out = V.copy()
+    out[off, 1] = W[off]
+    return out
+
+
+def _twin_frames(L: _Lines, rep: np.ndarray | None):
+    """``rep`` (identity when None) and, per line, whether its canonical normal and its
+    direction point against its representative's. Given such a triple, returns it."""
+    if isinstance(rep, tuple):
+        return rep
+    n = len(L)
+    nflip = np.zeros(n, bool)
+    uflip = np.zeros(n, np.int8)
+    if rep is None:
+        return np.arange(n, dtype=np.int64), nflip, uflip
+    t = np.flatnonzero(rep != np.arange(n))
+    nflip[t] = _dot(L.n[t], L.n[rep[t]]) < 0
+    uflip[t] = _dot(L.u[t], L.u[rep[t]]) < 0
+    return rep, nflip, uflip
+
+
+@numba.njit(cache=True, nogil=True)
+def _twin_pairs_nb(order, gkey, other, p1, p2, u, nrm, length, cos_max, tol, min_overlap,
+                   min_len):  # pragma: no cover - compiled; checked against _twin_pairs_py
+    # The twin test of _twin_pairs_py for the pairs of entries within each run of equal gkey
+    # (entries sorted by order), one pass; a pair may be reported more than once.
+    n = len(order)
+    cap = 1024
+    ox = np.empty(cap, np.int64)
+    oy = np.empty(cap, np.int64)
+    k = 0
+    s0 = 0
+    while s0 < n:
+        e0 = s0
+        while e0 < n and gkey[order[e0]] == gkey[order[s0]]:
+            e0 += 1
+        for qa in range(s0, e0):
+            x = other[order[qa]]
+            if length[x] < min_len:
+                continue
+            for qb in range(qa + 1, e0):
+                y = other[order[qb]]
+                if x == y or length[y] < min_len:
+                    continue
+                if _twin_test(x, y, p1, p2, u, nrm, length, cos_max, tol, min_overlap):
+                    if k == cap:
+                        cap *= 2
+                        ox2 = np.empty(cap, np.int64)
+                        oy2 = np.empty(cap, np.int64)
+                        ox2[:k] = ox[:k]
+                        oy2[:k] = oy[:k]
+                        ox, oy = ox2, oy2
+                    ox[k] = x
+                    oy[k] = y
+                    k += 1
+        s0 = e0
+    return ox[:k], oy[:k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _twin_test(x, y, p1, p2, u, nrm, length, cos_max, tol, min_overlap):
+    # pragma: no cover - compiled; see _twin_pairs_py
+    if True:
+        s, g = (x, y) if length[x] <= length[y] else (y, x)
+        if abs(u[s, 0] * u[g, 0] + u[s, 1] * u[g, 1]) < cos_max:
+            return False
+        ax = p1[s, 0] - p1[g, 0]
+        ay = p1[s, 1] - p1[g, 1]
+        bx = p2[s, 0] - p1[g, 0]
+        by = p2[s, 1] - p1[g, 1]
+        if abs(ax * nrm[g, 0] + ay * nrm[g, 1]) > tol or abs(bx * nrm[g, 0] + by * nrm[g, 1]) > tol:
+            return False
+        t1 = ax * u[g, 0] + ay * u[g, 1]
+        t2 = bx * u[g, 0] + by * u[g, 1]
+        ov = min(max(t1, t2), length[g]) - max(min(t1, t2), 0.0)
+        return ov >= min_overlap * length[s]
+    return False
+
+
+def _twin_pairs_py(L: _Lines, i, j, other, prm: ShapeParams):
+    """Reference for :func:`_twin_pairs_nb` (numpy): the pairs (other[i], other[j]) that are
+    twins -- distinct lines of at least ``twin_min_length_px``, within ``twin_max_angle_deg``,
+    the shorter's ends within ``twin_distance_px`` of the longer's line, overlapping along it
+    by ``twin_min_overlap`` of the shorter."""
+    x, y = other[i], other[j]
+    ok = (x != y) & (L.length[x] >= prm.twin_min_length_px) & \
+        (L.length[y] >= prm.twin_min_length_px)
+    s = np.where(L.length[x] <= L.length[y], x, y)
+    g = np.where(L.length[x] <= L.length[y], y, x)
+    ok &= np.abs(_dot(L.u[s], L.u[g])) >= math.cos(math.radians(prm.twin_max_angle_deg))
+    tol = prm.twin_distance_px
+    ok &= np.abs(_dot(L.p1[s] - L.p1[g], L.n[g])) <= tol
+    ok &= np.abs(_dot(L.p2[s] - L.p1[g], L.n[g])) <= tol
+    t1, t2 = _dot(L.p1[s] - L.p1[g], L.u[g]), _dot(L.p2[s] - L.p1[g], L.u[g])
+    ov = np.minimum(np.maximum(t1, t2), L.length[g]) - np.maximum(np.minimum(t1, t2), 0.0)
+    ok &= ov >= prm.twin_min_overlap * L.length[s]
+    return x[ok], y[ok]
+
+
+def _twin_sides(L: _Lines, C: _CornerSet, prm: ShapeParams,
+                groups=None) -> np.ndarray | None:
+    """Twin lines: one side seen as two near-parallel lines 1-4 px apart (the inner and the
+    outer edge of a light parapet, extracted in turn), so that a roof's corners lie on
+    different lines of one side and no U-shape forms. Candidates are the lines forming a
+    corner at the same end of one line (pairs within small groups, as for block-off), tested
+    by :func:`_twin_pairs_nb`. Returns, per line, the longest line of its twin group (the
+    connected components of the twin pairs; the line itself outside any), or None when there
+    are no twins. ``groups``: :func:`_end_groups` of C when already at hand."""
+    K = len(C.belief)
+    if K < 2 or prm.twin_distance_px <= 0:
+        return None
+    n = len(L)
+    _, _, other, gkey, order = _end_groups(C) if groups is None else groups
+    x, y = _twin_pairs_nb(order, gkey, other, L.p1, L.p2, L.u, L.n, L.length,
+                          math.cos(math.radians(prm.twin_max_angle_deg)),
+                          float(prm.twin_distance_px), float(prm.twin_min_overlap),
+                          float(prm.twin_min_length_px))
+    if len(x) == 0:
+        return None
+    # Groups: connected components of the twin pairs, on the lines in them only.
+    node, inv = np.unique(np.r_[x, y], return_inverse=True)
+    m = len(node)
+    _, lab = connected_components(
+        coo_matrix((np.ones(len(x)), (inv[:len(x)], inv[len(x):])), shape=(m, m)),
+        directed=False)
+    # The representative of a group: its longest line (ties: the lowest id; node is sorted).
+    order = np.lexsort((-L.length[node], lab))
+    first = np.r_[True, lab[order][1:] != lab[order][:-1]]
+    head = np.empty(lab.max() + 1, np.int64)
+    head[lab[order][first]] = node[order[first]]
+    rep = np.arange(n, dtype=np.int64)
+    rep[node] = head[lab]
+    return rep
 
 
 def _parallel_belief(L: _Lines, a, side_a, c, side_c, max_angle_deg: float) -> np.ndarray:
@@ -1565,9 +1750,13 @@ class _USet:
         return _USet(*(getattr(self, f)[m] for f in self.__dataclass_fields__))
 
 
-def _u_shapes(L: _Lines, C: _CornerSet, prm: ShapeParams, floor: float) -> _USet:
-    """U-shapes: pairs of corners sharing a part, at opposite ends of the shared line."""
+def _u_shapes(L: _Lines, C: _CornerSet, prm: ShapeParams, floor: float,
+              rep: np.ndarray | None = None) -> _USet:
+    """U-shapes: pairs of corners sharing a part, at opposite ends of the shared line. With
+    ``rep`` (:func:`_twin_sides`) a part is a side of a twin group: the two corners may lie on
+    different lines of one group (the U-shape's base is the end-0 corner's line)."""
     K = len(C.belief)
+    R, nflip, uflip = _twin_frames(L, rep)
     # One entry per (corner, line): the line, its side and end, and the other line's part.
     line = np.concatenate([C.a, C.b])
     side = np.concatenate([C.side_a, C.side_b])
@@ -1576,34 +1765,56 @@ def _u_shapes(L: _Lines, C: _CornerSet, prm: ShapeParams, floor: float) -> _USet
     oside = np.concatenate([C.side_b, C.side_a])
     oend = np.concatenate([C.end_b, C.end_a])
     corner = np.concatenate([np.arange(K), np.arange(K)])
-    part = 2 * line.astype(np.int64) + (side > 0)
+    # Sides and ends in the frame of the line's group representative (the line itself
+    # without twins): canonical normals and directions of twins may point opposite ways.
+    gl, go = R[line], R[other]
+    sidec = np.where(nflip[line], -side, side)
+    osidec = np.where(nflip[other], -oside, oside)
+    endc = end ^ uflip[line]
+    part = 2 * gl.astype(np.int64) + (sidec > 0)
     i, j = _pairs_within_groups(part)
-    ok = (end[i] != end[j]) & (other[i] != other[j])
+    ok = (endc[i] != endc[j]) & (go[i] != go[j])
     i, j = i[ok], j[ok]
     # The base runs from the vertex of its end-0 corner towards p2, to the end-1 corner's vertex.
-    i, j = np.where(end[i] == 0, i, j), np.where(end[i] == 0, j, i)
-    run = _dot(C.vertex[corner[j]] - C.vertex[corner[i]], L.u[line[i]])
+    i, j = np.where(endc[i] == 0, i, j), np.where(endc[i] == 0, j, i)
+    run = _dot(C.vertex[corner[j]] - C.vertex[corner[i]], L.u[gl[i]])
     ok = run > prm.corner_min_side_px
     i, j = i[ok], j[ok]
     # Order the arms by part id so that U-shapes with the same arms share one key.
-    pi = 2 * other[i].astype(np.int64) + (oside[i] > 0)
-    pj = 2 * other[j].astype(np.int64) + (oside[j] > 0)
+    pi = 2 * go[i].astype(np.int64) + (osidec[i] > 0)
+    pj = 2 * go[j].astype(np.int64) + (osidec[j] > 0)
     sw = pi > pj
     i, j = np.where(sw, j, i), np.where(sw, i, j)
     par = _parallel_belief(L, other[i], oside[i], other[j], oside[j], prm.parallel_max_angle_deg)
     bel = np.minimum(np.minimum(C.belief[corner[i]], C.belief[corner[j]]), par)
     U = _USet(line[i], side[i], other[i], oside[i], oend[i], other[j], oside[j], oend[j],
               corner[i], corner[j], bel.astype(np.float32))
-    return U.take(bel > floor)
+    keep = bel > floor
+    if rep is not None and keep.any():
+        # Twins give the same U-shape through each of their lines (vertices 1-4 px apart):
+        # one per base part and arm parts, the most believed.
+        k = np.flatnonzero(keep)
+        pb = part[i[k]]
+        lo, hi = other[i[k]], other[j[k]]
+        o = np.lexsort((-bel[k], hi, lo, pb))
+        new = np.r_[True, (np.diff(pb[o]) != 0) | (np.diff(lo[o]) != 0) | (np.diff(hi[o]) != 0)]
+        ko = k[o]
+        keep = np.zeros(len(bel), bool)
+        keep[ko[new]] = True
+    return U.take(keep)
 
 
-def _close(L: _Lines, C: _CornerSet, U: _USet, prm: ShapeParams):
-    """Pairs of U-shapes with the same arm parts and different bases: closed parallelograms."""
+def _close(L: _Lines, C: _CornerSet, U: _USet, prm: ShapeParams,
+           rep: np.ndarray | None = None):
+    """Pairs of U-shapes with the same arm parts and different bases: closed parallelograms
+    (parts of twin groups with ``rep``, as in :func:`_u_shapes`)."""
     N2 = 2 * len(L)
-    pa = 2 * U.arm_a.astype(np.int64) + (U.side_a > 0)
-    pc = 2 * U.arm_c.astype(np.int64) + (U.side_c > 0)
+    R, nflip, uflip = _twin_frames(L, rep)
+    pa = 2 * R[U.arm_a].astype(np.int64) + (np.where(nflip[U.arm_a], -U.side_a, U.side_a) > 0)
+    pc = 2 * R[U.arm_c].astype(np.int64) + (np.where(nflip[U.arm_c], -U.side_c, U.side_c) > 0)
     i, j = _pairs_within_groups(pa * N2 + pc)
-    ok = (U.base[i] != U.base[j]) & (U.end_a[i] != U.end_a[j]) & (U.end_c[i] != U.end_c[j])
+    ea, ec = U.end_a ^ uflip[U.arm_a], U.end_c ^ uflip[U.arm_c]
+    ok = (R[U.base[i]] != R[U.base[j]]) & (ea[i] != ea[j]) & (ec[i] != ec[j])
     i, j = i[ok], j[ok]
     # Along each arm, the base at the arm's end 0 must come before the one at its end 1.
     for arm, k, e in ((U.arm_a, U.k_a, U.end_a), (U.arm_c, U.k_c, U.end_c)):
@@ -1616,21 +1827,56 @@ def _close(L: _Lines, C: _CornerSet, U: _USet, prm: ShapeParams):
     ok = bel > prm.parallelogram_belief_min
     i, j, bel = i[ok], j[ok], bel[ok]
     used = np.zeros(len(U.belief), bool)
-    used[i] = used[j] = True
+    if rep is None:
+        used[i] = used[j] = True
+    else:
+        # A closure through twins (arms of different lines) uses up a U-shape only if the
+        # U-shape's arms end at the closure's far base (within corner_gap_px): arms reaching
+        # farther (a structure on the roof whose sides are collinear pieces of the roof's)
+        # still make the complemented parallelogram of the whole.
+        same = (U.arm_a[i] == U.arm_a[j]) & (U.arm_c[i] == U.arm_c[j])
+        for x, y in ((i, j), (j, i)):
+            far_x = np.maximum(_arm_overshoot(L, U, x, U.base[y], U.base[x]),
+                               _arm_overshoot(L, U, x, U.base[y], U.base[x], arm="c"))
+            used[x[same | (far_x <= prm.corner_gap_px)]] = True
     # Cycle a -> b -> c -> d with b = base of U_i, d = base of U_j.
     V = np.stack([C.vertex[U.k_a[i]], C.vertex[U.k_c[i]], C.vertex[U.k_c[j]], C.vertex[U.k_a[j]]],
                  axis=1)
     lines = np.stack([U.base[i], U.arm_c[i], U.base[j], U.arm_a[i]], axis=1).astype(np.int64)
+    if rep is not None:
+        # Through twins a corner may lie on a twin of the line the side is named by.
+        on = lambda k, ln: (C.a[k] == ln) | (C.b[k] == ln)  # noqa: E731
+        off = ~((U.arm_a[i] == U.arm_a[j]) & (U.arm_c[i] == U.arm_c[j])
+                & on(U.k_c[i], U.base[i]) & on(U.k_c[j], U.base[j]))
+        V[off] = _on_named_lines(L, V[off], lines[off], closed=True)
     # Each parallelogram is found through both pairs of opposite sides: keep one.
     _, first = np.unique(np.sort(lines, axis=1), axis=0, return_index=True)
     first = np.sort(first)
     return V[first], bel[first].astype(np.float32), lines[first], used
 
 
-def _complement(L: _Lines, C: _CornerSet, U: _USet, prm: ShapeParams):
-    """Close strong unused U-shapes with a synthetic side parallel to the base at the arm ends."""
+def _arm_overshoot(L: _Lines, U: _USet, x: np.ndarray, far_base: np.ndarray,
+                   own_base: np.ndarray, arm: str = "a") -> np.ndarray:
+    """How far (px) the far end of U-shapes ``x``'s arm a (or c) lies beyond the line
+    ``far_base``, away from ``own_base`` (negative: short of it)."""
+    ln, e = (U.arm_a[x], U.end_a[x]) if arm == "a" else (U.arm_c[x], U.end_c[x])
+    far = np.where((e == 0)[:, None], L.p2[ln], L.p1[ln])
+    n = L.n[far_base]
+    inward = np.sign(_dot(L.mid[own_base] - L.p1[far_base], n))
+    return -inward * _dot(far - L.p1[far_base], n)
+
+
+def _complement(L: _Lines, C: _CornerSet, U: _USet, prm: ShapeParams, twins: bool = False):
+    """Close strong unused U-shapes with a synthetic side parallel to the base at the arm ends
+    (``twins``: U-shapes may have their end-1 corner on a twin of the base)."""
     b, sb = U.base, U.side_base.astype(np.float64)
     Va, Vc = C.vertex[U.k_a], C.vertex[U.k_c]
+    if twins:
+        # The end-1 corner may lie on a twin of the base: the vertex on the base itself.
+        off = (C.a[U.k_c] != b) & (C.b[U.k_c] != b)
+        Vc = Vc.copy()
+        Vc[off] = _on_named_lines(L, np.stack([Va[off], Vc[off]], axis=1),
+                                  np.stack([b[off], U.arm_c[off]], axis=1), closed=False)[:, 1]
     far_a = np.where((U.end_a == 0)[:, None], L.p2[U.arm_a], L.p1[U.arm_a])
     far_c = np.where((U.end_c == 0)[:, None], L.p2[U.arm_c], L.p1[U.arm_c])
     nb = L.n[b] * sb[:, None]  # normal of the base pointing into the U
@@ -3193,6 +3439,21 @@ def _hanging_verticals(V: np.ndarray, vp: np.ndarray, ev: "_Evidence", prm: "Sha
     return ok.reshape(P, 4).any(axis=1)
 
 
+def _border_facing(V: np.ndarray, vp: np.ndarray, on_border: np.ndarray) -> np.ndarray:
+    """True for quads with a side on the tile border (``on_border``, (P, 4)) that faces the
+    vanishing point (its outward normal points to the vanishing point's side): the side a
+    roof's facade would hang from lies on the border, the facade beyond it."""
+    if len(V) == 0:
+        return np.zeros(0, bool)
+    B = np.roll(V, -1, axis=1)
+    mid = 0.5 * (V + B)
+    d = B - V
+    nrm = np.stack([-d[..., 1], d[..., 0]], axis=-1)
+    out_n = np.sign(np.sum((mid - V.mean(axis=1)[:, None]) * nrm, axis=-1))
+    facing = out_n * np.sum((vp - mid) * nrm, axis=-1) > 0
+    return (on_border & facing).any(axis=1)
+
+
 def _attached(V: np.ndarray, vp: np.ndarray, facade: np.ndarray, first_vertical: np.ndarray,
               horizontal: np.ndarray, prm: "ShapeParams") -> tuple[np.ndarray, np.ndarray]:
     """Roof-facade pairs. True for horizontal quads with a facade hanging from one of their
@@ -3482,13 +3743,17 @@ def organise(
         key = _unique_int(np.r_[a * len(L) + b, ta * len(L) + tb])
         a, b = key // len(L), key % len(L)
     C = _corners(L, a, b, params)
-    C = C.take(~_block_off(L, C, params) & inside(C.vertex))
+    # Twin lines (a parapet's two edges) count as one side for block-off, U-shapes, closure.
+    groups = _end_groups(C)
+    twins = _twin_sides(L, C, params, groups)
+    C = C.take(~_block_off(L, C, params, twins, groups) & inside(C.vertex))
 
     # U-shapes, closed parallelograms, complemented ones.
     floor = min(params.parallelogram_belief_min, params.complement_belief_min)
-    U = _u_shapes(L, C, params, floor)
-    Vc, bc, lc, used = _close(L, C, U, params)
-    Vs, bs, ls, Us = _complement(L, C, U.take(~used), params)
+    tw = None if twins is None else _twin_frames(L, twins)
+    U = _u_shapes(L, C, params, floor, tw)
+    Vc, bc, lc, used = _close(L, C, U, params, tw)
+    Vs, bs, ls, Us = _complement(L, C, U.take(~used), params, twins is not None)
     Vs, bs, absorber = _absorb(L, Vs, bs, ls, Us, params)
 
     V = np.concatenate([Vc, Vs]).reshape(-1, 4, 2)
@@ -3666,6 +3931,12 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
             top_line = np.take_along_axis(lines4[idx], _facade_top_side(V[idx], vp, first)[:, None],
                                           axis=1)[:, 0]
             att_f |= facade & (top_line >= 0) & roof_corner[np.maximum(top_line, 0)]
+        if prm.roof_border_facing:
+            # A roof cut by the tile on a nadir-facing side: its facades (hung from those sides,
+            # towards the vanishing point) lie outside the tile, so the lack of one is no
+            # evidence that it is ground.
+            hb = np.flatnonzero(horizontal & good & ~att)
+            att[hb] |= _border_facing(Vi[hb], vp, on_border[hb])
         # Hanging verticals only where they can still change the outcome.
         hv = np.flatnonzero(horizontal & good & ~att)
         att[hv] |= _hanging_verticals(V[idx][hv], vp, ev, prm)

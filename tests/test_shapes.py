@@ -269,10 +269,17 @@ def test_outer_contour_rule_deletes_the_inner_parallelogram():
     P = organise(join(segs(T, R, B, Lf), inner), p).parallelograms
     assert len(P) == 2
     # without the bottom line the outer one is only complemented: its guessed side does not
-    # delete the closed inner one
-    P = organise(segs(T, R, Lf, R1, M, L1), p).parallelograms
+    # delete the closed inner one (without twin sides: R1 and L1 are collinear pieces of R and
+    # Lf, twins of them, and with twins the inner one may be closed on R and Lf instead)
+    lines = segs(T, R, Lf, R1, M, L1)
+    P = organise(lines, replace(p, twin_distance_px=0.0)).parallelograms
     closed = [k for k in range(len(P)) if not P.complemented[k]]
     assert len(closed) == 1 and sorted(P.lines[closed[0]]) == [0, 3, 4, 5]
+    P = organise(lines, p).parallelograms
+    closed = [k for k in range(len(P)) if not P.complemented[k]]
+    assert len(closed) == 1
+    assert same_quad(P.vertices[closed[0]], [[20, 20], [220, 20], [220, 70], [20, 70]])
+    check_side_convention(P, lines, closed[0])
     assert any(same_quad(P.vertices[k], [[20, 20], [220, 20], [220, 140], [20, 140]])
                for k in range(len(P)) if P.complemented[k])
 
@@ -1194,3 +1201,78 @@ def test_bench_why_sides_with_lines_and_offsets():
     lab = _side_labels(np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 30.0], [0.0, 30.0]]), "wall",
                        (50.0, 5000.0))
     assert lab == ["top", "vertical", "bottom", "vertical"]
+
+
+def test_twin_sides_close_a_roof_whose_side_is_two_parapet_lines():
+    # Outline x 20..220, y 20..140. The right side is seen as two lines 3 px apart: the inner
+    # one runs on into a neighbour (a T-junction at the bottom right, no corner there) and
+    # blocks the outer one's corner with the (inner) top line; the outer one ends at the
+    # bottom corner. Each corner is found, but on different lines of the right side.
+    top, left = (24, 23, 216, 23), (20, 22, 20, 138)
+    inner, outer, bottom = (217, 24, 217, 300), (220, 27, 220, 139), (22, 140, 218, 140)
+    lines = segs(top, inner, outer, bottom, left)
+    rect = np.array([[20, 20], [220, 20], [220, 140], [20, 140]], float)
+
+    def closed(p):
+        P = organise(lines, p).parallelograms
+        return P, [k for k in range(len(P)) if P.source[k] == SOURCE_CLOSED]
+
+    P, k = closed(replace(P0, twin_distance_px=0.0))
+    assert max((iou(P.vertices[i], rect) for i in k), default=0.0) < 0.5
+    P, k = closed(P0)
+    assert len(k) == 1 and iou(P.vertices[k[0]], rect) > 0.95
+    assert sorted(P.lines[k[0]]) in ([0, 1, 3, 4], [0, 2, 3, 4])
+    # the vertices lie on the lines the sides are named by (not on the twin's corner)
+    check_side_convention(P, lines, k[0])
+    x = 217.0 if 1 in P.lines[k[0]] else 220.0
+    assert same_quad(P.vertices[k[0]], [[20, 23], [x, 23], [x, 140], [20, 140]], tol=1e-6)
+    # lines farther apart than twin_distance_px are two sides
+    P, k = closed(replace(P0, twin_distance_px=2.5))
+    assert max((iou(P.vertices[i], rect) for i in k), default=0.0) < 0.5
+
+
+def test_twin_pairs_kernel_matches_reference():
+    from pipeline.shapes import (_corners, _endpoint_line_pairs, _pairs_within_groups,
+                                 _prepare, _twin_pairs_nb, _twin_pairs_py)
+
+    rng = np.random.default_rng(31)
+    n = 1500
+    c = rng.uniform(0, 300, (n, 2))
+    a = rng.choice([0.0, 0.5 * math.pi], n) + rng.normal(0, 0.02, n)
+    d = np.column_stack([np.cos(a), np.sin(a)]) * rng.uniform(20, 90, n)[:, None]
+    # a third of the lines get a twin 1-4 px to the side, shifted along
+    t = rng.random(n) < 0.33
+    nrm = np.column_stack([-np.sin(a), np.cos(a)])
+    c2 = c[t] + nrm[t] * rng.uniform(1, 4, t.sum())[:, None] + d[t] * rng.uniform(-0.5, 0.5, t.sum())[:, None]
+    L = _prepare(SimpleNamespace(p1=np.r_[c, c2], p2=np.r_[c + d, c2 + d[t]]))
+    C = _corners(L, *_endpoint_line_pairs(L, 32.0, 16), P0)
+    line = np.r_[C.a, C.b].astype(np.int64)
+    end = np.r_[C.end_a, C.end_b]
+    other = np.r_[C.b, C.a].astype(np.int64)
+    gkey = 2 * line + end
+    for prm in (P0, replace(P0, twin_min_length_px=0.0, twin_distance_px=2.0)):
+        x, y = _twin_pairs_nb(np.argsort(gkey, kind="stable"), gkey, other, L.p1, L.p2, L.u,
+                              L.n, L.length, math.cos(math.radians(prm.twin_max_angle_deg)),
+                              prm.twin_distance_px, prm.twin_min_overlap,
+                              prm.twin_min_length_px)
+        rx, ry = _twin_pairs_py(L, *_pairs_within_groups(gkey), other, prm)
+        key = lambda x, y: set(zip(np.minimum(x, y).tolist(), np.maximum(x, y).tolist()))  # noqa
+        assert key(x, y) == key(rx, ry) and len(key(rx, ry)) > 20
+
+
+def test_roof_cut_by_the_tile_on_its_nadir_side_needs_no_facade():
+    # Roofs with no facade in the image: one running out of the tile on the side facing the
+    # vanishing point (far left; its facades lie beyond the border), one running out on the
+    # far side (the facade would be in the tile: none there is evidence of ground).
+    near = np.array([[0, 40], [150, 40], [150, 150], [0, 150]], float)
+    far = np.array([[450, 40], [599, 40], [599, 150], [450, 150]], float)
+    img = render((200, 600), [(near + [[-30, 0], [0, 0], [0, 0], [-30, 0]], 190),
+                              (far + [[0, 0], [30, 0], [30, 0], [0, 0]], 190)])
+    g = gradients(img)
+    lines = segs((0, 40, 150, 40), (150, 40, 150, 150), (150, 150, 0, 150),
+                 (599, 40, 450, 40), (450, 40, 450, 150), (450, 150, 599, 150))
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, near) > 0.95 and best_iou(P, far) < 0.5
+    P = organise(lines, replace(P0, roof_border_facing=False), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, near) < 0.5
