@@ -59,6 +59,16 @@ tuning; they move with the line extractor. The paper's grouping alone (no ``edge
   a line b forming a corner at the same end of a crosses the gap between a's end and the vertex
   (``block_tolerance_px`` of slack). The paper only says "b blocks a and c"; crossing the bridged
   gap is what blocking means.
+* **Twin sides** (``twin_*``). A light parapet shows a roof side as two near-parallel lines
+  2-4 px apart (its inner and outer edge), extracted in turn along the side, and a line fused
+  with a neighbour's collinear edge runs on past the corner: a roof's corners then lie on
+  different lines of one side, one twin blocks the other's corner (block-off), and no U-shape
+  forms. Lines of at least ``twin_min_length_px`` that meet one line's end in corners, within
+  ``twin_max_angle_deg`` and ``twin_distance_px`` and overlapping, are grouped (connected
+  components); block-off, U-shapes and closure then take a part to be a side of a group (the
+  vertices are put back on the lines the sides are named by). On the bench (seeds 1-12, both
+  offsets) roofs 0.754 -> 0.770 (held-out 0.665 -> 0.694), precision unchanged; 30 px instead
+  of 50 px found more twins and more false closed parallelograms.
 * **T-junctions** (off by default, ``corner_t_belief``): a line cut by the vertex far inside its
   extent can offer both pieces as arms, for roof edges fused with collinear edges of neighbours.
   At 0.7 it raises recall to 0.44 but lowers precision to 0.18 and doubles the time.
@@ -122,7 +132,9 @@ parallelograms are false (79 %). The evidence stage therefore looks at the image
   believed only if its top is a roof's side or its top line forms a corner with a line reaching
   away from the nadir (``unattached_facade_belief``; window rows and kerbs rarely do: on tuning
   this kept 90 % of the correct facades and removed 61 % of the false ones). These are the
-  roof-facade pairs reinforcing each other, as caps of the belief by min.
+  roof-facade pairs reinforcing each other, as caps of the belief by min. A horizontal one
+  with a nadir-facing side on the tile border is not capped (``roof_border_facing``: its
+  facades lie beyond the tile; train roofs 0.727 -> 0.754, held-out unchanged).
 * **Outer contour for facades.** A facade inside a larger accepted facade is deleted even
   without a shared line (facades hanging from window rows share only the rays).
 
@@ -1791,16 +1803,19 @@ def _u_shapes(L: _Lines, C: _CornerSet, prm: ShapeParams, floor: float,
               corner[i], corner[j], bel.astype(np.float32))
     keep = bel > floor
     if rep is not None and keep.any():
-        # Twins give the same U-shape through each of their lines (vertices 1-4 px apart):
-        # one per base part and arm parts, the most believed.
-        k = np.flatnonzero(keep)
-        pb = part[i[k]]
-        lo, hi = other[i[k]], other[j[k]]
-        o = np.lexsort((-bel[k], hi, lo, pb))
-        new = np.r_[True, (np.diff(pb[o]) != 0) | (np.diff(lo[o]) != 0) | (np.diff(hi[o]) != 0)]
-        ko = k[o]
-        keep = np.zeros(len(bel), bool)
-        keep[ko[new]] = True
+        # Twins give the same U-shape through each of their base's lines (vertices 1-4 px
+        # apart): one per base part (twin group) and arm lines, the most believed. Only bases
+        # in a twin group can repeat. (Arms of different lines stay apart: which one reaches
+        # farther decides the complement.)
+        size = np.bincount(R, minlength=len(L))
+        k = np.flatnonzero(keep & (size[gl[i]] > 1))
+        if len(k):
+            pb = part[i[k]]
+            lo, hi = other[i[k]], other[j[k]]
+            o = np.lexsort((-bel[k], hi, lo, pb))
+            dup = np.r_[False, (np.diff(pb[o]) == 0) & (np.diff(lo[o]) == 0)
+                        & (np.diff(hi[o]) == 0)]
+            keep[k[o][dup]] = False
     return U.take(keep)
 
 
