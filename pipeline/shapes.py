@@ -3790,7 +3790,17 @@ def organise(
     if ev is not None and vp is not None and params.facades:
         # Tops: lines forming a roof corner, or sides of the paper's parallelograms (roofs).
         top_ok = rc.copy()
-        top_ok[lines4[lines4 >= 0]] = True
+        side = _unique_int(lines4[lines4 >= 0])
+        if twins is not None:
+            # One top per twin group (the parapet's other edge would hang the same facade
+            # 1-4 px off): none more where the group already has one, else its longest side.
+            g = twins[side]
+            has = np.zeros(len(L), bool)
+            has[twins[rc]] = True
+            side = side[~has[g]]
+            o = np.lexsort((-L.length[side], twins[side]))
+            side = side[o][np.r_[True, np.diff(twins[side][o]) != 0]] if len(side) else side
+        top_ok[side] = True
         Vf, bf, lf, tops = _facades(L, vp, ev, params, top_ok, dev)
         if params.vline_facades:
             # With the other facades, so that the semantic caps, the facade contour rule and
