@@ -158,6 +158,14 @@ the commit log):
   ``min(vertical, max(bottom, far vertical))``, together with the ray-run facades (same
   semantics and conflicts). Recall 0.676 -> 0.686 (held-out 0.559 -> 0.573, don't-care
   precision 0.662 -> 0.655, held-out 0.525 -> 0.524), ~20 ms on the dense tile.
+* **Gaps bridged by edges** (:func:`_gap_evidence`, ``corner_gap_*``). Lines stop short of
+  corners where the chain breaks, not where the edge does; the paper's gap belief then keeps
+  a U-shape with a 10-16 px gap below ``complement_belief_min``. For the U-shapes not closed,
+  whose lines are all at least ``corner_gap_min_line_px``, a gap whose edge support along the
+  line reaches ``corner_gap_support_min`` counts as line. Train 0.696 -> 0.701 (roofs 0.770 ->
+  0.786), precision 0.646 -> 0.650; held-out 0.581 -> 0.585 (roofs 0.694 -> 0.707), 0.522 ->
+  0.523; support 0.5-0.7 or no length rule kept 0.002-0.004 more recall for up to 0.02 less
+  precision and twice the new candidates.
 * **Swept synthetic sides** (:func:`_place_complements`). A complemented side without edge
   support (the arms were truncated, on tuning by 13-77 px) is swept outwards along the arms to
   the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
@@ -253,6 +261,17 @@ class ShapeParams:
         0.0, "belief of a T-junction arm: a line that a corner's vertex cuts more than "
              "corner_gap_px inside offers both pieces as arms with this belief (not above "
              "corner_belief_min, e.g. 0: no T-junctions, as in the paper)", ge=0.0, le=1.0)
+    corner_gap_evidence: bool = param(
+        True, "with edges: the part of a corner's gap covered by edge evidence along the line "
+              "does not lower the corner's belief")
+    corner_gap_support_min: float = param(
+        0.9, "with edges: ... a gap's edge support below this counts as none (on tuning 0.5-0.7 "
+             "kept ~0.003 more recall for ~0.01-0.015 less precision)", ge=0.0, le=1.0)
+    corner_gap_min_line_px: float = param(
+        30.0, "with edges: ... only for U-shapes whose lines are all at least this long (px; "
+              "shorter ones are mostly cars, stalls and markings: on tuning 0 px kept 0.002 more "
+              "recall for twice the new complemented candidates on the dense tile)",
+        ge=0.0)
     corner_min_angle_deg: float = param(
         20.0, "smallest angle between the two lines of a corner, degrees", gt=0.0, lt=90.0)
     corner_belief_min: float = param(
@@ -1732,6 +1751,51 @@ def _twin_sides(L: _Lines, C: _CornerSet, prm: ShapeParams,
     rep = np.arange(n, dtype=np.int64)
     rep[node] = head[lab]
     return rep
+
+
+def _gap_evidence(L: _Lines, C: _CornerSet, U: "_USet", ev: "_Evidence", prm: ShapeParams):
+    """Corner beliefs with the edge evidence of their gaps: the part of a line's gap (its end
+    to the vertex) crossed by an edge parallel to the line counts as line, so the gap belief
+    is ``1 - unsupported gap / min(reach, corner_gap_px)`` (the paper's, with the line
+    extended along its edge: lines stop short of corners where the chain breaks, not where
+    the edge does). Only the corners of the U-shapes ``U`` (those not closed) that keep them
+    from complementation (belief at most ``complement_belief_min``) are looked at, and a gap's
+    support is sampled only until it cannot reach ``corner_gap_support_min`` (below it, it
+    counts as none). Returns the corners and the U-shapes with their beliefs updated."""
+    short = np.minimum(np.minimum(L.length[U.base], L.length[U.arm_a]), L.length[U.arm_c])
+    low = np.flatnonzero((U.belief <= prm.complement_belief_min)
+                         & (short >= prm.corner_gap_min_line_px))
+    k = _unique_int(np.r_[U.k_a[low], U.k_c[low]].astype(np.int64))
+    k = k[C.belief[k] <= prm.complement_belief_min]
+    if len(k) == 0:
+        return C, U
+    gcap = prm.corner_gap_px
+    bel = []
+    for ln, end, g in ((C.a[k], C.end_a[k], C.gap_a[k]), (C.b[k], C.end_b[k], C.gap_b[k])):
+        E = np.where((end == 0)[:, None], L.p1[ln], L.p2[ln])
+        n = np.abs(g)
+        far = L.length[ln] + g  # vertex beyond the end (g > 0) or before it (g < 0)
+        sup = np.zeros(len(k))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            term = 1.0 - n / np.minimum(far, gcap)
+        # Only a gap whose own belief keeps the corner from complementation is sampled.
+        m = np.flatnonzero((g > 3.0) & ~(term > prm.complement_belief_min))
+        if len(m):
+            floor = np.nextafter(prm.corner_gap_support_min, -np.inf)
+            sup[m] = ev.support_above(E[m], C.vertex[k[m]], floor, trim=1.0)
+        sup = np.where(np.nan_to_num(sup) >= prm.corner_gap_support_min, sup, 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bel.append(1.0 - n * (1.0 - np.nan_to_num(sup)) / np.minimum(far, gcap))
+    new = np.clip(np.nan_to_num(np.minimum(*bel)), 0.0, 1.0)
+    b = C.belief.copy()
+    b[k] = np.maximum(b[k], new.astype(np.float32))
+    C = _CornerSet(*(b if f == "belief" else getattr(C, f) for f in C.__dataclass_fields__))
+    # The U-shapes' beliefs, min(corners, parallel), with the raised corners.
+    par = _parallel_belief(L, U.arm_a[low], U.side_a[low], U.arm_c[low], U.side_c[low],
+                           prm.parallel_max_angle_deg)
+    ub = U.belief.copy()
+    ub[low] = np.minimum(np.minimum(b[U.k_a[low]], b[U.k_c[low]]), par)
+    return C, _USet(*(ub if f == "belief" else getattr(U, f) for f in U.__dataclass_fields__))
 
 
 def _parallel_belief(L: _Lines, a, side_a, c, side_c, max_angle_deg: float) -> np.ndarray:
@@ -3768,7 +3832,11 @@ def organise(
     tw = None if twins is None else _twin_frames(L, twins)
     U = _u_shapes(L, C, params, floor, tw)
     Vc, bc, lc, used = _close(L, C, U, params, tw)
-    Vs, bs, ls, Us = _complement(L, C, U.take(~used), params, twins is not None)
+    Uu = U.take(~used)
+    if ev is not None and params.corner_gap_evidence:
+        # Gaps bridged by edge evidence, for the U-shapes that could still be complemented.
+        C, Uu = _gap_evidence(L, C, Uu, ev, params)
+    Vs, bs, ls, Us = _complement(L, C, Uu, params, twins is not None)
     Vs, bs, absorber = _absorb(L, Vs, bs, ls, Us, params)
 
     V = np.concatenate([Vc, Vs]).reshape(-1, 4, 2)

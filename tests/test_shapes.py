@@ -1276,3 +1276,20 @@ def test_roof_cut_by_the_tile_on_its_nadir_side_needs_no_facade():
     P = organise(lines, replace(P0, roof_border_facing=False), edges=g,
                  vanishing_point=VP).parallelograms
     assert best_iou(P, near) < 0.5
+
+
+def test_corner_gaps_bridged_by_edge_evidence():
+    # A bright roof x 40..160, y 30..130 whose top, left and right lines stop 12 px short of
+    # the top corners (corner belief 1 - 12/32 = 0.625: the U-shape is not complemented);
+    # the edges run on to the corners, so with the gap evidence the corners are believed and
+    # the U-shape is closed at its arms' ends, on the bottom edge.
+    rect = np.array([[40, 30], [160, 30], [160, 130], [40, 130]], float)
+    lines = segs((52, 30, 148, 30), (40, 42, 40, 130), (160, 42, 160, 130))
+    g = gradients(render((170, 200), [(rect, 180)]))
+    P = organise(lines, edges=g).parallelograms
+    assert len(P) == 1 and best_iou(P, rect) > 0.97 and P.complemented[0]
+    assert len(organise(lines, replace(P0, corner_gap_evidence=False), edges=g).parallelograms) == 0
+    # the edges stop where the lines do (a notch at each top corner): no evidence, no roof
+    notched = render((170, 200), [(rect, 180), (np.array([[39, 29], [53, 29], [53, 43], [39, 43]]), 60),
+                                  (np.array([[147, 29], [161, 29], [161, 43], [147, 43]]), 60)])
+    assert len(organise(lines, edges=gradients(notched)).parallelograms) == 0
