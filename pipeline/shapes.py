@@ -291,7 +291,8 @@ class ShapeParams:
     twin_max_angle_deg: float = param(
         3.0, "twin sides: ... at most this angle apart, degrees", gt=0.0, le=15.0)
     twin_min_length_px: float = param(
-        50.0, "twin sides: both lines at least this long (px; shorter ones are mostly clutter: on tuning 30 px added false closed parallelograms, and time)", ge=0.0)
+        50.0, "twin sides: both lines at least this long (px; shorter ones are mostly "
+              "clutter: on tuning 30 px added false closed parallelograms, and time)", ge=0.0)
     twin_min_overlap: float = param(
         0.3, "twin sides: ... overlapping along the longer by this fraction of the shorter",
         ge=0.0, le=1.0)

@@ -1243,7 +1243,8 @@ def test_twin_pairs_kernel_matches_reference():
     # a third of the lines get a twin 1-4 px to the side, shifted along
     t = rng.random(n) < 0.33
     nrm = np.column_stack([-np.sin(a), np.cos(a)])
-    c2 = c[t] + nrm[t] * rng.uniform(1, 4, t.sum())[:, None] + d[t] * rng.uniform(-0.5, 0.5, t.sum())[:, None]
+    c2 = (c[t] + nrm[t] * rng.uniform(1, 4, t.sum())[:, None]
+          + d[t] * rng.uniform(-0.5, 0.5, t.sum())[:, None])
     L = _prepare(SimpleNamespace(p1=np.r_[c, c2], p2=np.r_[c + d, c2 + d[t]]))
     C = _corners(L, *_endpoint_line_pairs(L, 32.0, 16), P0)
     line = np.r_[C.a, C.b].astype(np.int64)
@@ -1288,8 +1289,9 @@ def test_corner_gaps_bridged_by_edge_evidence():
     g = gradients(render((170, 200), [(rect, 180)]))
     P = organise(lines, edges=g).parallelograms
     assert len(P) == 1 and best_iou(P, rect) > 0.97 and P.complemented[0]
-    assert len(organise(lines, replace(P0, corner_gap_evidence=False), edges=g).parallelograms) == 0
+    off = replace(P0, corner_gap_evidence=False)
+    assert len(organise(lines, off, edges=g).parallelograms) == 0
     # the edges stop where the lines do (a notch at each top corner): no evidence, no roof
-    notched = render((170, 200), [(rect, 180), (np.array([[39, 29], [53, 29], [53, 43], [39, 43]]), 60),
-                                  (np.array([[147, 29], [161, 29], [161, 43], [147, 43]]), 60)])
+    notch = np.array([[39, 29], [53, 29], [53, 43], [39, 43]], float)
+    notched = render((170, 200), [(rect, 180), (notch, 60), (notch + [108, 0], 60)])
     assert len(organise(lines, edges=gradients(notched)).parallelograms) == 0
