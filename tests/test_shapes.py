@@ -271,10 +271,17 @@ def test_outer_contour_rule_deletes_the_inner_parallelogram():
     P = organise(join(segs(T, R, B, Lf), inner), p).parallelograms
     assert len(P) == 2
     # without the bottom line the outer one is only complemented: its guessed side does not
-    # delete the closed inner one
-    P = organise(segs(T, R, Lf, R1, M, L1), p).parallelograms
+    # delete the closed inner one (without twin sides: R1 and L1 are collinear pieces of R and
+    # Lf, twins of them, and with twins the inner one may be closed on R and Lf instead)
+    lines = segs(T, R, Lf, R1, M, L1)
+    P = organise(lines, replace(p, twin_distance_px=0.0)).parallelograms
     closed = [k for k in range(len(P)) if not P.complemented[k]]
     assert len(closed) == 1 and sorted(P.lines[closed[0]]) == [0, 3, 4, 5]
+    P = organise(lines, p).parallelograms
+    closed = [k for k in range(len(P)) if not P.complemented[k]]
+    assert len(closed) == 1
+    assert same_quad(P.vertices[closed[0]], [[20, 20], [220, 20], [220, 70], [20, 70]])
+    check_side_convention(P, lines, closed[0])
     assert any(same_quad(P.vertices[k], [[20, 20], [220, 20], [220, 140], [20, 140]])
                for k in range(len(P)) if P.complemented[k])
 
@@ -1005,7 +1012,9 @@ def test_facade_lean_searched_below_vertical_edges_that_run_on():
                                       (f0, 125), (f1, 95), (roof, 205)]))
     lines = polygon_lines(roof, shrink=2.0)
     # (the shared lean and the roof walls would take facade 0's lean: off here)
-    base = replace(P0, shared_lean=False, roof_walls=False)
+    # (the lean search is off by default: on tuning with all stages it cost 0.010 precision
+    # for 0.003 recall; here it is tested on)
+    base = replace(P0, shared_lean=False, roof_walls=False, facade_lean_search=True)
     P = organise(lines, replace(base, facade_lean_search=False), edges=g,
                  vanishing_point=VP).parallelograms
     assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
@@ -1490,3 +1499,100 @@ def test_facade_inside_a_larger_facade_believed_as_much_is_deleted():
         off = replace(P0, facade_contain_believed_fraction=1.0)
         assert not _facade_contour(V, area, np.array([0.7, b_inner]), np.array([True, True]),
                                    off).any()
+
+
+def test_twin_sides_close_a_roof_whose_side_is_two_parapet_lines():
+    # Outline x 20..220, y 20..140. The right side is seen as two lines 3 px apart: the inner
+    # one runs on into a neighbour (a T-junction at the bottom right, no corner there) and
+    # blocks the outer one's corner with the (inner) top line; the outer one ends at the
+    # bottom corner. Each corner is found, but on different lines of the right side.
+    top, left = (24, 23, 216, 23), (20, 22, 20, 138)
+    inner, outer, bottom = (217, 24, 217, 300), (220, 27, 220, 139), (22, 140, 218, 140)
+    lines = segs(top, inner, outer, bottom, left)
+    rect = np.array([[20, 20], [220, 20], [220, 140], [20, 140]], float)
+
+    def closed(p):
+        P = organise(lines, p).parallelograms
+        return P, [k for k in range(len(P)) if P.source[k] == SOURCE_CLOSED]
+
+    P, k = closed(replace(P0, twin_distance_px=0.0))
+    assert max((iou(P.vertices[i], rect) for i in k), default=0.0) < 0.5
+    P, k = closed(P0)
+    assert len(k) == 1 and iou(P.vertices[k[0]], rect) > 0.95
+    assert sorted(P.lines[k[0]]) in ([0, 1, 3, 4], [0, 2, 3, 4])
+    # the vertices lie on the lines the sides are named by (not on the twin's corner)
+    check_side_convention(P, lines, k[0])
+    x = 217.0 if 1 in P.lines[k[0]] else 220.0
+    assert same_quad(P.vertices[k[0]], [[20, 23], [x, 23], [x, 140], [20, 140]], tol=1e-6)
+    # lines farther apart than twin_distance_px are two sides
+    P, k = closed(replace(P0, twin_distance_px=2.5))
+    assert max((iou(P.vertices[i], rect) for i in k), default=0.0) < 0.5
+
+
+def test_twin_pairs_kernel_matches_reference():
+    from pipeline.shapes import (_corners, _endpoint_line_pairs, _pairs_within_groups,
+                                 _prepare, _twin_pairs_nb, _twin_pairs_py)
+
+    rng = np.random.default_rng(31)
+    n = 1500
+    c = rng.uniform(0, 300, (n, 2))
+    a = rng.choice([0.0, 0.5 * math.pi], n) + rng.normal(0, 0.02, n)
+    d = np.column_stack([np.cos(a), np.sin(a)]) * rng.uniform(20, 90, n)[:, None]
+    # a third of the lines get a twin 1-4 px to the side, shifted along
+    t = rng.random(n) < 0.33
+    nrm = np.column_stack([-np.sin(a), np.cos(a)])
+    c2 = (c[t] + nrm[t] * rng.uniform(1, 4, t.sum())[:, None]
+          + d[t] * rng.uniform(-0.5, 0.5, t.sum())[:, None])
+    L = _prepare(SimpleNamespace(p1=np.r_[c, c2], p2=np.r_[c + d, c2 + d[t]]))
+    C = _corners(L, *_endpoint_line_pairs(L, 32.0, 16), P0)
+    line = np.r_[C.a, C.b].astype(np.int64)
+    end = np.r_[C.end_a, C.end_b]
+    other = np.r_[C.b, C.a].astype(np.int64)
+    gkey = 2 * line + end
+    for prm in (P0, replace(P0, twin_min_length_px=0.0, twin_distance_px=2.0)):
+        x, y = _twin_pairs_nb(np.argsort(gkey, kind="stable"), gkey, other, L.p1, L.p2, L.u,
+                              L.n, L.length, math.cos(math.radians(prm.twin_max_angle_deg)),
+                              prm.twin_distance_px, prm.twin_min_overlap,
+                              prm.twin_min_length_px)
+        rx, ry = _twin_pairs_py(L, *_pairs_within_groups(gkey), other, prm)
+        key = lambda x, y: set(zip(np.minimum(x, y).tolist(), np.maximum(x, y).tolist()))  # noqa
+        assert key(x, y) == key(rx, ry) and len(key(rx, ry)) > 20
+
+
+def test_roof_cut_by_the_tile_on_its_nadir_side_needs_no_facade():
+    # Roofs with no facade in the image: one running out of the tile on the side facing the
+    # vanishing point (far left; its facades lie beyond the border), one running out on the
+    # far side (the facade would be in the tile: none there is evidence of ground).
+    near = np.array([[0, 40], [150, 40], [150, 150], [0, 150]], float)
+    far = np.array([[450, 40], [599, 40], [599, 150], [450, 150]], float)
+    img = render((200, 600), [(near + [[-30, 0], [0, 0], [0, 0], [-30, 0]], 190),
+                              (far + [[0, 0], [30, 0], [30, 0], [0, 0]], 190)])
+    g = gradients(img)
+    lines = segs((0, 40, 150, 40), (150, 40, 150, 150), (150, 150, 0, 150),
+                 (599, 40, 450, 40), (450, 40, 450, 150), (450, 150, 599, 150))
+    # Both roofs are smooth (a plain quad on a plain ground): the smooth-roof cap would let
+    # both pass, so it is off here to see the border rule alone.
+    base = replace(P0, smooth_roof_belief=P0.unattached_belief)
+    P = organise(lines, base, edges=g, vanishing_point=VP).parallelograms
+    assert best_iou(P, near) > 0.95 and best_iou(P, far) < 0.5
+    P = organise(lines, replace(base, roof_border_facing=False), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, near) < 0.5
+
+
+def test_corner_gaps_bridged_by_edge_evidence():
+    # A bright roof x 40..160, y 30..130 whose top, left and right lines stop 12 px short of
+    # the top corners (corner belief 1 - 12/32 = 0.625: the U-shape is not complemented);
+    # the edges run on to the corners, so with the gap evidence the corners are believed and
+    # the U-shape is closed at its arms' ends, on the bottom edge.
+    rect = np.array([[40, 30], [160, 30], [160, 130], [40, 130]], float)
+    lines = segs((52, 30, 148, 30), (40, 42, 40, 130), (160, 42, 160, 130))
+    g = gradients(render((170, 200), [(rect, 180)]))
+    P = organise(lines, edges=g).parallelograms
+    assert len(P) == 1 and best_iou(P, rect) > 0.97 and P.complemented[0]
+    off = replace(P0, corner_gap_evidence=False)
+    assert len(organise(lines, off, edges=g).parallelograms) == 0
+    # the edges stop where the lines do (a notch at each top corner): no evidence, no roof
+    notch = np.array([[39, 29], [53, 29], [53, 43], [39, 43]], float)
+    notched = render((170, 200), [(rect, 180), (notch, 60), (notch + [108, 0], 60)])
+    assert len(organise(lines, edges=gradients(notched)).parallelograms) == 0
