@@ -182,6 +182,15 @@ the commit log):
   / 0.689; held-out 0.584 -> 0.593 (walls < 10 px 0.13 -> 0.18), 0.458 / 0.562 -> 0.461 /
   0.566. With the interior evidence and these, the dense tile's ``organise`` takes ~11 ms
   more CPU than with all of them off (297 against 286 ms, minimum of 6, same run).
+* **Thin walls** (under 20 px thick; ~38 % of the true walls, ~half of the missed ones). The
+  size rules apply to each lean hypothesis before the best lean per top is chosen
+  (``facade_size_first``, :func:`_facade_size_ok`), and a thin facade inside a larger one is
+  kept when believed more by ``facade_contour_thin_margin`` (``facade_contour_thin_px``).
+  Seeds 1-12: recall 0.711 -> 0.716, precision 0.567 / 0.689 -> 0.567 / 0.690; held-out
+  0.593 -> 0.599 (walls < 10 px 0.18 -> 0.22), 0.461 / 0.566 -> 0.464 / 0.570. On the train
+  tiles walls under 5 px are out of reach (1 of 28 found; no tested rule separates them from
+  kerbs), and 17 of the 112 missed thin walls there are cut by the tile border (their
+  thickness, visible area over the unclipped longest side, is understated).
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;
@@ -462,6 +471,16 @@ class ShapeParams:
         ge=0.0)
     facade_min_thickness_px: float = param(
         5.0, "facades: a facade thinner than this (area / longest side, px) is dropped", ge=0.0)
+    facade_contour_thin_px: float = param(
+        20.0, "facade contour: a facade thinner than this (area / longest side, px) lying "
+              "inside a larger facade is kept when believed more than it by "
+              "facade_contour_thin_margin (0: off)", ge=0.0)
+    facade_contour_thin_margin: float = param(
+        0.15, "facade contour: ... by more than this much belief", ge=0.0, le=1.0)
+    facade_size_first: bool = param(
+        True, "facades: apply the size rules (facade_min_area_px, facade_min_thickness_px) to "
+              "each lean hypothesis before the best lean per top is chosen, not only to the "
+              "chosen facade (a sliver lying along its own top no longer hides the wall)")
     facade_extend_px: int = param(
         100, "facades: an accepted facade's top is extended along its line while the edge "
            "evidence of the top continues, up to this (px) at each end, and the facade with "
@@ -2749,6 +2768,24 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     return V, bel, lid, tops
 
 
+def _facade_size_ok(A, B, bB, bA, prm: "ShapeParams") -> np.ndarray:
+    """Whether the facade quads ``(A, B, bB, bA)`` pass the size rules of :func:`organise`
+    (``facade_min_area_px``, ``facade_min_thickness_px``: area over longest side).
+
+    Applied to the lean hypotheses before the best one per top is chosen
+    (``facade_size_first``): a top nearly along the rays to the vanishing point (a wall seen
+    at a grazing angle) leans along its own edge, so a small lean puts the "bottom" a few px
+    from the top, within reach of the top's own edge (or a parapet's shadow); such a sliver
+    could win the top's best-lean choice and then be dropped by the size rules, leaving the
+    top with no facade. Train tiles: same recall, 3 fewer false facades; held-out: 4 more
+    true walls (walls < 10 px 0.18 -> 0.22; the thin facade contour rule alone leaves 0.18).
+    """
+    V = np.stack([A, B, bB, bA], axis=1)
+    area = np.abs(_shoelace(V))
+    side = np.hypot(*(np.roll(V, -1, axis=1) - V).transpose(2, 0, 1)).max(axis=1)
+    return (area >= prm.facade_min_area_px) & (area >= prm.facade_min_thickness_px * side)
+
+
 def _hang_facades(ids, e1, e2, lmax, vp, ev: _Evidence, prm: "ShapeParams"):
     """Facades hanging from given tops e1 -> e2 (line ids ``ids``): the vertical edges from
     the ray runs at both ends, the bottom from their ends refined on its support (see
@@ -2806,6 +2843,11 @@ def _hang_facades(ids, e1, e2, lmax, vp, ev: _Evidence, prm: "ShapeParams"):
     k = 1.0 - lean / d1[owner]
     b1 = vp + k[:, None] * (e1[owner] - vp)
     b2 = vp + k[:, None] * (e2[owner] - vp)
+    if prm.facade_size_first:
+        ok = _facade_size_ok(e1[owner], e2[owner], b2, b1, prm)
+        owner, lean, b1, b2 = owner[ok], lean[ok], b1[ok], b2[ok]
+        if len(owner) == 0:
+            return empty
     # Vertical support up to the bottom: the run's hit fraction, diluted beyond its end.
     l1 = np.maximum(lean, 1.0)
     l2 = np.maximum(lean * d2[owner] / d1[owner], 1.0)
@@ -2961,6 +3003,11 @@ def _lean_walls(C, Ef, dC, dF, lean0, search_px, vp, ev: _Evidence, prm: "ShapeP
     k = 1.0 - lean / dC[own]
     bC = vp + k[:, None] * (C[own] - vp)
     bF = vp + k[:, None] * (Ef[own] - vp)
+    if prm.facade_size_first:
+        ok = _facade_size_ok(C[own], Ef[own], bF, bC, prm)
+        own, bC, bF = own[ok], bC[ok], bF[ok]
+        if len(own) == 0:
+            return None
     # Best bottom per hypothesis: the bottoms' kernel with no vertical cap and no floor samples
     # a bottom only while it can beat the hypothesis' best so far.
     o, s_bot = _best_bottoms_nb(ev.gx, ev.gy, np.ascontiguousarray(bF), np.ascontiguousarray(bC),
@@ -3964,6 +4011,16 @@ def _facade_contour(V, area, bel, facade, prm: ShapeParams) -> np.ndarray:
     big = np.where(small_i, j, i)
     inter = quad_intersection_areas(V[s], V[big])
     ok = inter >= prm.contain_min_fraction * area[s]
+    if prm.facade_contour_thin_px > 0:
+        # A thin facade inside a larger one from the same roof edge is either the wall hung
+        # down to a window row (the larger one right) or the wall itself under a larger
+        # hypothesis reaching into the ground (the thin one right). When the thin one is
+        # clearly better supported it stays and the higher-belief rule judges the pair: on
+        # the train tiles this rule deleted 7 true walls under 20 px thick, which a larger,
+        # less believed, false facade contained.
+        side_s = np.hypot(*(np.roll(V[s], -1, axis=1) - V[s]).transpose(2, 0, 1)).max(axis=1)
+        ok &= ~((area[s] < prm.facade_contour_thin_px * side_s)
+                & (bel[s] > bel[big] + prm.facade_contour_thin_margin))
     # A facade mostly inside a clearly larger one believed at least as much is the same wall
     # hung from a window row or a fragment of the roof edge, or a stretch of ground in front
     # of the wall: on tuning (seeds 1-12), of the accepted facades with half their area inside

@@ -1363,3 +1363,67 @@ def test_facade_inside_a_larger_facade_believed_as_much_is_deleted():
         off = replace(P0, facade_contain_believed_fraction=1.0)
         assert not _facade_contour(V, area, np.array([0.7, b_inner]), np.array([True, True]),
                                    off).any()
+
+
+def test_thin_facade_inside_a_larger_less_believed_facade_stays():
+    from pipeline.shapes import _facade_contour
+    # a 60 px tall facade hung from a roof edge and, from the same edge, a thin wall (8 px)
+    # or a thick one (30 px) wholly inside it
+    big = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 160.0], [100.0, 160.0]])
+    thin = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 108.0], [100.0, 108.0]])
+    thick = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 130.0], [100.0, 130.0]])
+    margin = P0.facade_contour_thin_margin
+    for inner, b_inner, deleted in ((thin, 0.6 + margin + 0.05, False),  # clearly better: stays
+                                    (thin, 0.6 + margin - 0.05, True),   # not clearly: goes
+                                    (thick, 0.95, True)):                # not thin: goes
+        V = np.stack([big, inner])
+        area = np.abs(np.array([shoelace(big), shoelace(inner)]))
+        bel = np.array([0.6, b_inner])
+        got = _facade_contour(V, area, bel, np.array([True, True]), P0)
+        assert not got[0] and got[1] == deleted
+        off = replace(P0, facade_contour_thin_px=0.0)
+        assert _facade_contour(V, area, bel, np.array([True, True]), off)[1]
+
+
+def test_facade_size_rules_hold_for_every_lean_hypothesis():
+    from pipeline.shapes import _facade_size_ok, _lean_walls
+    # known geometry: a 100 x 4 sliver is under facade_min_thickness_px, 100 x 8 is not,
+    # 20 x 10 is under facade_min_area_px
+    A = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]])
+    B = np.array([[100.0, 0.0], [100.0, 0.0], [20.0, 0.0]])
+    h = np.array([4.0, 8.0, 10.0])
+    bA = A + np.column_stack([np.zeros(3), h])
+    bB = B + np.column_stack([np.zeros(3), h])
+    assert P0.facade_min_thickness_px == 5 and P0.facade_min_area_px == 300
+    assert _facade_size_ok(A, B, bB, bA, P0).tolist() == [False, True, False]
+    # A wall seen at a grazing angle: its top makes 20 degrees with the rays, so a lean of
+    # l px puts the bottom l sin 20 px from the top. A dark stripe 3-5 px under the top (a
+    # parapet's shadow) supports the sliver bottoms fully; the real bottom, 60 px of lean
+    # (20.5 px from the top), is hidden over a third of its length (a car). A thickness floor
+    # of 11 px keeps the bottoms near the stripe (its strong lower edge, 5 px from the top, is
+    # seen up to 10 px from the top through the blur and the band) out of the test.
+    C = np.array([300.0, 200.0])
+    r = (VP - C) / np.linalg.norm(VP - C)
+    a = math.radians(20.0)
+    t = -np.array([r[0] * math.cos(a) - r[1] * math.sin(a),
+                   r[0] * math.sin(a) + r[1] * math.cos(a)])  # the top: the ray turned 20 deg
+    Ef = C + 120.0 * t
+    n = np.array([-t[1], t[0]]) * (1 if np.dot([-t[1], t[0]], VP - C) > 0 else -1)  # to the VP
+    wall = hanging_facade(C, Ef, 60.0)
+    roof = np.array([C, Ef, Ef - 60 * n, C - 60 * n])
+    stripe = np.array([C + 3 * n, Ef + 3 * n, Ef + 5 * n, C + 5 * n])
+    car = np.array([C + 15 * n - 40 * t, C + 15 * n, C + 27 * n, C + 27 * n - 40 * t])
+    img = render((420, 520), [(wall, 120), (car, 120), (stripe, 60), (roof, 205)], bg=70)
+    from pipeline.shapes import _make_evidence
+    ev = _make_evidence(gradients(img), P0)
+    dC, dF = np.linalg.norm(VP - C), np.linalg.norm(VP - Ef)
+    sep = {}
+    for first in (True, False):
+        prm = replace(P0, facade_size_first=first, facade_min_thickness_px=11.0)
+        own, V, s_bot, _, _ = _lean_walls(C[None], Ef[None], np.array([dC]), np.array([dF]),
+                                          np.array([36.0]), 28, VP, ev, prm)
+        assert len(own) == 1
+        sep[first] = abs(np.dot(V[0, 3] - C, n))  # bottom's distance from the top line
+        assert _facade_size_ok(V[:, 0], V[:, 1], V[:, 2], V[:, 3], prm)[0] == first
+    assert sep[False] < 5.0                            # without: the sliver wins the top
+    assert abs(sep[True] - 60.0 * math.sin(a)) < 2.0  # with: the wall's own bottom
