@@ -53,9 +53,11 @@ class Parallelogram(BaseModel):
     absorbed: bool = Field(False, description="The added side was replaced by a real nearby line (neighbour-absorb rule)")
     source: Literal["closed", "complemented", "facade"] = Field(
         "closed", description="closed: four extracted sides; complemented: a U-shape closed by a 4th side; "
-                              "facade: a wall hung from a roof-edge line towards the vertical vanishing point")
+                              "facade: a wall hung from a roof edge towards the vertical vanishing point")
     lines: list[int] = Field(description="Supporting line ids; side k (vertex k -> k+1) lies on lines[k]. "
-                                         "3 ids when complemented and not absorbed: the 4th side (vertex 3 -> 0) is synthetic")
+                                         "3 ids when complemented and not absorbed: the 4th side (vertex 3 -> 0) is synthetic. "
+                                         "A facade has 1 id, its top (side 0), or none when its top is the synthetic side "
+                                         "of a roof (its other sides are synthesised and verified by edge support)")
 
 
 class FeaturesResponse(BaseModel):
