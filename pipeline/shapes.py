@@ -187,6 +187,20 @@ the commit log):
   the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
 * **Tile border.** A side along the image border needs no edge support (the face is cut by the
   tile there, and the truth is clipped to the tile too).
+* **Walls whose roof lies beyond the tile** (:func:`_border_facades`, ``border_facades``). A
+  tall wall at the border whose roof edge is outside the tile shows its bottom, its vertical
+  edges running into the border and the border; every other step hangs a facade down from a
+  top. A horizontal line with a vertical line starting near one of its ends
+  (``border_facade_vline_*``, a work bound) is taken as a bottom; both rays away from the
+  vanishing point must be supported up to the border (``border_facade_sides``), the top is
+  the border (no support needed, and with ``border_top_attached`` no roof: any facade whose
+  top lies on the border is attached). Of the 104 train walls cut by the border, 19 have
+  their top wholly outside the tile and 2 of them were found (6 with the costlier settings
+  ``border_facade_end_search_px`` 6, ``border_facade_extend_px`` 60,
+  ``border_facade_vline_px`` 0: ~25 ms on the dense tile). Seeds 1-12: recall 0.730 ->
+  0.732, precision 0.577 / 0.697 -> 0.569 / 0.694; held-out 0.615 -> 0.616, 0.480 / 0.584
+  -> 0.473 / 0.580; ~5 ms on the dense tile. Most of these walls' vertical edges are
+  supported over only ~half their length (beliefs ~0.5), which is what limits the step.
 * **Size rules.** Facades thinner than ``facade_min_thickness_px`` (area / longest side) or
   smaller than ``facade_min_area_px``, and complemented parallelograms with a side under
   ``complement_min_side_px``, are dropped: kerbs, crosswalk ends, cars and parking stalls
@@ -528,6 +542,36 @@ class ShapeParams:
                "far vertical) combine before the min with the vertical line's own support "
                "(max: one suffices, as for the shared lean; min gained a third of the recall)",
         choices=("min", "max", "mean"))
+    border_facades: bool = param(
+        True, "with a vanishing point: walls whose roof edge lies beyond the tile border: a "
+              "horizontal line (the wall's bottom) whose rays away from the vanishing point "
+              "reach one border within facade_max_lean_px gives a facade closed by the border "
+              "(its top), believed by the edge support of the rays up to the border")
+    border_facade_sides: str = param(
+        "min", "border facades: how the two vertical edges' supports (each 0 unless its run "
+               "reaches the border) combine: 'min' (both needed) or 'max' (one suffices)",
+        choices=("min", "max"))
+    border_facade_extend_px: int = param(
+        0, "border facades: each bottom line is also tried extended along its own edge "
+            "evidence by up to this (px) at each end (0: off)", ge=0, le=512)
+    border_facade_end_search_px: int = param(
+        2, "border facades: the vertical edges are looked for at the bottom line's ends shifted "
+           "by up to +-this (px) along the line", ge=0, le=16)
+    border_facade_reach_px: int = param(
+        20, "border facades: a vertical edge's run reaches the border when it ends within this "
+            "(px) of it", ge=0, le=64)
+    border_facade_vline_px: float = param(
+        20.0, "border facades: only bottoms with a line towards the vanishing point (within "
+              "border_facade_vline_deg) whose lower end lies within this (px) of one of the "
+              "bottom's ends are tried (a work bound; 0: all)", ge=0.0)
+    border_facade_vline_deg: float = param(
+        2.0, "border facades: ... degrees", gt=0.0, le=10.0)
+    border_facade_belief_min: float = param(
+        0.6, "border facades: a border facade needs a belief above this (and above "
+             "evidence_belief_min)", ge=0.0, lt=1.0)
+    border_top_attached: bool = param(
+        True, "semantics: a facade whose top side lies on the tile border is attached (its roof "
+              "lies beyond the tile; as roof_border_facing for roofs)")
     facade_lean_search: bool = param(
         False, "with a vanishing point: tops whose line carries no accepted facade are hung with "
               "every lean (2 px steps) up to where both vertical edges' runs end, the best "
@@ -3488,6 +3532,180 @@ def _vertical_line_facades(L: _Lines, tops, donor_lines: np.ndarray, vp: np.ndar
     return Vn, bel, tid[t[own]]
 
 
+def _border_hits(E: np.ndarray, R: np.ndarray, shape) -> np.ndarray:
+    """(N, 4) distance t > 0 at which each ray ``E + t R`` (R unit) meets the line of each
+    tile border (0 left x = -0.5, 1 top y = -0.5, 2 right x = w - 0.5, 3 bottom y = h - 0.5;
+    inf when it does not); the ray leaves the tile at the smallest."""
+    h, w = shape
+    bound = np.array([-0.5, -0.5, w - 0.5, h - 0.5])
+    coord = np.array([0, 1, 0, 1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (bound[None, :] - E[:, coord]) / R[:, coord]
+    return np.where(np.isfinite(t) & (t > 0), t, np.inf)
+
+
+def _border_facades(L: _Lines, vp: np.ndarray, dev: np.ndarray, ev: _Evidence,
+                    prm: "ShapeParams"):
+    """Facades whose top (the roof edge) lies beyond the tile border (beyond the paper).
+
+    A tall wall near the border whose roof is outside the tile shows only its bottom (the
+    ground line), its two vertical edges running into the border and the border itself. None
+    of the other steps can make it: they all hang a facade *down* from a top. Here every
+    horizontal line whose two rays away from the vanishing point meet one border's line within
+    ``facade_max_lean_px`` is taken as a bottom (also extended along its edge evidence by up
+    to ``border_facade_extend_px``, and its ends shifted by up to
+    ``border_facade_end_search_px`` to find the vertical edges); the ray runs of the
+    facades' kernel (:func:`_ray_runs_nb`, run from the bottom's ends upwards) must begin at
+    the bottom and reach the border (a run ending earlier is a wall's top inside the tile,
+    which :func:`_facades` handles). The belief is ``min(bottom support, verticals)``, the
+    verticals' supports (hits over the in-tile length) combined by ``border_facade_sides``;
+    the top, on the border, needs no support (``evidence_border_px``) and with
+    ``border_top_attached`` no roof. Returns ``(V, belief)``: V (F, 4, 2) ordered top (on
+    the border, vertex 0 -> 1), vertical, bottom, vertical; the facades carry no line id.
+    """
+    empty = np.zeros((0, 4, 2)), np.zeros(0)
+    ids = np.flatnonzero(L.valid & (L.length >= prm.facade_min_top_px)
+                         & (dev >= prm.facade_horizontal_min_deg))
+    if len(ids) == 0:
+        return empty
+    # Only lines whose mid-point's ray away from the vanishing point meets the border within
+    # reach can be the bottom of such a wall (cheap: most lines of a tile are far from it).
+    Rm = L.mid[ids] - vp
+    dm = np.hypot(Rm[:, 0], Rm[:, 1])
+    tm = _border_hits(L.mid[ids], Rm / np.maximum(dm, 1e-12)[:, None], ev.shape).min(axis=1)
+    ids = ids[tm <= np.minimum(prm.facade_max_lean_px, 0.5 * dm) + prm.border_facade_extend_px]
+    if len(ids) == 0:
+        return empty
+    if prm.border_facade_vline_px > 0:
+        # Work bound: a wall this tall with both vertical edges supported almost always has a
+        # line on one of them, starting near the bottom (a k-d tree query of the vertical
+        # lines' lower ends; the rays are followed only from such bottoms).
+        vid = np.flatnonzero(L.valid & (L.length >= prm.facade_min_top_px)
+                             & (dev <= prm.border_facade_vline_deg))
+        if len(vid) == 0:
+            return empty
+        near1 = np.hypot(*(L.p1[vid] - vp).T) <= np.hypot(*(L.p2[vid] - vp).T)
+        low = np.where(near1[:, None], L.p1[vid], L.p2[vid])
+        tree = cKDTree(low)
+        r = prm.border_facade_vline_px
+        d1, _ = tree.query(L.p1[ids], distance_upper_bound=r)
+        d2, _ = tree.query(L.p2[ids], distance_upper_bound=r)
+        ids = ids[np.isfinite(d1) | np.isfinite(d2)]
+        if len(ids) == 0:
+            return empty
+    e1, e2 = L.p1[ids], L.p2[ids]
+    if prm.border_facade_extend_px > 0:
+        # The ground line is broken by cars, hedges and shadows more than any other side:
+        # each bottom is also tried extended along its own edge evidence (the extended
+        # facades' kernel) at both ends.
+        n0 = len(ids)
+        u = (e2 - e1) / np.maximum(np.hypot(*(e2 - e1).T), 1e-12)[:, None]
+        end, _ = _ray_runs_nb(ev.gx, ev.gy, np.ascontiguousarray(np.concatenate([e1, e2])),
+                              np.ascontiguousarray(np.concatenate([-u, u])),
+                              np.full(2 * n0, int(prm.border_facade_extend_px), np.int64),
+                              int(ev.band), float(ev.tau), float(ev.cos_min),
+                              int(prm.facade_start_px), 0.6, int(prm.facade_gap_px))
+        ext = np.maximum(end, 0).astype(np.float64)
+        grow = (ext[:n0] > 0) | (ext[n0:] > 0)
+        e1 = np.concatenate([e1, (e1 - ext[:n0, None] * u)[grow]])
+        e2 = np.concatenate([e2, (e2 + ext[n0:, None] * u)[grow]])
+        ids = np.r_[ids, ids[grow]]
+    d1, d2 = np.hypot(*(e1 - vp).T), np.hypot(*(e2 - vp).T)
+    R1 = (e1 - vp) / np.maximum(d1, 1e-12)[:, None]
+    R2 = (e2 - vp) / np.maximum(d2, 1e-12)[:, None]
+    h1, h2 = _border_hits(e1, R1, ev.shape), _border_hits(e2, R2, ev.shape)
+    # The top is closed on the border both rays reach first (one ray may leave the tile a
+    # few px earlier through the adjacent border: the vertex then lies just outside the tile,
+    # and the runs are judged up to where each ray really leaves it).
+    b = np.argmin(np.maximum(h1, h2), axis=1)
+    r = np.arange(len(ids))
+    t1, t2 = h1[r, b], h2[r, b]
+    lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+    # Near the nadir facades do not show (as in _facades); a wall's image height is bounded.
+    lmax = np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(d1, d2))
+    ok = (lo >= prm.facade_min_lean_px) & (hi <= lmax)
+    if not ok.any():
+        return empty
+    e1, e2, R1, R2, t1, t2 = e1[ok], e2[ok], R1[ok], R2[ok], t1[ok], t2[ok]
+    n = len(e1)
+    # Lines stop short of the corners (or overshoot them): each end is also tried shifted
+    # along the line (as in _hang_facades), by up to border_facade_end_search_px. To bound the
+    # work, the shift is chosen on the runs' start windows alone (facade_start_px samples; the
+    # most hits, on ties the smaller shift), and only that ray is followed to the border.
+    u = (e2 - e1) / np.maximum(np.hypot(*(e2 - e1).T), 1e-12)[:, None]
+    shifts = _symmetric_steps(prm.border_facade_end_search_px, max(int(ev.band), 1))
+    ns = len(shifts)
+    S = np.concatenate([e1[:, None, :] - shifts[None, :, None] * u[:, None, :],
+                        e2[:, None, :] + shifts[None, :, None] * u[:, None, :]]).reshape(-1, 2)
+    R = S - vp
+    R = R / np.maximum(np.hypot(R[:, 0], R[:, 1]), 1e-12)[:, None]
+    floor = max(prm.evidence_belief_min, prm.border_facade_belief_min)
+
+    def runs(S, R, lm):
+        # In the order of the rays' 64 px start cells (as in _hang_facades: shared cache rows).
+        c = np.floor(S / 64.0).astype(np.int64)
+        o = np.argsort(c[:, 1] * (1 << 20) + c[:, 0], kind="stable")
+        eo, ho = _ray_runs_nb(ev.gx, ev.gy, np.ascontiguousarray(S[o]), np.ascontiguousarray(R[o]),
+                              np.ascontiguousarray(np.asarray(lm, np.int64)[o]), int(ev.band),
+                              float(ev.tau), float(ev.cos_min), int(prm.facade_start_px), 0.6,
+                              int(prm.facade_gap_px))
+        end, nh = np.empty_like(eo), np.empty_like(ho)
+        end[o], nh[o] = eo, ho
+        return end, nh
+
+    end, nhit = runs(S, R, np.full(len(S), int(prm.facade_start_px)))
+    score = np.where(end > 0, nhit, -1).reshape(-1, ns)
+    best = np.argmax(score, axis=1)
+    started = score[np.arange(2 * n), best] >= 0
+    pick = np.arange(2 * n) * ns + best
+    S, R = S[pick], R[pick]
+    Hs = _border_hits(S, R, ev.shape)
+    T = Hs.min(axis=1)  # where each ray leaves the tile
+    lm = np.ceil(T).astype(np.int64)
+    # Each end's run, followed to the border only where the other end can still pass (with
+    # 'min' the first end's run must, with 'max' either may).
+    sv = np.zeros(2 * n)
+    need = started.copy()
+    if prm.border_facade_reach_px > 0:
+        # A run reaching the border has hits in its last border_facade_reach_px: the window
+        # there is looked at first (a cheap test; most rays from a horizontal line near the
+        # border never get there).
+        k = np.flatnonzero(need)
+        wlen = np.minimum(prm.border_facade_reach_px, lm[k])
+        end, _ = runs(S[k] + (T[k] - wlen)[:, None] * R[k], R[k], wlen)
+        need[k[end <= 0]] = False
+    if prm.border_facade_sides == "min":
+        need &= np.r_[started[n:], started[:n]]
+    for half in (slice(0, n), slice(n, 2 * n)):
+        k = np.flatnonzero(need[half]) + half.start
+        if len(k) == 0:
+            continue
+        end, nhit = runs(S[k], R[k], lm[k])
+        # A run reaches the border when its last hit lies within border_facade_reach_px of it.
+        reach = (end > 0) & (end >= lm[k] - prm.border_facade_reach_px)
+        sv[k] = np.where(reach, nhit / np.maximum(T[k], 1.0), 0.0)
+        if prm.border_facade_sides == "min" and half.start == 0:
+            need[n:] &= sv[:n] > floor
+    bsel = np.r_[b[ok], b[ok]]
+    tb = Hs[np.arange(2 * n), bsel]  # to the chosen border's line (the top's vertices)
+    e1, e2, R1, R2, t1, t2 = S[:n], S[n:], R[:n], R[n:], tb[:n], tb[n:]
+    s_v = sv.reshape(2, n)
+    s_v = s_v.min(axis=0) if prm.border_facade_sides == "min" else s_v.max(axis=0)
+    okt = np.isfinite(t1) & np.isfinite(t2)
+    s_v = np.where(okt, s_v, 0.0)
+    t1, t2 = np.where(okt, t1, 0.0), np.where(okt, t2, 0.0)
+    ok = s_v > floor
+    if not ok.any():
+        return empty
+    e1, e2, R1, R2, t1, t2, s_v = e1[ok], e2[ok], R1[ok], R2[ok], t1[ok], t2[ok], s_v[ok]
+    b1 = e1 + t1[:, None] * R1
+    b2 = e2 + t2[:, None] * R2
+    s_b = np.nan_to_num(ev.support_above(e1, e2, floor), nan=0.0)
+    V = np.stack([b2, b1, e1, e2], axis=1)
+    bel = np.minimum(s_v, s_b)
+    return V[bel > floor], bel[bel > floor]
+
+
 @numba.njit(cache=True, nogil=True)
 def _joint_support_nb(gx, gy, SA, SB, w, s0, ns, t, vp, trim, band, tau, c2, need, strict):
     # pragma: no cover - compiled; see _roof_leans_py
@@ -4591,6 +4809,12 @@ def organise(
             Vf = np.concatenate([Vf, Vv])
             bf = np.concatenate([bf, bv])
             lf = np.concatenate([lf, lv])
+        if params.border_facades:
+            # Hung upwards from their bottom line to the border; no line on the top side.
+            Vb, bb = _border_facades(L, vp, dev, ev, params)
+            Vf = np.concatenate([Vf, Vb])
+            bf = np.concatenate([bf, bb])
+            lf = np.concatenate([lf, np.full(len(bb), -1, np.int64)])
         V = np.concatenate([V, Vf])
         bel = np.concatenate([bel, bf.astype(np.float32)])
         lines4 = np.concatenate([lines4, np.column_stack([lf, np.full((len(lf), 3), -1)])])
@@ -4778,6 +5002,11 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
                 corner &= rows
                 rows[c[tex < prm.textured_facade_min]] = False
             att_f |= corner
+        if prm.border_top_attached:
+            # A facade cut by the tile along its top: the roof it hangs from lies beyond the
+            # tile, so the lack of one in it is no evidence against the wall.
+            tb = _facade_top_side(V[idx], vp, first)
+            att_f |= facade & good & on_border[np.arange(len(idx)), tb]
         if prm.roof_border_facing:
             # A roof cut by the tile on a nadir-facing side: its facades (hung from those sides,
             # towards the vanishing point) lie outside the tile, so the lack of one is no

@@ -1660,3 +1660,36 @@ def test_facade_size_rules_hold_for_every_lean_hypothesis():
         assert _facade_size_ok(V[:, 0], V[:, 1], V[:, 2], V[:, 3], prm)[0] == first
     assert sep[False] < 5.0                            # without: the sliver wins the top
     assert abs(sep[True] - 60.0 * math.sin(a)) < 2.0  # with: the wall's own bottom
+
+
+def test_facade_whose_roof_lies_beyond_the_tile_border():
+    # A tall wall at the right border of a (200, 260) tile, its roof edge beyond the tile: the
+    # tile shows its bottom x = 150 (y 60..130), its two vertical edges (rays away from the
+    # vanishing point) running into the border x = 259.5, and nothing of a roof.
+    e = np.array([[150.0, 60.0], [150.0, 130.0]])
+    R = (e - VP) / np.linalg.norm(e - VP, axis=1)[:, None]
+    t = (259.5 - e[:, 0]) / R[:, 0]
+    b = e + t[:, None] * R
+    wall = np.array([e[0], b[0], b[1], e[1]])
+    beyond = np.array([e[0], e[0] + 2 * t[0] * R[0], e[1] + 2 * t[1] * R[1], e[1]])
+    g = gradients(render((200, 260), [(beyond, 170)]))
+    # the bottom line, and vertical lines on both vertical edges (the candidates' work bound)
+    lines = segs((150, 62, 150, 128), (*(e[0] + 4 * R[0]), *(e[0] + 90 * R[0])),
+                 (*(e[1] + 4 * R[1]), *(e[1] + 90 * R[1])))
+    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    k = int(np.argmax([iou(v, wall) for v in P.vertices])) if len(P) else -1
+    assert k >= 0 and iou(P.vertices[k], wall) > 0.95
+    assert P.source[k] == SOURCE_FACADE and P.belief[k] > 0.9
+    # its top lies on the border: within evidence_border_px of x = 259
+    top = np.sort(P.vertices[k][:, 0])[2:]
+    assert np.all(np.abs(top - 259.5) <= 1.0)
+    # without the step, or without the border exemption of its top, no such wall
+    for off in (dict(border_facades=False), dict(border_top_attached=False)):
+        P = organise(lines, replace(P0, **off), edges=g, vanishing_point=VP).parallelograms
+        assert best_iou(P, wall) < 0.5
+    # the wall's vertical edges stop short of the border (its roof is inside the tile, a
+    # facade hung from the roof edge is the other steps' job): no border facade
+    short = np.array([e[0], e[0] + 0.6 * t[0] * R[0], e[1] + 0.6 * t[1] * R[1], e[1]])
+    g2 = gradients(render((200, 260), [(short, 170)]))
+    P = organise(lines, edges=g2, vanishing_point=VP).parallelograms
+    assert best_iou(P, wall) < 0.5
