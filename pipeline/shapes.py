@@ -201,6 +201,12 @@ the commit log):
   0.732, precision 0.577 / 0.697 -> 0.569 / 0.694; held-out 0.615 -> 0.616, 0.480 / 0.584
   -> 0.473 / 0.580; ~5 ms on the dense tile. Most of these walls' vertical edges are
   supported over only ~half their length (beliefs ~0.5), which is what limits the step.
+* **Vertices beyond the border** (``parallelogram_outside_px``). A face cut by the tile may
+  have a vertex well outside it (a roof's far corner, where a complemented side meets an arm's
+  extension); parallelograms were dropped beyond ``corner_gap_px`` (32 px) like corners.
+  64 px: seeds 1-12 recall 0.732 -> 0.737 (roofs 0.813 -> 0.824), precision 0.569 / 0.694
+  -> 0.563 / 0.692; held-out 0.616 -> 0.625 (roofs 0.748 -> 0.785), 0.473 / 0.580 -> 0.472 /
+  0.578 (48 px: 0.735, 0.622; 100 px: the recall of 64 px, less precision).
 * **Size rules.** Facades thinner than ``facade_min_thickness_px`` (area / longest side) or
   smaller than ``facade_min_area_px``, and complemented parallelograms with a side under
   ``complement_min_side_px``, are dropped: kerbs, crosswalk ends, cars and parking stalls
@@ -542,6 +548,13 @@ class ShapeParams:
                "far vertical) combine before the min with the vertical line's own support "
                "(max: one suffices, as for the shared lean; min gained a third of the recall)",
         choices=("min", "max", "mean"))
+    parallelogram_outside_px: float = param(
+        64.0, "a parallelogram with a vertex farther than this (px, at least corner_gap_px) "
+              "outside the image is dropped (with image_shape; corners: corner_gap_px). A "
+              "roof cut by the tile has its far vertex where its sides meet, often more than "
+              "corner_gap_px out: on the train tiles 32 -> 64 px found 5 more quads, 2 of them "
+              "roofs with a candidate at IoU >= 0.96 dropped for a vertex 35-38 px out",
+        ge=0.0)
     border_facades: bool = param(
         True, "with a vanishing point: walls whose roof edge lies beyond the tile border: a "
               "horizontal line (the wall's bottom) whose rays away from the vanishing point "
@@ -4730,11 +4743,10 @@ def organise(
     if len(L) < 2:
         return _empty_shapes()
 
-    def inside(pts: np.ndarray) -> np.ndarray:
+    def inside(pts: np.ndarray, m: float = params.corner_gap_px) -> np.ndarray:
         if image_shape is None:
             return np.ones(pts.shape[:-1], bool)
         h, w = image_shape[:2]
-        m = params.corner_gap_px
         return (pts[..., 0] >= -m) & (pts[..., 0] <= w - 1 + m) & \
                (pts[..., 1] >= -m) & (pts[..., 1] <= h - 1 + m)
 
@@ -4828,7 +4840,10 @@ def organise(
     V[rev] = V[rev][:, ::-1]
     lines4[rev] = lines4[rev][:, [2, 1, 0, 3]]
     area = np.abs(area)
-    alive = convex & inside(V).all(axis=1) & (area > 0)
+    # A face cut by the tile may reach farther out than a corner's gap (its vertex beyond
+    # the border is where its sides meet, not where lines end).
+    out_m = max(params.corner_gap_px, params.parallelogram_outside_px)
+    alive = convex & inside(V, out_m).all(axis=1) & (area > 0)
     if ev is not None:
         # The size rule below where it is already decided (a complemented base does not move):
         # spares the evidence work.
@@ -4836,7 +4851,7 @@ def organise(
         alive &= ~((source == SOURCE_COMPLEMENTED) & (base < params.complement_min_side_px))
         V = _place_complements(V, bel, lines4, source, alive, ev, params)
         area, _, convex = _orient(V)
-        alive &= convex & inside(V).all(axis=1) & (area > 0)
+        alive &= convex & inside(V, out_m).all(axis=1) & (area > 0)
         area = np.abs(area)
         bel, facade, pre = _evidence_beliefs(V, bel, lines4, source, alive, ev, vp, params, rc,
                                              with_edge=True)
@@ -4869,7 +4884,7 @@ def organise(
             Vn[revn] = Vn[revn][:, ::-1]
             l4n = np.column_stack([ln, np.full((len(ln), 3), -1)]).astype(np.int64)
             l4n[revn] = l4n[revn][:, [2, 1, 0, 3]]
-            okn = (cvn & inside(Vn).all(axis=1) & (np.abs(an) > 0)
+            okn = (cvn & inside(Vn, out_m).all(axis=1) & (np.abs(an) > 0)
                    & (bn > params.evidence_belief_min))
             V = np.concatenate([V, Vn])
             bel = np.concatenate([bel, bn.astype(np.float32)])

@@ -1693,3 +1693,25 @@ def test_facade_whose_roof_lies_beyond_the_tile_border():
     g2 = gradients(render((200, 260), [(short, 170)]))
     P = organise(lines, edges=g2, vanishing_point=VP).parallelograms
     assert best_iou(P, wall) < 0.5
+
+
+def test_roof_cut_by_the_border_with_its_far_vertex_well_outside():
+    # A roof at the left border of a (260, 200) tile whose left vertex lies 35 px outside: the
+    # U-shape of its three visible sides is closed at the longer arm's reach, the vertex where
+    # that side meets the shorter arm's extension, beyond corner_gap_px (32) out.
+    roof = np.array([[-35.0, 85.0], [66.0, 53.0], [101.0, 163.0], [1.0, 195.0]])
+    lines = segs((66, 53, 0, 73.9), (66, 53, 101, 163), (101, 163, 1, 195))
+    g = gradients(render((260, 200), [(roof, 180)]))
+    tile = np.array([[-0.5, -0.5], [199.5, -0.5], [199.5, 259.5], [-0.5, 259.5]], np.float32)
+
+    def clipped_iou(a):
+        _, pa = cv2.intersectConvexConvex(np.float32(a), tile)
+        _, pb = cv2.intersectConvexConvex(np.float32(roof), tile)
+        return iou(pa.reshape(-1, 2), pb.reshape(-1, 2)) if pa is not None else 0.0
+
+    P = organise(lines, edges=g).parallelograms
+    assert max((clipped_iou(v) for v in P.vertices), default=0.0) > 0.95
+    assert P.vertices[:, :, 0].min() < -32.0
+    # at the previous bound (the corners' corner_gap_px) it was dropped
+    P = organise(lines, replace(P0, parallelogram_outside_px=32.0), edges=g).parallelograms
+    assert max((clipped_iou(v) for v in P.vertices), default=0.0) < 0.5
