@@ -556,10 +556,12 @@ class ShapeParams:
               "roofs with a candidate at IoU >= 0.96 dropped for a vertex 35-38 px out",
         ge=0.0)
     border_facades: bool = param(
-        True, "with a vanishing point: walls whose roof edge lies beyond the tile border: a "
+        False, "with a vanishing point: walls whose roof edge lies beyond the tile border: a "
               "horizontal line (the wall's bottom) whose rays away from the vanishing point "
               "reach one border within facade_max_lean_px gives a facade closed by the border "
-              "(its top), believed by the edge support of the rays up to the border")
+              "(its top), believed by the edge support of the rays up to the border; off by "
+              "default: on the train tiles, with border_top_attached, +2 quads for -0.008 "
+              "strict precision and ~5 ms on the dense tile)")
     border_facade_sides: str = param(
         "min", "border facades: how the two vertical edges' supports (each 0 unless its run "
                "reaches the border) combine: 'min' (both needed) or 'max' (one suffices)",
@@ -583,7 +585,7 @@ class ShapeParams:
         0.6, "border facades: a border facade needs a belief above this (and above "
              "evidence_belief_min)", ge=0.0, lt=1.0)
     border_top_attached: bool = param(
-        True, "semantics: a facade whose top side lies on the tile border is attached (its roof "
+        False, "semantics: a facade whose top side lies on the tile border is attached (its roof "
               "lies beyond the tile; as roof_border_facing for roofs)")
     facade_lean_search: bool = param(
         False, "with a vanishing point: tops whose line carries no accepted facade are hung with "

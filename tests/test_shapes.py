@@ -1676,7 +1676,8 @@ def test_facade_whose_roof_lies_beyond_the_tile_border():
     # the bottom line, and vertical lines on both vertical edges (the candidates' work bound)
     lines = segs((150, 62, 150, 128), (*(e[0] + 4 * R[0]), *(e[0] + 90 * R[0])),
                  (*(e[1] + 4 * R[1]), *(e[1] + 90 * R[1])))
-    P = organise(lines, edges=g, vanishing_point=VP).parallelograms
+    on = replace(P0, border_facades=True, border_top_attached=True)  # off by default
+    P = organise(lines, on, edges=g, vanishing_point=VP).parallelograms
     k = int(np.argmax([iou(v, wall) for v in P.vertices])) if len(P) else -1
     assert k >= 0 and iou(P.vertices[k], wall) > 0.95
     assert P.source[k] == SOURCE_FACADE and P.belief[k] > 0.9
@@ -1685,13 +1686,13 @@ def test_facade_whose_roof_lies_beyond_the_tile_border():
     assert np.all(np.abs(top - 259.5) <= 1.0)
     # without the step, or without the border exemption of its top, no such wall
     for off in (dict(border_facades=False), dict(border_top_attached=False)):
-        P = organise(lines, replace(P0, **off), edges=g, vanishing_point=VP).parallelograms
+        P = organise(lines, replace(on, **off), edges=g, vanishing_point=VP).parallelograms
         assert best_iou(P, wall) < 0.5
     # the wall's vertical edges stop short of the border (its roof is inside the tile, a
     # facade hung from the roof edge is the other steps' job): no border facade
     short = np.array([e[0], e[0] + 0.6 * t[0] * R[0], e[1] + 0.6 * t[1] * R[1], e[1]])
     g2 = gradients(render((200, 260), [(short, 170)]))
-    P = organise(lines, edges=g2, vanishing_point=VP).parallelograms
+    P = organise(lines, on, edges=g2, vanishing_point=VP).parallelograms
     assert best_iou(P, wall) < 0.5
 
 
