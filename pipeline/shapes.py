@@ -466,9 +466,10 @@ class ShapeParams:
     facades: bool = param(
         True, "with a vanishing point: add facades hanging from horizontal lines")
     facade_min_top_px: float = param(
-        20.0, "facades: shortest top line (px; on tuning, seeds 1-12 with the roof walls, twins "
-              "and interior cues: 15 -> 20 px lost 0.002 recall, gained 0.013 don't-care "
-              "precision and ~20 ms on the dense 4096^2 tile)", ge=2.0)
+        25.0, "facades: shortest top line (px; a time bound: on tuning, seeds 1-12, 15 -> 20 "
+              "px cost 0.002 recall for +0.013 don't-care precision, 20 -> 25 px (all stages) "
+              "0.735 -> 0.728 recall for 0.695 -> 0.710 precision; each step ~15-20 ms less "
+              "on the dense 4096^2 tile, which keeps /features there under 1 s)", ge=2.0)
     facade_horizontal_min_deg: float = param(
         3.0, "facades: a top line makes at least this angle with the ray to the vanishing "
              "point, degrees", ge=0.0, lt=90.0)
