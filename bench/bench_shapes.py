@@ -3,7 +3,8 @@
 Command (from the repository root)::
 
     .venv/bin/python -m bench.bench_shapes                    # 4 simulated tiles, default params
-    .venv/bin/python -m bench.bench_shapes --seeds 1 2 3 4 5 6 7 8 --heldout $(seq 101 116) \
+    .venv/bin/python -m bench.bench_shapes --seeds $(seq 1 12) \
+        --heldout $(seq 101 116) $(seq 201 216) $(seq 301 316) \
         --offset 3000,0 4500,1500                             # train and held-out, the set
     .venv/bin/python -m bench.bench_shapes --sweep facade_start_px=10,14 evidence_band_px=1,2
     .venv/bin/python -m bench.bench_shapes --mode evidence-truevp   # the true nadir as the VP
@@ -15,7 +16,10 @@ Command (from the repository root)::
    facades show). Its ``quads`` are the truth: roofs and walls whose outline is a quadrilateral
    with at least 150 visible px and 60 % of the projected face visible (``TruthParams``).
    Rendered scenes are cached in ``artifacts/bench_shapes/`` (git-ignored). ``--seeds`` are the
-   scenes to tune on; ``--heldout`` scenes are reported beside them and must not be tuned on.
+   scenes to tune on; ``--heldout`` scenes are reported beside them and must not be tuned on
+   (the README's figures: tuned on seeds 1-12, held out 101-116, 201-216 and 301-316; the
+   first 16 alone are harder than the others: 0.573 recall where the other 32 gave 0.663
+   with the same code).
 2. Lines: :func:`pipeline.edges.detect_edges` then :func:`pipeline.lines.detect_lines` on the
    service's intensity image (Rec. 601 luma), default parameters. Shapes:
    :func:`pipeline.shapes.organise` in the modes of ``--mode``: ``paper`` (lines only, the

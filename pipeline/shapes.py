@@ -254,10 +254,12 @@ the commit log):
   positions); a ray's start window only while it can still pass.
 
 With the defaults now (bench seeds 1-12 at offsets 3000,0 and 4500,1500: 24 tiles, 879 true
-quads): recall 0.711 (roofs 0.78, walls 0.69), precision 0.567 strict / 0.689 don't-care;
-held-out (seeds 101-116, 32 tiles): recall 0.593 (roofs 0.70, walls 0.56), precision 0.461 /
-0.566. Before the interior evidence and the believed facade contour, the same sets gave
-0.685, 0.537 / 0.645 and 0.573, 0.436 / 0.524. Earlier figures, with the defaults of then:
+quads): recall 0.728 (roofs 0.82, walls 0.70), precision 0.583 strict / 0.710 don't-care;
+held-out (seeds 101-116, 201-216, 301-316: 96 tiles, 3,425 true quads): recall 0.667 (roofs
+0.75, walls 0.64), precision 0.508 / 0.625; seeds 101-116 alone 0.620, 0.490 / 0.598. Before
+the interior evidence, the believed facade contour, twin sides, gap evidence, roof walls and
+the thin-wall rules, the same sets gave 0.685, 0.537 / 0.645 (train), 0.634, 0.446 / 0.539
+(held-out) and 0.573, 0.436 / 0.524 (seeds 101-116). Earlier figures, with the defaults of then:
 on the 16 training tiles: recall 0.686 (roofs 0.73, walls 0.67), precision
 0.540 strict / 0.655 don't-care (see ``bench/bench_shapes.py``); on 32 held-out tiles (seeds
 101-116): recall 0.573 (roofs 0.67, walls 0.55), precision 0.436 / 0.524 (without the
