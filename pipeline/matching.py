@@ -1912,6 +1912,18 @@ def _level_bound4(lev, C, wc, LK, SIDE, GSET, PIP, PY, PW, PWC, SP, sp0, nstrips
             cv, h, pad, my, mx, wc, hp, wp, SIDE[lev], k, LB, cbad, cls_out, valid, out, lo, hi)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _in_basin(u, v, cands, nc, rho2):
+    """Whether offset ``(u, v)`` lies within ``sqrt(rho2)`` of one of the ``nc`` candidates
+    (the basins the runner-up search and its witnesses leave out)."""
+    for c in range(nc):
+        du = u - cands[c, 0]
+        dv = v - cands[c, 1]
+        if du * du + dv * dv <= rho2:
+            return True
+    return False
+
+
 @numba.njit(cache=True, nogil=True)
 def _witness_add(W, nw, u, v, a, b, cands, nc, rho2):
     """Insert the scored leaf ``(u, v, a = h2, b = T)`` into the witness list ``W[:nw]``.
@@ -1920,11 +1932,8 @@ def _witness_add(W, nw, u, v, a, b, cands, nc, rho2):
     found so far, sorted by ``(h2, T)``; a leaf inside a basin or worse than all of a full list
     is left out. Returns the new length.
     """
-    for c in range(nc):
-        du = u - cands[c, 0]
-        dv = v - cands[c, 1]
-        if du * du + dv * dv <= rho2:
-            return nw
+    if _in_basin(u, v, cands, nc, rho2):
+        return nw
     m = W.shape[0]
     i = nw if nw < m else m - 1
     if nw >= m and (a > W[i, 2] or (a == W[i, 2] and b >= W[i, 3])):
@@ -1955,15 +1964,9 @@ def _witness_bound(W, nw, cands, nc, rho2, r):
     for i in range(nw):
         u = W[i, 0]
         v = W[i, 1]
-        ok = True
-        for c in range(nc):
-            du = u - cands[c, 0]
-            dv = v - cands[c, 1]
-            if du * du + dv * dv <= rho2:
-                ok = False
-                break
-        if not ok:
+        if _in_basin(u, v, cands, nc, rho2):
             continue
+        ok = True
         for j in range(npk):
             du = u - W[pick[j], 0]
             dv = v - W[pick[j], 1]
@@ -2100,14 +2103,7 @@ def _bnb_run(C, D, levels, top_eval, LK, SIDE, GSET, PIP, PX, PY, PP, PW, PWC, S
         u = top[3]
         lev = -top[4]
         if lev == 0:
-            near = False
-            for c in range(nc):
-                du = u - cands[c, 0]
-                dv = v - cands[c, 1]
-                if du * du + dv * dv <= rho2:
-                    near = True
-                    break
-            if near:
+            if _in_basin(u, v, cands, nc, rho2):
                 continue
             if top[5] < 0:
                 # A leaf pruned under an assumption: its exact score now.
