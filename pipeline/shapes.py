@@ -404,6 +404,36 @@ class ShapeParams:
     complement_reach_support: float = param(
         0.75, "with edges: ... the swept side's edge support must exceed this (a sweep meets "
              "chance edges: it is held to more than evidence_belief_min)", ge=0.0, lt=1.0)
+    lcomp: bool = param(
+        True, "with edges: complete strong right-angled corners whose arms follow the edges "
+              "into parallelograms (two synthetic sides; roofs whose other corners the "
+              "fragmented lines never formed)")
+    lcomp_belief_min: float = param(
+        0.7, "corner completion: least corner belief", ge=0.0, le=1.0)
+    lcomp_max_skew_deg: float = param(
+        5.0, "corner completion: largest departure of the corner from a right angle, degrees "
+             "(a horizontal rectangle is imaged as a rectangle under the strip camera)",
+        ge=0.0, le=45.0)
+    lcomp_min_line_px: float = param(
+        20.0, "corner completion: both lines of the corner at least this long (px)", ge=0.0)
+    lcomp_reach_px: int = param(
+        400, "corner completion: an arm is followed along its edge up to this far (px)", ge=1)
+    lcomp_max_aspect: float = param(
+        1.8, "corner completion: longest over shortest side at most this. Two synthetic sides "
+             "are the weakest evidence of all, and on the training tiles every false one "
+             "accepted was a street section or a block between parallel kerbs (aspect 1.7-6.7) "
+             "while the true roofs had 1.0-1.7; a long roof still needs its third side's line "
+             "(a U-shape)", ge=1.0)
+    lcomp_smooth: bool = param(
+        False, "corner completion: a completed quad with nothing hanging from it may be a "
+              "smooth roof (smooth_roof_belief) like any horizontal quad; False: it needs a "
+              "wall or vertical edge hanging from it")
+    lcomp_side_support: float = param(
+        0.75, "corner completion: the synthetic sides' edge support must exceed this",
+        ge=0.0, lt=1.0)
+    lcomp_search_px: int = param(
+        0, "corner completion: each synthetic side is placed at its best support within "
+           "+-this (px, band steps)", ge=0)
     absorb_distance_px: float = param(
         6.0, "neighbour-absorb rule: a real line within this distance (px) of a complemented "
              "side replaces it", ge=0.0)
@@ -748,8 +778,8 @@ class Parallelograms:
         rule); its ``lines`` then holds 4 ids, the absorbing line last.
     lines : list of tuple of int
         Ids of the supporting lines, side by side: 4 ids, or 3 for a complemented parallelogram
-        whose fourth side (vertex 3 -> vertex 0) is synthetic, or 1 for a facade (its top side,
-        vertex 0 -> vertex 1).
+        whose fourth side (vertex 3 -> vertex 0) is synthetic, or 2 for a corner completion
+        (sides 2 and 3 synthetic), or 1 for a facade (its top side, vertex 0 -> vertex 1).
     source : (P,) int8
         :data:`SOURCE_CLOSED`, :data:`SOURCE_COMPLEMENTED` (absorbed or not) or
         :data:`SOURCE_FACADE` (a facade hanging from a line, evidence stage only).
@@ -2192,6 +2222,116 @@ def _complement(L: _Lines, C: _CornerSet, U: _USet, prm: ShapeParams, twins: boo
     V = np.stack([Xa, Va, Vc, Xc], axis=1)
     lines = np.stack([U.arm_a, b, U.arm_c], axis=1).astype(np.int64)
     return V[ok], bel[ok].astype(np.float32), lines[ok], U.take(ok)
+
+
+def _corner_completions(L: _Lines, C: _CornerSet, ev: "_Evidence", prm: ShapeParams,
+                        lines4: np.ndarray | None = None):
+    """Parallelograms completed from ONE strong corner (beyond the paper).
+
+    The paper complements U-shapes (three sides). On the bench, roofs whose four sides all
+    carry lines were missed because the lines are fragments (a side in 3-6 pieces, ending
+    10-30 px short of the corners): corners form at one or two vertices, no line spans a side
+    from corner to corner, and no U-shape forms. A horizontal rectangle is imaged as a
+    rectangle under the strip camera (the horizontal plane maps by a similarity), so a corner
+    within ``lcomp_max_skew_deg`` of a right angle, both lines at least ``lcomp_min_line_px``
+    and belief at least ``lcomp_belief_min``, is a roof corner hypothesis: each arm is
+    followed from the vertex along its edge evidence (a ray run, gaps up to
+    ``facade_gap_px``) up to ``lcomp_reach_px``; the arm ends at the run's end or at its own
+    line's far end (both tried), the two synthetic sides are placed at their best support
+    within +-``lcomp_search_px`` and must each exceed ``lcomp_side_support``. The belief is
+    min(corner belief, both synthetic sides' support). Returns ``(V, belief, lines)`` with V
+    ordered (arm a's end, vertex, arm b's end, far vertex) and lines (a, b, -1, -1).
+    """
+    e3 = np.zeros((0, 4, 2)), np.zeros(0, np.float32), np.zeros((0, 4), np.int64)
+    if not prm.lcomp or len(C.belief) == 0:
+        return e3
+    a, b = C.a, C.b
+    ua = np.where((C.end_a == 0)[:, None], L.u[a], -L.u[a])
+    ub = np.where((C.end_b == 0)[:, None], L.u[b], -L.u[b])
+    sk = math.sin(math.radians(prm.lcomp_max_skew_deg))
+    ok = (C.belief >= prm.lcomp_belief_min) & (np.abs(_dot(ua, ub)) <= sk)
+    ok &= (L.length[a] >= prm.lcomp_min_line_px) & (L.length[b] >= prm.lcomp_min_line_px)
+    if lines4 is not None and len(lines4):
+        # Corners already two adjacent sides of a closed or complemented parallelogram: that
+        # hypothesis exists (most roof corners on the bench; the work goes to the others).
+        l4 = np.asarray(lines4, np.int64).reshape(-1, 4)
+        x, y = l4, np.roll(l4, -1, axis=1)
+        v = (x >= 0) & (y >= 0)
+        key = np.minimum(x, y)[v] * len(L) + np.maximum(x, y)[v]
+        ok &= ~np.isin(np.minimum(a, b).astype(np.int64) * len(L) + np.maximum(a, b), key)
+    k = np.flatnonzero(ok)
+    if len(k) == 0:
+        return e3
+    P = C.vertex[k]
+    ua, ub = ua[k], ub[k]
+    fa = np.where((C.end_a[k] == 0)[:, None], L.p2[a[k]], L.p1[a[k]])
+    fb = np.where((C.end_b[k] == 0)[:, None], L.p2[b[k]], L.p1[b[k]])
+    la0 = _dot(fa - P, ua)
+    lb0 = _dot(fb - P, ub)
+    n = len(k)
+    # The arms beyond their lines' far ends, along the edge evidence (gaps up to facade_gap_px).
+    S = np.ascontiguousarray(np.concatenate([fa, fb]))
+    R = np.ascontiguousarray(np.concatenate([ua, ub]))
+    l0 = np.concatenate([la0, lb0])
+    lm = np.maximum(int(prm.lcomp_reach_px) - np.ceil(l0), 1).astype(np.int64)
+    c = np.floor(S / 64.0).astype(np.int64)
+    o = np.argsort(c[:, 1] * (1 << 20) + c[:, 0], kind="stable")
+    end = np.empty(2 * n, np.int64)
+    end[o], _ = _ray_runs_nb(ev.gx, ev.gy, np.ascontiguousarray(S[o]),
+                             np.ascontiguousarray(R[o]), lm[o], int(ev.band), float(ev.tau),
+                             float(ev.cos_min), 1, 0.0, int(prm.facade_gap_px))
+    ext = l0 + np.maximum(end, 0)
+    la1, lb1 = ext[:n], ext[n:]
+    # Four arm-length combinations per corner (line reach / edge run, per arm).
+    LA = np.stack([la0, la1, la0, la1], axis=1).ravel()
+    LB = np.stack([lb0, lb0, lb1, lb1], axis=1).ravel()
+    own = np.repeat(np.arange(n), 4)
+    q = np.arange(len(LA)) % 4
+    good = (LA >= prm.complement_min_side_px) & (LB >= prm.complement_min_side_px)
+    slack = 2.0 * prm.lcomp_search_px  # the sides may still move by that much
+    good &= np.maximum(LA, LB) - slack <= prm.lcomp_max_aspect * (np.minimum(LA, LB) + slack)
+    # the run ended where the line does: the same combination
+    good &= ~((q % 2 == 1) & np.repeat(la1 - la0 < 1.0, 4))
+    good &= ~((q >= 2) & np.repeat(lb1 - lb0 < 1.0, 4))
+    sel = np.flatnonzero(good)
+    if len(sel) == 0:
+        return e3
+    own, LA, LB = own[sel], LA[sel], LB[sel]
+    Po, Ua, Ub = P[own], ua[own], ub[own]
+    st = max(int(ev.band), 1)
+    steps = _symmetric_steps(int(prm.lcomp_search_px), st)
+    m, ns = len(own), len(steps)
+    floor = prm.lcomp_side_support
+
+    def best(Lfix, Lvar, U_along, U_off, alive):
+        # the synthetic side parallel to U_along at Lvar (+ steps) along U_off, Lfix long
+        off = (Lvar[:, None] + steps[None, :])
+        sup = np.full((m, ns), -1.0)
+        r, j = np.nonzero(np.broadcast_to(alive[:, None], (m, ns)))
+        A = Po[r] + off[r, j][:, None] * U_off[r]
+        B = A + Lfix[r][:, None] * U_along[r]
+        sup[r, j] = np.nan_to_num(ev.support_above(A, B, floor), nan=1.0)
+        jb = np.argmax(sup, axis=1)  # first maximum: the smallest move
+        return off[np.arange(m), jb], sup[np.arange(m), jb]
+
+    LBb, sa = best(LA, LB, Ua, Ub, np.ones(m, bool))  # side parallel to a, at LB along b
+    LAb, sb = best(LB, LA, Ub, Ua, sa > floor)        # side parallel to b, at LA along a
+    bel = np.minimum(C.belief[k][own], np.minimum(sa, sb))
+    keep = (sa > floor) & (sb > floor)
+    keep &= (LAb >= prm.complement_min_side_px) & (LBb >= prm.complement_min_side_px)
+    keep &= np.maximum(LAb, LBb) <= prm.lcomp_max_aspect * np.minimum(LAb, LBb)
+    # One completion per corner: the most believed, then the largest.
+    kk = np.flatnonzero(keep)
+    o = np.lexsort((-(LAb[kk] * LBb[kk]), -bel[kk], own[kk]))
+    kk = kk[o][np.r_[True, own[kk][o][1:] != own[kk][o][:-1]]] if len(kk) else kk
+    keep = np.zeros(m, bool)
+    keep[kk] = True
+    Xa = Po + LAb[:, None] * Ua
+    Xb = Po + LBb[:, None] * Ub
+    X4 = Xa + LBb[:, None] * Ub
+    V = np.stack([Xa, Po, Xb, X4], axis=1)[keep]
+    lines = np.column_stack([a[k][own], b[k][own], np.full(m, -1), np.full(m, -1)])[keep]
+    return V, bel[keep].astype(np.float32), lines.astype(np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -4790,6 +4930,14 @@ def organise(
     comp = np.r_[np.zeros(len(bc), bool), np.ones(len(bs), bool)]
     source = np.r_[np.full(len(bc), SOURCE_CLOSED, np.int8),
                    np.full(len(bs), SOURCE_COMPLEMENTED, np.int8)]
+    if ev is not None and params.lcomp:
+        # Roofs from one strong corner whose arms follow the edges (two synthetic sides).
+        Vl, bl, ll = _corner_completions(L, C, ev, params, lines4)
+        V = np.concatenate([V, Vl])
+        bel = np.concatenate([bel, bl])
+        lines4 = np.concatenate([lines4, ll])
+        comp = np.r_[comp, np.ones(len(bl), bool)]
+        source = np.r_[source, np.full(len(bl), SOURCE_COMPLEMENTED, np.int8)]
 
     # Evidence stage: facades hanging from lines when the vertical vanishing point is known.
     if ev is not None and vp is None and params.vp_estimate:
@@ -4927,6 +5075,10 @@ def organise(
     # last, facades start with their top side (the line).
     start = np.argmin(V[:, :, 1] + 1e-6 * V[:, :, 0], axis=1)
     start = np.where(comp, 0, start)
+    # A corner completion (two real sides, adjacent) starts with them: sides 2, 3 synthetic.
+    pair = (lines4 >= 0) & (np.roll(lines4, -1, axis=1) >= 0)
+    two = comp & (source == SOURCE_COMPLEMENTED) & ((lines4 >= 0).sum(axis=1) == 2)
+    start = np.where(two, np.argmax(pair, axis=1), start)
     start = np.where(source == SOURCE_FACADE, np.argmax(lines4 >= 0, axis=1), start)
     roll = (np.arange(4)[None, :] + start[:, None]) % 4
     V = np.take_along_axis(V, roll[:, :, None], axis=1)
@@ -5039,7 +5191,11 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
         att &= ~cluttered
         cap_h = np.full(len(idx), prm.unattached_belief)
         if smooth_on:
-            cap_h[~att & (clut <= prm.roof_clutter_max)] = prm.smooth_roof_belief
+            smooth = ~att & (clut <= prm.roof_clutter_max)
+            if not prm.lcomp_smooth:
+                # a corner completion (two synthetic sides) is a roof only with a wall
+                smooth &= ~((source[idx] == SOURCE_COMPLEMENTED) & ((lines4[idx] < 0).sum(1) >= 2))
+            cap_h[smooth] = prm.smooth_roof_belief
         cap_f = np.full(len(idx), prm.unattached_facade_belief)
         if roof_corner is not None and prm.facade_texture_min > 0:
             cap_f[rows & ~att_f] = max(prm.textured_facade_belief, prm.unattached_facade_belief)

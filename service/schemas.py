@@ -52,10 +52,12 @@ class Parallelogram(BaseModel):
     complemented: bool = Field(description="The fourth side was added by complementation of a U-shape")
     absorbed: bool = Field(False, description="The added side was replaced by a real nearby line (neighbour-absorb rule)")
     source: Literal["closed", "complemented", "facade"] = Field(
-        "closed", description="closed: four extracted sides; complemented: a U-shape closed by a 4th side; "
+        "closed", description="closed: four extracted sides; complemented: a U-shape closed by a 4th side "
+                              "(or a corner closed by two); "
                               "facade: a wall hung from a roof edge towards the vertical vanishing point")
     lines: list[int] = Field(description="Supporting line ids; side k (vertex k -> k+1) lies on lines[k]. "
-                                         "3 ids when complemented and not absorbed: the 4th side (vertex 3 -> 0) is synthetic. "
+                                         "3 ids when complemented and not absorbed: the 4th side (vertex 3 -> 0) is synthetic; "
+                                         "2 ids when completed from one corner: sides 2 and 3 are synthetic. "
                                          "A facade has 1 id, its top (side 0), or none when its top is the synthetic side "
                                          "of a roof (its other sides are synthesised and verified by edge support)")
 

@@ -1716,3 +1716,30 @@ def test_roof_cut_by_the_border_with_its_far_vertex_well_outside():
     # at the previous bound (the corners' corner_gap_px) it was dropped
     P = organise(lines, replace(P0, parallelogram_outside_px=32.0), edges=g).parallelograms
     assert max((clipped_iou(v) for v in P.vertices), default=0.0) < 0.5
+
+
+def test_corner_completed_along_the_edges_into_a_roof():
+    # One corner of a bright rectangle (140 x 100) has lines, 60 and 40 px of its 140 and
+    # 100 px sides; the other sides show in the image only: no second corner, no U-shape.
+    rect = np.array([[40, 30], [180, 30], [180, 130], [40, 130]], float)
+    lines = segs((40, 30, 100, 30), (40, 30, 40, 70))
+    img = render((170, 230), [(rect, 180)])
+    g = gradients(img)
+    assert len(organise(lines, replace(P0, lcomp=False), edges=g).parallelograms) == 0
+    P = organise(lines, edges=g).parallelograms
+    assert len(P) == 1 and P.complemented[0] and not P.absorbed[0]
+    assert best_iou(P, rect) > 0.97
+    assert sorted(P.lines[0]) == [0, 1]  # two real sides; the other two are synthetic
+    assert (P.sides[0, :2] >= 0).all() and (P.sides[0, 2:] == -1).all()
+    assert np.linalg.norm(P.vertices[0][:, None] - rect[None], axis=2).min(axis=1).max() < 2.0
+    # a long thin block (a street section between kerbs) is not completed from one corner
+    long = np.array([[20, 60], [220, 60], [220, 120], [20, 120]], float)
+    lines = segs((20, 60, 80, 60), (20, 60, 20, 100))
+    P = organise(lines, edges=gradients(render((170, 240), [(long, 180)]))).parallelograms
+    assert len(P) == 0
+    # an L-shaped region: the arms run to its ends, but its far sides are not the completed
+    # rectangle's (edges under 40 % and 36 % of them): nothing
+    ell = np.array([[40, 30], [180, 30], [180, 70], [90, 70], [90, 130], [40, 130]], float)
+    lines = segs((40, 30, 100, 30), (40, 30, 40, 70))
+    P = organise(lines, edges=gradients(render((170, 230), [(ell, 180)]))).parallelograms
+    assert len(P) == 0
