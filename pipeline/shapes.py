@@ -182,6 +182,18 @@ the commit log):
   0.786), precision 0.646 -> 0.650; held-out 0.581 -> 0.585 (roofs 0.694 -> 0.707), 0.522 ->
   0.523; support 0.5-0.7 or no length rule kept 0.002-0.004 more recall for up to 0.02 less
   precision and twice the new candidates.
+* **Corner completion** (:func:`_corner_completions`, ``lcomp_*``). Roofs with lines on all
+  four sides were still missed where the lines are fragments (a side in 3-6 pieces ending
+  10-30 px short of the corners): corners form at one or two vertices, no line spans a side
+  from corner to corner, no U-shape forms. A horizontal rectangle is imaged as a rectangle
+  under the strip camera, so a strong corner within ``lcomp_max_skew_deg`` of a right angle
+  (not already two sides of a closed or complemented candidate) has its arms followed along
+  the edge evidence and is completed into a parallelogram with two synthetic sides, each
+  needing edge support; it must be compact (``lcomp_max_aspect``: every false one accepted on
+  the training tiles was a street section between kerbs) and carry a wall or vertical edge
+  (``lcomp_smooth``). Seeds 1-12: recall 0.728 -> 0.744 (roofs 0.824 -> 0.866), precision
+  0.583 / 0.710 -> 0.582 / 0.715; held-out 0.667 -> 0.675 (roofs 0.752 -> 0.779), 0.508 /
+  0.625 -> 0.501 / 0.621.
 * **Swept synthetic sides** (:func:`_place_complements`). A complemented side without edge
   support (the arms were truncated, on tuning by 13-77 px) is swept outwards along the arms to
   the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
