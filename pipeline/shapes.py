@@ -238,6 +238,29 @@ the commit log):
   / 0.689; held-out 0.584 -> 0.593 (walls < 10 px 0.13 -> 0.18), 0.458 / 0.562 -> 0.461 /
   0.566. With the interior evidence and these, the dense tile's ``organise`` takes ~11 ms
   more CPU than with all of them off (297 against 286 ms, minimum of 6, same run).
+* **The roof beyond the top** (:func:`_beyond_top_clutter`, ``facade_roof_*``). A roof edge
+  separates a wall from one smooth surface, the roof; a kerb, a lane line or a car row
+  separates ground from ground. The band from ``facade_roof_near_px`` to
+  ``facade_roof_far_px`` beyond a facade's top (away from the vanishing point) is sampled
+  like a roof's interior (``roof_clutter_gradient``). On the train tiles (seeds 1-12, both
+  offsets), of the facade candidates the semantics accepted, a band clutter above 0.5 marked
+  647 of 1,267 false ones and 72 of 1,205 correct ones (the cue the roof corner, the roof quad
+  and the rows lack); of those the cap held back (38 correct, 324 false), the band's clutter
+  separated them better than the rows did (AUC 0.75 against 0.66), together with the support
+  of the weaker vertical side (AUC 0.75: a strip between kerbs along the rays shows one
+  strong side). So a facade whose band has more clutter than ``facade_roof_ground_min`` is
+  capped at ``facade_roof_ground_belief`` whatever holds it; one with no roof quad or roof
+  corner above it is attached when its band is smooth (``facade_roof_smooth_max``) and both
+  its vertical sides are supported (``facade_roof_vertical_min``); and a line of at least
+  ``facade_roof_top_min_px`` that forms no roof corner and is no parallelogram's side is a
+  top when its band is smooth (``facade_roof_tops``: a roof edge whose roof was not found).
+  The precision this gives pays for a less strict rows rule (``facade_texture_min`` 0.25 ->
+  0.2, ``textured_facade_min`` 0.35 -> 0.3). Of the 57 true walls that the cap killed when
+  given as perfect candidates, most have no candidate at IoU 0.5 at all (the cap is not what
+  loses them); on the real candidates it held back only ~10 missed walls. Train recall 0.728
+  -> 0.737 (walls 0.702 -> 0.712, roofs 0.824 -> 0.829), precision 0.583 / 0.710 -> 0.589 /
+  0.712; held-out (96 tiles) 0.667 -> 0.668 (2,287 of 3,425), 0.508 / 0.625 -> 0.513 / 0.632.
+  ~+5-10 ms CPU on the dense 4096^2 tile (~4 ms the tops' bands, ~3 ms the facades' bands).
 * **Thin walls** (under 20 px thick; ~38 % of the true walls, ~half of the missed ones). The
   size rules apply to each lean hypothesis before the best lean per top is chosen
   (``facade_size_first``, :func:`_facade_size_ok`), and a thin facade inside a larger one is
@@ -388,7 +411,9 @@ class ShapeParams:
     complement_belief_min: float = param(
         0.75, "a U-shape with no closed parallelogram is complemented if its belief (and its "
              "arms' length agreement) is greater than this; 1 disables complementation (0.6 "
-             "keeps ~0.01-0.02 more recall for ~0.03 less precision on the bench)",
+             "keeps ~0.01-0.02 more recall for ~0.03 less precision on the bench; with the "
+             "facade_roof_* rules 0.7 gave train recall +0.005 for -0.006 precision but ~15 ms "
+             "more on the dense 4096^2 tile)",
         ge=0.0, le=1.0)
     complement_agreement_weight: float = param(
         0.25, "how much unequal arms lower a complemented parallelogram's belief: the belief is "
@@ -658,7 +683,7 @@ class ShapeParams:
              "corner) whose interior shows rows parallel to its top (textured_facade_min); "
              "unattached_facade_belief otherwise (not above it: off)", ge=0.0, le=1.0)
     textured_facade_min: float = param(
-        0.35, "semantics: ... those rows: at least this fraction of the interior samples (as "
+        0.3, "semantics: ... those rows: at least this fraction of the interior samples (as "
               "facade_texture_min, stricter: the rows are the only evidence of a roof)",
         ge=0.0, le=1.0)
     facade_contain_believed_fraction: float = param(
@@ -685,7 +710,7 @@ class ShapeParams:
     roof_clutter_gradient: float = param(
         4.0, "semantics: ... grey levels per px (Sobel/8, as evidence_gradient_min)", gt=0.0)
     facade_texture_min: float = param(
-        0.25, "semantics: a facade that hangs from no accepted roof quad (believed for the roof "
+        0.2, "semantics: a facade that hangs from no accepted roof quad (believed for the roof "
               "corner at its top alone) needs at least this fraction of its interior samples on "
               "an edge parallel to its top (window rows, floor lines; a strip of ground between "
               "kerbs or car rows running along the rays has few; 0: off)", ge=0.0, le=1.0)
@@ -700,6 +725,40 @@ class ShapeParams:
         128, "semantics: ... each line with 1 sample per px but at most this / 16 samples, "
              "evenly spread (the fraction needs no more; bounds the work on tall facades)",
         ge=64)
+    facade_roof_near_px: float = param(
+        8.0, "semantics: the roof beyond a facade's top is looked at in a band parallel to the "
+             "top, on its far side from the vanishing point, from this (px; a parapet or the "
+             "roof edge's own blur lies nearer) ...", ge=0.0, le=64.0)
+    facade_roof_far_px: float = param(
+        40.0, "semantics: ... to this (px) beyond the top; its clutter (the fraction of its "
+              "samples with a gradient of at least roof_clutter_gradient, as roof_clutter_max) "
+              "tells a roof (one smooth surface) from ground (cars, kerbs, markings, trees)",
+        gt=0.0, le=256.0)
+    facade_roof_smooth_max: float = param(
+        0.05, "semantics: a facade with no roof quad or believed roof corner above it is attached "
+             "when the band beyond its top has at most this clutter and both its vertical sides "
+             "have edge support of at least facade_roof_vertical_min (0: off)",
+        ge=0.0, le=1.0)
+    facade_roof_vertical_min: float = param(
+        0.5, "semantics: ... that support (a strip of ground between kerbs along the rays has "
+             "one strong 'vertical' side, a wall's both are its corners)", ge=0.0, le=1.0)
+    facade_roof_ground_min: float = param(
+        0.6, "semantics: a facade whose band beyond the top has more clutter than this hangs "
+             "from ground, not a roof: capped at facade_roof_ground_belief whatever else holds "
+             "it (1: off)", ge=0.0, le=1.0)
+    facade_roof_ground_belief: float = param(
+        0.5, "semantics: ... that cap", ge=0.0, le=1.0)
+    facade_roof_lattice: int = param(
+        8, "semantics: ... the band is sampled on a lattice of at most this many samples along "
+           "and across it (one per ~8 px; the clutter is a fraction thresholded far from "
+           "0.5, a few dozen samples tell it; bounds the work on the ~2,000 bands of a "
+           "16-Mpixel tile)", ge=2, le=_CLUTTER_N)
+    facade_roof_tops: bool = param(
+        True, "facades: also hang facades from lines that form no roof corner and are no "
+               "parallelogram's side when the band beyond them is smooth "
+               "(facade_roof_smooth_max): a roof edge whose roof was not found")
+    facade_roof_top_min_px: float = param(
+        40.0, "facades: ... only lines at least this long (px; a time bound)", ge=0.0)
 
 
 SHAPE_PARAM_CLASSES = (ShapeParams,)
@@ -4463,6 +4522,31 @@ def _row_texture(V: np.ndarray, top: np.ndarray, ev: "_Evidence", prm: "ShapePar
     return _row_texture_nb(ev.gx, ev.gy, c(A0), c(A1), c(B0), c(B1), ncols, nmax, 3.0,
                            float(ev.tau),
                            math.cos(math.radians(prm.facade_texture_angle_deg)))
+
+
+def _beyond_top_clutter(V: np.ndarray, top: np.ndarray, vp: np.ndarray, ev: "_Evidence",
+                        prm: "ShapeParams") -> np.ndarray:
+    """Clutter (as :func:`_clutter`) of the band beyond each facade's top, from
+    ``facade_roof_near_px`` to ``facade_roof_far_px`` along the top's normal away from the
+    vanishing point: where a wall hangs from a roof edge the roof lies there (one surface,
+    smooth but for a few fixtures); a facade hypothesis hung from a kerb, a lane line or a car
+    row has ground there. V (F, 4, 2), ``top`` (F,) the top side's index; NaN where the band
+    lies outside the image."""
+    if len(V) == 0:
+        return np.zeros(0)
+    r = np.arange(len(V))
+    A0, A1 = V[r, top], V[r, (top + 1) % 4]
+    t = A1 - A0
+    n = np.column_stack([-t[:, 1], t[:, 0]]) / np.maximum(np.hypot(*t.T), 1e-12)[:, None]
+    n *= np.where(_dot(0.5 * (A0 + A1) - vp, n) < 0, -1.0, 1.0)[:, None]
+    d0, d1 = prm.facade_roof_near_px, max(prm.facade_roof_far_px, prm.facade_roof_near_px + 1)
+    Q = np.ascontiguousarray(np.stack([A0 + d0 * n, A1 + d0 * n, A1 + d1 * n, A0 + d1 * n],
+                                      axis=1))
+    side = np.sqrt(np.abs(_shoelace(Q)))
+    m = np.clip(np.round(side / 8.0), 2, prm.facade_roof_lattice).astype(np.int64)
+    return _clutter_nb(ev.gx, ev.gy, Q, m, 0.05, float(prm.roof_clutter_gradient))
+
+
 def _border_facing(V: np.ndarray, vp: np.ndarray, on_border: np.ndarray) -> np.ndarray:
     """True for quads with a side on the tile border (``on_border``, (P, 4)) that faces the
     vanishing point (its outward normal points to the vanishing point's side): the side a
@@ -4813,6 +4897,16 @@ def organise(
             o = np.lexsort((-L.length[side], twins[side]))
             side = side[o][np.r_[True, np.diff(twins[side][o]) != 0]] if len(side) else side
         top_ok[side] = True
+        if params.facade_roof_tops and params.facade_roof_smooth_max > 0:
+            # Roof edges whose roof was not found (no corner, no parallelogram): a smooth band
+            # beyond the line qualifies it as a top, and believes its facade (the semantics).
+            cand = np.flatnonzero(~top_ok & L.valid
+                                  & (L.length >= max(params.facade_min_top_px,
+                                                     params.facade_roof_top_min_px))
+                                  & (dev >= params.facade_horizontal_min_deg))
+            Vl = np.stack([L.p1[cand], L.p2[cand], L.p2[cand], L.p1[cand]], axis=1)
+            bl = _beyond_top_clutter(Vl, np.zeros(len(cand), np.int64), vp, ev, params)
+            top_ok[cand[bl <= params.facade_roof_smooth_max]] = True
         runs = {}
         Vf, bf, lf, tops = _facades(L, vp, ev, params, top_ok, dev, runs)
         if params.vline_facades:
@@ -5022,6 +5116,24 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
                 corner &= rows
                 rows[c[tex < prm.textured_facade_min]] = False
             att_f |= corner
+        if prm.facade_roof_smooth_max > 0 or prm.facade_roof_ground_min < 1:
+            # The roof beyond the top (beyond the paper): a roof edge separates the wall from
+            # one smooth surface, a kerb or a lane line separates ground from ground.
+            fg = np.flatnonzero(facade & good)
+            tf = _facade_top_side(V[idx][fg], vp, first[fg])
+            beyond = np.full(len(idx), np.nan)
+            beyond[fg] = _beyond_top_clutter(V[idx][fg], tf, vp, ev, prm)
+            if prm.facade_roof_smooth_max > 0:
+                sm = np.flatnonzero(facade & good & ~att_f
+                                    & (beyond <= prm.facade_roof_smooth_max))
+                if len(sm):
+                    # Both vertical sides (a strip between kerbs running along the rays shows
+                    # one strong side; a wall's two sides are its building's corners).
+                    ts = _facade_top_side(V[idx][sm], vp, first[sm])
+                    Q, q = V[idx][sm], np.arange(len(sm))
+                    sv = np.minimum(ev.support(Q[q, (ts + 1) % 4], Q[q, (ts + 2) % 4]),
+                                    ev.support(Q[q, (ts + 3) % 4], Q[q, ts]))
+                    att_f[sm[np.nan_to_num(sv, nan=1.0) >= prm.facade_roof_vertical_min]] = True
         if prm.border_top_attached:
             # A facade cut by the tile along its top: the roof it hangs from lies beyond the
             # tile, so the lack of one in it is no evidence against the wall.
@@ -5045,6 +5157,10 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
             cap_f[rows & ~att_f] = max(prm.textured_facade_belief, prm.unattached_facade_belief)
         sem = np.where(facade, np.where(att_f, 1.0, cap_f),
                        np.where(horizontal, np.where(att, 1.0, cap_h), prm.mixed_belief))
+        if prm.facade_roof_ground_min < 1:
+            # Ground beyond the top: a kerb's or a lane line's strip, whatever holds it.
+            ground_f = facade & (beyond > prm.facade_roof_ground_min)
+            sem = np.where(ground_f, np.minimum(sem, prm.facade_roof_ground_belief), sem)
         out[idx] = np.minimum(out[idx], sem)
         facade_all[idx] = facade
     if with_edge:

@@ -1467,10 +1467,12 @@ def test_facade_with_no_roof_above_is_believed_a_little_for_its_rows():
     # along the rays leave it at unattached_facade_belief (not accepted).
     from pipeline.shapes import _evidence_beliefs, _make_evidence
     got = {}
+    # The roof beyond the top is smooth: without facade_roof_smooth_max it does not attach.
+    base = replace(P0, facade_roof_smooth_max=0.0)
     for texture in ("windows", "stripes"):
         _, g, _, q = _corner_only_facade(texture)
         ev = _make_evidence(g, P0)
-        for name, prm in (("on", P0), ("off", replace(P0, textured_facade_belief=0.0))):
+        for name, prm in (("on", base), ("off", replace(base, textured_facade_belief=0.0))):
             bel, fac = _evidence_beliefs(q[None].copy(), np.array([0.9], np.float32),
                                          np.array([[0, -1, -1, -1]]),
                                          np.array([SOURCE_FACADE], np.int8), np.array([True]),
@@ -1716,3 +1718,67 @@ def test_roof_cut_by_the_border_with_its_far_vertex_well_outside():
     # at the previous bound (the corners' corner_gap_px) it was dropped
     P = organise(lines, replace(P0, parallelogram_outside_px=32.0), edges=g).parallelograms
     assert max((clipped_iou(v) for v in P.vertices), default=0.0) < 0.5
+
+
+def _facade_with_band_beyond(beyond: str):
+    """A facade hypothesis q (top a -> b, bottom under b, under a) with window rows, under a top
+    line with no roof quad, and beyond its top (away from the vanishing point) either a smooth
+    roof or ground: a dense pattern of small dark and bright blobs (cars, gravel, markings)."""
+    roof, facades = building()
+    f = facades[0]
+    k = next(k for k in range(4) if iou(hanging_facade(roof[k], roof[(k + 1) % 4], 45.0), f)
+             > 0.99)
+    top_a, top_b = roof[k], roof[(k + 1) % 4]
+    kk = 1 - 45.0 / np.linalg.norm(VP - top_a)
+    q = np.array([top_a, top_b, VP + kk * (top_b - VP), VP + kk * (top_a - VP)])
+    faces = [(f, 125)]
+    for r in range(3):
+        for c in range(6):
+            faces.append((_bilinear(q, 0.06 + c / 6.3, 0.06 + c / 6.3 + 0.09,
+                                    0.15 + r * 0.27, 0.15 + r * 0.27 + 0.14), 60))
+    if beyond == "roof":
+        faces = [(roof, 205)] + faces
+    else:
+        u = (top_b - top_a) / np.linalg.norm(top_b - top_a)
+        n = np.array([-u[1], u[0]])
+        n = n if np.dot(0.5 * (top_a + top_b) - VP, n) > 0 else -n
+        deg = math.degrees(math.atan2(u[1], u[0]))
+        blobs = []
+        for i, s in enumerate(np.arange(0.0, 1.0, 0.07)):
+            for j, d in enumerate(np.arange(4.0, 48.0, 5.0)):
+                c = top_a + s * (top_b - top_a) + d * n
+                blobs.append((rotated_rect(c, 4, 3, deg), 20 if (i + j) % 2 else 220))
+        faces = blobs + faces
+    img = render((520, 600), faces)
+    return gradients(img), q
+
+
+def test_facade_believed_when_the_band_beyond_its_top_is_a_smooth_roof():
+    # A facade hypothesis (belief 0.9 from its sides' evidence) whose top line has no roof quad
+    # and no roof corner: a smooth roof beyond the top attaches it (facade_roof_smooth_max, both
+    # vertical sides supported); ground beyond it caps it at facade_roof_ground_belief even with
+    # a roof corner and window rows. With the rules off: the caps of before.
+    from pipeline.shapes import _beyond_top_clutter, _evidence_beliefs, _make_evidence
+    got = {}
+    off = replace(P0, facade_roof_smooth_max=0.0, facade_roof_ground_min=1.0)
+    for beyond in ("roof", "ground"):
+        g, q = _facade_with_band_beyond(beyond)
+        ev = _make_evidence(g, P0)
+        band = _beyond_top_clutter(q[None], np.zeros(1, np.int64), VP, ev, P0)[0]
+        assert (band < 0.02) if beyond == "roof" else (band > 0.8)
+        for name, prm in (("on", P0), ("off", off)):
+            for corner in (False, True):
+                bel, fac = _evidence_beliefs(q[None].copy(), np.array([0.9], np.float32),
+                                             np.array([[0, -1, -1, -1]]),
+                                             np.array([SOURCE_FACADE], np.int8),
+                                             np.array([True]), ev, VP, prm, np.array([corner]))
+                assert fac[0]
+                got[beyond, name, corner] = float(bel[0])
+    assert P0.facade_roof_smooth_max > 0 and P0.facade_roof_ground_min < 1
+    assert got["roof", "on", False] == pytest.approx(0.9)
+    assert got["roof", "off", False] == pytest.approx(P0.textured_facade_belief)
+    assert got["roof", "on", True] == got["roof", "off", True] == pytest.approx(0.9)
+    assert got["ground", "on", True] == pytest.approx(P0.facade_roof_ground_belief)
+    assert got["ground", "on", False] == pytest.approx(P0.facade_roof_ground_belief)
+    assert got["ground", "off", True] == pytest.approx(0.9)
+    assert P0.facade_roof_ground_belief <= P0.evidence_belief_min
