@@ -174,6 +174,17 @@ the commit log):
   tried only where it ends; for tops still without a facade every lean up to the shorter run
   is tried (2 px steps), believed by ``min(bottom, both runs)``. Train 0.696 -> 0.705,
   0.529 / 0.635; held-out 0.581 -> 0.583, 0.430 / 0.516; ~5 ms (no new ray sampling).
+* **Farthest bottoms** (:func:`_farthest_facades`, ``farthest_*``). Of the missed train walls
+  an oracle candidate would find and whose top is a top, 26 of 28 have a vertical edge run
+  going on past the bottom (to 1.5-3 times the lean), and the best-supported bottom inside
+  the run is mostly a floor line. Under a nadir-facing side of an accepted roof whose line
+  carries no accepted facade, the longest lean within the runs whose bottom support reaches
+  ``farthest_support_min`` is hung (believed as the line facades, above
+  ``farthest_belief_min``); and a facade inside a larger one of the same top stays when
+  believed more (``facade_outer_margin``; the paper's outer contour rule deleted it). Train
+  0.728 -> 0.733 (walls 0.702 -> 0.708), precision 0.583 / 0.710 -> 0.579 / 0.706; ~4 ms on
+  the dense tile. Made for every top, or before the semantics, they added 10-20 false
+  facades per true one.
 * **Gaps bridged by edges** (:func:`_gap_evidence`, ``corner_gap_*``). Lines stop short of
   corners where the chain breaks, not where the edge does; the paper's gap belief then keeps
   a U-shape with a 10-16 px gap below ``complement_belief_min``. For the U-shapes not closed,
@@ -551,6 +562,27 @@ class ShapeParams:
                "far vertical) combine before the min with the vertical line's own support "
                "(max: one suffices, as for the shared lean; min gained a third of the recall)",
         choices=("min", "max", "mean"))
+    farthest_facades: bool = param(
+        True, "with a vanishing point: under a nadir-facing side of an accepted roof quad whose "
+              "line carries no accepted facade, hang a facade with the longest lean within "
+              "the vertical edges' runs whose bottom is well supported (a wall ends at the "
+              "ground, below its window rows and floor lines)")
+    farthest_support_min: float = param(
+        0.6, "farthest-bottom facades: the bottom's edge support reaches this (on train 0.5 "
+             "and 0.7 found 2 fewer walls)", gt=0.0, le=1.0)
+    farthest_belief_min: float = param(
+        0.7, "farthest-bottom facades: a belief above this is needed (they come after the "
+             "semantic caps; on train 0.6 found 2 more walls for 10 more false facades)",
+        ge=0.0, lt=1.0)
+    farthest_step_px: int = param(
+        4, "farthest-bottom facades: leans are tried this many px apart (a work bound; at "
+           "most 2 evidence_band_px + 1 leaves no bottom position unseen; on train 2 px found "
+           "1 fewer wall, 6 px the same)", ge=1, le=16)
+    facade_outer_margin: float = param(
+        0.0, "outer contour rule: a facade inside a larger facade sharing its top line (another "
+             "lean of the same top, not an outer contour) stays when believed more than it by "
+             "this margin, and the higher-belief rule judges the pair (-1: off, the paper's "
+             "rule for every pair)", ge=-1.0, le=1.0)
     parallelogram_outside_px: float = param(
         64.0, "a parallelogram with a vertex farther than this (px, at least corner_gap_px) "
               "outside the image is dropped (with image_shape; corners: corner_gap_px). A "
@@ -3550,6 +3582,157 @@ def _vertical_line_facades(L: _Lines, tops, donor_lines: np.ndarray, vp: np.ndar
     return Vn, bel, tid[t[own]]
 
 
+@numba.njit(cache=True, nogil=True)
+def _farthest_bottoms_nb(gx, gy, A, B, owner, trim, band, tau, cos_min, need):
+    # pragma: no cover - compiled; checked against _farthest_bottoms_py
+    # Candidates grouped by owner (ascending), each group in the caller's order (longest lean
+    # first): per owner the first candidate whose support(A -> B) reaches `need`.
+    n = len(owner)
+    c2 = cos_min * cos_min
+    pick = np.empty(n, np.int64)
+    sup = np.empty(n)
+    m = 0
+    i = 0
+    while i < n:
+        j = i
+        while j < n and owner[j] == owner[i]:
+            j += 1
+        for c in range(i, j):
+            s = _support_bounded(gx, gy, A[c, 0], A[c, 1], B[c, 0], B[c, 1], trim, band, tau,
+                                 c2, need, False)
+            if s >= need:
+                pick[m] = c
+                sup[m] = s
+                m += 1
+                break
+        i = j
+    return pick[:m], sup[:m]
+
+
+def _farthest_bottoms_py(gx, gy, A, B, owner, trim, band, tau, cos_min, need):
+    """Reference for :func:`_farthest_bottoms_nb`: exact supports, then per owner the first
+    candidate (in the given order) reaching ``need``."""
+    A = np.asarray(A, np.float64)
+    B = np.asarray(B, np.float64)
+    ln = np.hypot(*(B - A).T)
+    counts = np.maximum(np.ceil(ln - 2.0 * trim), 1).astype(np.int64)
+    s = np.nan_to_num(_segment_support_py(gx, gy, A, B, counts, trim, band, tau, cos_min, -1.0),
+                      nan=0.0)
+    s = np.where(ln > 0, s, 0.0)
+    pick, out = [], []
+    for k in range(len(owner)):
+        if s[k] >= need and (not pick or owner[pick[-1]] != owner[k]):
+            pick.append(k)
+            out.append(s[k])
+    return np.asarray(pick, np.int64), np.asarray(out, np.float64)
+
+
+def _farthest_facades(tops, runs: dict, free: np.ndarray, vp: np.ndarray, ev: _Evidence,
+                      prm: "ShapeParams"):
+    """Facades whose bottom is the farthest well-supported position within the vertical
+    edges' runs (beyond the paper), for the tops flagged ``free``.
+
+    On the train tiles, of the missed walls that an oracle candidate (the true quad, believed
+    by its own edge support) would find and whose top is among the tops, nearly all (26 of 28)
+    have a vertical edge run at the top's ends that runs on past the wall's bottom (into the
+    cast shadow, along a neighbour's edge or a kerb), typically to 1.5-3 times the true lean,
+    and the line facades try the leans only where the runs end. Inside the run the bottom is a
+    homothetic position with edge support, but so are the window rows and floor lines above
+    it, often better supported. A wall ends at the ground, below its last floor line: here the
+    bottom is the longest lean (``farthest_step_px`` apart, from the longer run's end down to
+    ``facade_min_lean_px``) whose bottom support reaches ``farthest_support_min``; believed by
+    ``min(bottom, better run's hit fraction up to it)`` as the line facades, kept above
+    ``farthest_belief_min``. :func:`organise` offers only nadir-facing sides of accepted roof
+    quads whose line carries no accepted facade (these candidates come after the semantic
+    caps): made for every top, or with the line facades before the semantics, they added
+    10-20 false facades per true one on train. Weakness: where the wall's own bottom shows
+    no edge, the farthest supported position is a window row's or floor line's (a too short
+    facade), or, where the run reaches into the ground, a kerb's or a shadow's.
+
+    Returns ``(V, belief, line_id)`` as :func:`_facades`.
+    """
+    e = np.zeros(0, np.int64)
+    empty = np.zeros((0, 4, 2)), np.zeros(0), e
+    tid = tops[0]
+    if len(tid) == 0 or not runs:
+        return empty
+    T1, T2 = runs["e1"], runs["e2"]
+    d1, d2 = np.hypot(*(vp - T1).T), np.hypot(*(vp - T2).T)
+    end1, end2 = runs["end1"], runs["end2"]
+    lmax = np.minimum(prm.facade_max_lean_px, 0.5 * np.minimum(d1, d2))
+    reach = np.floor(np.minimum(np.maximum(end1, end2 * d1 / d2), lmax)).astype(np.int64)
+    lo = int(math.ceil(prm.facade_min_lean_px))
+    st = max(int(prm.farthest_step_px), 1)
+    cnt = np.where(free, np.maximum(reach - lo, -1) // st + 1, 0)
+    own, i = _expand_ranges(np.zeros(len(tid), np.int64), cnt)
+    if len(own) == 0:
+        return empty
+    lean = (reach[own] - st * i).astype(np.float64)   # longest first within each top
+    k = 1.0 - lean / d1[own]
+    b1 = vp + k[:, None] * (T1[own] - vp)
+    b2 = vp + k[:, None] * (T2[own] - vp)
+    if prm.facade_size_first:
+        ok = _facade_size_ok(T1[own], T2[own], b2, b1, prm)
+        own, lean, b1, b2 = own[ok], lean[ok], b1[ok], b2[ok]
+        if len(own) == 0:
+            return empty
+    pick, s_bot = _farthest_bottoms_nb(ev.gx, ev.gy, np.ascontiguousarray(b2),
+                                       np.ascontiguousarray(b1), own.astype(np.int64), 2.0,
+                                       int(ev.band), float(ev.tau), float(ev.cos_min),
+                                       float(prm.farthest_support_min))
+    own, lean = own[pick], lean[pick]
+    # The farthest position whose bottom reaches the floor lies at the outer edge of the
+    # band of positions that see the bottom edge (evidence_band_px and the gradient's blur
+    # widen it): the bottom goes to the middle of the best-supported positions (1 px steps)
+    # from there back by 2 bands and a step.
+    j = np.arange(2 * max(int(ev.band), 1) + st)
+    lj = np.maximum(lean[:, None] - j[None, :], prm.facade_min_lean_px)
+    kj = 1.0 - lj / d1[own][:, None]
+    sj = np.nan_to_num(ev.support((vp + kj[..., None] * (T2[own][:, None] - vp)).reshape(-1, 2),
+                                  (vp + kj[..., None] * (T1[own][:, None] - vp)).reshape(-1, 2)),
+                       nan=0.0).reshape(lj.shape)
+    top_s = sj >= sj.max(axis=1, keepdims=True) - 1e-9
+    lean = (lj * top_s).sum(axis=1) / top_s.sum(axis=1)
+    k = 1.0 - lean / d1[own]
+    b1 = vp + k[:, None] * (T1[own] - vp)
+    b2 = vp + k[:, None] * (T2[own] - vp)
+    s_bot = np.nan_to_num(ev.support(b2, b1), nan=0.0)
+    # Vertical support up to the bottom as in _hang_facades (the better of the two runs).
+    l2 = np.maximum(lean * d2[own] / d1[own], 1.0)
+    s_v1 = np.where(end1[own] > 0, runs["nh1"][own] / np.maximum(lean, end1[own]), 0.0)
+    s_v2 = np.where(end2[own] > 0, runs["nh2"][own] / np.maximum(l2, end2[own]), 0.0)
+    bel = np.minimum(s_bot, np.maximum(s_v1, s_v2))
+    ok = bel > max(prm.evidence_belief_min, prm.farthest_belief_min)
+    V = np.stack([T1[own], T2[own], b2, b1], axis=1)[ok]
+    return V, bel[ok], tid[own[ok]]
+
+
+def _free_roof_tops(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray, source: np.ndarray,
+                    alive: np.ndarray, facade: np.ndarray, vp: np.ndarray,
+                    prm: "ShapeParams") -> np.ndarray:
+    """Per top of ``tops``: whether its line is a nadir-facing side of an accepted roof
+    (horizontal) quad and carries no accepted facade (for :func:`_farthest_facades`). A side
+    faces the nadir when the vanishing point lies beyond it, away from the quad's interior:
+    only there does a wall show under it."""
+    tid = tops[0]
+    has = np.zeros(len(L), bool)
+    d = np.flatnonzero(alive & facade)
+    if len(d):
+        _, _, dl, _ = _donor_leans(V[d], lines4[d], source[d], vp, prm)
+        has[dl[dl >= 0]] = True
+    r = np.flatnonzero(alive & ~facade)
+    VR, r4 = V[r], lines4[r]
+    mid = 0.5 * (VR + np.roll(VR, -1, axis=1))
+    dd = np.roll(VR, -1, axis=1) - VR
+    nn = np.stack([-dd[..., 1], dd[..., 0]], axis=-1)
+    cen = VR.mean(axis=1, keepdims=True)
+    vis = (np.sign(np.sum(nn * (vp - mid), axis=-1))
+           == -np.sign(np.sum(nn * (cen - mid), axis=-1)))
+    roof = np.zeros(len(L), bool)
+    roof[r4[(r4 >= 0) & vis]] = True
+    return roof[tid] & ~has[tid]
+
+
 def _border_hits(E: np.ndarray, R: np.ndarray, shape) -> np.ndarray:
     """(N, 4) distance t > 0 at which each ray ``E + t R`` (R unit) meets the line of each
     tile border (0 left x = -0.5, 1 top y = -0.5, 2 right x = w - 0.5, 3 bottom y = h - 0.5;
@@ -4617,8 +4800,15 @@ def _within_pair_budget(V: np.ndarray, bel: np.ndarray, alive: np.ndarray) -> np
     return out
 
 
-def _outer_contour(V, area, bel, lines, complemented, prm: ShapeParams) -> np.ndarray:
-    """Outer contour rule: True for parallelograms inside a larger one they share a line with."""
+def _outer_contour(V, area, bel, lines, complemented, prm: ShapeParams,
+                   facade: np.ndarray | None = None) -> np.ndarray:
+    """Outer contour rule: True for parallelograms inside a larger one they share a line with.
+
+    With ``facade`` flags and ``facade_outer_margin`` >= 0, a facade inside a larger facade
+    (both hang from the line they share: the top, so it is another lean of the same top, not
+    an outer contour) stays when believed more than it by that margin: the higher-belief rule
+    then judges the pair. On train (seeds 1-12) this kept 1 more true wall (a 7 px thick one,
+    believed 0.88, inside a 0.56 one reaching into the ground), the same precision."""
     P = len(area)
     inner = np.zeros(P, bool)
     real = lines >= 0
@@ -4636,6 +4826,8 @@ def _outer_contour(V, area, bel, lines, complemented, prm: ShapeParams) -> np.nd
     big = np.where(small_i, j, i)
     # A complemented outer one (its fourth side a guess) does not delete a closed inner one.
     ok = ~complemented[big] | complemented[s]
+    if facade is not None and prm.facade_outer_margin >= 0:
+        ok &= ~(facade[s] & facade[big] & (bel[s] > bel[big] + prm.facade_outer_margin))
     s, big = s[ok], big[ok]
     inter = quad_intersection_areas(V[s], V[big])
     inner[s[inter >= prm.contain_min_fraction * area[s]]] = True
@@ -4864,7 +5056,7 @@ def organise(
         alive &= bel > params.evidence_belief_min
         if params.roof_wall_roofs == "accepted":
             roof_ok &= alive
-        for stage in ("shared", "roof", "search", "extend"):
+        for stage in ("shared", "roof", "search", "farthest", "extend"):
             if vp is None or not params.facades:
                 break
             if stage == "shared" and params.shared_lean:
@@ -4880,6 +5072,9 @@ def organise(
             elif stage == "search" and params.facade_lean_search:
                 Vn, bn, ln = _searched_facades(tops, runs, V, lines4, source, alive & facade,
                                                vp, ev, params)
+            elif stage == "farthest" and params.farthest_facades:
+                Vn, bn, ln = _farthest_facades(tops, runs, _free_roof_tops(
+                    L, tops, V, lines4, source, alive, facade, vp, params), vp, ev, params)
             elif stage == "extend" and params.facade_extend_px > 0:
                 Vn, bn, ln = _extended_facades(V, lines4, source, alive & facade, vp, ev,
                                                params)
@@ -4916,7 +5111,8 @@ def organise(
 
     # Conflict rules on parallelograms: outer contour, then higher belief.
     alive = _within_pair_budget(V, bel, alive)
-    alive &= ~_outer_contour(V, area, bel, np.where(alive[:, None], lines4, -1), comp, params)
+    alive &= ~_outer_contour(V, area, bel, np.where(alive[:, None], lines4, -1), comp, params,
+                             source == SOURCE_FACADE)
     keep = _higher_belief(V, area, bel, comp, alive, params) if alive.any() else alive
     k = np.flatnonzero(keep)
     k = k[np.lexsort((k, -bel[k]))]

@@ -40,6 +40,9 @@ from pipeline.shapes import (
     _sweep_side_nb,
     _best_bottoms_nb,
     _best_bottoms_py,
+    _farthest_bottoms_nb,
+    _farthest_bottoms_py,
+    _outer_contour,
     _sweep_side_py,
     organise,
     part_sides,
@@ -1014,7 +1017,9 @@ def test_facade_lean_searched_below_vertical_edges_that_run_on():
     # (the shared lean and the roof walls would take facade 0's lean: off here)
     # (the lean search is off by default: on tuning with all stages it cost 0.010 precision
     # for 0.003 recall; here it is tested on)
-    base = replace(P0, shared_lean=False, roof_walls=False, facade_lean_search=True)
+    # (the farthest-bottom facades find this wall too: off here, see the test below)
+    base = replace(P0, shared_lean=False, roof_walls=False, facade_lean_search=True,
+                   farthest_facades=False)
     P = organise(lines, replace(base, facade_lean_search=False), edges=g,
                  vanishing_point=VP).parallelograms
     assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
@@ -1023,6 +1028,87 @@ def test_facade_lean_searched_below_vertical_edges_that_run_on():
     assert iou(P.vertices[k], f1) > 0.85 and P.source[k] == SOURCE_FACADE
     check_side_convention(P, lines, k)
     assert best_iou(P, f0) > 0.9
+
+
+def test_wall_bottom_farthest_below_floor_lines_where_the_edges_run_on():
+    # As above (the vertical edges of facade 1 run on to twice its lean into a darker strip),
+    # and a darker row of windows across facade 1 (leans 12-22) gives bottoms inside the wall
+    # better supported than its own bottom. The roof is accepted (facade 0 hangs from it) and
+    # the side above facade 1 carries no facade: the farthest well-supported bottom within
+    # the runs is the wall's.
+    roof, (f0, f1) = building(lean=45.0)
+    a, b = [v for v in f1 if np.linalg.norm(roof - v, axis=1).min() < 1e-6]
+    u = (b - a) / np.linalg.norm(b - a)
+
+    def band(l0, l1, widen=0.0):
+        def at(p, lean):
+            return VP + (1 - lean / np.linalg.norm(VP - a)) * (p - VP)
+        p, q = a - widen * u, b + widen * u
+        return np.array([at(p, l0), at(q, l0), at(q, l1), at(p, l1)])
+
+    g = gradients(render((520, 600), [(band(90, 140, 30.0), 80), (band(45, 90), 80),
+                                      (f0, 125), (f1, 95), (band(12, 22, -10.0), 70),
+                                      (roof, 205)]))
+    lines = polygon_lines(roof, shrink=2.0)
+    base = replace(P0, shared_lean=False, roof_walls=False)
+    P = organise(lines, replace(base, farthest_facades=False), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
+    for step in (4, 2, 1):
+        P = organise(lines, replace(base, farthest_step_px=step), edges=g,
+                     vanishing_point=VP).parallelograms
+        k = int(np.argmax([iou(v, f1) for v in P.vertices]))
+        assert iou(P.vertices[k], f1) > 0.85 and P.source[k] == SOURCE_FACADE
+        check_side_convention(P, lines, k)
+        # its bottom is the wall's (45 px down), not the window row's (12 or 22 px)
+        lean = np.linalg.norm(P.vertices[k][3] - P.vertices[k][0])
+        assert abs(lean - 45.0) < 3.0
+        assert best_iou(P, f0) > 0.9 and best_iou(P, roof) > 0.9
+    # (where the wall's own bottom shows no edge, the window row's bottom is the farthest
+    # supported one: a false, too short facade -- the rule's known weakness)
+
+
+def test_farthest_bottoms_kernel_matches_reference():
+    rng = np.random.default_rng(11)
+    roof, (f0, f1) = building(lean=50.0)
+    g = gradients(render((520, 600), [(f0, 125), (f1, 95), (roof, 205)]))
+    n = 300
+    A = rng.uniform(50, 550, (n, 2))
+    A[: n // 3] = roof[rng.integers(0, 4, n // 3)] + rng.normal(0, 1, (n // 3, 2))
+    B = A + rng.normal(0, 50, (n, 2))
+    B[:10] = A[:10]  # zero length: no support
+    owner = np.sort(rng.integers(0, 60, n)).astype(np.int64)
+    for need in (0.05, 0.3, 0.6, 1.0):
+        args = (g.gx, g.gy, A, B, owner, 2.0, 2, 2.0, math.cos(math.radians(10)), need)
+        got, want = _farthest_bottoms_nb(*args), _farthest_bottoms_py(*args)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_allclose(got[1], want[1], atol=1e-12)
+        # one per owner at most, the first in the given order reaching `need`
+        assert len(np.unique(owner[got[0]])) == len(got[0])
+        assert (got[1] >= need).all()
+
+
+def test_outer_contour_keeps_a_better_believed_facade_of_the_same_top():
+    # Two facades hung from line 7 (the same top, two leans): the smaller, better believed one
+    # inside the larger is another lean of the wall, not its outer contour.
+    big = np.array([[0.0, 0], [100, 0], [100, 60], [0, 60]])
+    small = np.array([[0.0, 0], [100, 0], [100, 30], [0, 30]])
+    V = np.stack([small, big])
+    area = np.abs(np.array([shoelace(small), shoelace(big)]))
+    lines = np.array([[7, -1, -1, -1], [7, -1, -1, -1]])
+    comp = np.ones(2, bool)
+    for bel, margin, facade, want in (
+            ([0.88, 0.56], 0.0, [True, True], [False, False]),   # kept: the higher belief
+            ([0.88, 0.56], 0.4, [True, True], [True, False]),    # not by the margin: deleted
+            ([0.88, 0.56], -1.0, [True, True], [True, False]),   # the paper's rule (off)
+            ([0.50, 0.56], 0.0, [True, True], [True, False]),    # less believed: deleted
+            ([0.88, 0.56], 0.0, [False, False], [True, False])):  # not facades: the rule
+        prm = replace(P0, facade_outer_margin=margin)
+        got = _outer_contour(V, area, np.array(bel), lines, comp, prm, np.array(facade))
+        np.testing.assert_array_equal(got, want)
+    # without facade flags: the paper's rule
+    got = _outer_contour(V, area, np.array([0.88, 0.56]), lines, comp, P0)
+    np.testing.assert_array_equal(got, [True, False])
 
 
 def test_roof_leans_kernel_matches_reference():
