@@ -547,6 +547,13 @@ class ShapeParams:
     facade_ray_tolerance_deg: float = param(
         1.5, "semantics: a side is vertical if it lies within this angle of the ray to the "
              "vanishing point, degrees", gt=0.0, le=10.0)
+    parallel_sides_fraction: float = param(
+        0.5, "semantics: two opposite sides parallel within this fraction of the angle at "
+             "which their rays meet at the vanishing point are no verticals (a roof side along "
+             "the rays; 0: off)", ge=0.0, le=1.0)
+    parallel_sides_min_deg: float = param(
+        0.8, "semantics: ... when that angle is at least this (degrees; below it parallel and "
+             "converging sides cannot be told apart)", gt=0.0)
     unattached_belief: float = param(
         0.5, "semantics: belief cap of a horizontal parallelogram (no vertical side) with no "
              "facade hanging from it (ground, not a roof)", ge=0.0, le=1.0)
@@ -4399,11 +4406,41 @@ def _place_complements(V: np.ndarray, bel: np.ndarray, lines4: np.ndarray,
     return V
 
 
-def _quad_classes(V: np.ndarray, vp: np.ndarray, tol_deg: float):
+def _parallel_rule(prm: "ShapeParams"):
+    """The ``parallel`` argument of :func:`_quad_classes` from the parameters (None: off)."""
+    if prm.parallel_sides_fraction <= 0:
+        return None
+    return prm.parallel_sides_fraction, prm.parallel_sides_min_deg
+
+
+def _quad_classes(V: np.ndarray, vp: np.ndarray, tol_deg: float,
+                  parallel: tuple[float, float] | None = None):
     """Facade-like (two opposite sides on rays to the vanishing point, the other two not) and
-    horizontal (no side on a ray) quads; the index (0 or 1) of a facade's first vertical side."""
+    horizontal (no side on a ray) quads; the index (0 or 1) of a facade's first vertical side.
+
+    ``parallel = (fraction, min_deg)``: a pair of opposite sides whose rays through their
+    midpoints meet at the vanishing point at an angle of at least ``min_deg`` but which are
+    parallel within ``fraction`` of that angle is no pair of verticals (they would converge to
+    the vanishing point), whatever their deviation from the rays: a roof side running along
+    the rays, with the opposite side parallel to it, is a roof's, not a wall's (beyond the
+    paper; the ray tolerance alone made such roofs facades or "mixed" quads)."""
     B = np.roll(V, -1, axis=1)
     vert = _ray_deviation_deg(0.5 * (V + B), B - V, vp) <= tol_deg
+    if parallel is not None and len(V):
+        frac, min_deg = parallel
+        d = B - V
+        m = 0.5 * (V + B)
+        r = vp - m
+        for k in (0, 1):
+            da, db = d[:, k], d[:, k + 2]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                cs = np.abs(_dot(da, db)) / (np.hypot(*da.T) * np.hypot(*db.T))
+                cv = _dot(r[:, k], r[:, k + 2]) / (np.hypot(*r[:, k].T) * np.hypot(*r[:, k + 2].T))
+            ts = np.degrees(np.arccos(np.clip(np.nan_to_num(cs, nan=1.0), 0.0, 1.0)))
+            tv = np.degrees(np.arccos(np.clip(np.nan_to_num(cv, nan=1.0), -1.0, 1.0)))
+            par = (tv >= min_deg) & (ts <= frac * tv)
+            vert[par, k] = False
+            vert[par, k + 2] = False
     w02 = vert[:, 0] & vert[:, 2] & ~vert[:, 1] & ~vert[:, 3]
     w13 = vert[:, 1] & vert[:, 3] & ~vert[:, 0] & ~vert[:, 2]
     return w02 | w13, ~vert.any(axis=1), np.where(w13, 1, 0)
@@ -5152,7 +5189,8 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
     out[idx] = np.minimum(out[idx], edge)
     pre = out.astype(np.float32)
     if vp is not None:
-        facade, horizontal, first = _quad_classes(V[idx], vp, prm.facade_ray_tolerance_deg)
+        facade, horizontal, first = _quad_classes(V[idx], vp, prm.facade_ray_tolerance_deg,
+                                                  _parallel_rule(prm))
         facade |= source[idx] == SOURCE_FACADE
         good = out[idx] > prm.evidence_belief_min
         # The interior of the horizontal quads (roof_clutter_*): a cluttered one is ground,

@@ -1743,3 +1743,20 @@ def test_corner_completed_along_the_edges_into_a_roof():
     lines = segs((40, 30, 100, 30), (40, 30, 40, 70))
     P = organise(lines, edges=gradients(render((170, 230), [(ell, 180)]))).parallelograms
     assert len(P) == 0
+
+
+def test_parallel_sides_along_the_rays_are_a_roof_not_a_facade():
+    from pipeline.shapes import _quad_classes
+    # a roof with two sides nearly along the rays to the vanishing point (0.7 deg off): the
+    # ray tolerance alone calls it a facade; its sides are parallel, a wall's converge
+    roof = rotated_rect(np.array([300.0, 260.0]), 110, 80, 0.0)[None]
+    rule = (P0.parallel_sides_fraction, P0.parallel_sides_min_deg)
+    facade, horizontal, _ = _quad_classes(roof, VP, P0.facade_ray_tolerance_deg)
+    assert facade[0] and not horizontal[0]
+    facade, horizontal, _ = _quad_classes(roof, VP, P0.facade_ray_tolerance_deg, rule)
+    assert not facade[0] and horizontal[0]
+    # a wall hung from a roof edge (verticals on the rays, converging) stays a facade
+    wall = hanging_facade(np.array([300.0, 120.0]), np.array([300.0, 220.0]), 60.0)[None]
+    wall = np.roll(wall, 1, axis=1)
+    assert _quad_classes(wall, VP, P0.facade_ray_tolerance_deg, rule)[0][0]
+    assert _quad_classes(wall, VP, P0.facade_ray_tolerance_deg)[0][0]
