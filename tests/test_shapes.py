@@ -1894,3 +1894,21 @@ def test_facade_believed_when_the_band_beyond_its_top_is_a_smooth_roof():
     assert got["ground", "on", False] == pytest.approx(P0.facade_roof_ground_belief)
     assert got["ground", "off", True] == pytest.approx(0.9)
     assert P0.facade_roof_ground_belief <= P0.evidence_belief_min
+
+
+
+def test_parallel_sides_along_the_rays_are_a_roof_not_a_facade():
+    from pipeline.shapes import _quad_classes
+    # a roof with two sides nearly along the rays to the vanishing point (0.7 deg off): the
+    # ray tolerance alone calls it a facade; its sides are parallel, a wall's converge
+    roof = rotated_rect(np.array([300.0, 260.0]), 110, 80, 0.0)[None]
+    rule = (P0.parallel_sides_fraction, P0.parallel_sides_min_deg)
+    facade, horizontal, _ = _quad_classes(roof, VP, P0.facade_ray_tolerance_deg)
+    assert facade[0] and not horizontal[0]
+    facade, horizontal, _ = _quad_classes(roof, VP, P0.facade_ray_tolerance_deg, rule)
+    assert not facade[0] and horizontal[0]
+    # a wall hung from a roof edge (verticals on the rays, converging) stays a facade
+    wall = hanging_facade(np.array([300.0, 120.0]), np.array([300.0, 220.0]), 60.0)[None]
+    wall = np.roll(wall, 1, axis=1)
+    assert _quad_classes(wall, VP, P0.facade_ray_tolerance_deg, rule)[0][0]
+    assert _quad_classes(wall, VP, P0.facade_ray_tolerance_deg)[0][0]
