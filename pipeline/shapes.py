@@ -261,6 +261,9 @@ the commit log):
   -> 0.737 (walls 0.702 -> 0.712, roofs 0.824 -> 0.829), precision 0.583 / 0.710 -> 0.589 /
   0.712; held-out (96 tiles) 0.667 -> 0.668 (2,287 of 3,425), 0.508 / 0.625 -> 0.513 / 0.632.
   ~+5-10 ms CPU on the dense 4096^2 tile (~4 ms the tops' bands, ~3 ms the facades' bands).
+  That precision also pays for ``complement_belief_min`` 0.75 -> 0.73: train 0.737 -> 0.741
+  (roofs 0.834, walls 0.715), 0.589 / 0.712 -> 0.588 / 0.711; held-out 0.668 -> 0.669
+  (2,292; roofs 0.756, walls 0.645), 0.513 / 0.632 -> 0.510 / 0.627; ~+5 ms.
 * **Thin walls** (under 20 px thick; ~38 % of the true walls, ~half of the missed ones). The
   size rules apply to each lean hypothesis before the best lean per top is chosen
   (``facade_size_first``, :func:`_facade_size_ok`), and a thin facade inside a larger one is
@@ -409,11 +412,12 @@ class ShapeParams:
         0.3, "a closed parallelogram is accepted if its belief is greater than this",
         ge=0.0, lt=1.0)
     complement_belief_min: float = param(
-        0.75, "a U-shape with no closed parallelogram is complemented if its belief (and its "
+        0.73, "a U-shape with no closed parallelogram is complemented if its belief (and its "
              "arms' length agreement) is greater than this; 1 disables complementation (0.6 "
-             "keeps ~0.01-0.02 more recall for ~0.03 less precision on the bench; with the "
-             "facade_roof_* rules 0.7 gave train recall +0.005 for -0.006 precision but ~15 ms "
-             "more on the dense 4096^2 tile)",
+             "keeps ~0.01-0.02 more recall for ~0.03 less precision on the bench; 0.75 before "
+             "the facade_roof_* rules paid for 0.73: train recall 0.737 -> 0.741, 0.7 gave "
+             "0.743 for ~0.006 less precision and ~15 ms more on the dense 4096^2 tile, 0.73 "
+             "~5 ms)",
         ge=0.0, le=1.0)
     complement_agreement_weight: float = param(
         0.25, "how much unequal arms lower a complemented parallelogram's belief: the belief is "
