@@ -435,12 +435,11 @@ class ShapeParams:
         0.3, "a closed parallelogram is accepted if its belief is greater than this",
         ge=0.0, lt=1.0)
     complement_belief_min: float = param(
-        0.73, "a U-shape with no closed parallelogram is complemented if its belief (and its "
+        0.75, "a U-shape with no closed parallelogram is complemented if its belief (and its "
              "arms' length agreement) is greater than this; 1 disables complementation (0.6 "
-             "keeps ~0.01-0.02 more recall for ~0.03 less precision on the bench; 0.75 before "
-             "the facade_roof_* rules paid for 0.73: train recall 0.737 -> 0.741, 0.7 gave "
-             "0.743 for ~0.006 less precision and ~15 ms more on the dense 4096^2 tile, 0.73 "
-             "~5 ms)",
+             "keeps ~0.01-0.02 more recall for ~0.03 less precision on the bench; 0.73 gave "
+             "train recall 0.761 -> 0.765 for 0.003-0.005 less precision with the corner "
+             "completions and the facade_roof_* rules, ~5 ms more on the dense 4096^2 tile)",
         ge=0.0, le=1.0)
     complement_agreement_weight: float = param(
         0.25, "how much unequal arms lower a complemented parallelogram's belief: the belief is "
@@ -735,9 +734,11 @@ class ShapeParams:
         30.0, "with edges: a complemented parallelogram with a side shorter than this (px) is "
               "dropped", ge=0.0)
     facade_min_area_px: float = param(
-        300.0, "facades: a facade smaller than this (px^2) is dropped (before the interior "
+        400.0, "facades: a facade smaller than this (px^2) is dropped (before the interior "
                "evidence and the believed facade contour, 38 of the 45 accepted ones under "
-               "500 px^2 were false; with them 300 px^2 and 5 px below find more thin walls)",
+               "500 px^2 were false; with them 300 px^2 and 5 px below found more thin walls; "
+               "with the corner completions and the facade_roof_* rules 400 instead of 300: "
+               "train recall 0.761 -> 0.759, precision 0.580 / 0.711 -> 0.586 / 0.716)",
         ge=0.0)
     facade_min_thickness_px: float = param(
         5.0, "facades: a facade thinner than this (area / longest side, px) is dropped", ge=0.0)
