@@ -1715,8 +1715,8 @@ def test_facade_size_rules_hold_for_every_lean_hypothesis():
     h = np.array([4.0, 8.0, 10.0])
     bA = A + np.column_stack([np.zeros(3), h])
     bB = B + np.column_stack([np.zeros(3), h])
-    assert P0.facade_min_thickness_px == 5 and P0.facade_min_area_px == 300
-    assert _facade_size_ok(A, B, bB, bA, P0).tolist() == [False, True, False]
+    prm = replace(P0, facade_min_thickness_px=5.0, facade_min_area_px=300.0)
+    assert _facade_size_ok(A, B, bB, bA, prm).tolist() == [False, True, False]
     # A wall seen at a grazing angle: its top makes 20 degrees with the rays, so a lean of
     # l px puts the bottom l sin 20 px from the top. A dark stripe 3-5 px under the top (a
     # parapet's shadow) supports the sliver bottoms fully; the real bottom, 60 px of lean
