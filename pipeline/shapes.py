@@ -740,6 +740,12 @@ class ShapeParams:
                "with the corner completions and the facade_roof_* rules 400 instead of 300: "
                "train recall 0.761 -> 0.759, precision 0.580 / 0.711 -> 0.586 / 0.716)",
         ge=0.0)
+    facade_area_long_px: float = param(
+        60.0, "facades: the area rule spares a facade whose longest side is at least this "
+             "(px; a long thin wall is no car or parking stall: the thickness rule judges it; "
+             "0: the area rule applies to all; with facade_min_area_px 400: train recall 0.759 "
+             "-> 0.761, walls < 10 px 0.36 -> 0.39, precision 0.586 / 0.716 -> 0.584 / 0.714)",
+        ge=0.0)
     facade_min_thickness_px: float = param(
         5.0, "facades: a facade thinner than this (area / longest side, px) is dropped", ge=0.0)
     facade_contour_thin_px: float = param(
@@ -3476,7 +3482,10 @@ def _facade_size_ok(A, B, bB, bA, prm: "ShapeParams") -> np.ndarray:
     V = np.stack([A, B, bB, bA], axis=1)
     area = np.abs(_shoelace(V))
     side = np.hypot(*(np.roll(V, -1, axis=1) - V).transpose(2, 0, 1)).max(axis=1)
-    return (area >= prm.facade_min_area_px) & (area >= prm.facade_min_thickness_px * side)
+    small = area < prm.facade_min_area_px
+    if prm.facade_area_long_px > 0:
+        small &= side < prm.facade_area_long_px
+    return ~small & (area >= prm.facade_min_thickness_px * side)
 
 
 def _hang_facades(ids, e1, e2, lmax, vp, ev: _Evidence, prm: "ShapeParams",
@@ -5396,7 +5405,11 @@ def organise(
         sides = np.hypot(*(np.roll(V, -1, axis=1) - V).transpose(2, 0, 1))
         alive &= ~((source == SOURCE_COMPLEMENTED)
                    & (sides.min(axis=1) < params.complement_min_side_px))
-        alive &= ~((source == SOURCE_FACADE) & (area < params.facade_min_area_px))
+        small = area < params.facade_min_area_px
+        if params.facade_area_long_px > 0:
+            # a long thin wall is no car or parking stall: the thickness rule judges it
+            small &= sides.max(axis=1) < params.facade_area_long_px
+        alive &= ~((source == SOURCE_FACADE) & small)
         if params.facade_min_thickness_px > 0:
             # Slivers: on tuning, 104 of the 122 accepted facades thinner than 8 px were false
             # (kerbs, crosswalk ends and parking rows leaning along their own top).
