@@ -184,7 +184,10 @@ the commit log):
   believed more (``facade_outer_margin``; the paper's outer contour rule deleted it). Train
   0.728 -> 0.733 (walls 0.702 -> 0.708), precision 0.583 / 0.710 -> 0.579 / 0.706; ~4 ms on
   the dense tile. Made for every top, or before the semantics, they added 10-20 false
-  facades per true one.
+  facades per true one. Chains of collinear fragments as short as ``facade_chain_min_px``
+  (18 px) are tops when they span ``facade_min_top_px``: of the walls with no top, several
+  had their roof edge only as 14-24 px pieces. Train 0.733 -> 0.736, 0.579 / 0.706 ->
+  0.581 / 0.707; ~6 ms.
 * **Gaps bridged by edges** (:func:`_gap_evidence`, ``corner_gap_*``). Lines stop short of
   corners where the chain breaks, not where the edge does; the paper's gap belief then keeps
   a U-shape with a 10-16 px gap below ``complement_belief_min``. For the U-shapes not closed,
@@ -578,6 +581,12 @@ class ShapeParams:
         4, "farthest-bottom facades: leans are tried this many px apart (a work bound; at "
            "most 2 evidence_band_px + 1 leaves no bottom position unseen; on train 2 px found "
            "1 fewer wall, 6 px the same)", ge=1, le=16)
+    facade_chain_min_px: float = param(
+        18.0, "facades: shortest fragment (px) in a chain of collinear fragments taken as a top "
+              "(the chain spanning at least facade_min_top_px; a roof edge cut into short "
+              "pieces by shadows or trees). On train 25 -> 18 px found 3 more walls, same "
+              "precision (15 and 12 px: the same walls, 2-8 more false facades); ~6 ms on the "
+              "dense tile (more tops hung)", ge=2.0)
     facade_outer_margin: float = param(
         0.0, "outer contour rule: a facade inside a larger facade sharing its top line (another "
              "lean of the same top, not an outer contour) stays when believed more than it by "
@@ -3213,13 +3222,18 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     empty = np.zeros((0, 4, 2)), np.zeros(0), e, (e, np.zeros((0, 2)), np.zeros((0, 2)))
     if dev is None:  # (organise passes the lines' deviations, computed once)
         dev = _ray_deviation_deg(L.mid, L.u, vp)
-    ids = np.flatnonzero(L.valid & (L.length >= prm.facade_min_top_px)
-                         & (dev >= prm.facade_horizontal_min_deg))
-    if len(ids) == 0:
+    hor = L.valid & (dev >= prm.facade_horizontal_min_deg)
+    ids = np.flatnonzero(hor & (L.length >= prm.facade_min_top_px))
+    # Chains may be made of shorter fragments (facade_chain_min_px) when they span the
+    # shortest top: a roof edge cut into pieces by shadows or trees.
+    cids = (np.flatnonzero(hor & (L.length >= prm.facade_chain_min_px))
+            if prm.facade_chain_min_px < prm.facade_min_top_px else ids)
+    if len(cids) == 0:
         return empty
     # Tops: every line, and every chain of collinear fragments (reported by its longest line).
     ok = np.ones(len(L), bool) if top_ok is None else np.asarray(top_ok, bool)
-    cA, cB, cid, cok = _collinear_chains(L, ids, prm, ok)
+    cA, cB, cid, cok = _collinear_chains(L, cids, prm, ok)
+    cok = cok & (np.hypot(*(cB - cA).T) >= prm.facade_min_top_px)
     keep = ok[ids]
     e1 = np.concatenate([L.p1[ids[keep]], cA[cok]])
     e2 = np.concatenate([L.p2[ids[keep]], cB[cok]])

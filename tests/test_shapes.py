@@ -1068,6 +1068,39 @@ def test_wall_bottom_farthest_below_floor_lines_where_the_edges_run_on():
     # supported one: a false, too short facade -- the rule's known weakness)
 
 
+def test_top_chained_from_fragments_shorter_than_a_top():
+    # The roof edge above facade 1 is extracted as fragments of 20-24 px (shadows, trees), each
+    # shorter than facade_min_top_px, 8 px apart: chained, they span the whole edge.
+    roof, (f0, f1) = building(lean=45.0)
+    g = gradients(render((520, 600), [(f0, 125), (f1, 95), (roof, 205)]))
+    sides = polygon_lines(roof, shrink=2.0)
+    k = int(np.argmin([np.linalg.norm(0.5 * (sides.p1[i] + sides.p2[i]) - f1.mean(0))
+                       for i in range(4)]))
+    a, b = sides.p1[k], sides.p2[k]
+    ls = np.linalg.norm(b - a)
+    gap = 8.0
+    n = int(math.ceil((ls + gap) / (24.0 + gap)))
+    piece = (ls - (n - 1) * gap) / n
+    assert 18.0 <= piece < P0.facade_min_top_px
+    u = (b - a) / ls
+    t0 = np.arange(n) * (piece + gap)
+    p1 = np.concatenate([np.delete(sides.p1, k, 0), a + t0[:, None] * u])
+    p2 = np.concatenate([np.delete(sides.p2, k, 0), a + (t0 + piece)[:, None] * u])
+    lines = SimpleNamespace(p1=p1, p2=p2)
+    # (the other stages would hang facade 1 from facade 0's lean or the roof: off here)
+    base = replace(P0, shared_lean=False, roof_walls=False, farthest_facades=False)
+    P = organise(lines, replace(base, facade_chain_min_px=P0.facade_min_top_px), edges=g,
+                 vanishing_point=VP).parallelograms
+    assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
+    P = organise(lines, base, edges=g, vanishing_point=VP).parallelograms
+    j = int(np.argmax([iou(v, f1) for v in P.vertices]))
+    assert iou(P.vertices[j], f1) > 0.85 and P.source[j] == SOURCE_FACADE
+    assert best_iou(P, f0) > 0.9
+    # its top spans the chain (the first fragment's start to the last one's end)
+    top = P.vertices[j][:2]
+    assert abs(np.linalg.norm(top[1] - top[0]) - ls) < 4.0
+
+
 def test_farthest_bottoms_kernel_matches_reference():
     rng = np.random.default_rng(11)
     roof, (f0, f1) = building(lean=50.0)
