@@ -175,9 +175,10 @@ the commit log):
   is tried (2 px steps), believed by ``min(bottom, both runs)``. Train 0.696 -> 0.705,
   0.529 / 0.635; held-out 0.581 -> 0.583, 0.430 / 0.516; ~5 ms (no new ray sampling).
 * **Farthest bottoms** (:func:`_farthest_facades`, ``farthest_*``). Of the missed train walls
-  an oracle candidate would find and whose top is a top, 26 of 28 have a vertical edge run
-  going on past the bottom (to 1.5-3 times the lean), and the best-supported bottom inside
-  the run is mostly a floor line. Under a nadir-facing side of an accepted roof whose line
+  an oracle candidate would find and whose top is a top but that got no candidate, 21 of 28
+  have a vertical edge run going on past the bottom (often to 1.5-3 times the lean; 5 have
+  no run at either end, 2 only runs ending short), and the best-supported bottom inside the
+  run is mostly a floor line. Under a nadir-facing side of an accepted roof whose line
   carries no accepted facade, the longest lean within the runs whose bottom support reaches
   ``farthest_support_min`` is hung (believed as the line facades, above
   ``farthest_belief_min``); and a facade inside a larger one of the same top stays when
@@ -3647,10 +3648,11 @@ def _farthest_facades(tops, runs: dict, free: np.ndarray, vp: np.ndarray, ev: _E
     edges' runs (beyond the paper), for the tops flagged ``free``.
 
     On the train tiles, of the missed walls that an oracle candidate (the true quad, believed
-    by its own edge support) would find and whose top is among the tops, nearly all (26 of 28)
-    have a vertical edge run at the top's ends that runs on past the wall's bottom (into the
-    cast shadow, along a neighbour's edge or a kerb), typically to 1.5-3 times the true lean,
-    and the line facades try the leans only where the runs end. Inside the run the bottom is a
+    by its own edge support) would find and whose top is among the tops but that got no
+    candidate, 21 of 28 have a vertical edge run at the top's ends that runs on past the wall's
+    bottom (into the cast shadow, along a neighbour's edge or a kerb), often to 1.5-3 times the
+    true lean (5 have no run at either end, 2 only runs ending short), and the line facades
+    try the leans only where the runs end. Inside the run the bottom is a
     homothetic position with edge support, but so are the window rows and floor lines above
     it, often better supported. A wall ends at the ground, below its last floor line: here the
     bottom is the longest lean (``farthest_step_px`` apart, from the longer run's end down to
