@@ -175,16 +175,20 @@ the commit log):
   is tried (2 px steps), believed by ``min(bottom, both runs)``. Train 0.696 -> 0.705,
   0.529 / 0.635; held-out 0.581 -> 0.583, 0.430 / 0.516; ~5 ms (no new ray sampling).
 * **Farthest bottoms** (:func:`_farthest_facades`, ``farthest_*``). Of the missed train walls
-  an oracle candidate would find and whose top is a top, 26 of 28 have a vertical edge run
-  going on past the bottom (to 1.5-3 times the lean), and the best-supported bottom inside
-  the run is mostly a floor line. Under a nadir-facing side of an accepted roof whose line
+  an oracle candidate would find and whose top is a top but that got no candidate, 21 of 28
+  have a vertical edge run going on past the bottom (often to 1.5-3 times the lean; 5 have
+  no run at either end, 2 only runs ending short), and the best-supported bottom inside the
+  run is mostly a floor line. Under a nadir-facing side of an accepted roof whose line
   carries no accepted facade, the longest lean within the runs whose bottom support reaches
   ``farthest_support_min`` is hung (believed as the line facades, above
   ``farthest_belief_min``); and a facade inside a larger one of the same top stays when
   believed more (``facade_outer_margin``; the paper's outer contour rule deleted it). Train
   0.728 -> 0.733 (walls 0.702 -> 0.708), precision 0.583 / 0.710 -> 0.579 / 0.706; ~4 ms on
   the dense tile. Made for every top, or before the semantics, they added 10-20 false
-  facades per true one.
+  facades per true one. Chains of collinear fragments as short as ``facade_chain_min_px``
+  (18 px) are tops when they span ``facade_min_top_px``: of the walls with no top, several
+  had their roof edge only as 14-24 px pieces. Train 0.733 -> 0.736, 0.579 / 0.706 ->
+  0.581 / 0.707; ~6 ms.
 * **Gaps bridged by edges** (:func:`_gap_evidence`, ``corner_gap_*``). Lines stop short of
   corners where the chain breaks, not where the edge does; the paper's gap belief then keeps
   a U-shape with a 10-16 px gap below ``complement_belief_min``. For the U-shapes not closed,
@@ -655,6 +659,12 @@ class ShapeParams:
         4, "farthest-bottom facades: leans are tried this many px apart (a work bound; at "
            "most 2 evidence_band_px + 1 leaves no bottom position unseen; on train 2 px found "
            "1 fewer wall, 6 px the same)", ge=1, le=16)
+    facade_chain_min_px: float = param(
+        18.0, "facades: shortest fragment (px) in a chain of collinear fragments taken as a top "
+              "(the chain spanning at least facade_min_top_px; a roof edge cut into short "
+              "pieces by shadows or trees). On train 25 -> 18 px found 3 more walls, same "
+              "precision (15 and 12 px: the same walls, 2-8 more false facades); ~6 ms on the "
+              "dense tile (more tops hung)", ge=2.0)
     facade_outer_margin: float = param(
         0.0, "outer contour rule: a facade inside a larger facade sharing its top line (another "
              "lean of the same top, not an outer contour) stays when believed more than it by "
@@ -3442,13 +3452,18 @@ def _facades(L: _Lines, vp: np.ndarray, ev: _Evidence, prm: "ShapeParams",
     empty = np.zeros((0, 4, 2)), np.zeros(0), e, (e, np.zeros((0, 2)), np.zeros((0, 2)))
     if dev is None:  # (organise passes the lines' deviations, computed once)
         dev = _ray_deviation_deg(L.mid, L.u, vp)
-    ids = np.flatnonzero(L.valid & (L.length >= prm.facade_min_top_px)
-                         & (dev >= prm.facade_horizontal_min_deg))
-    if len(ids) == 0:
+    hor = L.valid & (dev >= prm.facade_horizontal_min_deg)
+    ids = np.flatnonzero(hor & (L.length >= prm.facade_min_top_px))
+    # Chains may be made of shorter fragments (facade_chain_min_px) when they span the
+    # shortest top: a roof edge cut into pieces by shadows or trees.
+    cids = (np.flatnonzero(hor & (L.length >= prm.facade_chain_min_px))
+            if prm.facade_chain_min_px < prm.facade_min_top_px else ids)
+    if len(cids) == 0:
         return empty
     # Tops: every line, and every chain of collinear fragments (reported by its longest line).
     ok = np.ones(len(L), bool) if top_ok is None else np.asarray(top_ok, bool)
-    cA, cB, cid, cok = _collinear_chains(L, ids, prm, ok)
+    cA, cB, cid, cok = _collinear_chains(L, cids, prm, ok)
+    cok = cok & (np.hypot(*(cB - cA).T) >= prm.facade_min_top_px)
     keep = ok[ids]
     e1 = np.concatenate([L.p1[ids[keep]], cA[cok]])
     e2 = np.concatenate([L.p2[ids[keep]], cB[cok]])
@@ -3865,10 +3880,11 @@ def _farthest_facades(tops, runs: dict, free: np.ndarray, vp: np.ndarray, ev: _E
     edges' runs (beyond the paper), for the tops flagged ``free``.
 
     On the train tiles, of the missed walls that an oracle candidate (the true quad, believed
-    by its own edge support) would find and whose top is among the tops, nearly all (26 of 28)
-    have a vertical edge run at the top's ends that runs on past the wall's bottom (into the
-    cast shadow, along a neighbour's edge or a kerb), typically to 1.5-3 times the true lean,
-    and the line facades try the leans only where the runs end. Inside the run the bottom is a
+    by its own edge support) would find and whose top is among the tops but that got no
+    candidate, 21 of 28 have a vertical edge run at the top's ends that runs on past the wall's
+    bottom (into the cast shadow, along a neighbour's edge or a kerb), often to 1.5-3 times the
+    true lean (5 have no run at either end, 2 only runs ending short), and the line facades
+    try the leans only where the runs end. Inside the run the bottom is a
     homothetic position with edge support, but so are the window rows and floor lines above
     it, often better supported. A wall ends at the ground, below its last floor line: here the
     bottom is the longest lean (``farthest_step_px`` apart, from the longer run's end down to
