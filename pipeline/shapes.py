@@ -134,7 +134,14 @@ parallelograms are false (79 %). The evidence stage therefore looks at the image
   this kept 90 % of the correct facades and removed 61 % of the false ones). These are the
   roof-facade pairs reinforcing each other, as caps of the belief by min. A horizontal one
   with a nadir-facing side on the tile border is not capped (``roof_border_facing``: its
-  facades lie beyond the tile; train roofs 0.727 -> 0.754, held-out unchanged).
+  facades lie beyond the tile; train roofs 0.727 -> 0.754, held-out unchanged). "On a ray"
+  is a deviation within ``facade_ray_tolerance_deg``, but under a far nadir the rays through
+  a 100 px roof's two opposite sides differ by ~1.5 degrees, so a roof with sides along the
+  rays was a "facade" or "mixed": a pair of opposite sides that is parallel although its rays
+  meet at the vanishing point at ``parallel_sides_min_deg`` or more is no pair of verticals
+  (``parallel_sides_fraction``; a wall's verticals converge). Seeds 1-12: roofs 0.866 ->
+  0.893, recall 0.744 -> 0.753, precision 0.582 / 0.715 -> 0.580 / 0.714; held-out 0.675 ->
+  0.680 (roofs 0.779 -> 0.804), 0.501 / 0.621 -> 0.500 / 0.619.
 * **Outer contour for facades.** A facade inside a larger accepted facade is deleted even
   without a shared line (facades hanging from window rows share only the rays).
 
@@ -237,7 +244,10 @@ the commit log):
 * **Size rules.** Facades thinner than ``facade_min_thickness_px`` (area / longest side) or
   smaller than ``facade_min_area_px``, and complemented parallelograms with a side under
   ``complement_min_side_px``, are dropped: kerbs, crosswalk ends, cars and parking stalls
-  make most of them (precision 0.432 -> 0.515 for 0.01 of recall).
+  make most of them (precision 0.432 -> 0.515 for 0.01 of recall). The area rule spares a
+  facade whose longest side is at least ``facade_area_long_px`` (a long thin wall is no car:
+  the thickness rule judges it); with it the area floor is 400 px^2 (train: walls < 10 px
+  0.36 -> 0.39 at the precision of 400 px^2 for all).
 * **The interior** (:func:`_row_texture`, :func:`_clutter`). A facade believed for the roof
   corner at its top alone (no accepted roof quad above it) must also show edges parallel to
   its top over ``facade_texture_min`` of its interior (window rows, floor lines): on the train
