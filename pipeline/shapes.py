@@ -317,10 +317,12 @@ the commit log):
   positions); a ray's start window only while it can still pass.
 
 With the defaults now (bench seeds 1-12 at offsets 3000,0 and 4500,1500: 24 tiles, 879 true
-quads): recall 0.728 (roofs 0.82, walls 0.70), precision 0.583 strict / 0.710 don't-care;
-held-out (seeds 101-116, 201-216, 301-316: 96 tiles, 3,425 true quads): recall 0.667 (roofs
-0.75, walls 0.64), precision 0.508 / 0.625; seeds 101-116 alone 0.620, 0.490 / 0.598. Before
-the interior evidence, the believed facade contour, twin sides, gap evidence, roof walls and
+quads): recall 0.765 (roofs 0.89, walls 0.73), precision 0.585 strict / 0.715 don't-care;
+held-out (seeds 101-116, 201-216, 301-316: 96 tiles, 3,425 true quads): recall 0.680 (roofs
+0.81, walls 0.65), precision 0.505 / 0.625. Before the corner completion, the parallel-sides
+semantics, the roof beyond a facade's top, the farthest bottoms and the size-rule changes:
+0.728, 0.583 / 0.710 (train) and 0.667, 0.508 / 0.625 (held-out; seeds 101-116 alone 0.620,
+0.490 / 0.598). Before the interior evidence, the believed facade contour, twin sides, gap evidence, roof walls and
 the thin-wall rules, the same sets gave 0.685, 0.537 / 0.645 (train), 0.634, 0.446 / 0.539
 (held-out) and 0.573, 0.436 / 0.524 (seeds 101-116). Earlier figures, with the defaults of then:
 on the 16 training tiles: recall 0.686 (roofs 0.73, walls 0.67), precision
