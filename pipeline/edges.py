@@ -56,6 +56,9 @@ from dataclasses import dataclass
 import cv2
 import numba
 import numpy as np
+from llvmlite import ir as _ir
+from numba.core import cgutils as _cgutils
+from numba.extending import intrinsic as _intrinsic
 
 from .errors import InputError, ParameterError
 from .params import param
@@ -933,10 +936,54 @@ def sample_edges(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray, subpixel: bool 
     return pos, g[0], g[1], g[2]
 
 
+@_intrinsic
+def _prefetch(typingctx, arr, i, j):
+    """``prefetch(arr, i, j)``: a read hint for element ``arr[i, j]`` (LLVM's prefetch, high
+    locality); no effect on results, no fault on any address (indices must be in bounds for
+    the hint to be useful, not for safety)."""
+    sig = numba.types.void(arr, numba.types.intp, numba.types.intp)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = _cgutils.get_item_pointer(context, builder, aryty, ary, [args[1], args[2]],
+                                        wraparound=False, boundscheck=False)
+        i8p = _ir.IntType(8).as_pointer()
+        i32 = _ir.IntType(32)
+        fnty = _ir.FunctionType(_ir.VoidType(), [i8p, i32, i32, i32])
+        fn = _cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        # (address, read, locality 3 = keep in all cache levels, data cache)
+        builder.call(fn, [builder.bitcast(ptr, i8p), _ir.Constant(i32, 0), _ir.Constant(i32, 3),
+                          _ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+#: :func:`_sample_kernel` requests the gradients of the pixel this many places ahead in the
+#: list: chain pixels follow edges, so a vertical run touches new cache lines of gx and gy
+#: (three rows each) at every pixel, and the out-of-order window alone keeps only a few of
+#: those misses in flight (dense 4096^2 tile, 1.4 M chain pixels: 66 -> 46 ms; 8..64 ahead
+#: all within 2 ms of each other).
+_PREFETCH_AHEAD = 16
+
+
 @numba.njit(cache=True, nogil=True)
 def _sample_kernel(gx, gy, labels, xs, ys, subpixel, pos, g):
     h, w = gx.shape
-    for i in range(len(xs)):
+    n = len(xs)
+    for i in range(n):
+        j = i + _PREFETCH_AHEAD
+        if j < n and h > 2:  # a hint only: clamped into the image, no effect on results
+            px = min(max(np.int64(xs[j]), 0), w - 1)
+            py = min(max(np.int64(ys[j]), 1), h - 2)
+            _prefetch(gx, py - 1, px)
+            _prefetch(gx, py, px)
+            _prefetch(gx, py + 1, px)
+            _prefetch(gy, py - 1, px)
+            _prefetch(gy, py, px)
+            _prefetch(gy, py + 1, px)
+            _prefetch(labels, py, px)
         x = np.int64(xs[i])
         y = np.int64(ys[i])
         if x < 0 or y < 0 or x >= w or y >= h:
