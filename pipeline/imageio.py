@@ -329,7 +329,6 @@ def _decode_png_fast(data: bytes, inflate=None) -> np.ndarray | None:
     bands = _PNG_BANDS[ctype]
     bpp = bands * depth // 8
     stride = w * bpp
-    expected = h * (stride + 1)
     parts = []
     pos, seen_idat, idat_done = 33, False, False
     while True:
@@ -358,39 +357,99 @@ def _decode_png_fast(data: bytes, inflate=None) -> np.ndarray | None:
             if not (ctag[0] & 0x20) or ctag in (b"tRNS", b"acTL", b"fcTL", b"fdAT"):
                 return None
         pos = end + 4
-    # One call on the joined stream (~20% faster than chunk by chunk, and one output buffer,
-    # no join of the 50 MB result), and never past the expected size: a bomb stops there.
     if not parts:
         return None
-    dec = z.decompressobj()
-    out = dec.decompress(parts[0] if len(parts) == 1 else b"".join(parts), expected + 1)
-    if not (dec.eof and len(out) == expected and not dec.unused_data and not dec.unconsumed_tail):
-        return None
-    raw = np.frombuffer(out, np.uint8)
     dtype = np.uint8 if depth == 8 else np.uint16
     pixels = np.empty((h, w, bands), dtype)
     # 16-bit samples are big-endian in the file: the kernel stores each byte pair swapped,
     # which gives native little-endian uint16 (as cv2 does) without a second pass
     swap = int(depth == 16 and np.little_endian)
-    if not _png_unfilter(raw, h, stride, bpp, swap, pixels.reshape(-1).view(np.uint8)):
-        return None  # a bad filter type: cv2 reports it
+    if not _inflate_unfilter(z, parts, h, stride, bpp, swap, pixels.reshape(-1).view(np.uint8)):
+        return None  # a bad stream or filter type: cv2 reports it
     return pixels
 
 
-@numba.njit(cache=True, nogil=True)
-def _png_unfilter(raw, h, stride, bpp, sw, out):
-    """Undo the PNG row filters (None, Sub, Up, Average, Paeth) of ``raw`` into ``out``.
+#: Streaming inflate: IDAT data is joined and inflated about this many bytes at a time, and
+#: the rows are unfiltered as soon as they are out, while in cache. One call on the whole
+#: stream allocated the 50 MB of a 4096^2 RGB tile's filtered rows afresh (page faults, ~15
+#: ms) and read them back from memory; now only these small buffers are reused.
+_INFLATE_IN = 1 << 18
+_INFLATE_OUT = 1 << 19
 
-    ``raw`` holds ``h`` rows of a filter byte and ``stride`` bytes; ``out`` ``h * stride``
-    bytes. Byte ``i`` of a row is stored at ``i ^ sw`` (``sw = 1`` swaps 16-bit samples to
+
+def _inflate_unfilter(z, parts, h: int, stride: int, bpp: int, swap: int, out: np.ndarray
+                      ) -> bool:
+    """Inflate the IDAT ``parts`` (one zlib stream) and unfilter its ``h`` rows into ``out``.
+
+    False unless the stream is one complete zlib stream of exactly ``h * (stride + 1)``
+    bytes with nothing after it and every filter type valid. Never inflates past that size
+    plus one byte (a bomb stops there), nor more than ``_INFLATE_OUT`` bytes at a time.
+    """
+    row = stride + 1
+    expected = h * row
+    dec = z.decompressobj()
+    stage = np.empty(_INFLATE_OUT + row, np.uint8)  # a partial row carried + one output chunk
+    carry = 0  # bytes of an incomplete row at the front of stage
+    y = 0  # rows done
+    produced = 0
+    i = 0  # next part
+    tail = b""
+    full = False  # the last call filled its output: more may be pending without more input
+    while not dec.eof:
+        if not tail:
+            if i == len(parts):
+                if not full:
+                    break
+            else:
+                j, size = i, 0  # join parts up to ~_INFLATE_IN bytes (one cache-sized copy)
+                while j < len(parts) and (size == 0 or size + len(parts[j]) <= _INFLATE_IN):
+                    size += len(parts[j])
+                    j += 1
+                tail = parts[i] if j == i + 1 else b"".join(parts[i:j])
+                i = j
+        want = min(_INFLATE_OUT, expected + 1 - produced)  # >= 1: 0 would mean "no limit"
+        fed = len(tail)
+        chunk = dec.decompress(tail, want)
+        tail = dec.unconsumed_tail
+        n = len(chunk)
+        if n == 0 and fed and len(tail) == fed:
+            return False  # no progress at all: never loop on a hostile stream
+        full = n == want
+        produced += n
+        if produced > expected:
+            return False
+        if n:
+            stage[carry:carry + n] = np.frombuffer(chunk, np.uint8)
+            k = (carry + n) // row
+            if k and not _png_unfilter_rows(stage, y, k, stride, bpp, swap, out):
+                return False
+            y += k
+            left = carry + n - k * row
+            stage[:left] = stage[k * row:carry + n]
+            carry = left
+    rest = any(len(p) for p in parts[i:])
+    return bool(dec.eof and produced == expected and not dec.unused_data and not tail
+                and not rest and y == h)
+
+
+@numba.njit(cache=True, nogil=True)
+def _png_unfilter_rows(raw, y0, h, stride, bpp, sw, out):
+    """Undo the PNG row filters (None, Sub, Up, Average, Paeth) of rows ``y0 .. y0 + h`` in
+    ``raw`` into ``out``.
+
+    ``raw`` starts with ``h`` rows of a filter byte and ``stride`` bytes; ``out`` holds the
+    whole image (``stride`` bytes a row), rows before ``y0`` already done (the filters read the
+    row above). Byte ``i`` of a row is stored at ``i ^ sw`` (``sw = 1`` swaps 16-bit samples to
     little-endian; ``bpp`` is even then, so the left neighbour ``i - bpp`` of a stored byte is
     stored at ``(i ^ sw) - bpp``). Returns False on a filter type above 4. Serial within a
     row (each byte needs its left neighbour's result), hence compiled.
     """
-    if len(raw) != h * (stride + 1) or len(out) != h * stride or bpp < 1 or bpp > stride:
+    if (len(raw) < h * (stride + 1) or len(out) < (y0 + h) * stride or y0 < 0 or bpp < 1
+            or bpp > stride):
         return False
-    for y in range(h):
-        s = y * (stride + 1)
+    for r in range(h):
+        y = y0 + r
+        s = r * (stride + 1)
         f = raw[s]
         s += 1
         d = y * stride

@@ -262,6 +262,34 @@ def test_fast_png_path_leaves_anything_unusual_to_cv2():
         load_image(encode_png(arr, [5]))
 
 
+@pytest.mark.parametrize("sizes", [(7, 5), (97, 40), (1000, 333), (1 << 18, 1 << 19)])
+def test_fast_png_path_streams_in_chunks_of_any_size(monkeypatch, sizes):
+    # The stream is inflated a few bytes at a time and the rows unfiltered as they come out:
+    # chunk edges anywhere in a row (or several rows in one chunk) give the same pixels, and
+    # every malformed stream is still refused.
+    import pipeline.imageio as imageio
+
+    monkeypatch.setattr(imageio, "_INFLATE_IN", sizes[0])
+    monkeypatch.setattr(imageio, "_INFLATE_OUT", sizes[1])
+    rng = np.random.default_rng(13)
+    for dtype, top, bands in ((np.uint8, 256, 3), (np.uint16, 65536, 4), (np.uint8, 256, 1)):
+        arr = rng.integers(0, top, (31, 19, bands)).astype(dtype)
+        arr[10:14] = arr[9]
+        data = encode_png(arr, [4, 3, 2, 1, 0, 1, 4], idat_size=53)
+        got = imageio._decode_png_fast(data, zlib)
+        assert got is not None
+        np.testing.assert_array_equal(got, arr)
+    good = encode_png(arr, [1, 4], idat_size=53)
+    bomb = good[:33] + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 10 ** 6)) + _png_chunk(b"IEND", b"")
+    short = good[:33] + _png_chunk(b"IDAT", zlib.compress(b"\x00" * 100)) + _png_chunk(b"IEND", b"")
+    comp = zlib.compress(b"".join(b"\x00" + bytes(19) for _ in range(31)))
+    extra = good[:33] + _png_chunk(b"IDAT", comp) + _png_chunk(b"IDAT", b"xyz") + _png_chunk(b"IEND", b"")
+    assert imageio._decode_png_fast(good[:33] + _png_chunk(b"IDAT", comp) + _png_chunk(b"IEND", b""),
+                                    zlib) is not None
+    for data in (bomb, short, extra, encode_png(arr, [1, 1, 5])):
+        assert imageio._decode_png_fast(data, zlib) is None
+
+
 @pytest.mark.parametrize("compression", ["lzw", "deflate", "zstd", "packbits"])
 def test_compressed_16bit_4band_tiff_decodes_exactly(compression):
     # GIS exports are mostly LZW- or deflate-compressed TIFF; tifffile decodes them through
