@@ -633,6 +633,33 @@ def _intensity_kernel(pix, ir, ig, ib, lum, mode, lo, scale, out, split):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _luma_rgb_kernel(flat, mode, lo, scale, out):
+    """:func:`_intensity_kernel` for the commonest tile, interleaved R, G, B in that order
+    (``flat``: the C-contiguous pixels as one (H * W * 3,) array): the same float32 operations,
+    bit-identical. With the band offsets constant, LLVM vectorises the stride-3 reads (a dense
+    8-bit 4096^2 tile: ~11 ms instead of ~25 ms, where run-time band indices keep the loop
+    scalar). ``mode``: 0 none, 1 stretch, 2 /257.
+    """
+    h, w = out.shape
+    wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+    z, top, d257 = np.float32(0.0), np.float32(255.0), np.float32(257.0)
+    for y in range(h):
+        row = out[y]
+        src = flat[3 * w * y:3 * w * (y + 1)]
+        for x in range(w):
+            row[x] = (wr * np.float32(src[3 * x]) + wg * np.float32(src[3 * x + 1])
+                      + wb * np.float32(src[3 * x + 2]))
+        if mode == 1:
+            for x in range(w):
+                v = (row[x] - lo) * scale
+                row[x] = min(max(v, z), top)
+        elif mode == 2:
+            for x in range(w):
+                row[x] = row[x] / d257
+    return out
+
+
 def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
     """The float32 intensity on a 0..255 grey-level scale that the edge detector sees.
 
@@ -670,6 +697,9 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
     elif is16:
         mode = 2
     out = np.empty(pix.shape[:2], np.float32)
+    if (lum and not is16 and (ir, ig, ib) == (0, 1, 2) and pix.shape[2] == 3
+            and pix.flags.c_contiguous):  # 8-bit RGB (16-bit tiles: the split loops are faster)
+        return _luma_rgb_kernel(pix.reshape(-1), mode, np.float32(lo), np.float32(scale), out)
     return _intensity_kernel(pix, ir, ig, ib, lum, mode, np.float32(lo), np.float32(scale), out,
                              is16)
 
