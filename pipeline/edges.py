@@ -597,7 +597,9 @@ def _nms_kernel(gx, gy, low, high, tan8, state, labels):
     h, w = gx.shape
     rows = np.empty((3, w), np.float32)
     code = np.zeros((w - 2 + 7) // 8 * 8, np.uint8)  # _nms_row writes the first w - 2
-    surv = np.empty(max(4096, (h * w) >> 5), np.int64)
+    # room for a quarter of the pixels: the survivors of a dense tile (~14%) then never need
+    # the growing copies; untouched pages of the allocation cost nothing
+    surv = np.empty(max(4096, (h * w) >> 2), np.int64)
     n = 0
     for r in range(min(2, h)):
         _magnitude_row(gx[r], gy[r], rows[r])
@@ -626,7 +628,9 @@ def _canny_fused_kernel(img, s, d, low, high, tan8, gx, gy, state, labels):
     sl = np.empty(9, np.int64)
     rows = np.empty((3, w), np.float32)
     code = np.zeros((w - 2 + 7) // 8 * 8, np.uint8)  # _nms_row writes the first w - 2
-    surv = np.empty(max(4096, (h * w) >> 5), np.int64)
+    # room for a quarter of the pixels: the survivors of a dense tile (~14%) then never need
+    # the growing copies; untouched pages of the allocation cost nothing
+    surv = np.empty(max(4096, (h * w) >> 2), np.int64)
     n = 0
     ok = True
     for v in range(-4, h + 4):
@@ -697,16 +701,15 @@ def _hysteresis_kernel(state, labels, surv, w):
                     st[r] = 2
                     stack[top] = r
                     top += 1
-    kept = np.empty(n, np.int64)
     m = 0
     for i in range(n):  # branch-free: 2 -> 1 and kept, 1 -> 0
         p = surv[i]
         s = st[p] >> 1
         st[p] = s
         lab[p] *= s
-        kept[m] = p
+        surv[m] = p  # compacted in place (m <= i): no second 18 MB array of fresh pages
         m += s
-    return kept[:m]  # a view: no second 16 MB array (the ~10% unused tail is not worth a copy)
+    return surv[:m]  # a view (the ~10% unused tail is not worth a copy)
 
 
 def _nms_hysteresis_numba(gx, gy, low, high):
@@ -802,7 +805,8 @@ _STAIR_TABLE = np.array(_STAIR_KINDS, dtype=np.int64)
 
 @numba.njit(cache=True, nogil=True)
 def _thin_kernel(m, lab, idx, w, kinds):
-    """Compiled :func:`_thin_staircases` on the list ``idx`` of edge pixels; returns the kept.
+    """Compiled :func:`_thin_staircases` on the list ``idx`` of edge pixels; returns the kept,
+    compacted in place at the front of ``idx`` (a view of it: no 16 MB array of fresh pages).
 
     ``m`` is the mask as 0/1 uint8. Each kind is decided for all candidates on the mask as it
     was before that kind's pass and only then applied, exactly as the vectorised passes do.
@@ -832,16 +836,17 @@ def _thin_kernel(m, lab, idx, w, kinds):
             cand[j] = p
             j += 1 - d
         nc = j
-    out = np.empty(len(idx), np.int64)
     n = 0
-    for p in idx:
-        out[n] = p
+    for i in range(len(idx)):  # in place: n <= i, so idx[i] is read before any write there
+        p = idx[i]
+        idx[n] = p
         n += m[p]
-    return out[:n]  # a view (nearly all of idx is kept)
+    return idx[:n]
 
 
 def _thin_list(m: np.ndarray, lab: np.ndarray, idx: np.ndarray, w: int) -> np.ndarray:
-    """:func:`_thin_staircases` on flat views ``m`` (bool), ``lab`` given the edge pixels."""
+    """:func:`_thin_staircases` on flat views ``m`` (bool), ``lab`` given the edge pixels
+    ``idx`` (overwritten: the kept pixels are returned as its front, in order)."""
     return _thin_kernel(m.view(np.uint8), lab, idx, w, _STAIR_TABLE)
 
 
