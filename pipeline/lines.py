@@ -851,6 +851,42 @@ def _find(parent, i):
     return i
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _fuse_pairs(qi, q0, q1, sx, sy, sd, seg, parent, r2, cos_tol, max_off):
+    """The fusion tests of end ``qi`` against the ends ``q0 .. q1`` (cell order), and the
+    union of the segments of every pair that passes (see :func:`_fusion_kernel`)."""
+    xi = sx[qi]
+    yi = sy[qi]
+    uxa = sd[qi, 0]
+    uya = sd[qi, 1]
+    a = seg[qi]
+    for qj in range(q0, q1):
+        ddx = xi - sx[qj]
+        ddy = yi - sy[qj]
+        # near and parallel, in one (rarely taken, so well predicted) branch
+        near = ddx * ddx + ddy * ddy <= r2
+        para = abs(uxa * sd[qj, 0] + uya * sd[qj, 1]) >= cos_tol
+        if not (near & para):
+            continue
+        b = seg[qj]
+        if a == b:
+            continue
+        uxb = sd[qj, 0]
+        uyb = sd[qj, 1]
+        pol = (np.float32(sd[qi, 4]) * np.float32(sd[qj, 4])
+               + np.float32(sd[qi, 5]) * np.float32(sd[qj, 5]))
+        if not pol > 0:  # same polarity
+            continue
+        # perpendicular distance of each end from the other segment's line
+        da = abs(uxa * (sy[qj] - sd[qi, 3]) - uya * (sx[qj] - sd[qi, 2]))
+        db = abs(uxb * (yi - sd[qj, 3]) - uyb * (xi - sd[qj, 2]))
+        if da <= max_off and db <= max_off:
+            ra = _find(parent, a)
+            rb = _find(parent, b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
+
+
 @numba.njit(cache=True, nogil=True)
 def _fusion_kernel(ex, ey, ux, uy, nx, ny, mx, my, r, cos_tol, max_off):
     """End-point pairs within ``r``, the reference's fusion tests, union-find components.
@@ -904,53 +940,17 @@ def _fusion_kernel(ex, ey, ux, uy, nx, ny, mx, my, r, cos_tol, max_off):
             k0 = cyy * ncx + cxx
             if start[k0] == start[k0 + 1]:
                 continue
-            # own cell (forward), east, south-west, south, south-east
-            for t in range(5):
-                if t == 0:
-                    k = k0
-                elif t == 1:
-                    if cxx + 1 >= ncx:
-                        continue
-                    k = k0 + 1
-                else:
-                    if cyy + 1 >= ncy:
-                        continue
-                    ddc = t - 3  # -1, 0, 1
-                    if cxx + ddc < 0 or cxx + ddc >= ncx:
-                        continue
-                    k = k0 + ncx + ddc
-                for qi in range(start[k0], start[k0 + 1]):
-                    xi = sx[qi]
-                    yi = sy[qi]
-                    uxa = sd[qi, 0]
-                    uya = sd[qi, 1]
-                    a = seg[qi]
-                    q1 = qi + 1 if t == 0 else start[k]
-                    for qj in range(q1, start[k + 1]):
-                        ddx = xi - sx[qj]
-                        ddy = yi - sy[qj]
-                        # near and parallel, in one (rarely taken, so well predicted) branch
-                        near = ddx * ddx + ddy * ddy <= r2
-                        para = abs(uxa * sd[qj, 0] + uya * sd[qj, 1]) >= cos_tol
-                        if not (near & para):
-                            continue
-                        b = seg[qj]
-                        if a == b:
-                            continue
-                        uxb = sd[qj, 0]
-                        uyb = sd[qj, 1]
-                        pol = (np.float32(sd[qi, 4]) * np.float32(sd[qj, 4])
-                               + np.float32(sd[qi, 5]) * np.float32(sd[qj, 5]))
-                        if not pol > 0:  # same polarity
-                            continue
-                        # perpendicular distance of each end from the other segment's line
-                        da = abs(uxa * (sy[qj] - sd[qi, 3]) - uya * (sx[qj] - sd[qi, 2]))
-                        db = abs(uxb * (yi - sd[qj, 3]) - uyb * (xi - sd[qj, 2]))
-                        if da <= max_off and db <= max_off:
-                            ra = _find(parent, a)
-                            rb = _find(parent, b)
-                            if ra != rb:
-                                parent[max(ra, rb)] = min(ra, rb)
+            # The partner cells are consecutive in the row-major cell order: own cell (forward)
+            # and east in one run, south-west, south and south-east in another; two loops an
+            # end instead of five short ones (their exits are what mispredicts)
+            e1 = start[k0 + 2] if cxx + 1 < ncx else start[k0 + 1]
+            s2 = start[k0 + ncx - 1] if cxx > 0 else start[k0 + ncx]
+            e2 = start[k0 + ncx + 2] if cxx + 1 < ncx else start[k0 + ncx + 1]
+            south = cyy + 1 < ncy
+            for qi in range(start[k0], start[k0 + 1]):
+                _fuse_pairs(qi, qi + 1, e1, sx, sy, sd, seg, parent, r2, cos_tol, max_off)
+                if south:
+                    _fuse_pairs(qi, s2, e2, sx, sy, sd, seg, parent, r2, cos_tol, max_off)
     # number the components in the order of their first member
     grp = np.empty(n, np.int64)
     label = np.full(n, -1, np.int64)
