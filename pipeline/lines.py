@@ -54,7 +54,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .edges import EdgeMap, EdgeParams, _subpixel_positions_numpy, detect_edges, sample_edges
+from .edges import (_PREFETCH_AHEAD, _SECTOR_OFFSET_X, _SECTOR_OFFSET_Y, EdgeMap, EdgeParams,
+                    _hypot32, _prefetch, _subpixel_positions_numpy, detect_edges, sample_edges)
 from .errors import InputError
 from .params import param
 from .tracking import CODE_ANGLE_DEG, Chains, TrackingParams, extract_chains
@@ -236,10 +237,13 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
     n = len(chains)
     if n == 0:
         return _Fitted.empty()
-    pos, gxv, gyv, mag = sample_edges(edges, chains.xs, chains.ys, line.subpixel)
     codes = np.asarray(chains.codes, np.int64) & 15
+    xs, ys = chains.xs, chains.ys
+    if xs.dtype != np.int32 or ys.dtype != np.int32:
+        xs, ys = np.asarray(xs, np.int64), np.asarray(ys, np.int64)
     f = _hough_kernel(
-        chains.xs, chains.ys, np.asarray(chains.offsets, np.int64), codes, pos, gxv, gyv, mag,
+        xs, ys, np.asarray(chains.offsets, np.int64), codes, edges.gx, edges.gy, edges.labels,
+        bool(line.subpixel),
         np.deg2rad(_CODE_CENTRE), np.deg2rad(_CODE_HALF + line.hough_margin_deg),
         float(line.hough_rho_step), float(np.deg2rad(line.hough_min_step_deg)),
         float(line.hough_voter_distance) + _LATTICE_SLACK)
@@ -398,12 +402,14 @@ def _hough_max(dx, dy, n, centre, half, ls_angle, ls_res, rs, min_step, vd, cell
 
 
 @numba.njit(cache=True, nogil=True)
-def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_rad, rs,
+def _hough_kernel(xs, ys, offsets, codes, gx, gy, labels, subpixel, centre_rad, half_rad, rs,
                   min_step, vd):
     """Every chain: centre, least-squares shortcut or local Hough maximum, voters, refit.
 
     The kept chains' rows are written in order at the front of the outputs; returns them and
-    their number.
+    their number. Each chain's pixels are first sampled as :func:`pipeline.edges.sample_edges`
+    does (the same numbers, into chain-sized buffers that stay in cache, with the same
+    prefetching ahead), instead of reading them from a 40 MB array written by a separate pass.
     """
     nc = len(offsets) - 1
     p1 = np.zeros((nc, 2))
@@ -422,6 +428,12 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
     dx = np.empty(longest)
     dy = np.empty(longest)
     vote = np.empty(longest, np.bool_)
+    pos = np.empty((longest, 2))
+    gxv = np.empty(longest, np.float32)
+    gyv = np.empty(longest, np.float32)
+    mag = np.empty(longest, np.float32)
+    h, w = gx.shape
+    npx = len(xs)
     cells = np.empty(1024, np.int64)
     acc = np.empty(1024, np.int64)
     for c in range(nc):
@@ -429,6 +441,45 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
         n = offsets[c + 1] - s
         if n == 0:
             continue
+        for i in range(n):  # sample_edges' numbers (pipeline.edges._sample_kernel)
+            j = s + i + _PREFETCH_AHEAD
+            if j < npx and h > 2:  # a hint only, clamped into the image
+                qx = min(max(np.int64(xs[j]), 0), w - 1)
+                qy = min(max(np.int64(ys[j]), 1), h - 2)
+                _prefetch(gx, qy - 1, qx)
+                _prefetch(gx, qy, qx)
+                _prefetch(gx, qy + 1, qx)
+                _prefetch(gy, qy - 1, qx)
+                _prefetch(gy, qy, qx)
+                _prefetch(gy, qy + 1, qx)
+                _prefetch(labels, qy, qx)
+            px_ = np.int64(xs[s + i])
+            py_ = np.int64(ys[s + i])
+            if px_ < 0 or py_ < 0 or px_ >= w or py_ >= h:
+                gxv[i] = 0.0
+                gyv[i] = 0.0
+                mag[i] = 0.0
+                pos[i, 0] = px_
+                pos[i, 1] = py_
+                continue
+            ga = gx[py_, px_]
+            gb = gy[py_, px_]
+            sm0 = _hypot32(ga, gb)
+            gxv[i] = ga
+            gyv[i] = gb
+            mag[i] = sm0
+            st_ = 0.0
+            ssec = labels[py_, px_] & 3
+            sox = _SECTOR_OFFSET_X[ssec]
+            soy = _SECTOR_OFFSET_Y[ssec]
+            if subpixel and px_ > 0 and py_ > 0 and px_ < w - 1 and py_ < h - 1:
+                smm = np.float64(_hypot32(gx[py_ - soy, px_ - sox], gy[py_ - soy, px_ - sox]))
+                smp = np.float64(_hypot32(gx[py_ + soy, px_ + sox], gy[py_ + soy, px_ + sox]))
+                sden = smm - 2.0 * np.float64(sm0) + smp
+                if sden < 0:
+                    st_ = min(max(0.5 * (smm - smp) / sden, -0.5), 0.5)
+            pos[i, 0] = px_ + st_ * sox
+            pos[i, 1] = py_ + st_ * soy
         # 1. the chain centre as origin (paper step 1)
         sx = 0.0
         sy = 0.0
@@ -463,7 +514,7 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
         else:
             # the least-squares line (through the centre) holds every pixel within vd: all vote
             vote[:n] = True
-        fx, fy, mx, my, keep = _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)
+        fx, fy, mx, my, keep = _fit_chain(0, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)
         if coarse:
             # a capped angle step (long chains) leaves the far voters of the Hough line up to a
             # pixel off: choose the voters again around the refit line, and refit
@@ -471,7 +522,7 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
             oy = my - cy
             for i in range(n):
                 vote[i] = abs((dx[i] - ox) * fy - (dy[i] - oy) * fx) <= vd
-            keep = _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)[4]
+            keep = _fit_chain(0, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)[4]
         m += keep
     return p1, p2, support, contrast, normal, wsum, mean, cov, m
 
