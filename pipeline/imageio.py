@@ -9,9 +9,10 @@ so that 16-bit data keeps its dynamic range: a naive ``/256`` would quantise a 1
 with values 1000..1040 to ~ 4 grey levels; a robust percentile stretch to float keeps all 40.
 
 Speed (a dense 4096^2 tile, single thread): plain PNGs are inflated by ISA-L when the optional
-``isal`` package is installed (~170 ms instead of cv2's ~420 ms; see ``_decode_png_fast``), and
-the intensity is one compiled pass over the interleaved pixels (~25-40 ms instead of ~150-190 ms
-for three float copies and the arithmetic), bit-identical to :func:`intensity_image_reference`.
+``isal`` package is installed (~150 ms instead of cv2's ~420 ms, inflated and unfiltered in
+cache-sized chunks; see ``_decode_png_fast``), and the intensity is one compiled pass over the
+interleaved pixels (8-bit RGB ~20 ms, other layouts ~25-40 ms, instead of ~150-190 ms for three
+float copies and the arithmetic), bit-identical to :func:`intensity_image_reference`.
 """
 from __future__ import annotations
 

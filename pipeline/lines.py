@@ -8,8 +8,8 @@ lines dropped (paper Figure 2): whatever is still shorter than ``min_length`` af
 
 Implementation: the work per chain is small and sequential (a dense 4096^2 tile has ~100k
 chains of ~10 pixels), so it runs in compiled kernels, one pass over the chains each:
-:func:`_hough_kernel` (centre, shortcut or accumulator, voters, refit) after one pass that
-samples every chain pixel's sub-pixel position and gradient (:func:`pipeline.edges.sample_edges`),
+:func:`_hough_kernel` (each chain's pixels sampled as :func:`pipeline.edges.sample_edges`
+does -- sub-pixel position, gradient -- then centre, shortcut or accumulator, voters, refit),
 and :func:`_fusion_kernel` / :func:`_fuse_kernel` for the fusion. The earlier numpy versions,
 vectorised over batches of chains (``bincount`` accumulators, ``reduceat`` maxima, a k-d tree),
 are kept as the references the tests compare against (``_hough_segments_numpy``,
@@ -217,9 +217,9 @@ _BATCH_PIXELS = 1 << 14
 def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams()) -> _Fitted:
     """Local Hough transform of every chain, voters, sub-pixel TLS refit and end points.
 
-    One compiled pass over the chains (:func:`_hough_kernel`), after one pass that samples the
-    sub-pixel position, gradient and magnitude of every chain pixel (:func:`sample_edges`; the
-    chains' pixels are then read in order, not gathered from the full images again).
+    One compiled pass over the chains (:func:`_hough_kernel`), which first samples the
+    sub-pixel position, gradient and magnitude of each chain's pixels (the numbers of
+    :func:`sample_edges`) into chain-sized buffers.
 
     Parameters
     ----------
