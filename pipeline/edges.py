@@ -56,6 +56,9 @@ from dataclasses import dataclass
 import cv2
 import numba
 import numpy as np
+from llvmlite import ir as _ir
+from numba.core import cgutils as _cgutils
+from numba.extending import intrinsic as _intrinsic
 
 from .errors import InputError, ParameterError
 from .params import param
@@ -594,7 +597,9 @@ def _nms_kernel(gx, gy, low, high, tan8, state, labels):
     h, w = gx.shape
     rows = np.empty((3, w), np.float32)
     code = np.zeros((w - 2 + 7) // 8 * 8, np.uint8)  # _nms_row writes the first w - 2
-    surv = np.empty(max(4096, (h * w) >> 5), np.int64)
+    # room for a quarter of the pixels: the survivors of a dense tile (~14%) then never need
+    # the growing copies; untouched pages of the allocation cost nothing
+    surv = np.empty(max(4096, (h * w) >> 2), np.int64)
     n = 0
     for r in range(min(2, h)):
         _magnitude_row(gx[r], gy[r], rows[r])
@@ -623,7 +628,9 @@ def _canny_fused_kernel(img, s, d, low, high, tan8, gx, gy, state, labels):
     sl = np.empty(9, np.int64)
     rows = np.empty((3, w), np.float32)
     code = np.zeros((w - 2 + 7) // 8 * 8, np.uint8)  # _nms_row writes the first w - 2
-    surv = np.empty(max(4096, (h * w) >> 5), np.int64)
+    # room for a quarter of the pixels: the survivors of a dense tile (~14%) then never need
+    # the growing copies; untouched pages of the allocation cost nothing
+    surv = np.empty(max(4096, (h * w) >> 2), np.int64)
     n = 0
     ok = True
     for v in range(-4, h + 4):
@@ -694,16 +701,15 @@ def _hysteresis_kernel(state, labels, surv, w):
                     st[r] = 2
                     stack[top] = r
                     top += 1
-    kept = np.empty(n, np.int64)
     m = 0
     for i in range(n):  # branch-free: 2 -> 1 and kept, 1 -> 0
         p = surv[i]
         s = st[p] >> 1
         st[p] = s
         lab[p] *= s
-        kept[m] = p
+        surv[m] = p  # compacted in place (m <= i): no second 18 MB array of fresh pages
         m += s
-    return kept[:m]  # a view: no second 16 MB array (the ~10% unused tail is not worth a copy)
+    return surv[:m]  # a view (the ~10% unused tail is not worth a copy)
 
 
 def _nms_hysteresis_numba(gx, gy, low, high):
@@ -799,7 +805,8 @@ _STAIR_TABLE = np.array(_STAIR_KINDS, dtype=np.int64)
 
 @numba.njit(cache=True, nogil=True)
 def _thin_kernel(m, lab, idx, w, kinds):
-    """Compiled :func:`_thin_staircases` on the list ``idx`` of edge pixels; returns the kept.
+    """Compiled :func:`_thin_staircases` on the list ``idx`` of edge pixels; returns the kept,
+    compacted in place at the front of ``idx`` (a view of it: no 16 MB array of fresh pages).
 
     ``m`` is the mask as 0/1 uint8. Each kind is decided for all candidates on the mask as it
     was before that kind's pass and only then applied, exactly as the vectorised passes do.
@@ -829,16 +836,17 @@ def _thin_kernel(m, lab, idx, w, kinds):
             cand[j] = p
             j += 1 - d
         nc = j
-    out = np.empty(len(idx), np.int64)
     n = 0
-    for p in idx:
-        out[n] = p
+    for i in range(len(idx)):  # in place: n <= i, so idx[i] is read before any write there
+        p = idx[i]
+        idx[n] = p
         n += m[p]
-    return out[:n]  # a view (nearly all of idx is kept)
+    return idx[:n]
 
 
 def _thin_list(m: np.ndarray, lab: np.ndarray, idx: np.ndarray, w: int) -> np.ndarray:
-    """:func:`_thin_staircases` on flat views ``m`` (bool), ``lab`` given the edge pixels."""
+    """:func:`_thin_staircases` on flat views ``m`` (bool), ``lab`` given the edge pixels
+    ``idx`` (overwritten: the kept pixels are returned as its front, in order)."""
     return _thin_kernel(m.view(np.uint8), lab, idx, w, _STAIR_TABLE)
 
 
@@ -933,10 +941,54 @@ def sample_edges(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray, subpixel: bool 
     return pos, g[0], g[1], g[2]
 
 
+@_intrinsic
+def _prefetch(typingctx, arr, i, j):
+    """``prefetch(arr, i, j)``: a read hint for element ``arr[i, j]`` (LLVM's prefetch, high
+    locality); no effect on results, no fault on any address (indices must be in bounds for
+    the hint to be useful, not for safety)."""
+    sig = numba.types.void(arr, numba.types.intp, numba.types.intp)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = _cgutils.get_item_pointer(context, builder, aryty, ary, [args[1], args[2]],
+                                        wraparound=False, boundscheck=False)
+        i8p = _ir.IntType(8).as_pointer()
+        i32 = _ir.IntType(32)
+        fnty = _ir.FunctionType(_ir.VoidType(), [i8p, i32, i32, i32])
+        fn = _cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        # (address, read, locality 3 = keep in all cache levels, data cache)
+        builder.call(fn, [builder.bitcast(ptr, i8p), _ir.Constant(i32, 0), _ir.Constant(i32, 3),
+                          _ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+#: :func:`_sample_kernel` requests the gradients of the pixel this many places ahead in the
+#: list: chain pixels follow edges, so a vertical run touches new cache lines of gx and gy
+#: (three rows each) at every pixel, and the out-of-order window alone keeps only a few of
+#: those misses in flight (dense 4096^2 tile, 1.4 M chain pixels: 66 -> 46 ms; 8..64 ahead
+#: all within 2 ms of each other).
+_PREFETCH_AHEAD = 16
+
+
 @numba.njit(cache=True, nogil=True)
 def _sample_kernel(gx, gy, labels, xs, ys, subpixel, pos, g):
     h, w = gx.shape
-    for i in range(len(xs)):
+    n = len(xs)
+    for i in range(n):
+        j = i + _PREFETCH_AHEAD
+        if j < n and h > 2:  # a hint only: clamped into the image, no effect on results
+            px = min(max(np.int64(xs[j]), 0), w - 1)
+            py = min(max(np.int64(ys[j]), 1), h - 2)
+            _prefetch(gx, py - 1, px)
+            _prefetch(gx, py, px)
+            _prefetch(gx, py + 1, px)
+            _prefetch(gy, py - 1, px)
+            _prefetch(gy, py, px)
+            _prefetch(gy, py + 1, px)
+            _prefetch(labels, py, px)
         x = np.int64(xs[i])
         y = np.int64(ys[i])
         if x < 0 or y < 0 or x >= w or y >= h:

@@ -9,9 +9,10 @@ so that 16-bit data keeps its dynamic range: a naive ``/256`` would quantise a 1
 with values 1000..1040 to ~ 4 grey levels; a robust percentile stretch to float keeps all 40.
 
 Speed (a dense 4096^2 tile, single thread): plain PNGs are inflated by ISA-L when the optional
-``isal`` package is installed (~170 ms instead of cv2's ~420 ms; see ``_decode_png_fast``), and
-the intensity is one compiled pass over the interleaved pixels (~25-40 ms instead of ~150-190 ms
-for three float copies and the arithmetic), bit-identical to :func:`intensity_image_reference`.
+``isal`` package is installed (~150 ms instead of cv2's ~420 ms, inflated and unfiltered in
+cache-sized chunks; see ``_decode_png_fast``), and the intensity is one compiled pass over the
+interleaved pixels (8-bit RGB ~20 ms, other layouts ~25-40 ms, instead of ~150-190 ms for three
+float copies and the arithmetic), bit-identical to :func:`intensity_image_reference`.
 """
 from __future__ import annotations
 
@@ -329,7 +330,6 @@ def _decode_png_fast(data: bytes, inflate=None) -> np.ndarray | None:
     bands = _PNG_BANDS[ctype]
     bpp = bands * depth // 8
     stride = w * bpp
-    expected = h * (stride + 1)
     parts = []
     pos, seen_idat, idat_done = 33, False, False
     while True:
@@ -358,39 +358,99 @@ def _decode_png_fast(data: bytes, inflate=None) -> np.ndarray | None:
             if not (ctag[0] & 0x20) or ctag in (b"tRNS", b"acTL", b"fcTL", b"fdAT"):
                 return None
         pos = end + 4
-    # One call on the joined stream (~20% faster than chunk by chunk, and one output buffer,
-    # no join of the 50 MB result), and never past the expected size: a bomb stops there.
     if not parts:
         return None
-    dec = z.decompressobj()
-    out = dec.decompress(parts[0] if len(parts) == 1 else b"".join(parts), expected + 1)
-    if not (dec.eof and len(out) == expected and not dec.unused_data and not dec.unconsumed_tail):
-        return None
-    raw = np.frombuffer(out, np.uint8)
     dtype = np.uint8 if depth == 8 else np.uint16
     pixels = np.empty((h, w, bands), dtype)
     # 16-bit samples are big-endian in the file: the kernel stores each byte pair swapped,
     # which gives native little-endian uint16 (as cv2 does) without a second pass
     swap = int(depth == 16 and np.little_endian)
-    if not _png_unfilter(raw, h, stride, bpp, swap, pixels.reshape(-1).view(np.uint8)):
-        return None  # a bad filter type: cv2 reports it
+    if not _inflate_unfilter(z, parts, h, stride, bpp, swap, pixels.reshape(-1).view(np.uint8)):
+        return None  # a bad stream or filter type: cv2 reports it
     return pixels
 
 
-@numba.njit(cache=True, nogil=True)
-def _png_unfilter(raw, h, stride, bpp, sw, out):
-    """Undo the PNG row filters (None, Sub, Up, Average, Paeth) of ``raw`` into ``out``.
+#: Streaming inflate: IDAT data is joined and inflated about this many bytes at a time, and
+#: the rows are unfiltered as soon as they are out, while in cache. One call on the whole
+#: stream allocated the 50 MB of a 4096^2 RGB tile's filtered rows afresh (page faults, ~15
+#: ms) and read them back from memory; now only these small buffers are reused.
+_INFLATE_IN = 1 << 18
+_INFLATE_OUT = 1 << 19
 
-    ``raw`` holds ``h`` rows of a filter byte and ``stride`` bytes; ``out`` ``h * stride``
-    bytes. Byte ``i`` of a row is stored at ``i ^ sw`` (``sw = 1`` swaps 16-bit samples to
+
+def _inflate_unfilter(z, parts, h: int, stride: int, bpp: int, swap: int, out: np.ndarray
+                      ) -> bool:
+    """Inflate the IDAT ``parts`` (one zlib stream) and unfilter its ``h`` rows into ``out``.
+
+    False unless the stream is one complete zlib stream of exactly ``h * (stride + 1)``
+    bytes with nothing after it and every filter type valid. Never inflates past that size
+    plus one byte (a bomb stops there), nor more than ``_INFLATE_OUT`` bytes at a time.
+    """
+    row = stride + 1
+    expected = h * row
+    dec = z.decompressobj()
+    stage = np.empty(_INFLATE_OUT + row, np.uint8)  # a partial row carried + one output chunk
+    carry = 0  # bytes of an incomplete row at the front of stage
+    y = 0  # rows done
+    produced = 0
+    i = 0  # next part
+    tail = b""
+    full = False  # the last call filled its output: more may be pending without more input
+    while not dec.eof:
+        if not tail:
+            if i == len(parts):
+                if not full:
+                    break
+            else:
+                j, size = i, 0  # join parts up to ~_INFLATE_IN bytes (one cache-sized copy)
+                while j < len(parts) and (size == 0 or size + len(parts[j]) <= _INFLATE_IN):
+                    size += len(parts[j])
+                    j += 1
+                tail = parts[i] if j == i + 1 else b"".join(parts[i:j])
+                i = j
+        want = min(_INFLATE_OUT, expected + 1 - produced)  # >= 1: 0 would mean "no limit"
+        fed = len(tail)
+        chunk = dec.decompress(tail, want)
+        tail = dec.unconsumed_tail
+        n = len(chunk)
+        if n == 0 and fed and len(tail) == fed:
+            return False  # no progress at all: never loop on a hostile stream
+        full = n == want
+        produced += n
+        if produced > expected:
+            return False
+        if n:
+            stage[carry:carry + n] = np.frombuffer(chunk, np.uint8)
+            k = (carry + n) // row
+            if k and not _png_unfilter_rows(stage, y, k, stride, bpp, swap, out):
+                return False
+            y += k
+            left = carry + n - k * row
+            stage[:left] = stage[k * row:carry + n]
+            carry = left
+    rest = any(len(p) for p in parts[i:])
+    return bool(dec.eof and produced == expected and not dec.unused_data and not tail
+                and not rest and y == h)
+
+
+@numba.njit(cache=True, nogil=True)
+def _png_unfilter_rows(raw, y0, h, stride, bpp, sw, out):
+    """Undo the PNG row filters (None, Sub, Up, Average, Paeth) of rows ``y0 .. y0 + h`` in
+    ``raw`` into ``out``.
+
+    ``raw`` starts with ``h`` rows of a filter byte and ``stride`` bytes; ``out`` holds the
+    whole image (``stride`` bytes a row), rows before ``y0`` already done (the filters read the
+    row above). Byte ``i`` of a row is stored at ``i ^ sw`` (``sw = 1`` swaps 16-bit samples to
     little-endian; ``bpp`` is even then, so the left neighbour ``i - bpp`` of a stored byte is
     stored at ``(i ^ sw) - bpp``). Returns False on a filter type above 4. Serial within a
     row (each byte needs its left neighbour's result), hence compiled.
     """
-    if len(raw) != h * (stride + 1) or len(out) != h * stride or bpp < 1 or bpp > stride:
+    if (len(raw) < h * (stride + 1) or len(out) < (y0 + h) * stride or y0 < 0 or bpp < 1
+            or bpp > stride):
         return False
-    for y in range(h):
-        s = y * (stride + 1)
+    for r in range(h):
+        y = y0 + r
+        s = r * (stride + 1)
         f = raw[s]
         s += 1
         d = y * stride
@@ -574,6 +634,33 @@ def _intensity_kernel(pix, ir, ig, ib, lum, mode, lo, scale, out, split):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _luma_rgb_kernel(flat, mode, lo, scale, out):
+    """:func:`_intensity_kernel` for the commonest tile, interleaved R, G, B in that order
+    (``flat``: the C-contiguous pixels as one (H * W * 3,) array): the same float32 operations,
+    bit-identical. With the band offsets constant, LLVM vectorises the stride-3 reads (a dense
+    8-bit 4096^2 tile: ~11 ms instead of ~25 ms, where run-time band indices keep the loop
+    scalar). ``mode``: 0 none, 1 stretch, 2 /257.
+    """
+    h, w = out.shape
+    wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+    z, top, d257 = np.float32(0.0), np.float32(255.0), np.float32(257.0)
+    for y in range(h):
+        row = out[y]
+        src = flat[3 * w * y:3 * w * (y + 1)]
+        for x in range(w):
+            row[x] = (wr * np.float32(src[3 * x]) + wg * np.float32(src[3 * x + 1])
+                      + wb * np.float32(src[3 * x + 2]))
+        if mode == 1:
+            for x in range(w):
+                v = (row[x] - lo) * scale
+                row[x] = min(max(v, z), top)
+        elif mode == 2:
+            for x in range(w):
+                row[x] = row[x] / d257
+    return out
+
+
 def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
     """The float32 intensity on a 0..255 grey-level scale that the edge detector sees.
 
@@ -611,6 +698,9 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
     elif is16:
         mode = 2
     out = np.empty(pix.shape[:2], np.float32)
+    if (lum and not is16 and (ir, ig, ib) == (0, 1, 2) and pix.shape[2] == 3
+            and pix.flags.c_contiguous):  # 8-bit RGB (16-bit tiles: the split loops are faster)
+        return _luma_rgb_kernel(pix.reshape(-1), mode, np.float32(lo), np.float32(scale), out)
     return _intensity_kernel(pix, ir, ig, ib, lum, mode, np.float32(lo), np.float32(scale), out,
                              is16)
 

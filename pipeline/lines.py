@@ -8,8 +8,8 @@ lines dropped (paper Figure 2): whatever is still shorter than ``min_length`` af
 
 Implementation: the work per chain is small and sequential (a dense 4096^2 tile has ~100k
 chains of ~10 pixels), so it runs in compiled kernels, one pass over the chains each:
-:func:`_hough_kernel` (centre, shortcut or accumulator, voters, refit) after one pass that
-samples every chain pixel's sub-pixel position and gradient (:func:`pipeline.edges.sample_edges`),
+:func:`_hough_kernel` (each chain's pixels sampled as :func:`pipeline.edges.sample_edges`
+does -- sub-pixel position, gradient -- then centre, shortcut or accumulator, voters, refit),
 and :func:`_fusion_kernel` / :func:`_fuse_kernel` for the fusion. The earlier numpy versions,
 vectorised over batches of chains (``bincount`` accumulators, ``reduceat`` maxima, a k-d tree),
 are kept as the references the tests compare against (``_hough_segments_numpy``,
@@ -54,7 +54,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .edges import EdgeMap, EdgeParams, _subpixel_positions_numpy, detect_edges, sample_edges
+from .edges import (_PREFETCH_AHEAD, _SECTOR_OFFSET_X, _SECTOR_OFFSET_Y, EdgeMap, EdgeParams,
+                    _hypot32, _prefetch, _subpixel_positions_numpy, detect_edges, sample_edges)
 from .errors import InputError
 from .params import param
 from .tracking import CODE_ANGLE_DEG, Chains, TrackingParams, extract_chains
@@ -216,9 +217,9 @@ _BATCH_PIXELS = 1 << 14
 def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams()) -> _Fitted:
     """Local Hough transform of every chain, voters, sub-pixel TLS refit and end points.
 
-    One compiled pass over the chains (:func:`_hough_kernel`), after one pass that samples the
-    sub-pixel position, gradient and magnitude of every chain pixel (:func:`sample_edges`; the
-    chains' pixels are then read in order, not gathered from the full images again).
+    One compiled pass over the chains (:func:`_hough_kernel`), which first samples the
+    sub-pixel position, gradient and magnitude of each chain's pixels (the numbers of
+    :func:`sample_edges`) into chain-sized buffers.
 
     Parameters
     ----------
@@ -236,10 +237,13 @@ def hough_segments(chains: Chains, edges: EdgeMap, line: LineParams = LineParams
     n = len(chains)
     if n == 0:
         return _Fitted.empty()
-    pos, gxv, gyv, mag = sample_edges(edges, chains.xs, chains.ys, line.subpixel)
     codes = np.asarray(chains.codes, np.int64) & 15
+    xs, ys = chains.xs, chains.ys
+    if xs.dtype != np.int32 or ys.dtype != np.int32:
+        xs, ys = np.asarray(xs, np.int64), np.asarray(ys, np.int64)
     f = _hough_kernel(
-        chains.xs, chains.ys, np.asarray(chains.offsets, np.int64), codes, pos, gxv, gyv, mag,
+        xs, ys, np.asarray(chains.offsets, np.int64), codes, edges.gx, edges.gy, edges.labels,
+        bool(line.subpixel),
         np.deg2rad(_CODE_CENTRE), np.deg2rad(_CODE_HALF + line.hough_margin_deg),
         float(line.hough_rho_step), float(np.deg2rad(line.hough_min_step_deg)),
         float(line.hough_voter_distance) + _LATTICE_SLACK)
@@ -398,12 +402,14 @@ def _hough_max(dx, dy, n, centre, half, ls_angle, ls_res, rs, min_step, vd, cell
 
 
 @numba.njit(cache=True, nogil=True)
-def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_rad, rs,
+def _hough_kernel(xs, ys, offsets, codes, gx, gy, labels, subpixel, centre_rad, half_rad, rs,
                   min_step, vd):
     """Every chain: centre, least-squares shortcut or local Hough maximum, voters, refit.
 
     The kept chains' rows are written in order at the front of the outputs; returns them and
-    their number.
+    their number. Each chain's pixels are first sampled as :func:`pipeline.edges.sample_edges`
+    does (the same numbers, into chain-sized buffers that stay in cache, with the same
+    prefetching ahead), instead of reading them from a 40 MB array written by a separate pass.
     """
     nc = len(offsets) - 1
     p1 = np.zeros((nc, 2))
@@ -422,6 +428,12 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
     dx = np.empty(longest)
     dy = np.empty(longest)
     vote = np.empty(longest, np.bool_)
+    pos = np.empty((longest, 2))
+    gxv = np.empty(longest, np.float32)
+    gyv = np.empty(longest, np.float32)
+    mag = np.empty(longest, np.float32)
+    h, w = gx.shape
+    npx = len(xs)
     cells = np.empty(1024, np.int64)
     acc = np.empty(1024, np.int64)
     for c in range(nc):
@@ -429,6 +441,45 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
         n = offsets[c + 1] - s
         if n == 0:
             continue
+        for i in range(n):  # sample_edges' numbers (pipeline.edges._sample_kernel)
+            j = s + i + _PREFETCH_AHEAD
+            if j < npx and h > 2:  # a hint only, clamped into the image
+                qx = min(max(np.int64(xs[j]), 0), w - 1)
+                qy = min(max(np.int64(ys[j]), 1), h - 2)
+                _prefetch(gx, qy - 1, qx)
+                _prefetch(gx, qy, qx)
+                _prefetch(gx, qy + 1, qx)
+                _prefetch(gy, qy - 1, qx)
+                _prefetch(gy, qy, qx)
+                _prefetch(gy, qy + 1, qx)
+                _prefetch(labels, qy, qx)
+            px_ = np.int64(xs[s + i])
+            py_ = np.int64(ys[s + i])
+            if px_ < 0 or py_ < 0 or px_ >= w or py_ >= h:
+                gxv[i] = 0.0
+                gyv[i] = 0.0
+                mag[i] = 0.0
+                pos[i, 0] = px_
+                pos[i, 1] = py_
+                continue
+            ga = gx[py_, px_]
+            gb = gy[py_, px_]
+            sm0 = _hypot32(ga, gb)
+            gxv[i] = ga
+            gyv[i] = gb
+            mag[i] = sm0
+            st_ = 0.0
+            ssec = labels[py_, px_] & 3
+            sox = _SECTOR_OFFSET_X[ssec]
+            soy = _SECTOR_OFFSET_Y[ssec]
+            if subpixel and px_ > 0 and py_ > 0 and px_ < w - 1 and py_ < h - 1:
+                smm = np.float64(_hypot32(gx[py_ - soy, px_ - sox], gy[py_ - soy, px_ - sox]))
+                smp = np.float64(_hypot32(gx[py_ + soy, px_ + sox], gy[py_ + soy, px_ + sox]))
+                sden = smm - 2.0 * np.float64(sm0) + smp
+                if sden < 0:
+                    st_ = min(max(0.5 * (smm - smp) / sden, -0.5), 0.5)
+            pos[i, 0] = px_ + st_ * sox
+            pos[i, 1] = py_ + st_ * soy
         # 1. the chain centre as origin (paper step 1)
         sx = 0.0
         sy = 0.0
@@ -463,7 +514,7 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
         else:
             # the least-squares line (through the centre) holds every pixel within vd: all vote
             vote[:n] = True
-        fx, fy, mx, my, keep = _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)
+        fx, fy, mx, my, keep = _fit_chain(0, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)
         if coarse:
             # a capped angle step (long chains) leaves the far voters of the Hough line up to a
             # pixel off: choose the voters again around the refit line, and refit
@@ -471,7 +522,7 @@ def _hough_kernel(xs, ys, offsets, codes, pos, gxv, gyv, mag, centre_rad, half_r
             oy = my - cy
             for i in range(n):
                 vote[i] = abs((dx[i] - ox) * fy - (dy[i] - oy) * fx) <= vd
-            keep = _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)[4]
+            keep = _fit_chain(0, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)[4]
         m += keep
     return p1, p2, support, contrast, normal, wsum, mean, cov, m
 
@@ -829,15 +880,14 @@ def _fusion_components(fitted: _Fitted, line: LineParams) -> tuple[int, np.ndarr
     :func:`_fusion_components_reference` uses).
     """
     s = fitted.segs
-    d = s.p2 - s.p1
-    ln = np.maximum(np.hypot(d[:, 0], d[:, 1]), 1e-12)
-    u = d / ln[:, None]
-    ends = np.vstack([s.p1, s.p2])
+    # column by column (the same float64 operations as on the (N, 2) arrays), and the
+    # normals and means as strided views: no copies of 2-column arrays to make them contiguous
+    dx = s.p2[:, 0] - s.p1[:, 0]
+    dy = s.p2[:, 1] - s.p1[:, 1]
+    ln = np.maximum(np.hypot(dx, dy), 1e-12)
     grp = _fusion_kernel(
-        np.ascontiguousarray(ends[:, 0]), np.ascontiguousarray(ends[:, 1]),
-        np.ascontiguousarray(u[:, 0]), np.ascontiguousarray(u[:, 1]),
-        np.ascontiguousarray(s.normal[:, 0]), np.ascontiguousarray(s.normal[:, 1]),
-        np.ascontiguousarray(fitted.mean[:, 0]), np.ascontiguousarray(fitted.mean[:, 1]),
+        np.concatenate((s.p1[:, 0], s.p2[:, 0])), np.concatenate((s.p1[:, 1], s.p2[:, 1])),
+        dx / ln, dy / ln, s.normal[:, 0], s.normal[:, 1], fitted.mean[:, 0], fitted.mean[:, 1],
         max(float(line.fuse_gap), 1e-9), math.cos(math.radians(line.fuse_angle_deg)),
         float(line.fuse_offset))
     return int(grp.max()) + 1, grp
@@ -849,6 +899,42 @@ def _find(parent, i):
         parent[i] = parent[parent[i]]  # path halving
         i = parent[i]
     return i
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _fuse_pairs(qi, q0, q1, sx, sy, sd, seg, parent, r2, cos_tol, max_off):
+    """The fusion tests of end ``qi`` against the ends ``q0 .. q1`` (cell order), and the
+    union of the segments of every pair that passes (see :func:`_fusion_kernel`)."""
+    xi = sx[qi]
+    yi = sy[qi]
+    uxa = sd[qi, 0]
+    uya = sd[qi, 1]
+    a = seg[qi]
+    for qj in range(q0, q1):
+        ddx = xi - sx[qj]
+        ddy = yi - sy[qj]
+        # near and parallel, in one (rarely taken, so well predicted) branch
+        near = ddx * ddx + ddy * ddy <= r2
+        para = abs(uxa * sd[qj, 0] + uya * sd[qj, 1]) >= cos_tol
+        if not (near & para):
+            continue
+        b = seg[qj]
+        if a == b:
+            continue
+        uxb = sd[qj, 0]
+        uyb = sd[qj, 1]
+        pol = (np.float32(sd[qi, 4]) * np.float32(sd[qj, 4])
+               + np.float32(sd[qi, 5]) * np.float32(sd[qj, 5]))
+        if not pol > 0:  # same polarity
+            continue
+        # perpendicular distance of each end from the other segment's line
+        da = abs(uxa * (sy[qj] - sd[qi, 3]) - uya * (sx[qj] - sd[qi, 2]))
+        db = abs(uxb * (yi - sd[qj, 3]) - uyb * (xi - sd[qj, 2]))
+        if da <= max_off and db <= max_off:
+            ra = _find(parent, a)
+            rb = _find(parent, b)
+            if ra != rb:
+                parent[max(ra, rb)] = min(ra, rb)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -904,53 +990,17 @@ def _fusion_kernel(ex, ey, ux, uy, nx, ny, mx, my, r, cos_tol, max_off):
             k0 = cyy * ncx + cxx
             if start[k0] == start[k0 + 1]:
                 continue
-            # own cell (forward), east, south-west, south, south-east
-            for t in range(5):
-                if t == 0:
-                    k = k0
-                elif t == 1:
-                    if cxx + 1 >= ncx:
-                        continue
-                    k = k0 + 1
-                else:
-                    if cyy + 1 >= ncy:
-                        continue
-                    ddc = t - 3  # -1, 0, 1
-                    if cxx + ddc < 0 or cxx + ddc >= ncx:
-                        continue
-                    k = k0 + ncx + ddc
-                for qi in range(start[k0], start[k0 + 1]):
-                    xi = sx[qi]
-                    yi = sy[qi]
-                    uxa = sd[qi, 0]
-                    uya = sd[qi, 1]
-                    a = seg[qi]
-                    q1 = qi + 1 if t == 0 else start[k]
-                    for qj in range(q1, start[k + 1]):
-                        ddx = xi - sx[qj]
-                        ddy = yi - sy[qj]
-                        # near and parallel, in one (rarely taken, so well predicted) branch
-                        near = ddx * ddx + ddy * ddy <= r2
-                        para = abs(uxa * sd[qj, 0] + uya * sd[qj, 1]) >= cos_tol
-                        if not (near & para):
-                            continue
-                        b = seg[qj]
-                        if a == b:
-                            continue
-                        uxb = sd[qj, 0]
-                        uyb = sd[qj, 1]
-                        pol = (np.float32(sd[qi, 4]) * np.float32(sd[qj, 4])
-                               + np.float32(sd[qi, 5]) * np.float32(sd[qj, 5]))
-                        if not pol > 0:  # same polarity
-                            continue
-                        # perpendicular distance of each end from the other segment's line
-                        da = abs(uxa * (sy[qj] - sd[qi, 3]) - uya * (sx[qj] - sd[qi, 2]))
-                        db = abs(uxb * (yi - sd[qj, 3]) - uyb * (xi - sd[qj, 2]))
-                        if da <= max_off and db <= max_off:
-                            ra = _find(parent, a)
-                            rb = _find(parent, b)
-                            if ra != rb:
-                                parent[max(ra, rb)] = min(ra, rb)
+            # The partner cells are consecutive in the row-major cell order: own cell (forward)
+            # and east in one run, south-west, south and south-east in another; two loops an
+            # end instead of five short ones (their exits are what mispredicts)
+            e1 = start[k0 + 2] if cxx + 1 < ncx else start[k0 + 1]
+            s2 = start[k0 + ncx - 1] if cxx > 0 else start[k0 + ncx]
+            e2 = start[k0 + ncx + 2] if cxx + 1 < ncx else start[k0 + ncx + 1]
+            south = cyy + 1 < ncy
+            for qi in range(start[k0], start[k0 + 1]):
+                _fuse_pairs(qi, qi + 1, e1, sx, sy, sd, seg, parent, r2, cos_tol, max_off)
+                if south:
+                    _fuse_pairs(qi, s2, e2, sx, sy, sd, seg, parent, r2, cos_tol, max_off)
     # number the components in the order of their first member
     grp = np.empty(n, np.int64)
     label = np.full(n, -1, np.int64)
@@ -1087,7 +1137,12 @@ def detect_lines(
     fitted = hough_segments(chains, em, line)
     if line.fuse:
         fitted = fuse_segments(fitted, line)
-    segs = fitted.take(fitted.segs.length >= line.min_length).segs
+    # only the segments are returned: their five arrays gathered by index (np.take), ~5x
+    # faster than boolean-mask indexing of all eight _Fitted arrays (84k rows: 5 -> 1 ms)
+    s = fitted.segs
+    keep = np.flatnonzero(s.length >= line.min_length)
+    segs = LineSegments(*(np.take(getattr(s, f), keep, axis=0)
+                          for f in ("p1", "p2", "support", "contrast", "normal")))
     t2 = time.perf_counter()
     if timings is not None:
         timings["edges"] = (t1 - t0) * 1e3
