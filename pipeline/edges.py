@@ -973,50 +973,62 @@ def _prefetch(typingctx, arr, i, j):
 _PREFETCH_AHEAD = 16
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _prefetch_pixel(gx, gy, labels, x, y, h, w):  # pragma: no cover - compiled
+    # The three gradient rows and the label :func:`_sample_pixel` reads at (x, y), clamped into
+    # the image: a hint only, no effect on results (inlined: no call, no reference counting).
+    qx = min(max(x, 0), w - 1)
+    qy = min(max(y, 1), h - 2)
+    _prefetch(gx, qy - 1, qx)
+    _prefetch(gx, qy, qx)
+    _prefetch(gx, qy + 1, qx)
+    _prefetch(gy, qy - 1, qx)
+    _prefetch(gy, qy, qx)
+    _prefetch(gy, qy + 1, qx)
+    _prefetch(labels, qy, qx)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sample_pixel(gx, gy, labels, x, y, subpixel, h, w):  # pragma: no cover - compiled
+    # (gx, gy, |g|, px, py) of edge pixel (x, y): the gradient and, with subpixel, the position
+    # moved across the edge to the parabola's maximum of |g| along the gradient sector (as
+    # _subpixel_positions_numpy); outside the image zeros and the pixel itself. Inlined into
+    # _sample_kernel and lines._hough_kernel (as a called helper the per-call reference
+    # counting of the array arguments cost ~2-3x the sampling itself).
+    if x < 0 or y < 0 or x >= w or y >= h:
+        return np.float32(0.0), np.float32(0.0), np.float32(0.0), np.float64(x), np.float64(y)
+    a = gx[y, x]
+    b = gy[y, x]
+    m0 = _hypot32(a, b)
+    s = 0.0
+    sec = labels[y, x] & 3
+    ox = _SECTOR_OFFSET_X[sec]  # (global arrays: frozen into the kernel as constants)
+    oy = _SECTOR_OFFSET_Y[sec]
+    if subpixel and x > 0 and y > 0 and x < w - 1 and y < h - 1:
+        mm = np.float64(_hypot32(gx[y - oy, x - ox], gy[y - oy, x - ox]))
+        mp = np.float64(_hypot32(gx[y + oy, x + ox], gy[y + oy, x + ox]))
+        den = mm - 2.0 * np.float64(m0) + mp
+        # den < 0 at a strict maximum; elsewhere (flat top) stay on the pixel centre
+        if den < 0:
+            s = min(max(0.5 * (mm - mp) / den, -0.5), 0.5)
+    return np.float32(a), np.float32(b), np.float32(m0), x + s * ox, y + s * oy
+
+
 @numba.njit(cache=True, nogil=True)
 def _sample_kernel(gx, gy, labels, xs, ys, subpixel, pos, g):
     h, w = gx.shape
     n = len(xs)
     for i in range(n):
         j = i + _PREFETCH_AHEAD
-        if j < n and h > 2:  # a hint only: clamped into the image, no effect on results
-            px = min(max(np.int64(xs[j]), 0), w - 1)
-            py = min(max(np.int64(ys[j]), 1), h - 2)
-            _prefetch(gx, py - 1, px)
-            _prefetch(gx, py, px)
-            _prefetch(gx, py + 1, px)
-            _prefetch(gy, py - 1, px)
-            _prefetch(gy, py, px)
-            _prefetch(gy, py + 1, px)
-            _prefetch(labels, py, px)
-        x = np.int64(xs[i])
-        y = np.int64(ys[i])
-        if x < 0 or y < 0 or x >= w or y >= h:
-            g[0, i] = 0.0
-            g[1, i] = 0.0
-            g[2, i] = 0.0
-            pos[i, 0] = x
-            pos[i, 1] = y
-            continue
-        a = gx[y, x]
-        b = gy[y, x]
-        m0 = _hypot32(a, b)
+        if j < n and h > 2:
+            _prefetch_pixel(gx, gy, labels, np.int64(xs[j]), np.int64(ys[j]), h, w)
+        a, b, m0, px, py = _sample_pixel(gx, gy, labels, np.int64(xs[i]), np.int64(ys[i]),
+                                         subpixel, h, w)
         g[0, i] = a
         g[1, i] = b
         g[2, i] = m0
-        s = 0.0
-        sec = labels[y, x] & 3
-        ox = _SECTOR_OFFSET_X[sec]  # (global arrays: frozen into the kernel as constants)
-        oy = _SECTOR_OFFSET_Y[sec]
-        if subpixel and x > 0 and y > 0 and x < w - 1 and y < h - 1:
-            mm = np.float64(_hypot32(gx[y - oy, x - ox], gy[y - oy, x - ox]))
-            mp = np.float64(_hypot32(gx[y + oy, x + ox], gy[y + oy, x + ox]))
-            den = mm - 2.0 * np.float64(m0) + mp
-            # den < 0 at a strict maximum; elsewhere (flat top) stay on the pixel centre
-            if den < 0:
-                s = min(max(0.5 * (mm - mp) / den, -0.5), 0.5)
-        pos[i, 0] = x + s * ox
-        pos[i, 1] = y + s * oy
+        pos[i, 0] = px
+        pos[i, 1] = py
 
 
 def _subpixel_positions_numpy(edges: EdgeMap, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:

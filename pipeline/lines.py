@@ -54,8 +54,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .edges import (_PREFETCH_AHEAD, _SECTOR_OFFSET_X, _SECTOR_OFFSET_Y, EdgeMap, EdgeParams,
-                    _hypot32, _prefetch, _subpixel_positions_numpy, detect_edges, sample_edges)
+from .edges import (_PREFETCH_AHEAD, EdgeMap, EdgeParams, _prefetch_pixel, _sample_pixel,
+                    _subpixel_positions_numpy, detect_edges)
 from .errors import InputError
 from .params import param
 from .tracking import CODE_ANGLE_DEG, Chains, TrackingParams, extract_chains
@@ -443,43 +443,15 @@ def _hough_kernel(xs, ys, offsets, codes, gx, gy, labels, subpixel, centre_rad, 
             continue
         for i in range(n):  # sample_edges' numbers (pipeline.edges._sample_kernel)
             j = s + i + _PREFETCH_AHEAD
-            if j < npx and h > 2:  # a hint only, clamped into the image
-                qx = min(max(np.int64(xs[j]), 0), w - 1)
-                qy = min(max(np.int64(ys[j]), 1), h - 2)
-                _prefetch(gx, qy - 1, qx)
-                _prefetch(gx, qy, qx)
-                _prefetch(gx, qy + 1, qx)
-                _prefetch(gy, qy - 1, qx)
-                _prefetch(gy, qy, qx)
-                _prefetch(gy, qy + 1, qx)
-                _prefetch(labels, qy, qx)
-            px_ = np.int64(xs[s + i])
-            py_ = np.int64(ys[s + i])
-            if px_ < 0 or py_ < 0 or px_ >= w or py_ >= h:
-                gxv[i] = 0.0
-                gyv[i] = 0.0
-                mag[i] = 0.0
-                pos[i, 0] = px_
-                pos[i, 1] = py_
-                continue
-            ga = gx[py_, px_]
-            gb = gy[py_, px_]
-            sm0 = _hypot32(ga, gb)
-            gxv[i] = ga
-            gyv[i] = gb
-            mag[i] = sm0
-            st_ = 0.0
-            ssec = labels[py_, px_] & 3
-            sox = _SECTOR_OFFSET_X[ssec]
-            soy = _SECTOR_OFFSET_Y[ssec]
-            if subpixel and px_ > 0 and py_ > 0 and px_ < w - 1 and py_ < h - 1:
-                smm = np.float64(_hypot32(gx[py_ - soy, px_ - sox], gy[py_ - soy, px_ - sox]))
-                smp = np.float64(_hypot32(gx[py_ + soy, px_ + sox], gy[py_ + soy, px_ + sox]))
-                sden = smm - 2.0 * np.float64(sm0) + smp
-                if sden < 0:
-                    st_ = min(max(0.5 * (smm - smp) / sden, -0.5), 0.5)
-            pos[i, 0] = px_ + st_ * sox
-            pos[i, 1] = py_ + st_ * soy
+            if j < npx and h > 2:
+                _prefetch_pixel(gx, gy, labels, np.int64(xs[j]), np.int64(ys[j]), h, w)
+            a, b, m0, px_, py_ = _sample_pixel(gx, gy, labels, np.int64(xs[s + i]),
+                                               np.int64(ys[s + i]), subpixel, h, w)
+            gxv[i] = a
+            gyv[i] = b
+            mag[i] = m0
+            pos[i, 0] = px_
+            pos[i, 1] = py_
         # 1. the chain centre as origin (paper step 1)
         sx = 0.0
         sy = 0.0
