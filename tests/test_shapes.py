@@ -997,19 +997,26 @@ def test_roof_wall_needs_edges_of_its_own():
     assert best_iou(P, f0) > 0.9 and best_iou(P, f1) < 0.5
 
 
+def lean_band(a, b, l0, l1, widen=0.0) -> np.ndarray:
+    """The strip under the top a -> b (widened by ``widen`` px at both ends) between the leans
+    l0 and l1 (px at a; homotheties about the vanishing point)."""
+    u = (b - a) / np.linalg.norm(b - a)
+
+    def at(p, lean):
+        return VP + (1 - lean / np.linalg.norm(VP - a)) * (p - VP)
+    p, q = a - widen * u, b + widen * u
+    return np.array([at(p, l0), at(q, l0), at(q, l1), at(p, l1)])
+
+
 def test_facade_lean_searched_below_vertical_edges_that_run_on():
     # Under facade 1 a darker strip continues its vertical edges to twice its lean, into a
     # wider block of the strip's colour: the edges' runs end at no bottom edge, so the line
     # facade (leans at the runs' end) fails; the lean searched below them finds the bottom.
     roof, (f0, f1) = building(lean=45.0)
     a, b = [v for v in f1 if np.linalg.norm(roof - v, axis=1).min() < 1e-6]
-    u = (b - a) / np.linalg.norm(b - a)
 
     def band(l0, l1, widen=0.0):
-        def at(p, lean):
-            return VP + (1 - lean / np.linalg.norm(VP - a)) * (p - VP)
-        p, q = a - widen * u, b + widen * u
-        return np.array([at(p, l0), at(q, l0), at(q, l1), at(p, l1)])
+        return lean_band(a, b, l0, l1, widen)
 
     g = gradients(render((520, 600), [(band(90, 140, 30.0), 80), (band(45, 90), 80),
                                       (f0, 125), (f1, 95), (roof, 205)]))
@@ -1038,13 +1045,9 @@ def test_wall_bottom_farthest_below_floor_lines_where_the_edges_run_on():
     # the runs is the wall's.
     roof, (f0, f1) = building(lean=45.0)
     a, b = [v for v in f1 if np.linalg.norm(roof - v, axis=1).min() < 1e-6]
-    u = (b - a) / np.linalg.norm(b - a)
 
     def band(l0, l1, widen=0.0):
-        def at(p, lean):
-            return VP + (1 - lean / np.linalg.norm(VP - a)) * (p - VP)
-        p, q = a - widen * u, b + widen * u
-        return np.array([at(p, l0), at(q, l0), at(q, l1), at(p, l1)])
+        return lean_band(a, b, l0, l1, widen)
 
     g = gradients(render((520, 600), [(band(90, 140, 30.0), 80), (band(45, 90), 80),
                                       (f0, 125), (f1, 95), (band(12, 22, -10.0), 70),
