@@ -2367,6 +2367,12 @@ def _complement(L: _Lines, C: _CornerSet, U: _USet, prm: ShapeParams, twins: boo
     return V[ok], bel[ok].astype(np.float32), lines[ok], U.take(ok)
 
 
+def _completions(source: np.ndarray, lines4: np.ndarray) -> np.ndarray:
+    """Which parallelograms are corner completions (:func:`_corner_completions`): complemented
+    ones with two synthetic sides."""
+    return (source == SOURCE_COMPLEMENTED) & ((lines4 < 0).sum(axis=1) == 2)
+
+
 def _corner_completions(L: _Lines, C: _CornerSet, ev: "_Evidence", prm: ShapeParams,
                         lines4: np.ndarray | None = None):
     """Parallelograms completed from ONE strong corner (beyond the paper).
@@ -3509,10 +3515,17 @@ def _facade_size_ok(A, B, bB, bA, prm: "ShapeParams") -> np.ndarray:
     V = np.stack([A, B, bB, bA], axis=1)
     area = np.abs(_shoelace(V))
     side = np.hypot(*(np.roll(V, -1, axis=1) - V).transpose(2, 0, 1)).max(axis=1)
+    return ~_facade_too_small(area, side, prm)
+
+
+def _facade_too_small(area: np.ndarray, longest: np.ndarray, prm: "ShapeParams") -> np.ndarray:
+    """The facade size rules on areas and longest sides: smaller than ``facade_min_area_px``
+    (unless the longest side reaches ``facade_area_long_px``: a long thin wall is no car or
+    parking stall) or thinner than ``facade_min_thickness_px`` (area / longest side)."""
     small = area < prm.facade_min_area_px
     if prm.facade_area_long_px > 0:
-        small &= side < prm.facade_area_long_px
-    return ~small & (area >= prm.facade_min_thickness_px * side)
+        small &= longest < prm.facade_area_long_px
+    return small | (area < prm.facade_min_thickness_px * longest)
 
 
 def _hang_facades(ids, e1, e2, lmax, vp, ev: _Evidence, prm: "ShapeParams",
@@ -3981,15 +3994,9 @@ def _free_roof_tops(L: _Lines, tops, V: np.ndarray, lines4: np.ndarray, source: 
         _, _, dl, _ = _donor_leans(V[d], lines4[d], source[d], vp, prm)
         has[dl[dl >= 0]] = True
     r = np.flatnonzero(alive & ~facade)
-    VR, r4 = V[r], lines4[r]
-    mid = 0.5 * (VR + np.roll(VR, -1, axis=1))
-    dd = np.roll(VR, -1, axis=1) - VR
-    nn = np.stack([-dd[..., 1], dd[..., 0]], axis=-1)
-    cen = VR.mean(axis=1, keepdims=True)
-    vis = (np.sign(np.sum(nn * (vp - mid), axis=-1))
-           == -np.sign(np.sum(nn * (cen - mid), axis=-1)))
+    r4 = lines4[r]
     roof = np.zeros(len(L), bool)
-    roof[r4[(r4 >= 0) & vis]] = True
+    roof[r4[(r4 >= 0) & _sides_facing(V[r], vp)]] = True
     return roof[tid] & ~has[tid]
 
 
@@ -4910,12 +4917,14 @@ def _clutter_py(gx, gy, V, n, margin, tau):
     return out
 
 
-def _clutter(V: np.ndarray, prm: "ShapeParams", ev: "_Evidence") -> np.ndarray:
+def _clutter(V: np.ndarray, prm: "ShapeParams", ev: "_Evidence", spacing: float = 4.0,
+             n_min: int = 4, n_max: int = _CLUTTER_N) -> np.ndarray:
     """Fraction of a quad's interior with a gradient of at least ``roof_clutter_gradient``
-    (``roof_clutter_max``): low on a roof, high on a parking lot or a street block."""
+    (``roof_clutter_max``): low on a roof, high on a parking lot or a street block. Sampled
+    on an n x n lattice, n about sqrt(area) / ``spacing`` within ``n_min`` .. ``n_max``."""
     V = np.ascontiguousarray(V, np.float64).reshape(-1, 4, 2)
     side = np.sqrt(np.abs(_shoelace(V)))
-    n = np.clip(np.round(side / 4.0), 4, _CLUTTER_N).astype(np.int64)
+    n = np.clip(np.round(side / spacing), n_min, n_max).astype(np.int64)
     return _clutter_nb(ev.gx, ev.gy, V, n, 0.05, float(prm.roof_clutter_gradient))
 
 
@@ -4954,26 +4963,28 @@ def _beyond_top_clutter(V: np.ndarray, top: np.ndarray, vp: np.ndarray, ev: "_Ev
     n = np.column_stack([-t[:, 1], t[:, 0]]) / np.maximum(np.hypot(*t.T), 1e-12)[:, None]
     n *= np.where(_dot(0.5 * (A0 + A1) - vp, n) < 0, -1.0, 1.0)[:, None]
     d0, d1 = prm.facade_roof_near_px, max(prm.facade_roof_far_px, prm.facade_roof_near_px + 1)
-    Q = np.ascontiguousarray(np.stack([A0 + d0 * n, A1 + d0 * n, A1 + d1 * n, A0 + d1 * n],
-                                      axis=1))
-    side = np.sqrt(np.abs(_shoelace(Q)))
-    m = np.clip(np.round(side / 8.0), 2, prm.facade_roof_lattice).astype(np.int64)
-    return _clutter_nb(ev.gx, ev.gy, Q, m, 0.05, float(prm.roof_clutter_gradient))
+    Q = np.stack([A0 + d0 * n, A1 + d0 * n, A1 + d1 * n, A0 + d1 * n], axis=1)
+    return _clutter(Q, prm, ev, spacing=8.0, n_min=2, n_max=int(prm.facade_roof_lattice))
 
 
-def _border_facing(V: np.ndarray, vp: np.ndarray, on_border: np.ndarray) -> np.ndarray:
-    """True for quads with a side on the tile border (``on_border``, (P, 4)) that faces the
-    vanishing point (its outward normal points to the vanishing point's side): the side a
-    roof's facade would hang from lies on the border, the facade beyond it."""
-    if len(V) == 0:
-        return np.zeros(0, bool)
+def _sides_facing(V: np.ndarray, vp: np.ndarray) -> np.ndarray:
+    """(P, 4) whether side k of each quad (vertex k -> k+1) faces the vanishing point: its
+    outward normal points to the vanishing point's side (a wall shows under it)."""
     B = np.roll(V, -1, axis=1)
     mid = 0.5 * (V + B)
     d = B - V
     nrm = np.stack([-d[..., 1], d[..., 0]], axis=-1)
     out_n = np.sign(np.sum((mid - V.mean(axis=1)[:, None]) * nrm, axis=-1))
-    facing = out_n * np.sum((vp - mid) * nrm, axis=-1) > 0
-    return (on_border & facing).any(axis=1)
+    return out_n * np.sum((vp - mid) * nrm, axis=-1) > 0
+
+
+def _border_facing(V: np.ndarray, vp: np.ndarray, on_border: np.ndarray) -> np.ndarray:
+    """True for quads with a side on the tile border (``on_border``, (P, 4)) that faces the
+    vanishing point: the side a roof's facade would hang from lies on the border, the facade
+    beyond it."""
+    if len(V) == 0:
+        return np.zeros(0, bool)
+    return (on_border & _sides_facing(V, vp)).any(axis=1)
 
 
 def _attached(V: np.ndarray, vp: np.ndarray, facade: np.ndarray, first_vertical: np.ndarray,
@@ -5433,17 +5444,9 @@ def organise(
         sides = np.hypot(*(np.roll(V, -1, axis=1) - V).transpose(2, 0, 1))
         alive &= ~((source == SOURCE_COMPLEMENTED)
                    & (sides.min(axis=1) < params.complement_min_side_px))
-        small = area < params.facade_min_area_px
-        if params.facade_area_long_px > 0:
-            # a long thin wall is no car or parking stall: the thickness rule judges it
-            small &= sides.max(axis=1) < params.facade_area_long_px
-        alive &= ~((source == SOURCE_FACADE) & small)
-        if params.facade_min_thickness_px > 0:
-            # Slivers: on tuning, 104 of the 122 accepted facades thinner than 8 px were false
-            # (kerbs, crosswalk ends and parking rows leaning along their own top).
-            side = np.hypot(*(np.roll(V, -1, axis=1) - V).transpose(2, 0, 1)).max(axis=1)
-            thin = area < params.facade_min_thickness_px * side
-            alive &= ~(thin & (source == SOURCE_FACADE))
+        # Slivers: on tuning, 104 of the 122 accepted facades thinner than 8 px were false
+        # (kerbs, crosswalk ends and parking rows leaning along their own top).
+        alive &= ~((source == SOURCE_FACADE) & _facade_too_small(area, sides.max(axis=1), params))
         alive &= ~_facade_contour(V, area, bel, facade & alive, params)
 
     # Conflict rules on parallelograms: outer contour, then higher belief.
@@ -5462,8 +5465,7 @@ def organise(
     start = np.where(comp, 0, start)
     # A corner completion (two real sides, adjacent) starts with them: sides 2, 3 synthetic.
     pair = (lines4 >= 0) & (np.roll(lines4, -1, axis=1) >= 0)
-    two = comp & (source == SOURCE_COMPLEMENTED) & ((lines4 >= 0).sum(axis=1) == 2)
-    start = np.where(two, np.argmax(pair, axis=1), start)
+    start = np.where(_completions(source, lines4), np.argmax(pair, axis=1), start)
     start = np.where(source == SOURCE_FACADE, np.argmax(lines4 >= 0, axis=1), start)
     roll = (np.arange(4)[None, :] + start[:, None]) % 4
     V = np.take_along_axis(V, roll[:, :, None], axis=1)
@@ -5525,8 +5527,9 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
     out[idx] = np.minimum(out[idx], edge)
     pre = out.astype(np.float32)
     if vp is not None:
-        facade, horizontal, first = _quad_classes(V[idx], vp, prm.facade_ray_tolerance_deg,
+        facade, horizontal, first = _quad_classes(Vi, vp, prm.facade_ray_tolerance_deg,
                                                   _parallel_rule(prm))
+        top_side = _facade_top_side(Vi, vp, first)  # a facade's roof line (used below)
         facade |= source[idx] == SOURCE_FACADE
         good = out[idx] > prm.evidence_belief_min
         # The interior of the horizontal quads (roof_clutter_*): a cluttered one is ground,
@@ -5537,12 +5540,10 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
         clut = np.full(len(idx), np.nan)
         if smooth_on or ground_on:
             hs = np.flatnonzero(horizontal & good)
-            clut[hs] = _clutter(V[idx][hs], prm, ev)
+            clut[hs] = _clutter(Vi[hs], prm, ev)
         cluttered = clut > prm.roof_clutter_ground if ground_on else np.zeros(len(idx), bool)
-        att, att_f = _attached(V[idx], vp, facade & good, first, horizontal & good & ~cluttered,
-                               prm)
+        att, att_f = _attached(Vi, vp, facade & good, first, horizontal & good & ~cluttered, prm)
         if roof_corner is not None:  # the top side's line forms a roof corner
-            top_side = _facade_top_side(V[idx], vp, first)
             top_line = np.take_along_axis(lines4[idx], top_side[:, None], axis=1)[:, 0]
             corner = facade & good & ~att_f & (top_line >= 0) & roof_corner[np.maximum(top_line, 0)]
             rows = np.zeros(len(idx), bool)
@@ -5555,7 +5556,7 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
                 # whose roof and roof corner were not found).
                 alone = prm.textured_facade_belief > prm.unattached_facade_belief
                 c = np.flatnonzero((facade & good & ~att_f) if alone else corner)
-                tex = _row_texture(V[idx][c], top_side[c], ev, prm)
+                tex = _row_texture(Vi[c], top_side[c], ev, prm)
                 rows[c[tex >= prm.facade_texture_min]] = True
                 corner &= rows
                 rows[c[tex < prm.textured_facade_min]] = False
@@ -5564,25 +5565,23 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
             # The roof beyond the top (beyond the paper): a roof edge separates the wall from
             # one smooth surface, a kerb or a lane line separates ground from ground.
             fg = np.flatnonzero(facade & good)
-            tf = _facade_top_side(V[idx][fg], vp, first[fg])
             beyond = np.full(len(idx), np.nan)
-            beyond[fg] = _beyond_top_clutter(V[idx][fg], tf, vp, ev, prm)
+            beyond[fg] = _beyond_top_clutter(Vi[fg], top_side[fg], vp, ev, prm)
             if prm.facade_roof_smooth_max > 0:
                 sm = np.flatnonzero(facade & good & ~att_f
                                     & (beyond <= prm.facade_roof_smooth_max))
                 if len(sm):
                     # Both vertical sides (a strip between kerbs running along the rays shows
                     # one strong side; a wall's two sides are its building's corners).
-                    ts = _facade_top_side(V[idx][sm], vp, first[sm])
-                    Q, q = V[idx][sm], np.arange(len(sm))
+                    ts = top_side[sm]
+                    Q, q = Vi[sm], np.arange(len(sm))
                     sv = np.minimum(ev.support(Q[q, (ts + 1) % 4], Q[q, (ts + 2) % 4]),
                                     ev.support(Q[q, (ts + 3) % 4], Q[q, ts]))
                     att_f[sm[np.nan_to_num(sv, nan=1.0) >= prm.facade_roof_vertical_min]] = True
         if prm.border_top_attached:
             # A facade cut by the tile along its top: the roof it hangs from lies beyond the
             # tile, so the lack of one in it is no evidence against the wall.
-            tb = _facade_top_side(V[idx], vp, first)
-            att_f |= facade & good & on_border[np.arange(len(idx)), tb]
+            att_f |= facade & good & on_border[np.arange(len(idx)), top_side]
         if prm.roof_border_facing:
             # A roof cut by the tile on a nadir-facing side: its facades (hung from those sides,
             # towards the vanishing point) lie outside the tile, so the lack of one is no
@@ -5591,14 +5590,14 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
             att[hb] |= _border_facing(Vi[hb], vp, on_border[hb])
         # Hanging verticals only where they can still change the outcome.
         hv = np.flatnonzero(horizontal & good & ~att & ~cluttered)
-        att[hv] |= _hanging_verticals(V[idx][hv], vp, ev, prm)
+        att[hv] |= _hanging_verticals(Vi[hv], vp, ev, prm)
         att &= ~cluttered
         cap_h = np.full(len(idx), prm.unattached_belief)
         if smooth_on:
             smooth = ~att & (clut <= prm.roof_clutter_max)
             if not prm.lcomp_smooth:
                 # a corner completion (two synthetic sides) is a roof only with a wall
-                smooth &= ~((source[idx] == SOURCE_COMPLEMENTED) & ((lines4[idx] < 0).sum(1) >= 2))
+                smooth &= ~_completions(source[idx], lines4[idx])
             cap_h[smooth] = prm.smooth_roof_belief
         cap_f = np.full(len(idx), prm.unattached_facade_belief)
         if roof_corner is not None and prm.facade_texture_min > 0:
