@@ -1008,19 +1008,26 @@ def lean_band(a, b, l0, l1, widen=0.0) -> np.ndarray:
     return np.array([at(p, l0), at(q, l0), at(q, l1), at(p, l1)])
 
 
+def _edges_running_on(window_row: bool = False):
+    """A box building whose facade 1 has a darker strip continuing its vertical edges to twice
+    its lean (leans 45-90), into a wider block of the strip's colour (90-140); with
+    ``window_row`` also a darker row of windows across facade 1 (leans 12-22). Returns
+    (roof, f0, f1, gradients, the roof's lines)."""
+    roof, (f0, f1) = building(lean=45.0)
+    a, b = [v for v in f1 if np.linalg.norm(roof - v, axis=1).min() < 1e-6]
+    faces = [(lean_band(a, b, 90, 140, 30.0), 80), (lean_band(a, b, 45, 90), 80), (f0, 125),
+             (f1, 95)]
+    if window_row:
+        faces.append((lean_band(a, b, 12, 22, -10.0), 70))
+    g = gradients(render((520, 600), faces + [(roof, 205)]))
+    return roof, f0, f1, g, polygon_lines(roof, shrink=2.0)
+
+
 def test_facade_lean_searched_below_vertical_edges_that_run_on():
     # Under facade 1 a darker strip continues its vertical edges to twice its lean, into a
     # wider block of the strip's colour: the edges' runs end at no bottom edge, so the line
     # facade (leans at the runs' end) fails; the lean searched below them finds the bottom.
-    roof, (f0, f1) = building(lean=45.0)
-    a, b = [v for v in f1 if np.linalg.norm(roof - v, axis=1).min() < 1e-6]
-
-    def band(l0, l1, widen=0.0):
-        return lean_band(a, b, l0, l1, widen)
-
-    g = gradients(render((520, 600), [(band(90, 140, 30.0), 80), (band(45, 90), 80),
-                                      (f0, 125), (f1, 95), (roof, 205)]))
-    lines = polygon_lines(roof, shrink=2.0)
+    roof, f0, f1, g, lines = _edges_running_on()
     # (the shared lean and the roof walls would take facade 0's lean: off here)
     # (the lean search is off by default: on tuning with all stages it cost 0.010 precision
     # for 0.003 recall; here it is tested on)
@@ -1043,16 +1050,7 @@ def test_wall_bottom_farthest_below_floor_lines_where_the_edges_run_on():
     # better supported than its own bottom. The roof is accepted (facade 0 hangs from it) and
     # the side above facade 1 carries no facade: the farthest well-supported bottom within
     # the runs is the wall's.
-    roof, (f0, f1) = building(lean=45.0)
-    a, b = [v for v in f1 if np.linalg.norm(roof - v, axis=1).min() < 1e-6]
-
-    def band(l0, l1, widen=0.0):
-        return lean_band(a, b, l0, l1, widen)
-
-    g = gradients(render((520, 600), [(band(90, 140, 30.0), 80), (band(45, 90), 80),
-                                      (f0, 125), (f1, 95), (band(12, 22, -10.0), 70),
-                                      (roof, 205)]))
-    lines = polygon_lines(roof, shrink=2.0)
+    roof, f0, f1, g, lines = _edges_running_on(window_row=True)
     base = replace(P0, shared_lean=False, roof_walls=False)
     P = organise(lines, replace(base, farthest_facades=False), edges=g,
                  vanishing_point=VP).parallelograms
