@@ -873,6 +873,21 @@ class ShapeParams:
                "(facade_roof_smooth_max): a roof edge whose roof was not found")
     facade_roof_top_min_px: float = param(
         40.0, "facades: ... only lines at least this long (px; a time bound)", ge=0.0)
+    ranker: bool = param(
+        True, "evidence: rank the candidates with the learned tree ensemble "
+              "(pipeline/models/shapes_ranker.npz, trained by bench/train_ranker.py on "
+              "simulated tiles): its probability that a candidate is a true roof or wall "
+              "(IoU >= 0.5) replaces the rule belief before the conflict rules (false: the "
+              "rule beliefs decide, as the paper's min / max combination)")
+    ranker_keep_support: float = param(
+        0.8, "ranker: a candidate the rules accept with every side's edge support at least "
+             "this keeps its rule belief if the ranker believes it less (1.01: the ranker "
+             "alone)", ge=0.0, le=1.01)
+    ranker_min: float = param(
+        0.25, "ranker: candidates with a probability at most this are dropped (chosen on "
+              "validation seeds 29-40: 0.25 / 0.35 / 0.5 gave recall 0.761 / 0.747 / 0.717 at "
+              "strict precision 0.557 / 0.616 / 0.723)",
+        ge=0.0, le=1.0)
 
 
 SHAPE_PARAM_CLASSES = (ShapeParams,)
@@ -5196,6 +5211,90 @@ def _empty_shapes() -> Shapes:
     )
 
 
+RANKER_FEATURES = (
+    "bel", "pre", "alive", "src_closed", "src_comp", "src_facade", "facade", "horizontal",
+    "log_area", "min_side", "max_side", "thick", "aspect", "n_lines",
+    "s0", "s1", "s2", "s3", "s_top", "s_bot", "s_vmin", "s_vmax",
+    "clutter", "beyond", "rows", "n_border", "r_vp", "lean")
+"""Columns of :func:`candidate_features` (the ranker's input), in order."""
+
+
+def candidate_features(V, bel, pre, alive, source, facade, area, lines4, vp, ev: _Evidence,
+                       prm: ShapeParams) -> np.ndarray:
+    """The evidence of every candidate parallelogram, as the ranker's input (beyond the paper).
+
+    Parameters
+    ----------
+    V : (P, 4, 2) vertices; bel, pre : (P,) the rule belief and the belief before the semantic
+        caps; alive : (P,) the rules' verdict; source : (P,) SOURCE_*; facade : (P,) facade
+        class; area : (P,) px^2; lines4 : (P, 4) line per side (-1: synthetic); vp : (2,) the
+        vertical vanishing point; ev, prm : the evidence and the parameters.
+
+    Returns
+    -------
+    (P, len(RANKER_FEATURES)) float64, NaN-free (-1 where a feature does not apply): the rule
+    beliefs and verdict, the source, the class (facade / horizontal), size and shape (log area,
+    shortest / longest side, thickness = area / longest side, aspect), how many sides are
+    lines, the edge support of the four sides (sorted; and for the facade reading: top,
+    bottom, weaker and stronger vertical), the interior clutter, the clutter of the band
+    beyond the top and the row texture (facades only), sides on the tile border, distance to
+    the vanishing point and the lean ratio (top-to-bottom over top-to-vanishing-point).
+    """
+    n = len(V)
+    F = np.full((n, len(RANKER_FEATURES)), np.nan)
+    if n == 0:
+        return F
+    V = np.asarray(V, np.float64)
+    sides = np.hypot(*(np.roll(V, -1, axis=1) - V).transpose(2, 0, 1))
+    longest = np.maximum(sides.max(axis=1), 1e-9)
+    F[:, 0], F[:, 1], F[:, 2] = bel, pre, alive
+    F[:, 3] = source == SOURCE_CLOSED
+    F[:, 4] = source == SOURCE_COMPLEMENTED
+    F[:, 5] = source == SOURCE_FACADE
+    F[:, 6] = facade
+    F[:, 8] = np.log1p(area)
+    F[:, 9] = sides.min(axis=1)
+    F[:, 10] = longest
+    F[:, 11] = area / longest
+    F[:, 12] = longest / np.maximum(F[:, 11], 1e-9)
+    F[:, 13] = (lines4 >= 0).sum(axis=1)
+    s = np.nan_to_num(ev.quad_support(V), nan=1.0)
+    F[:, 14:18] = np.sort(s, axis=1)
+    h, w = ev.shape
+    m = prm.evidence_border_px
+    on_b = (V[..., 0] <= m) | (V[..., 0] >= w - 1 - m) | (V[..., 1] <= m) | (V[..., 1] >= h - 1 - m)
+    F[:, 25] = (on_b & np.roll(on_b, -1, axis=1)).sum(axis=1)
+    fac, hor, first = _quad_classes(V, vp, prm.facade_ray_tolerance_deg, _parallel_rule(prm))
+    F[:, 7] = hor
+    fac |= facade
+    top = _facade_top_side(V, vp, first)
+    q = np.arange(n)
+    F[:, 18] = s[q, top]
+    F[:, 19] = s[q, (top + 2) % 4]
+    F[:, 20] = np.minimum(s[q, (top + 1) % 4], s[q, (top + 3) % 4])
+    F[:, 21] = np.maximum(s[q, (top + 1) % 4], s[q, (top + 3) % 4])
+    F[:, 22] = _clutter(V, prm, ev)
+    f = np.flatnonzero(fac)
+    if len(f):
+        F[f, 23] = _beyond_top_clutter(V[f], top[f], vp, ev, prm)
+        F[f, 24] = _row_texture(V[f], top[f], ev, prm)
+    F[:, 26] = np.hypot(*(V.mean(axis=1) - vp).T)
+    tm = (V[q, top] + V[q, (top + 1) % 4]) / 2
+    bm = (V[q, (top + 2) % 4] + V[q, (top + 3) % 4]) / 2
+    F[:, 27] = np.hypot(*(tm - bm).T) / np.maximum(np.hypot(*(tm - vp).T), 1e-9)
+    return np.nan_to_num(F, nan=-1.0)
+
+
+def _ranker():
+    from .ranker import default_ensemble
+
+    model = default_ensemble()
+    if model.features != RANKER_FEATURES:
+        raise RuntimeError("the shipped ranker was trained on other features; retrain it with "
+                           "bench/train_ranker.py")
+    return model
+
+
 def organise(
     lines: Any,
     params: ShapeParams = ShapeParams(),
@@ -5449,6 +5548,23 @@ def organise(
         alive &= ~((source == SOURCE_FACADE) & _facade_too_small(area, sides.max(axis=1), params))
         alive &= ~_facade_contour(V, area, bel, facade & alive, params)
 
+        if params.ranker and vp is not None:
+            # The learned ranking (beyond the paper, see pipeline.ranker): the rules' beliefs
+            # separate true from false candidates poorly (ROC AUC 0.66 on unseen tiles against
+            # 0.92), and the conflict rules below keep whichever is believed more.
+            X = candidate_features(V, bel, np.r_[pre, bel[len(pre):]], alive, source, facade,
+                                   area, lines4, vp, ev, params)
+            p = _ranker().predict_proba(X)
+            # Complete evidence keeps the rules' verdict: a candidate they accept with all
+            # four sides supported (on validation tiles 92 % of those are true) stays at
+            # least as believed as they say. The ensemble learnt the simulator's walls (window
+            # rows, shadows): on a plain wall with four clean edges it is out of its data.
+            full = alive & (X[:, RANKER_FEATURES.index("s0")] >= params.ranker_keep_support)
+            bel = np.where(full, np.maximum(p, bel), p).astype(np.float32)
+            # Otherwise it decides alone, among the geometrically valid candidates (what the
+            # rules killed for a low belief or a size rule, it may revive).
+            _, _, cvx = _orient(V)
+            alive = cvx & (area > 0) & inside(V, out_m).all(axis=1) & (bel > params.ranker_min)
     # Conflict rules on parallelograms: outer contour, then higher belief.
     alive = _within_pair_budget(V, bel, alive)
     alive &= ~_outer_contour(V, area, bel, np.where(alive[:, None], lines4, -1), comp, params,

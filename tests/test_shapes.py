@@ -44,13 +44,21 @@ from pipeline.shapes import (
     _farthest_bottoms_py,
     _outer_contour,
     _sweep_side_py,
-    organise,
+    organise as _organise,
     part_sides,
     quad_intersection_areas,
     vertical_vanishing_point,
 )
 
-P0 = ShapeParams()
+# The rules of the evidence stage (semantics, facades, conflicts) are tested here on crafted
+# scenes with the learned ranking off: its tree ensemble judges simulated imagery, and has its
+# own tests (tests/test_ranker.py).
+P0 = ShapeParams(ranker=False)
+
+
+def organise(lines, params: ShapeParams = P0, *args, **kwargs):
+    """pipeline.shapes.organise with the rules' parameters P0 by default."""
+    return _organise(lines, params, *args, **kwargs)
 
 
 def segs(*rows) -> SimpleNamespace:

@@ -1,0 +1,167 @@
+"""A small gradient-boosted tree ensemble: the learned ranking of parallelogram candidates.
+
+Beyond the paper. Its beliefs (min / max of geometric beliefs, II.C) and the evidence rules of
+:mod:`pipeline.shapes` rank the candidates poorly: on unseen simulated tiles (seeds 15-28)
+the rule belief separates candidates that match a true roof or wall (IoU >= 0.5) from those
+that do not with a ROC AUC of 0.66, and lowering its acceptance threshold *loses* recall
+(false candidates then win the conflicts). A tree ensemble over the same evidence (edge support
+per side, interior clutter, the band beyond a facade's top, row texture, size, the rule
+beliefs) separates them with an AUC of 0.92. :func:`pipeline.shapes.organise` uses its
+probability as the belief that the conflict rules compare (``ShapeParams.ranker``).
+
+This module holds only the model: the trees as flat arrays, their evaluation (vectorised over
+candidates and trees) and the exchange format (``.npz``). The features are computed in
+:mod:`pipeline.shapes` (:func:`pipeline.shapes.candidate_features`); the ensemble is trained
+offline by ``bench/train_ranker.py`` (scikit-learn's ``HistGradientBoostingClassifier``,
+exported here), so the service needs no learning library.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["TreeEnsemble", "load_ensemble", "export_ensemble", "default_ensemble_path",
+           "default_ensemble"]
+
+_MODELS = Path(__file__).resolve().parent / "models"
+
+
+@dataclass(frozen=True)
+class TreeEnsemble:
+    """Binary classifier: ``p = sigmoid(baseline + sum of the trees' leaf values)``.
+
+    Every tree is stored in the same ``(T, K)`` node arrays (``K`` = the largest tree's node
+    count; unused nodes are leaves of value 0). Node ``k`` of tree ``t`` is a leaf when
+    ``left[t, k] < 0``; otherwise a sample goes to ``left`` when its feature
+    ``feature[t, k]`` is ``<= threshold[t, k]`` (NaN goes left when ``nan_left``), else to
+    ``right``. Node 0 is the root.
+
+    Attributes
+    ----------
+    features : tuple of str
+        Names of the input columns, in order (checked against the caller's).
+    feature, left, right : (T, K) int32
+    threshold, value : (T, K) float64
+    nan_left : (T, K) bool
+    baseline : float
+        Raw score (log odds) before the trees.
+    depth : int
+        Longest root-to-leaf path (number of splits).
+    meta : dict
+        Provenance (training seeds, label, hyper-parameters), kept with the model.
+    """
+
+    features: tuple[str, ...]
+    feature: np.ndarray
+    threshold: np.ndarray
+    left: np.ndarray
+    right: np.ndarray
+    value: np.ndarray
+    nan_left: np.ndarray
+    baseline: float
+    depth: int
+    meta: dict
+
+    def __post_init__(self):
+        shape = self.feature.shape
+        if len(shape) != 2:
+            raise ValueError("node arrays must be (trees, nodes)")
+        for name in ("threshold", "left", "right", "value", "nan_left"):
+            if getattr(self, name).shape != shape:
+                raise ValueError(f"{name} has shape {getattr(self, name).shape}, not {shape}")
+        inner = self.left >= 0
+        if inner.any():
+            f = self.feature[inner]
+            if f.min() < 0 or f.max() >= len(self.features):
+                raise ValueError("a split uses a feature outside the feature list")
+            for a in (self.left[inner], self.right[inner]):
+                if a.min() < 0 or a.max() >= shape[1]:
+                    raise ValueError("a child index is outside its tree")
+
+    @property
+    def n_trees(self) -> int:
+        return int(self.feature.shape[0])
+
+    def raw_score(self, X: np.ndarray) -> np.ndarray:
+        """Log odds of every row of ``X`` ((n, F), columns as :attr:`features`)."""
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != len(self.features):
+            raise ValueError(f"X must be (n, {len(self.features)}), got {X.shape}")
+        n, T = len(X), self.n_trees
+        if n == 0:
+            return np.zeros(0)
+        # All trees at once, one level per step: node (n, T), gathered per level.
+        tree = np.arange(T)[None, :]
+        node = np.zeros((n, T), np.int64)
+        rows = np.arange(n)[:, None]
+        for _ in range(self.depth):
+            f = self.feature[tree, node]
+            x = X[rows, f]
+            go_left = np.where(np.isnan(x), self.nan_left[tree, node], x <= self.threshold[tree, node])
+            nxt = np.where(go_left, self.left[tree, node], self.right[tree, node])
+            node = np.where(self.left[tree, node] >= 0, nxt, node)
+        return self.baseline + self.value[tree, node].sum(axis=1)
+
+    def predict_proba(self, X: np.ndarray) -> np.ndarray:
+        """Probability of the positive class for every row of ``X``."""
+        return 1.0 / (1.0 + np.exp(-self.raw_score(X)))
+
+
+def raw_score_reference(model: TreeEnsemble, X: np.ndarray) -> np.ndarray:
+    """Plain per-sample, per-tree walk (the tests' reference for :meth:`raw_score`)."""
+    out = np.full(len(X), model.baseline)
+    for i, x in enumerate(np.asarray(X, np.float64)):
+        for t in range(model.n_trees):
+            k = 0
+            while model.left[t, k] >= 0:
+                v = x[model.feature[t, k]]
+                left = model.nan_left[t, k] if np.isnan(v) else v <= model.threshold[t, k]
+                k = model.left[t, k] if left else model.right[t, k]
+            out[i] += model.value[t, k]
+    return out
+
+
+def export_ensemble(model: TreeEnsemble, path: str | Path) -> None:
+    """Write ``model`` as a compressed ``.npz`` (what :func:`load_ensemble` reads)."""
+    import json
+
+    np.savez_compressed(
+        path, features=np.array(model.features), feature=model.feature.astype(np.int32),
+        threshold=model.threshold, left=model.left.astype(np.int32),
+        right=model.right.astype(np.int32), value=model.value, nan_left=model.nan_left,
+        baseline=np.float64(model.baseline), depth=np.int32(model.depth),
+        meta=np.array(json.dumps(model.meta, sort_keys=True)))
+
+
+def load_ensemble(path: str | Path) -> TreeEnsemble:
+    """Read a model written by :func:`export_ensemble`.
+
+    Raises
+    ------
+    ValueError
+        If the file lacks an array or its arrays do not form a consistent ensemble.
+    """
+    import json
+
+    with np.load(path, allow_pickle=False) as z:
+        try:
+            return TreeEnsemble(
+                features=tuple(str(s) for s in z["features"]), feature=z["feature"],
+                threshold=z["threshold"], left=z["left"], right=z["right"], value=z["value"],
+                nan_left=z["nan_left"].astype(bool), baseline=float(z["baseline"]),
+                depth=int(z["depth"]), meta=json.loads(str(z["meta"])))
+        except KeyError as exc:
+            raise ValueError(f"{path}: not a tree ensemble ({exc} missing)") from exc
+
+
+def default_ensemble_path() -> Path:
+    return _MODELS / "shapes_ranker.npz"
+
+
+@lru_cache(maxsize=1)
+def default_ensemble() -> TreeEnsemble:
+    """The shipped parallelogram ranker (loaded once per process)."""
+    return load_ensemble(default_ensemble_path())
