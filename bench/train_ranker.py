@@ -22,7 +22,7 @@ from dataclasses import replace
 import numpy as np
 
 import pipeline.shapes as shp
-from bench.bench_shapes import _load, evaluate, fmt, iou_matrix
+from bench.bench_shapes import _load, _value, evaluate, fmt, iou_matrix
 from pipeline.ranker import TreeEnsemble, default_ensemble, default_ensemble_path, export_ensemble
 
 
@@ -112,6 +112,9 @@ def main(argv=None) -> int:
     ap.add_argument("--min-leaf", type=int, default=20)
     ap.add_argument("--out", default=str(default_ensemble_path()))
     ap.add_argument("--thresholds", type=float, nargs="*", default=[0.25, 0.3, 0.35, 0.4, 0.5])
+    ap.add_argument("--set", nargs="+", metavar="NAME=V", default=[],
+                    help="ShapeParams overrides for collecting and validating (the candidates "
+                         "the model is trained on depend on them)")
     args = ap.parse_args(argv)
     try:
         from sklearn.ensemble import HistGradientBoostingClassifier
@@ -120,6 +123,7 @@ def main(argv=None) -> int:
         return 2
     offsets = [tuple(float(v) for v in o.split(",")) for o in args.offset]
     params = shp.ShapeParams()
+    params = replace(params, **{k: _value(params, k, v) for k, v in (a.split("=") for a in args.set)})
     t0 = time.perf_counter()
     X, y = collect(_load(args.seeds, args.size, offsets), params)
     print(f"train: {len(args.seeds)} seeds x {len(offsets)} offsets, {len(X)} candidates, "
@@ -131,7 +135,7 @@ def main(argv=None) -> int:
     meta = {"seeds": args.seeds, "offsets": args.offset, "size": args.size,
             "trees": args.trees, "depth": args.depth, "learning_rate": args.learning_rate,
             "min_samples_leaf": args.min_leaf, "label": "IoU >= 0.5 with a true roof or wall",
-            "rows": int(len(X)), "positives": int(y.sum())}
+            "rows": int(len(X)), "positives": int(y.sum()), "params": args.set}
     model = from_sklearn(clf, meta)
     gap = np.abs(model.predict_proba(X) - clf.predict_proba(X)[:, 1]).max()
     print(f"exported {model.n_trees} trees (depth {model.depth}); max |p - sklearn p| on the "
@@ -146,8 +150,13 @@ def main(argv=None) -> int:
         print(f"validate: {len(args.validate)} seeds, {len(Xv)} candidates; ROC AUC rule "
               f"belief {_auc(yv, Xv[:, 0]):.3f}, ranker {_auc(yv, pv):.3f}")
         print(f"  rules        {fmt(evaluate(val, replace(params, ranker=False), 0.5))}")
-        for t in args.thresholds:
-            print(f"  ranker > {t:.2f} {fmt(evaluate(val, replace(params, ranker_min=t), 0.5))}")
+        orig, shp._ranker = shp._ranker, lambda: model  # the model just trained, wherever written
+        try:
+            for t in args.thresholds:
+                print(f"  ranker > {t:.2f} "
+                      f"{fmt(evaluate(val, replace(params, ranker_min=t), 0.5))}")
+        finally:
+            shp._ranker = orig
     return 0
 
 

@@ -5217,6 +5217,7 @@ RANKER_FEATURES = (
     "s0", "s1", "s2", "s3", "s_top", "s_bot", "s_vmin", "s_vmax",
     "clutter", "beyond", "rows", "n_border", "r_vp", "lean")
 """Columns of :func:`candidate_features` (the ranker's input), in order."""
+_RANKER_STEP_PX = 3.0  # side support sampled every 3 px for the ranker (1 px: +50 ms per 16 Mpx)
 
 
 def candidate_features(V, bel, pre, alive, source, facade, area, lines4, vp, ev: _Evidence,
@@ -5239,6 +5240,8 @@ def candidate_features(V, bel, pre, alive, source, facade, area, lines4, vp, ev:
     bottom, weaker and stronger vertical), the interior clutter, the clutter of the band
     beyond the top and the row texture (facades only), sides on the tile border, distance to
     the vanishing point and the lean ratio (top-to-bottom over top-to-vanishing-point).
+    (The candidate's duplicates -- others at IoU > 0.5, their best belief -- raised the AUC
+    0.931 -> 0.944 but not the recall at any precision on the validation tiles: left out.)
     """
     n = len(V)
     F = np.full((n, len(RANKER_FEATURES)), np.nan)
@@ -5258,7 +5261,13 @@ def candidate_features(V, bel, pre, alive, source, facade, area, lines4, vp, ev:
     F[:, 11] = area / longest
     F[:, 12] = longest / np.maximum(F[:, 11], 1e-9)
     F[:, 13] = (lines4 >= 0).sum(axis=1)
-    s = np.nan_to_num(ev.quad_support(V), nan=1.0)
+    # Edge support sampled every _RANKER_STEP_PX (the model was trained on these values).
+    A = np.ascontiguousarray(V.reshape(-1, 2))
+    B = np.ascontiguousarray(np.roll(V, -1, axis=1).reshape(-1, 2))
+    counts = np.maximum(np.ceil((sides.reshape(-1) - 4.0) / _RANKER_STEP_PX), 1).astype(np.int64)
+    s = _segment_support_nb(ev.gx, ev.gy, A, B, counts, 2.0, int(ev.band), float(ev.tau),
+                            float(ev.cos_min), -1.0).reshape(n, 4)
+    s = np.nan_to_num(s, nan=1.0)
     F[:, 14:18] = np.sort(s, axis=1)
     h, w = ev.shape
     m = prm.evidence_border_px
