@@ -310,6 +310,27 @@ the commit log):
   tiles walls under 5 px are out of reach (1 of 28 found; no tested rule separates them from
   kerbs), and 17 of the 112 missed thin walls there are cut by the tile border (their
   thickness, visible area over the unclipped longest side, is understated).
+* **Learned ranking** (``ranker``; :mod:`pipeline.ranker`). The beliefs above are caps and
+  mins of hand-set rules; as a ranking of the candidates they are poor: on unseen simulated
+  tiles (validation seeds 29-40) the rule belief's ROC AUC for "matches a true roof or wall at
+  IoU >= 0.5" is 0.65, and lowering ``evidence_belief_min`` *loses* recall (0.765 -> 0.752 at
+  0.49 on seeds 1-12: the false candidates it lets through win the conflicts). An oracle that
+  accepts exactly the true candidates reaches 0.80 there (0.82 on seeds 1-12): the rules
+  discard true candidates they made. So every candidate that reaches the conflict rules gets
+  :func:`candidate_features` (the rule beliefs and verdict among them) and a gradient-boosted
+  tree ensemble's probability replaces its belief (AUC 0.93); ``ranker_min`` drops the
+  unlikely ones, whatever the rules said (they may revive what the rules killed), and a
+  candidate the rules accept with all four sides supported keeps its rule belief if that is
+  higher (``ranker_keep_support``: the ensemble knows the simulator's windowed walls, not a
+  plain wall with four clean edges). Trained by ``bench/train_ranker.py`` on seeds 1-28 and
+  41-80 (45,337 candidates); on seeds 29-40: recall 0.705 -> 0.764, strict precision 0.518 ->
+  0.535 at ``ranker_min`` 0.25 (0.757 / 0.567 at 0.30). Tried without gain there: features of
+  a candidate's duplicates (AUC 0.944, no recall gain at any precision), deeper / more trees,
+  more candidates (relaxed ``evidence_belief_min`` / ``corner_belief_min`` /
+  ``facade_min_top_px`` raise the oracle's reach to 0.84 but the ranker's recall at equal
+  precision not at all), ranking before the facade stages (their donors; the oracle's reach
+  falls: near-miss donors also make true walls). Cost: ~+100 ms CPU on the dense 4096^2 tile
+  (features ~65 ms, 3,941 candidates; trees ~30 ms).
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;

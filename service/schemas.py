@@ -48,7 +48,12 @@ class Corner(BaseModel):
 class Parallelogram(BaseModel):
     id: int
     vertices: list[Point] = Field(min_length=4, max_length=4)
-    belief: float = Field(ge=0, le=1)
+    belief: float = Field(
+        ge=0, le=1, description="The paper's belief (min of its corners', U-shapes' and "
+                                "parallelism beliefs, capped by the edge evidence); with a "
+                                "vertical vanishing point and the ranker on (shapes param "
+                                "'ranker'), the learned probability that it is a true roof or "
+                                "wall outline")
     complemented: bool = Field(description="The fourth side was added by complementation of a U-shape")
     absorbed: bool = Field(False, description="The added side was replaced by a real nearby line (neighbour-absorb rule)")
     source: Literal["closed", "complemented", "facade"] = Field(

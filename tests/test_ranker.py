@@ -83,10 +83,10 @@ def test_malformed_ensembles_are_refused(tmp_path):
 
 @pytest.fixture(scope="module")
 def unseen_tiles():
-    """Two simulated tiles the ranker was not trained on (it saw seeds 1-28)."""
+    """Two simulated tiles the ranker was not trained on (it saw seeds 1-28 and 41-80)."""
     from bench.bench_shapes import _load
 
-    return _load([41, 42], 1024, [(3000.0, 0.0)])
+    return _load([81, 82], 1024, [(3000.0, 0.0)])
 
 
 def _counts(scenes, params):
@@ -105,11 +105,11 @@ def _counts(scenes, params):
 
 
 def test_ranker_finds_more_true_faces_than_the_rules_on_unseen_tiles(unseen_tiles):
-    # Measured when the model was trained (bench/train_ranker.py, seeds 1-28): rules 59 of
-    # 82 true roofs and walls (precision 0.65), ranker 64 of 82 (0.68).
+    # Measured with the shipped model: rules 59 of 81 true roofs and walls (precision 0.57),
+    # ranker 67 of 81 (0.62).
     r_rules, p_rules = _counts(unseen_tiles, ShapeParams(ranker=False))
     r_rank, p_rank = _counts(unseen_tiles, ShapeParams())
-    assert r_rank >= r_rules + 0.03
+    assert r_rank >= r_rules + 0.05
     assert p_rank >= 0.55 and p_rank >= p_rules - 0.05
 
 
