@@ -37,7 +37,7 @@ class _RuleBelief:
 
 
 def collect(scenes, params):
-    """Feature rows and labels of every candidate of every scene."""
+    """Feature rows and the best IoU with a truth quad of every candidate of every scene."""
     rows, labels = [], []
     seen = {}
     orig_feat, orig_rank = shp.candidate_features, shp._ranker
@@ -56,7 +56,7 @@ def collect(scenes, params):
                 continue
             M = iou_matrix(seen["V"], sc["quads"], sc["gray"].shape)
             rows.append(seen["X"])
-            labels.append(M.max(axis=1) >= 0.5 if M.size else np.zeros(len(seen["X"]), bool))
+            labels.append(M.max(axis=1) if M.size else np.zeros(len(seen["X"])))
     finally:
         shp.candidate_features, shp._ranker = orig_feat, orig_rank
     return np.concatenate(rows), np.concatenate(labels)
@@ -125,7 +125,8 @@ def main(argv=None) -> int:
     params = shp.ShapeParams()
     params = replace(params, **{k: _value(params, k, v) for k, v in (a.split("=") for a in args.set)})
     t0 = time.perf_counter()
-    X, y = collect(_load(args.seeds, args.size, offsets), params)
+    X, iou = collect(_load(args.seeds, args.size, offsets), params)
+    y = iou >= 0.5
     print(f"train: {len(args.seeds)} seeds x {len(offsets)} offsets, {len(X)} candidates, "
           f"{int(y.sum())} at IoU >= 0.5 ({time.perf_counter() - t0:.0f} s)")
     clf = HistGradientBoostingClassifier(
@@ -145,7 +146,8 @@ def main(argv=None) -> int:
     print(f"wrote {args.out}")
     if args.validate:
         val = _load(args.validate, args.size, offsets)
-        Xv, yv = collect(val, params)
+        Xv, iou_v = collect(val, params)
+        yv = iou_v >= 0.5
         pv = model.predict_proba(Xv)
         print(f"validate: {len(args.validate)} seeds, {len(Xv)} candidates; ROC AUC rule "
               f"belief {_auc(yv, Xv[:, 0]):.3f}, ranker {_auc(yv, pv):.3f}")
