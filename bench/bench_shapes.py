@@ -8,6 +8,7 @@ Command (from the repository root)::
         --offset 3000,0 4500,1500                             # train and held-out, the set
     .venv/bin/python -m bench.bench_shapes --sweep facade_start_px=10,14 evidence_band_px=1,2
     .venv/bin/python -m bench.bench_shapes --mode evidence-truevp   # the true nadir as the VP
+    .venv/bin/python -m bench.bench_shapes --mode paper rules evidence  # with / without ranking
     .venv/bin/python -m bench.bench_shapes --timing 0         # skip the 20,000-segment timing
     .venv/bin/python -m bench.bench_shapes --why --set unattached_belief=0.55  # why quads are missed
 
@@ -24,8 +25,12 @@ Command (from the repository root)::
    service's intensity image (Rec. 601 luma), default parameters. Shapes:
    :func:`pipeline.shapes.organise` in the modes of ``--mode``: ``paper`` (lines only, the
    paper's grouping), ``evidence`` (with the edge map: edge support, estimated vanishing point,
-   facades, roof / facade semantics), ``evidence-truevp`` (the true nadir given as the vanishing
-   point: the estimate's cost). ``--sweep`` runs the evidence mode.
+   facades, roof / facade semantics and the learned ranking), ``rules`` (evidence without the
+   ranking: the hand-set beliefs decide), ``evidence-truevp`` (the true nadir given as the
+   vanishing point: the estimate's cost). ``--sweep`` runs the evidence mode. The ranker
+   (``bench/train_ranker.py``) was trained on seeds 1-28 and 41-80 and chosen on 29-40: with
+   it the seeds 1-12 are training tiles, so their figures are optimistic; the held-out ones
+   (101-116, 201-216, 301-316) are not among its seeds.
 3. Matching: one-to-one, greedy by IoU, a detection matches a truth quad at IoU >= ``--iou``
    (0.5), both clipped to the tile (a face the tile shows in part counts with its visible part).
    Recall = matched truth / truth, over all truth quads; also per kind (roof, wall) and, for
@@ -553,10 +558,11 @@ def main(argv=None) -> int:
                     help="tile centre offset(s) from the nadir, px (every seed at every offset)")
     ap.add_argument("--iou", type=float, default=0.5)
     ap.add_argument("--mode", nargs="+", default=["paper", "evidence"],
-                    choices=["paper", "evidence", "evidence-truevp"],
+                    choices=["paper", "rules", "evidence", "evidence-truevp"],
                     help="paper: organise(lines) alone; evidence: with the edge map (vanishing "
-                         "point estimated); evidence-truevp: with the true nadir as vanishing "
-                         "point (diagnostic)")
+                         "point estimated) and the learned ranking; rules: evidence without "
+                         "the ranking (ranker=false); evidence-truevp: with the true nadir as "
+                         "vanishing point (diagnostic)")
     ap.add_argument("--sweep", nargs="+", metavar="NAME=V1,V2",
                     help="evaluate every combination of these ShapeParams values (evidence "
                          "mode, train and held-out)")
@@ -586,8 +592,10 @@ def main(argv=None) -> int:
     modes = {"paper": (False, "estimate"), "evidence": (True, "estimate"),
              "evidence-truevp": (True, "truth")}
     for mode in args.mode:
+        prm = replace(base, ranker=False) if mode == "rules" else base
         for name, scenes in sets:
-            print(f"{mode:>15} {name:>8}:", fmt(evaluate(scenes, base, args.iou, *modes[mode])))
+            print(f"{mode:>15} {name:>8}:",
+                  fmt(evaluate(scenes, prm, args.iou, *modes.get(mode, modes["evidence"]))))
     if args.why:
         for name, scenes in sets:
             print(f"why {name}:")
