@@ -126,3 +126,20 @@ def test_ranker_threshold_and_beliefs(unseen_tiles):
     a = organise(sc["lines"], ShapeParams(), image_shape=sc["gray"].shape).parallelograms
     b = organise(sc["lines"], ShapeParams(ranker=False), image_shape=sc["gray"].shape).parallelograms
     np.testing.assert_array_equal(a.vertices, b.vertices)
+
+
+def test_export_from_scikit_learn_gives_its_probabilities():
+    sklearn = pytest.importorskip("sklearn.ensemble")
+    from bench.train_ranker import from_sklearn
+
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(600, len(RANKER_FEATURES)))
+    y = (X[:, 0] + 0.5 * X[:, 3] * X[:, 5] + rng.normal(0, 0.3, 600)) > 0
+    X[rng.random(X.shape) < 0.05] = np.nan  # missing values take the trained side
+    clf = sklearn.HistGradientBoostingClassifier(max_iter=30, max_depth=4, random_state=0,
+                                                 early_stopping=False).fit(X, y)
+    m = from_sklearn(clf, {"note": "test"})
+    Xt = rng.normal(size=(200, len(RANKER_FEATURES)))
+    Xt[rng.random(Xt.shape) < 0.05] = np.nan
+    np.testing.assert_allclose(m.predict_proba(Xt), clf.predict_proba(Xt)[:, 1], atol=1e-12)
+    assert m.n_trees == 30 and m.depth <= 4
