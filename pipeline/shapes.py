@@ -323,14 +323,20 @@ the commit log):
   candidate the rules accept with all four sides supported keeps its rule belief if that is
   higher (``ranker_keep_support``: the ensemble knows the simulator's windowed walls, not a
   plain wall with four clean edges). Trained by ``bench/train_ranker.py`` on seeds 1-28 and
-  41-80 (45,337 candidates); on seeds 29-40: recall 0.705 -> 0.764, strict precision 0.518 ->
-  0.535 at ``ranker_min`` 0.25 (0.757 / 0.567 at 0.30). Tried without gain there: features of
+  41-80 (45,337 candidates; 100 trees of depth 5); on seeds 29-40: recall 0.705 -> 0.768,
+  strict precision 0.518 -> 0.540 at ``ranker_min`` 0.25 (0.759 / 0.570 at 0.30); on the
+  bench's 96 held-out tiles 0.680 -> 0.732, 0.505 -> 0.527. Tried without gain there: features of
   a candidate's duplicates (AUC 0.944, no recall gain at any precision), deeper / more trees,
   more candidates (relaxed ``evidence_belief_min`` / ``corner_belief_min`` /
   ``facade_min_top_px`` raise the oracle's reach to 0.84 but the ranker's recall at equal
   precision not at all), ranking before the facade stages (their donors; the oracle's reach
   falls: near-miss donors also make true walls). Cost: ~+100 ms CPU on the dense 4096^2 tile
-  (features ~65 ms, 3,941 candidates; trees ~30 ms).
+  (features ~65 ms, 3,941 candidates; trees ~15 ms). Also tried: an IoU regressor, labels at
+  IoU >= 0.6 or weighted by IoU (the same recall-precision curve), strong-edge supports at 4x
+  the gradient threshold (none), intensity statistics inside the quad and in the bands beyond
+  its top and below its bottom (+0.01 precision at equal recall: not worth passing the image),
+  a learned choice among 11 leans of each accepted facade (the best lean would add 68 true
+  walls on seeds 29-40; the learned choice found 37 and lost 33).
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;
@@ -906,8 +912,9 @@ class ShapeParams:
              "alone)", ge=0.0, le=1.01)
     ranker_min: float = param(
         0.25, "ranker: candidates with a probability at most this are dropped (chosen on "
-              "validation seeds 29-40: 0.25 / 0.35 / 0.5 gave recall 0.761 / 0.747 / 0.717 at "
-              "strict precision 0.557 / 0.616 / 0.723)",
+              "validation seeds 29-40, the lowest with strict precision >= 0.53 there: 0.25 / "
+              "0.30 gave recall 0.768 / 0.759 at precision 0.540 / 0.570; the rules 0.705 / "
+              "0.518)",
         ge=0.0, le=1.0)
 
 
