@@ -343,10 +343,13 @@ the commit log):
   also the shared-lean bottoms and, by :func:`_group_max_support_nb`, the swept side's final
   positions); a ray's start window only while it can still pass.
 
-With the defaults now (bench seeds 1-12 at offsets 3000,0 and 4500,1500: 24 tiles, 879 true
-quads): recall 0.765 (roofs 0.89, walls 0.73), precision 0.585 strict / 0.715 don't-care;
-held-out (seeds 101-116, 201-216, 301-316: 96 tiles, 3,425 true quads): recall 0.680 (roofs
-0.81, walls 0.65), precision 0.505 / 0.625. Before the corner completion, the parallel-sides
+With the defaults now, the learned ranking included (bench seeds 1-12 at offsets 3000,0 and
+4500,1500: 24 tiles, 879 true quads, training tiles of the ranker): recall 0.802 (roofs 0.90,
+walls 0.78), precision 0.594 strict / 0.669 don't-care; held-out (seeds 101-116, 201-216,
+301-316: 96 tiles, 3,425 true quads): recall 0.732 (roofs 0.83, walls 0.70), precision 0.527 /
+0.605. With ``ranker`` off (the rules): recall 0.765 (roofs 0.89, walls 0.73), precision 0.585
+strict / 0.715 don't-care; held-out recall 0.680 (roofs 0.81, walls 0.65), precision 0.505 /
+0.625. Before the corner completion, the parallel-sides
 semantics, the roof beyond a facade's top, the farthest bottoms and the size-rule changes:
 0.728, 0.583 / 0.710 (train) and 0.667, 0.508 / 0.625 (held-out; seeds 101-116 alone 0.620,
 0.490 / 0.598). Before the interior evidence, the believed facade contour, twin sides, gap evidence, roof walls and
