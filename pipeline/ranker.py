@@ -1,12 +1,12 @@
 """A small gradient-boosted tree ensemble: the learned ranking of parallelogram candidates.
 
 Beyond the paper. Its beliefs (min / max of geometric beliefs, II.C) and the evidence rules of
-:mod:`pipeline.shapes` rank the candidates poorly: on unseen simulated tiles (seeds 15-28)
+:mod:`pipeline.shapes` rank the candidates poorly: on unseen simulated tiles (seeds 29-40)
 the rule belief separates candidates that match a true roof or wall (IoU >= 0.5) from those
-that do not with a ROC AUC of 0.66, and lowering its acceptance threshold *loses* recall
+that do not with a ROC AUC of 0.65, and lowering its acceptance threshold *loses* recall
 (false candidates then win the conflicts). A tree ensemble over the same evidence (edge support
 per side, interior clutter, the band beyond a facade's top, row texture, size, the rule
-beliefs) separates them with an AUC of 0.92. :func:`pipeline.shapes.organise` uses its
+beliefs) separates them with an AUC of 0.94 there. :func:`pipeline.shapes.organise` uses its
 probability as the belief that the conflict rules compare (``ShapeParams.ranker``).
 
 This module holds only the model: the trees as flat arrays, their evaluation (vectorised over
@@ -104,8 +104,8 @@ class TreeEnsemble:
 @numba.njit(cache=True, nogil=True)
 def _raw_score_nb(X, feature, threshold, left, right, value, nan_left, baseline):
     # pragma: no cover - compiled; checked against raw_score_reference
-    # Per sample, the walk of every tree (a sequential descent: ~1 us per sample for 200 trees
-    # against ~35 us for the level-by-level numpy gathers it replaced).
+    # Per sample, the walk of every tree (a sequential descent; on the dense tile's 3,941
+    # candidates ~29 ms for 200 trees against ~130 ms for level-by-level numpy gathers).
     n = X.shape[0]
     out = np.empty(n)
     for i in range(n):

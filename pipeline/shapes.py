@@ -318,7 +318,7 @@ the commit log):
   accepts exactly the true candidates reaches 0.80 there (0.82 on seeds 1-12): the rules
   discard true candidates they made. So every candidate that reaches the conflict rules gets
   :func:`candidate_features` (the rule beliefs and verdict among them) and a gradient-boosted
-  tree ensemble's probability replaces its belief (AUC 0.93); ``ranker_min`` drops the
+  tree ensemble's probability replaces its belief (AUC 0.94); ``ranker_min`` drops the
   unlikely ones, whatever the rules said (they may revive what the rules killed), and a
   candidate the rules accept with all four sides supported keeps its rule belief if that is
   higher (``ranker_keep_support``: the ensemble knows the simulator's windowed walls, not a
@@ -5272,7 +5272,8 @@ def candidate_features(V, bel, pre, alive, source, facade, area, lines4, vp, ev:
     beyond the top and the row texture (facades only), sides on the tile border, distance to
     the vanishing point and the lean ratio (top-to-bottom over top-to-vanishing-point).
     (The candidate's duplicates -- others at IoU > 0.5, their best belief -- raised the AUC
-    0.931 -> 0.944 but not the recall at any precision on the validation tiles: left out.)
+    0.931 -> 0.944 but not the recall at any precision on the validation tiles: left out.
+    The model is trained on exactly these values: a change here needs bench/train_ranker.py.)
     """
     n = len(V)
     F = np.full((n, len(RANKER_FEATURES)), np.nan)
@@ -5590,8 +5591,8 @@ def organise(
 
         if params.ranker and vp is not None:
             # The learned ranking (beyond the paper, see pipeline.ranker): the rules' beliefs
-            # separate true from false candidates poorly (ROC AUC 0.66 on unseen tiles against
-            # 0.92), and the conflict rules below keep whichever is believed more.
+            # separate true from false candidates poorly (ROC AUC 0.65 on unseen tiles against
+            # 0.94), and the conflict rules below keep whichever is believed more.
             X = candidate_features(V, bel, np.r_[pre, bel[len(pre):]], alive, source, facade,
                                    area, lines4, vp, ev, params)
             p = _ranker().predict_proba(X)
