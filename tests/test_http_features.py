@@ -161,3 +161,27 @@ def test_1x1_tile_is_a_clear_400(client):
     r = post_features(client, png_bytes(np.zeros((1, 1), np.uint8)))
     assert_problem(r, 400, "3 x 3")
     assert client.get("/healthz").status_code == 200
+
+
+def test_ranker_is_a_parameter_of_the_request(client):
+    # The README's example tile (a simulated ADS40 tile 3,000 px off the nadir: facades show,
+    # the vertical vanishing point is found, so the learned ranking applies).
+    from pathlib import Path
+
+    img = (Path(__file__).resolve().parents[1] / "examples" / "tile.png").read_bytes()
+    on = post_features(client, img)
+    assert on.status_code == 200, on.text
+    body = on.json()
+    assert body["params"]["ranker"] is True and body["params"]["ranker_min"] == 0.25
+    assert body["vertical_vanishing_point"] is not None
+    ranked = body["parallelograms"]
+    assert len(ranked) > 10 and all(0.25 < p["belief"] <= 1 for p in ranked)
+    off = post_features(client, img, params={"ranker": False})
+    assert off.status_code == 200, off.text
+    assert off.json()["params"]["ranker"] is False
+    rules = off.json()["parallelograms"]
+    assert len(rules) > 10
+    assert sorted(p["belief"] for p in rules) != sorted(p["belief"] for p in ranked)
+    strict = post_features(client, img, params={"ranker_min": 0.6}).json()["parallelograms"]
+    assert 0 < len(strict) < len(ranked)
+    assert_problem(post_features(client, img, params={"ranker_min": 1.5}), 422, "ranker_min")
