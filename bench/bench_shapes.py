@@ -425,12 +425,16 @@ def _fate(made: np.ndarray, alive: np.ndarray, bel: np.ndarray, params: ShapePar
     """What became of the candidates ``made`` (indices) at IoU >= thr with a missed quad: none
     made; one alive until the conflict rules (lost there); else, by the most believed one, killed
     by a semantic cap (belief at mixed_belief or at an unattached cap), by its edge support
-    (belief below evidence_belief_min otherwise) or by the later rules (size, facade contour)."""
+    (belief below evidence_belief_min otherwise) or by the later rules (size, facade contour);
+    with the ranker on, killed by it (probability at most ranker_min) or as invalid geometry
+    (non-convex, outside the tile). A tile without a vanishing point is read as ranked too.)"""
     if len(made) == 0:
         return "none made"
     if alive[made].any():
         return "lost in conflicts"
     b = float(bel[made].max())
+    if params.ranker:  # the beliefs there are the ranker's (when it ran: a vanishing point)
+        return "killed: ranker" if b <= params.ranker_min else "killed: geometry"
     caps = (params.mixed_belief, params.unattached_belief, params.unattached_facade_belief)
     if any(abs(b - c) < 1e-3 for c in caps):
         return "killed: semantic cap"
