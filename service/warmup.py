@@ -50,6 +50,12 @@ def warm_up() -> None:
                     work.run(kind, image, dxf, camera, {})
                 except Exception as exc:  # a tiny scene may not match; the kernels are loaded
                     log.debug("warm-up %s: %s", kind, exc)
+        # The tiny tile shows no vertical vanishing point, so the parallelogram ranker (its
+        # model file and tree-walk kernel) is loaded here.
+        from pipeline.ranker import default_ensemble
+
+        model = default_ensemble()
+        model.predict_proba(np.zeros((1, len(model.features))))
     except Exception:
         log.exception("warm-up failed")
     log.info("warm-up done", extra={"duration_ms": round((time.perf_counter() - t0) * 1e3, 1)})

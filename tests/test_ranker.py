@@ -143,3 +143,13 @@ def test_export_from_scikit_learn_gives_its_probabilities():
     Xt[rng.random(Xt.shape) < 0.05] = np.nan
     np.testing.assert_allclose(m.predict_proba(Xt), clf.predict_proba(Xt)[:, 1], atol=1e-12)
     assert m.n_trees == 30 and m.depth <= 4
+
+
+def test_service_warm_up_loads_the_ranker():
+    # The warm-up tile has no vanishing point, so it loads the ranker explicitly: the first
+    # off-nadir tile a client posts does not pay for reading the model and its kernel.
+    from service import warmup
+
+    default_ensemble.cache_clear()
+    warmup.warm_up()
+    assert default_ensemble.cache_info().currsize == 1
