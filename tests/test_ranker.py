@@ -153,3 +153,18 @@ def test_service_warm_up_loads_the_ranker():
     default_ensemble.cache_clear()
     warmup.warm_up()
     assert default_ensemble.cache_info().currsize == 1
+
+
+def test_training_rows_are_the_candidates_the_ranker_sees(unseen_tiles):
+    # bench/train_ranker.collect: one row per candidate at the conflict stage, labelled with
+    # its best IoU; the stand-in model it runs with makes the rules decide meanwhile.
+    import pipeline.shapes as shp
+    from bench.train_ranker import collect
+
+    X, iou = collect(unseen_tiles[:1], ShapeParams())
+    assert X.shape[1] == len(RANKER_FEATURES) and len(X) == len(iou) > 50
+    assert np.isfinite(X).all() and ((iou >= 0) & (iou <= 1)).all()
+    assert 0.1 < (iou >= 0.5).mean() < 0.9
+    # ... and puts the module's functions back
+    assert shp._ranker.__name__ == "_ranker"
+    assert shp.candidate_features.__name__ == "candidate_features"
