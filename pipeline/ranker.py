@@ -9,14 +9,15 @@ per side, interior clutter, the band beyond a facade's top, row texture, size, t
 beliefs) separates them with an AUC of 0.94 there. :func:`pipeline.shapes.organise` uses its
 probability as the belief that the conflict rules compare (``ShapeParams.ranker``).
 
-This module holds only the model: the trees as flat arrays, their evaluation (vectorised over
-candidates and trees) and the exchange format (``.npz``). The features are computed in
+This module holds only the model: the trees as flat arrays, their evaluation (one compiled walk
+per candidate, a plain reference beside it) and the exchange format (``.npz``). The features are computed in
 :mod:`pipeline.shapes` (:func:`pipeline.shapes.candidate_features`); the ensemble is trained
 offline by ``bench/train_ranker.py`` (scikit-learn's ``HistGradientBoostingClassifier``,
 exported here), so the service needs no learning library.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -140,8 +141,6 @@ def raw_score_reference(model: TreeEnsemble, X: np.ndarray) -> np.ndarray:
 
 def export_ensemble(model: TreeEnsemble, path: str | Path) -> None:
     """Write ``model`` as a compressed ``.npz`` (what :func:`load_ensemble` reads)."""
-    import json
-
     np.savez_compressed(
         path, features=np.array(model.features), feature=model.feature.astype(np.int32),
         threshold=model.threshold, left=model.left.astype(np.int32),
@@ -158,8 +157,6 @@ def load_ensemble(path: str | Path) -> TreeEnsemble:
     ValueError
         If the file lacks an array or its arrays do not form a consistent ensemble.
     """
-    import json
-
     with np.load(path, allow_pickle=False) as z:
         try:
             return TreeEnsemble(
