@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import io
+import json
 import os
 import time
 from pathlib import Path
@@ -96,11 +97,11 @@ def tiff_decode_rows(arr: np.ndarray, repeat: int) -> list[str]:
     return rows
 
 
-def run_once(data: bytes) -> tuple[dict[str, float], dict]:
+def run_once(data: bytes, params: dict | None = None) -> tuple[dict[str, float], dict]:
     t0 = time.perf_counter()
     tile = load_image(data)
     t_dec = (time.perf_counter() - t0) * 1e3
-    res = extract_features(tile)
+    res = extract_features(tile, params)
     t1 = time.perf_counter()
     body = features_to_json(res, tile)
     orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)  # what the service sends
@@ -116,6 +117,8 @@ def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-simulated", action="store_true")
+    ap.add_argument("--params", type=json.loads, default=None, metavar="JSON",
+                    help="the request's params object, e.g. '{\"ranker\": false}'")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     lsd = make_lsd()
@@ -125,10 +128,10 @@ def main(argv=None) -> None:
     print(hdr)
     print("-" * len(hdr))
     for name, data in tiles(not args.no_simulated).items():
-        run_once(data)  # warm-up: kernels loaded from the numba cache
+        run_once(data, args.params)  # warm-up: kernels loaded from the numba cache
         best, body, runs = None, None, []
         for _ in range(args.repeat):
-            tm, body = run_once(data)
+            tm, body = run_once(data, args.params)
             runs.append(tm)
             if best is None or tm["all"] < best["all"]:
                 best = tm
