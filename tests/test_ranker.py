@@ -52,7 +52,8 @@ def test_shipped_ranker_matches_the_plain_tree_walk():
     # values exactly at split thresholds go left
     inner = m.left >= 0
     X[:20, m.feature[inner][:20]] = m.threshold[inner][:20]
-    np.testing.assert_allclose(m.raw_score(X), raw_score_reference(m, X), rtol=0, atol=1e-12)
+    # the same sums in the same order: bit-identical
+    np.testing.assert_array_equal(m.raw_score(X), raw_score_reference(m, X))
     p = m.predict_proba(X)
     assert ((p > 0) & (p < 1)).all()
 
@@ -79,6 +80,39 @@ def test_malformed_ensembles_are_refused(tmp_path):
         load_ensemble(tmp_path / "bad.npz")
     with pytest.raises(ValueError, match=r"X must be \(n, 2\)"):
         m.raw_score(np.zeros((3, 5)))
+    # a path longer than the declared depth, and child links that form a cycle
+    with pytest.raises(ValueError, match="deeper than depth 1"):
+        replace(m, depth=1)
+    with pytest.raises(ValueError, match="deeper than depth"):
+        replace(m, left=np.where(m.left >= 0, 0, -1).astype(np.int32))
+
+
+def _chain_ensemble(depth: int) -> TreeEnsemble:
+    """One tree splitting x0 at 0, 1, ..., depth - 1 down its right spine (leaf j: value j),
+    NaN going right at even levels."""
+    k = 2 * depth + 1
+    feature = np.zeros((1, k), np.int32)
+    threshold = np.zeros((1, k))
+    left = np.full((1, k), -1, np.int32)
+    right = np.full((1, k), -1, np.int32)
+    value = np.zeros((1, k))
+    nan_left = np.zeros((1, k), bool)
+    for d in range(depth):  # inner node 2d: left leaf 2d+1 (value d), right node 2d+2
+        threshold[0, 2 * d] = d
+        left[0, 2 * d], right[0, 2 * d] = 2 * d + 1, 2 * d + 2
+        value[0, 2 * d + 1] = d
+        nan_left[0, 2 * d] = d % 2 == 1
+    value[0, 2 * depth] = depth
+    return TreeEnsemble(("x",), feature, threshold, left, right, value, nan_left, 0.0, depth, {})
+
+
+@pytest.mark.parametrize("depth", [3, 14])  # complete form, and the stored-children walk
+def test_deep_and_unbalanced_trees_give_the_plain_walk(depth):
+    m = _chain_ensemble(depth)
+    X = np.array([[-5.0], [0.0], [0.5], [2.0], [2.5], [100.0], [np.nan]])
+    want = np.array([0, 0, 1, 2, 3, depth, 1.0 if depth > 1 else depth])
+    np.testing.assert_array_equal(raw_score_reference(m, X), want)
+    np.testing.assert_array_equal(m.raw_score(X), want)
 
 
 @pytest.fixture(scope="module")
