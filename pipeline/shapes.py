@@ -336,7 +336,15 @@ the commit log):
   the gradient threshold (none), intensity statistics inside the quad and in the bands beyond
   its top and below its bottom (+0.01 precision at equal recall: not worth passing the image),
   a learned choice among 11 leans of each accepted facade (the best lean would add 68 true
-  walls on seeds 29-40; the learned choice found 37 and lost 33).
+  walls on seeds 29-40; the learned choice found 37 and lost 33). Later, each with the ranker
+  retrained and judged on seeds 29-40: walls hung with the lean of any accepted facade within
+  40-80 px (L-shaped roofs: the oracle's reach 0.80 -> 0.82, ~170 candidates a tile, the
+  ranker's curve unchanged), free tops extended along their own edge before hanging (reach
+  +0.006), training without the candidates on don't-care faces (the same curve), relaxed corner
+  completions (``lcomp_side_support`` 0.6, ``lcomp_belief_min`` 0.5, ``lcomp_search_px`` 2:
+  roofs 0.853 -> 0.878 but recall at equal precision +0.004 only, for ~40 ms more on the dense
+  tile) and more complemented U-shapes (``complement_belief_min`` 0.5-0.6: reach 0.83, the
+  ranker's curve lower): not adopted.
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;
