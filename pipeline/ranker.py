@@ -87,6 +87,13 @@ class TreeEnsemble:
             raise ValueError("depth must be >= 0")
         if self.depth <= _COMPLETE_MAX_DEPTH:
             self._complete  # builds it, and checks that no path is longer than depth
+        elif inner.any():
+            # The stored-children walk ends only if every child comes after its parent (as
+            # trees are stored in pre-order, scikit-learn's included): no cycle to loop on.
+            k = np.broadcast_to(np.arange(shape[1]), shape)[inner]
+            if (self.left[inner] <= k).any() or (self.right[inner] <= k).any():
+                raise ValueError("a child index is not after its parent (the walk would not "
+                                 "end)")
 
     @cached_property
     def _complete(self):
@@ -97,7 +104,8 @@ class TreeEnsemble:
         data-dependent branch: ~1.7x faster than following the stored children (the
         unpredictable left/right and leaf tests stall the pipeline). Built level by level over
         all trees at once; raises ValueError when a path is longer than ``depth`` (this also
-        refuses a model whose child links form a cycle)."""
+        refuses a model whose child links form a cycle; deeper models are checked for one in
+        ``__post_init__``)."""
         D, T = self.depth, self.n_trees
         node = np.zeros((T, 1), np.int64)
         F = np.zeros((T, (1 << D) - 1), np.int64)

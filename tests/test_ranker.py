@@ -115,6 +115,16 @@ def test_deep_and_unbalanced_trees_give_the_plain_walk(depth):
     np.testing.assert_array_equal(m.raw_score(X), want)
 
 
+def test_a_deep_model_with_a_cycle_is_refused():
+    # beyond the complete form's depth the children are checked instead: a link back to the
+    # root would make the walk loop forever
+    m = _chain_ensemble(14)
+    left = m.left.copy()
+    left[0, 4] = 0
+    with pytest.raises(ValueError, match="not after its parent"):
+        replace(m, left=left)
+
+
 @pytest.fixture(scope="module")
 def unseen_tiles():
     """Two simulated tiles the ranker was not trained on (it saw seeds 1-28 and 41-80)."""
