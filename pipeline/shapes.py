@@ -393,6 +393,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .edges import _prefetch
 from .errors import InputError
 from .params import param
 
@@ -2763,6 +2764,43 @@ def _segment_hits_nb(gx, gy, A, B, counts, trim, band, tau, cos_min):  # pragma:
     return hit, inside
 
 
+#: The sampling kernels below request the gradients of the sample this many places ahead on
+#: the segment (and, while sampling one segment, of the next segment's first samples): a
+#: probe reads gx and gy at up to 2 band + 1 pixels across the segment, so a segment
+#: touches new cache lines of both 64 MB images every few samples, and the out-of-order
+#: window alone keeps few of those misses in flight. A hint only: no effect on results
+#: (dense 4096^2 tile, the 21 support calls of organise: 74 -> 55 ms; 8 ahead beat 4 and
+#: 16, and the band's two ends and centre beat all of its pixels).
+_PROBE_AHEAD = 8
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _prefetch_probes(gx, gy, px, py, nx, ny, band):  # pragma: no cover - compiled
+    # The pixels of the band's ends and centre at sample (px, py), clamped into the image.
+    h, w = gx.shape
+    for k in range(3):
+        o = (k - 1) * band
+        qx = min(max(int(px + o * nx + 0.5), 0), w - 1)
+        qy = min(max(int(py + o * ny + 0.5), 0), h - 1)
+        _prefetch(gx, qy, qx)
+        _prefetch(gy, qy, qx)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _prefetch_segment(gx, gy, ax, ay, bx, by, n, trim, band):  # pragma: no cover - compiled
+    # The first _PROBE_AHEAD samples of segment a -> b sampled n times (as the kernels do).
+    dx = bx - ax
+    dy = by - ay
+    ln = math.sqrt(dx * dx + dy * dy)
+    if ln > 0.0 and n > 0:
+        ux = dx / ln
+        uy = dy / ln
+        span = max(ln - 2.0 * trim, 0.0)
+        for s in range(min(_PROBE_AHEAD, n)):
+            t = trim + (s + 0.5) * span / n
+            _prefetch_probes(gx, gy, ax + t * ux, ay + t * uy, -uy, ux, band)
+
+
 @numba.njit(cache=True, nogil=True)
 def _segment_support_nb(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
     # pragma: no cover - compiled; checked against _segment_support_py
@@ -2796,6 +2834,9 @@ def _segment_support_nb(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
                 py = A[i, 1] + t * uy
                 if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
                     ni += 1
+        if i + 1 < len(counts):
+            _prefetch_segment(gx, gy, A[i + 1, 0], A[i + 1, 1], B[i + 1, 0], B[i + 1, 1],
+                              counts[i + 1], trim, band)
         if ni == 0:
             continue
         miss_max = (1.0 - floor) * ni  # more misses than this: fraction <= floor
@@ -2803,6 +2844,9 @@ def _segment_support_nb(gx, gy, A, B, counts, trim, band, tau, cos_min, floor):
         miss = 0
         stopped = False
         for s in range(n):
+            if s + _PROBE_AHEAD < n:
+                t = trim + (s + _PROBE_AHEAD + 0.5) * span / n
+                _prefetch_probes(gx, gy, A[i, 0] + t * ux, A[i, 1] + t * uy, nx, ny, band)
             t = trim + (s + 0.5) * span / n
             px = A[i, 0] + t * ux
             py = A[i, 1] + t * uy
@@ -3363,7 +3407,15 @@ def _ray_runs_nb(gx, gy, S, R, lmax, band, tau, cos_min, start, start_min, max_g
         last = -1
         gap = 0
         cnt = 0
+        if i + 1 < n:  # the next ray's first samples (most rays end within a few px)
+            for k in range(min(_PROBE_AHEAD, lmax[i + 1])):
+                _prefetch_probes(gx, gy, S[i + 1, 0] + (k + 0.5) * R[i + 1, 0],
+                                 S[i + 1, 1] + (k + 0.5) * R[i + 1, 1], -R[i + 1, 1],
+                                 R[i + 1, 0], band)
         for k in range(lmax[i]):
+            if k + _PROBE_AHEAD < lmax[i]:
+                _prefetch_probes(gx, gy, S[i, 0] + (k + _PROBE_AHEAD + 0.5) * rx,
+                                 S[i, 1] + (k + _PROBE_AHEAD + 0.5) * ry, nx, ny, band)
             px = S[i, 0] + (k + 0.5) * rx
             py = S[i, 1] + (k + 0.5) * ry
             hit = False
@@ -4923,6 +4975,16 @@ def _row_texture_py(gx, gy, A0, A1, B0, B1, ncols, nmax, trim, tau, cos_min):
     return out
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _bilinear(V, i, fa, fb):  # pragma: no cover - compiled
+    # The point at fractions (fa, fb) of quad i, bilinear in its vertices 0..3.
+    px = ((1 - fa) * (1 - fb) * V[i, 0, 0] + fa * (1 - fb) * V[i, 1, 0]
+          + fa * fb * V[i, 2, 0] + (1 - fa) * fb * V[i, 3, 0])
+    py = ((1 - fa) * (1 - fb) * V[i, 0, 1] + fa * (1 - fb) * V[i, 1, 1]
+          + fa * fb * V[i, 2, 1] + (1 - fa) * fb * V[i, 3, 1])
+    return px, py
+
+
 @numba.njit(cache=True, nogil=True)
 def _clutter_nb(gx, gy, V, n, margin, tau):
     # pragma: no cover - compiled; checked against _clutter_py
@@ -4937,12 +4999,20 @@ def _clutter_nb(gx, gy, V, n, margin, tau):
         ni = 0
         for a in range(n[i]):
             fa = margin + (1.0 - 2.0 * margin) * (a + 0.5) / n[i]
+            # Requests the next lattice row (of this quad or the next one) a row ahead: its
+            # samples lie px apart, a cache miss each (a hint: dense 4096^2 tile 31 -> 26 ms).
+            an = i if a + 1 < n[i] else i + 1
+            if an < len(n):
+                ga = margin + (1.0 - 2.0 * margin) * ((a + 1 if an == i else 0) + 0.5) / n[an]
+                for b in range(n[an]):
+                    gb = margin + (1.0 - 2.0 * margin) * (b + 0.5) / n[an]
+                    px, py = _bilinear(V, an, ga, gb)
+                    qx = min(max(int(px + 0.5), 0), w - 1)
+                    qy = min(max(int(py + 0.5), 0), h - 1)
+                    _prefetch(gx, qy, qx)
+                    _prefetch(gy, qy, qx)
             for b in range(n[i]):
-                fb = margin + (1.0 - 2.0 * margin) * (b + 0.5) / n[i]
-                px = ((1 - fa) * (1 - fb) * V[i, 0, 0] + fa * (1 - fb) * V[i, 1, 0]
-                      + fa * fb * V[i, 2, 0] + (1 - fa) * fb * V[i, 3, 0])
-                py = ((1 - fa) * (1 - fb) * V[i, 0, 1] + fa * (1 - fb) * V[i, 1, 1]
-                      + fa * fb * V[i, 2, 1] + (1 - fa) * fb * V[i, 3, 1])
+                px, py = _bilinear(V, i, fa, margin + (1.0 - 2.0 * margin) * (b + 0.5) / n[i])
                 qx = int(math.floor(px + 0.5))
                 qy = int(math.floor(py + 0.5))
                 if qx < 0 or qy < 0 or qx >= w or qy >= h:
