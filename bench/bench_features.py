@@ -32,10 +32,9 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-import orjson  # noqa: E402
 
 from bench.bench_lines import aerial_tile, make_lsd  # noqa: E402
-from pipeline.features import extract_features, features_to_json  # noqa: E402
+from pipeline.features import extract_features, features_to_bytes  # noqa: E402
 from pipeline.imageio import intensity_image, load_image  # noqa: E402
 
 CACHE = Path(__file__).resolve().parents[1] / ".cache" / "bench_features"
@@ -97,20 +96,20 @@ def tiff_decode_rows(arr: np.ndarray, repeat: int) -> list[str]:
     return rows
 
 
-def run_once(data: bytes, params: dict | None = None) -> tuple[dict[str, float], dict]:
+def run_once(data: bytes, params: dict | None = None) -> tuple[dict[str, float], dict[str, int]]:
+    """One /features run: the stage times (ms) and the numbers of lines and parallelograms."""
     t0 = time.perf_counter()
     tile = load_image(data)
     t_dec = (time.perf_counter() - t0) * 1e3
     res = extract_features(tile, params)
     t1 = time.perf_counter()
-    body = features_to_json(res, tile)
-    orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)  # what the service sends
+    features_to_bytes(res, tile)  # what the service sends
     t_json = (time.perf_counter() - t1) * 1e3
     tm = dict(res.timings_ms)
     tm["decode"] = t_dec
     tm["json"] = t_json
     tm["all"] = (time.perf_counter() - t0) * 1e3
-    return tm, body
+    return tm, {"lines": len(res.lines), "parallelograms": len(res.shapes.parallelograms.belief)}
 
 
 def main(argv=None) -> None:
@@ -150,7 +149,7 @@ def main(argv=None) -> None:
             t_lsd.append((time.perf_counter() - t0) * 1e3)
         print(f"{name:<28} {best['decode']:>7.0f} {best['intensity']:>6.0f} {best['edges']:>7.0f} {best['lines']:>7.0f} "
               f"{best['shapes']:>7.0f} {best['json']:>6.0f} {best['all']:>7.0f} "
-              f"{best['all'] - best['decode']:>8.0f} {len(body['lines']):>7} {len(body['parallelograms']):>6} | "
+              f"{best['all'] - best['decode']:>8.0f} {body['lines']:>7} {body['parallelograms']:>6} | "
               f"{min(t_lsd):>7.0f} {len(segs):>6}")
         print(f"{'  stage minima':<28} {mins['decode']:>7.0f} {mins['intensity']:>6.0f} {mins['edges']:>7.0f} "
               f"{mins['lines']:>7.0f} {mins['shapes']:>7.0f} {mins['json']:>6.0f} {mins['all']:>7.0f} "

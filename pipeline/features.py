@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import orjson
 
 from .imageio import ImageParams, Tile, intensity_image
 from .edges import detect_edges
@@ -23,7 +24,8 @@ from .shapes import SHAPE_PARAM_CLASSES, Shapes, organise
 #: ``Parallelograms.source`` codes as written in the JSON.
 SOURCE_NAMES = ("closed", "complemented", "facade")
 
-__all__ = ["FEATURE_PARAM_CLASSES", "FeatureResult", "parse_feature_params", "extract_features"]
+__all__ = ["FEATURE_PARAM_CLASSES", "FeatureResult", "parse_feature_params", "extract_features",
+           "features_to_json", "features_to_geojson", "features_to_bytes"]
 
 FEATURE_PARAM_CLASSES = (ImageParams, *LINE_PARAM_CLASSES, *SHAPE_PARAM_CLASSES)
 
@@ -112,6 +114,22 @@ def features_to_json(result: FeatureResult, tile: Tile) -> dict[str, Any]:
     """The JSON body of ``POST /features`` (CONVENTIONS.md)."""
     with _gc_paused():
         return _features_to_json(result, tile)
+
+
+def features_to_bytes(result: FeatureResult, tile: Tile, *, geojson: bool = False) -> bytes:
+    """The serialized body of ``POST /features``: :func:`features_to_json` (or, with
+    ``geojson``, :func:`features_to_geojson`) written by orjson.
+
+    The body is built, written and freed with the collector paused: freed there by reference
+    counting, its ~150,000 containers are never scanned. Returned alive, the first collection
+    after the pause walks all of them (12 of the 42 ms of building a dense tile's body).
+    orjson writes a non-finite float as null, so a NaN cannot make the body invalid JSON.
+    """
+    with _gc_paused():
+        body = (features_to_geojson if geojson else features_to_json)(result, tile)
+        out = orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)
+        del body
+    return out
 
 
 def _features_to_json(result: FeatureResult, tile: Tile) -> dict[str, Any]:

@@ -598,7 +598,6 @@ def _intensity_kernel(pix, ir, ig, ib, lum, mode, lo, scale, out, split):
     """
     h, w = out.shape
     wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
-    z, top, d257 = np.float32(0.0), np.float32(255.0), np.float32(257.0)
     # The branches are hoisted out of the pixel loops, the bands are first de-interleaved into
     # float rows, and the scaling is done on the row while it is in L1: each loop then
     # vectorises (2x faster on 16-bit 4-band tiles than one loop doing it all per pixel; on
@@ -624,14 +623,21 @@ def _intensity_kernel(pix, ir, ig, ib, lum, mode, lo, scale, out, split):
         else:
             for x in range(w):
                 row[x] = np.float32(src[x, ib])
-        if mode == 1:
-            for x in range(w):
-                v = (row[x] - lo) * scale
-                row[x] = min(max(v, z), top)  # np.clip: minimum(maximum(x, lo), hi)
-        elif mode == 2:
-            for x in range(w):
-                row[x] = row[x] / d257
+        _scale_row(row, mode, lo, scale)
     return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _scale_row(row, mode, lo, scale):  # pragma: no cover - compiled
+    """The scaling of :func:`_intensity_kernel` on one row, in place (mode 1 stretch, 2 /257)."""
+    z, top, d257 = np.float32(0.0), np.float32(255.0), np.float32(257.0)
+    if mode == 1:
+        for x in range(len(row)):
+            v = (row[x] - lo) * scale
+            row[x] = min(max(v, z), top)  # np.clip: minimum(maximum(x, lo), hi)
+    elif mode == 2:
+        for x in range(len(row)):
+            row[x] = row[x] / d257
 
 
 @numba.njit(cache=True, nogil=True)
@@ -644,20 +650,30 @@ def _luma_rgb_kernel(flat, mode, lo, scale, out):
     """
     h, w = out.shape
     wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
-    z, top, d257 = np.float32(0.0), np.float32(255.0), np.float32(257.0)
     for y in range(h):
         row = out[y]
         src = flat[3 * w * y:3 * w * (y + 1)]
         for x in range(w):
             row[x] = (wr * np.float32(src[3 * x]) + wg * np.float32(src[3 * x + 1])
                       + wb * np.float32(src[3 * x + 2]))
-        if mode == 1:
-            for x in range(w):
-                v = (row[x] - lo) * scale
-                row[x] = min(max(v, z), top)
-        elif mode == 2:
-            for x in range(w):
-                row[x] = row[x] / d257
+        _scale_row(row, mode, lo, scale)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _luma_nirgb_kernel(flat, mode, lo, scale, out):
+    """:func:`_luma_rgb_kernel` for the ADS40 delivery, interleaved NIR, R, G, B (``flat``:
+    (H * W * 4,)): bit-identical to :func:`_intensity_kernel`; the constant stride-4 reads
+    vectorise (16-bit 4096^2 tile: ~44 ms instead of ~75 ms for the split loops)."""
+    h, w = out.shape
+    wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+    for y in range(h):
+        row = out[y]
+        src = flat[4 * w * y:4 * w * (y + 1)]
+        for x in range(w):
+            row[x] = (wr * np.float32(src[4 * x + 1]) + wg * np.float32(src[4 * x + 2])
+                      + wb * np.float32(src[4 * x + 3]))
+        _scale_row(row, mode, lo, scale)
     return out
 
 
@@ -698,9 +714,13 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
     elif is16:
         mode = 2
     out = np.empty(pix.shape[:2], np.float32)
-    if (lum and not is16 and (ir, ig, ib) == (0, 1, 2) and pix.shape[2] == 3
-            and pix.flags.c_contiguous):  # 8-bit RGB (16-bit tiles: the split loops are faster)
-        return _luma_rgb_kernel(pix.reshape(-1), mode, np.float32(lo), np.float32(scale), out)
+    args = (mode, np.float32(lo), np.float32(scale), out)
+    if lum and pix.flags.c_contiguous:
+        if not is16 and (ir, ig, ib) == (0, 1, 2) and pix.shape[2] == 3:
+            # 8-bit RGB (16-bit RGB: the split loops below are faster)
+            return _luma_rgb_kernel(pix.reshape(-1), *args)
+        if (ir, ig, ib) == (1, 2, 3) and pix.shape[2] == 4:
+            return _luma_nirgb_kernel(pix.reshape(-1), *args)
     return _intensity_kernel(pix, ir, ig, ib, lum, mode, np.float32(lo), np.float32(scale), out,
                              is16)
 

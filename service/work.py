@@ -28,8 +28,7 @@ from pipeline.errors import CameraError, ParameterError
 from pipeline.features import (
     FEATURE_PARAM_CLASSES,
     extract_features,
-    features_to_geojson,
-    features_to_json,
+    features_to_bytes,
 )
 from pipeline.imageio import ImageParams, Tile, band_names, intensity_image, load_image
 from pipeline.matching import MATCH_PARAM_CLASSES, MatchResult, match_image
@@ -153,9 +152,8 @@ def execute(prep: Prepared, progress: Progress | None = None) -> tuple[bytes, st
         params = [prep.params[c] for c in FEATURE_PARAM_CLASSES]
         result = extract_features(prep.tile, params, progress=progress)
         result.timings_ms["decode"] = prep.timings_ms["decode"]
-        if prep.accept == GEOJSON:
-            return _dump(features_to_geojson(result, prep.tile)), GEOJSON
-        return _dump(features_to_json(result, prep.tile)), JSON
+        geojson = prep.accept == GEOJSON
+        return features_to_bytes(result, prep.tile, geojson=geojson), GEOJSON if geojson else JSON
     if prep.kind == "match":
         timings = dict(prep.timings_ms)
         res = _match(prep, timings, progress)
