@@ -993,25 +993,37 @@ def _sample_pixel(gx, gy, labels, x, y, subpixel, h, w):  # pragma: no cover - c
     # (gx, gy, |g|, px, py) of edge pixel (x, y): the gradient and, with subpixel, the position
     # moved across the edge to the parabola's maximum of |g| along the gradient sector (as
     # _subpixel_positions_numpy); outside the image zeros and the pixel itself. Inlined into
-    # _sample_kernel and lines._hough_kernel (as a called helper the per-call reference
-    # counting of the array arguments cost ~2-3x the sampling itself).
-    if x < 0 or y < 0 or x >= w or y >= h:
-        return np.float32(0.0), np.float32(0.0), np.float32(0.0), np.float64(x), np.float64(y)
-    a = gx[y, x]
-    b = gy[y, x]
-    m0 = _hypot32(a, b)
-    s = 0.0
-    sec = labels[y, x] & 3
+    # _sample_kernel and lines._hough_kernel.
+    #
+    # Every read is unconditional, at indices clamped into the image, and the results are
+    # selected after, in one return: numba counts the references of the arrays an inlined
+    # helper receives with atomic operations unless its body has one exit and no branch around
+    # the reads, and with the reads under `if`s and two returns (as this was written first)
+    # those took half of the time of both kernels (dense 4096^2
+    # tile, 1.4 M chain pixels: the Hough pass 118 -> ~70 ms). The numbers are the same: the
+    # clamps change no index of a pixel whose values are used.
+    inside = x >= 0 and y >= 0 and x < w and y < h
+    xc = min(max(x, 0), w - 1)
+    yc = min(max(y, 0), h - 1)
+    a = gx[yc, xc]
+    b = gy[yc, xc]
+    sec = labels[yc, xc] & 3
     ox = _SECTOR_OFFSET_X[sec]  # (global arrays: frozen into the kernel as constants)
     oy = _SECTOR_OFFSET_Y[sec]
-    if subpixel and x > 0 and y > 0 and x < w - 1 and y < h - 1:
-        mm = np.float64(_hypot32(gx[y - oy, x - ox], gy[y - oy, x - ox]))
-        mp = np.float64(_hypot32(gx[y + oy, x + ox], gy[y + oy, x + ox]))
-        den = mm - 2.0 * np.float64(m0) + mp
-        # den < 0 at a strict maximum; elsewhere (flat top) stay on the pixel centre
-        if den < 0:
-            s = min(max(0.5 * (mm - mp) / den, -0.5), 0.5)
-    return np.float32(a), np.float32(b), np.float32(m0), x + s * ox, y + s * oy
+    xm = min(max(xc - ox, 0), w - 1)
+    ym = min(max(yc - oy, 0), h - 1)
+    xp = min(max(xc + ox, 0), w - 1)
+    yp = min(max(yc + oy, 0), h - 1)
+    m0 = _hypot32(a, b)
+    mm = np.float64(_hypot32(gx[ym, xm], gy[ym, xm]))
+    mp = np.float64(_hypot32(gx[yp, xp], gy[yp, xp]))
+    den = mm - 2.0 * np.float64(m0) + mp
+    # den < 0 at a strict maximum; elsewhere (flat top) stay on the pixel centre
+    s = min(max(0.5 * (mm - mp) / den, -0.5), 0.5) if den < 0 else 0.0
+    s = s if subpixel and x > 0 and y > 0 and x < w - 1 and y < h - 1 else 0.0
+    z = np.float32(0.0)
+    return (a if inside else z, b if inside else z, m0 if inside else z,
+            x + s * ox if inside else np.float64(x), y + s * oy if inside else np.float64(y))
 
 
 @numba.njit(cache=True, nogil=True)

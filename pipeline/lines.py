@@ -274,14 +274,19 @@ def _tls_dir(cxx, cxy, cyy):
 
 
 @numba.njit(cache=True, nogil=True)
-def _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c):
-    """Weighted TLS refit of a chain (pixels ``s .. s+n``) on its voters, into row ``c``.
+def _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag):
+    """Weighted TLS refit of a chain (pixels ``s .. s+n``) on its voters.
 
-    The same sums in the same order as the reference's ``bincount`` per chain. Returns the
-    direction, the mean (used to choose the voters again) and whether the chain is kept (at
-    least two voters).
+    The same sums in the same order as the reference's ``bincount`` per chain. Returns
+    scalars only (the caller writes its row): the direction, the mean, the voters' extent
+    along the direction, their number, magnitude sum and normal sums, the weight sum and
+    the central moments.
+
+    A plain call that takes five arrays and returns scalars: numba counts the references of
+    arrays with atomic operations, per array unpacked from a tuple and, in an inlined helper
+    with loops, per use; the first form (a tuple of the eight output arrays unpacked here)
+    spent half of the dense 4096^2 tile's Hough pass on them (96,000 chains: 118 -> 78 ms).
     """
-    p1, p2, support, contrast, normal, wsum, mean, cov = out
     nv = 0
     sw = 0.0
     swx = 0.0
@@ -322,24 +327,7 @@ def _fit_chain(s, n, cx, cy, vote, pos, gxv, gyv, mag, out, c):
             t = (pos[s + i, 0] - cx - mx) * ux + (pos[s + i, 1] - cy - my) * uy
             tmin = min(tmin, t)
             tmax = max(tmax, t)
-    ex = cx + mx
-    ey = cy + my
-    p1[c, 0] = ex + tmin * ux
-    p1[c, 1] = ey + tmin * uy
-    p2[c, 0] = ex + tmax * ux
-    p2[c, 1] = ey + tmax * uy
-    support[c] = nv
-    contrast[c] = smag / max(nv, 1)
-    nn = max(math.hypot(snx, sny), 1e-12)
-    normal[c, 0] = snx / nn
-    normal[c, 1] = sny / nn
-    wsum[c] = sw
-    mean[c, 0] = ex
-    mean[c, 1] = ey
-    cov[c, 0] = cxx
-    cov[c, 1] = cxy
-    cov[c, 2] = cyy
-    return ux, uy, ex, ey, nv >= 2
+    return ux, uy, cx + mx, cy + my, tmin, tmax, nv, smag, snx, sny, sw, cxx, cxy, cyy
 
 
 @numba.njit(cache=True, nogil=True)
@@ -420,7 +408,6 @@ def _hough_kernel(xs, ys, offsets, codes, gx, gy, labels, subpixel, centre_rad, 
     wsum = np.zeros(nc)
     mean = np.zeros((nc, 2))
     cov = np.zeros((nc, 3))
-    out = (p1, p2, support, contrast, normal, wsum, mean, cov)
     m = 0  # rows written (kept chains)
     longest = 0
     for c in range(nc):
@@ -486,16 +473,31 @@ def _hough_kernel(xs, ys, offsets, codes, gx, gy, labels, subpixel, centre_rad, 
         else:
             # the least-squares line (through the centre) holds every pixel within vd: all vote
             vote[:n] = True
-        fx, fy, mx, my, keep = _fit_chain(0, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)
+        f = _fit_chain(0, n, cx, cy, vote, pos, gxv, gyv, mag)
         if coarse:
             # a capped angle step (long chains) leaves the far voters of the Hough line up to a
             # pixel off: choose the voters again around the refit line, and refit
-            ox = mx - cx
-            oy = my - cy
+            fx, fy, ox, oy = f[0], f[1], f[2] - cx, f[3] - cy
             for i in range(n):
                 vote[i] = abs((dx[i] - ox) * fy - (dy[i] - oy) * fx) <= vd
-            keep = _fit_chain(0, n, cx, cy, vote, pos, gxv, gyv, mag, out, m)[4]
-        m += keep
+            f = _fit_chain(0, n, cx, cy, vote, pos, gxv, gyv, mag)
+        ux, uy, ex, ey, tmin, tmax, nv, smag, snx, sny, sw, cxx, cxy, cyy = f
+        p1[m, 0] = ex + tmin * ux
+        p1[m, 1] = ey + tmin * uy
+        p2[m, 0] = ex + tmax * ux
+        p2[m, 1] = ey + tmax * uy
+        support[m] = nv
+        contrast[m] = smag / max(nv, 1)
+        nn = max(math.hypot(snx, sny), 1e-12)
+        normal[m, 0] = snx / nn
+        normal[m, 1] = sny / nn
+        wsum[m] = sw
+        mean[m, 0] = ex
+        mean[m, 1] = ey
+        cov[m, 0] = cxx
+        cov[m, 1] = cxy
+        cov[m, 2] = cyy
+        m += nv >= 2  # rows of dropped chains are overwritten by the next kept one
     return p1, p2, support, contrast, normal, wsum, mean, cov, m
 
 

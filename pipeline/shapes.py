@@ -2777,16 +2777,24 @@ _PROBE_AHEAD = 8
 @numba.njit(cache=True, nogil=True, inline="always")
 def _prefetch_probes(gx, gy, px, py, nx, ny, band):  # pragma: no cover - compiled
     # The pixels of the band's ends and centre at sample (px, py), clamped into the image.
+    # Unrolled: an inlined helper with a loop (a branch) around array uses costs numba's
+    # atomic reference counting of the arrays at every call.
     h, w = gx.shape
-    for k in range(3):
-        o = (k - 1) * band
-        qx = min(max(int(px + o * nx + 0.5), 0), w - 1)
-        qy = min(max(int(py + o * ny + 0.5), 0), h - 1)
-        _prefetch(gx, qy, qx)
-        _prefetch(gy, qy, qx)
+    qx = min(max(int(px + 0.5), 0), w - 1)
+    qy = min(max(int(py + 0.5), 0), h - 1)
+    _prefetch(gx, qy, qx)
+    _prefetch(gy, qy, qx)
+    qx = min(max(int(px - band * nx + 0.5), 0), w - 1)
+    qy = min(max(int(py - band * ny + 0.5), 0), h - 1)
+    _prefetch(gx, qy, qx)
+    _prefetch(gy, qy, qx)
+    qx = min(max(int(px + band * nx + 0.5), 0), w - 1)
+    qy = min(max(int(py + band * ny + 0.5), 0), h - 1)
+    _prefetch(gx, qy, qx)
+    _prefetch(gy, qy, qx)
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _prefetch_segment(gx, gy, ax, ay, bx, by, n, trim, band):  # pragma: no cover - compiled
     # The first _PROBE_AHEAD samples of segment a -> b sampled n times (as the kernels do).
     dx = bx - ax
