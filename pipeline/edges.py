@@ -62,6 +62,7 @@ from numba.extending import intrinsic as _intrinsic
 
 from .errors import InputError, ParameterError
 from .params import param
+from .scratch import scratch_array
 
 __all__ = [
     "EdgeParams",
@@ -618,9 +619,12 @@ def _magnitude_row(ga, gb, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _canny_fused_kernel(img, s, d, low, high, tan8, gx, gy, state, labels):
+def _canny_fused_kernel(img, s, d, low, high, tan8, gx, gy, state, labels, surv):
     """:func:`_gradient_kernel` and :func:`_nms_kernel` in one pass: row ``y - 1`` is
-    suppressed as soon as the gradients of row ``y`` exist. Returns (survivors, finite)."""
+    suppressed as soon as the gradients of row ``y`` exist. Returns (survivors, finite).
+
+    ``surv`` is the survivors' buffer (grown when full: room for a quarter of the pixels
+    means a dense tile's ~14 % never needs the growing copies)."""
     h, w = img.shape
     pad = np.empty(w + 8, np.float32)
     hs = np.empty((9, w), np.float32)
@@ -628,9 +632,6 @@ def _canny_fused_kernel(img, s, d, low, high, tan8, gx, gy, state, labels):
     sl = np.empty(9, np.int64)
     rows = np.empty((3, w), np.float32)
     code = np.zeros((w - 2 + 7) // 8 * 8, np.uint8)  # _nms_row writes the first w - 2
-    # room for a quarter of the pixels: the survivors of a dense tile (~14%) then never need
-    # the growing copies; untouched pages of the allocation cost nothing
-    surv = np.empty(max(4096, (h * w) >> 2), np.int64)
     n = 0
     ok = True
     for v in range(-4, h + 4):
@@ -653,20 +654,24 @@ def _canny_fused_kernel(img, s, d, low, high, tan8, gx, gy, state, labels):
 def _canny_fused(img, fir, low, high):
     """Gradients, NMS and hysteresis of the default path; (gx, gy, mask, labels, indices)."""
     h, w = img.shape
-    gx = np.empty((h, w), np.float32)
-    gy = np.empty((h, w), np.float32)
-    state = np.zeros((h, w), np.uint8)
-    labels = np.zeros((h, w), np.uint8)
+    # full-size arrays from the pipeline's scratch pool (pipeline.scratch: a warm process then
+    # writes into pages it owns instead of faulting in and zeroing ~200 MB per tile)
+    gx = scratch_array("edges.gx", (h, w), np.float32)
+    gy = scratch_array("edges.gy", (h, w), np.float32)
+    state = scratch_array("edges.state", (h, w), np.uint8, zero=True)
+    labels = scratch_array("edges.labels", (h, w), np.uint8, zero=True)
+    surv = scratch_array("edges.survivors", max(4096, (h * w) >> 2), np.int64)
     surv, ok = _canny_fused_kernel(img, fir[0], fir[1], np.float32(low), np.float32(high),
-                                   np.float32(TAN_PI_8), gx, gy, state, labels)
+                                   np.float32(TAN_PI_8), gx, gy, state, labels, surv)
     if not ok:
         raise InputError(_NON_FINITE)
-    idx = _hysteresis_kernel(state, labels, surv, w)
+    stack = scratch_array("edges.stack", len(surv), np.int64)
+    idx = _hysteresis_kernel(state, labels, surv, w, stack)
     return gx, gy, state.view(bool), labels, idx
 
 
 @numba.njit(cache=True, nogil=True)
-def _hysteresis_kernel(state, labels, surv, w):
+def _hysteresis_kernel(state, labels, surv, w, stack):
     """Keep the survivors 8-connected (through survivors) to a strong one; 0/1 state after.
 
     Only the weak survivors need a decision (most are strong): a weak one next to a strong
@@ -674,11 +679,11 @@ def _hysteresis_kernel(state, labels, surv, w):
     weak run touching a strong pixel anywhere is kept, as the connected components of the
     reference keep it. Each pixel is pushed at most once; survivors keep off the border, so
     every neighbour index is in bounds. Returns the kept indices, still in raster order.
+    ``stack``: scratch of at least ``len(surv)`` entries (each pixel is pushed at most once).
     """
     st = state.ravel()
     lab = labels.ravel()
     n = len(surv)
-    stack = np.empty(n, np.int64)
     nb = np.array([-w - 1, -w, -w + 1, -1, 1, w - 1, w, w + 1])
     for i in range(n):
         p = surv[i]
@@ -720,7 +725,7 @@ def _nms_hysteresis_numba(gx, gy, low, high):
     labels = np.zeros((h, w), np.uint8)
     surv = _nms_kernel(np.ascontiguousarray(gx), np.ascontiguousarray(gy), np.float32(low),
                        np.float32(high), np.float32(TAN_PI_8), state, labels)
-    idx = _hysteresis_kernel(state, labels, surv, w)
+    idx = _hysteresis_kernel(state, labels, surv, w, np.empty(len(surv), np.int64))
     return state.view(bool), labels, idx
 
 
@@ -804,7 +809,7 @@ _STAIR_TABLE = np.array(_STAIR_KINDS, dtype=np.int64)
 
 
 @numba.njit(cache=True, nogil=True)
-def _thin_kernel(m, lab, idx, w, kinds):
+def _thin_kernel(m, lab, idx, w, kinds, cand):
     """Compiled :func:`_thin_staircases` on the list ``idx`` of edge pixels; returns the kept,
     compacted in place at the front of ``idx`` (a view of it: no 16 MB array of fresh pages).
 
@@ -812,9 +817,8 @@ def _thin_kernel(m, lab, idx, w, kinds):
     was before that kind's pass and only then applied, exactly as the vectorised passes do.
     Candidates must also have a horizontal and a vertical 4-neighbour: removals only ever take
     neighbours away, so a pixel without both can never become removable (an exact pre-filter
-    that leaves a third of the diagonal-phase pixels).
+    that leaves a third of the diagonal-phase pixels). ``cand``: scratch of ``len(idx)``.
     """
-    cand = np.empty(len(idx), np.int64)
     nc = 0
     for p in idx:
         cand[nc] = p
@@ -847,7 +851,8 @@ def _thin_kernel(m, lab, idx, w, kinds):
 def _thin_list(m: np.ndarray, lab: np.ndarray, idx: np.ndarray, w: int) -> np.ndarray:
     """:func:`_thin_staircases` on flat views ``m`` (bool), ``lab`` given the edge pixels
     ``idx`` (overwritten: the kept pixels are returned as its front, in order)."""
-    return _thin_kernel(m.view(np.uint8), lab, idx, w, _STAIR_TABLE)
+    return _thin_kernel(m.view(np.uint8), lab, idx, w, _STAIR_TABLE,
+                        scratch_array("edges.thin", len(idx), np.int64))
 
 
 #: Largest gradient component handed to cv2.Canny as int16. Not 32767: OpenCV's L2 magnitude

@@ -26,6 +26,7 @@ import numpy as np
 
 from .errors import ImageDecodeError, LimitExceededError, ParameterError, UnsupportedMediaError
 from .params import param
+from .scratch import scratch_array
 
 __all__ = [
     "Tile",
@@ -361,7 +362,7 @@ def _decode_png_fast(data: bytes, inflate=None) -> np.ndarray | None:
     if not parts:
         return None
     dtype = np.uint8 if depth == 8 else np.uint16
-    pixels = np.empty((h, w, bands), dtype)
+    pixels = scratch_array("png.pixels", (h, w, bands), dtype)  # see pipeline.scratch
     # 16-bit samples are big-endian in the file: the kernel stores each byte pair swapped,
     # which gives native little-endian uint16 (as cv2 does) without a second pass
     swap = int(depth == 16 and np.little_endian)
@@ -713,7 +714,7 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
         lo, scale, mode = float(lo), 255.0 / (float(hi) - float(lo)), 1
     elif is16:
         mode = 2
-    out = np.empty(pix.shape[:2], np.float32)
+    out = scratch_array("intensity", pix.shape[:2], np.float32)  # see pipeline.scratch
     args = (mode, np.float32(lo), np.float32(scale), out)
     if lum and pix.flags.c_contiguous:
         if not is16 and (ir, ig, ib) == (0, 1, 2) and pix.shape[2] == 3:

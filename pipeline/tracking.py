@@ -42,6 +42,7 @@ import numba
 import numpy as np
 
 from .params import param
+from .scratch import scratch_array
 
 __all__ = [
     "TrackingParams",
@@ -177,22 +178,23 @@ def _grow(st, h, w, sx, sy, prev, phase_tol, dirs, doff, turn_order, start_order
 
 
 @numba.njit(cache=True, nogil=True)
-def _track_kernel(labels, h, w, seeds, phase_tol, min_pixels, dirs, turn_order, start_order):
+def _track_kernel(labels, h, w, seeds, phase_tol, min_pixels, dirs, turn_order, start_order,
+                  st, buf):
+    # st: (h * w,) zeros, the state of the edge pixels; buf: (6, len(seeds)) int32 scratch for
+    # the chains' x and y and the two growing directions' pixels
     n_edge = len(seeds)
     doff = dirs[:, 0] + dirs[:, 1] * w
-    # the state of the edge pixels only (np.zeros: the pages without edges are never touched)
-    st = np.zeros(h * w, np.uint8)
     for p in seeds:
         if labels[p] > 7:
             raise ValueError("phase labels must be 0..7")
         st[p] = _UNVISITED + labels[p]
-    xs = np.empty(n_edge, np.int32)
-    ys = np.empty(n_edge, np.int32)
+    xs = buf[0]
+    ys = buf[1]
     offsets = np.zeros(n_edge + 1, np.int64)
-    bx = np.empty(n_edge, np.int32)
-    by = np.empty(n_edge, np.int32)
-    fx = np.empty(n_edge, np.int32)
-    fy = np.empty(n_edge, np.int32)
+    bx = buf[2]
+    by = buf[3]
+    fx = buf[4]
+    fy = buf[5]
     n_chain = 0
     pos = 0
     for seed in seeds:  # the edge pixels in raster order
@@ -306,10 +308,13 @@ def track_edges(mask: np.ndarray, labels: np.ndarray, tracking: TrackingParams =
     h, w = mask.shape
     if pixels is None:
         pixels = np.flatnonzero(mask)  # raster order; the kernel then never scans empty pixels
-    xs, ys, offsets = _track_kernel(labels.ravel(), h, w, np.asarray(pixels, np.int64),
-                                    int(tracking.phase_tolerance),
+    seeds = np.asarray(pixels, np.int64)
+    # scratch memory (pipeline.scratch): pages a warm process owns, not ~50 MB of fresh ones
+    st = scratch_array("tracking.state", h * w, np.uint8, zero=True)
+    buf = scratch_array("tracking.pixels", (6, len(seeds)), np.int32)
+    xs, ys, offsets = _track_kernel(labels.ravel(), h, w, seeds, int(tracking.phase_tolerance),
                                     int(tracking.min_chain_pixels), DIRECTIONS, _TURN_ORDER,
-                                    _START_ORDER)
+                                    _START_ORDER, st, buf)
     return Chains(xs, ys, offsets, np.zeros(len(offsets) - 1, np.uint8))
 
 

@@ -20,6 +20,7 @@ from fastapi import FastAPI, Request
 from fastapi.responses import Response
 
 import pipeline
+from pipeline.scratch import set_scratch_limits
 from . import errors, jobs, metrics, viewer, warmup, work
 from .inputs import read_inputs
 from .middleware import BodyLimitMiddleware, JsonLogFormatter, RequestIdMiddleware
@@ -93,6 +94,7 @@ async def lifespan(app: FastAPI):
     settings = get_settings()
     _configure_logging(settings.log_level)
     cv2.setNumThreads(1)  # parallelism comes from concurrent requests, one thread each
+    set_scratch_limits(max_bytes=settings.scratch_max_mib << 20)
     log.info("sideview starting", extra={"settings": settings.model_dump(exclude={"redis_url"})})
     await jobs.startup()  # the job backend: in-process executor, or the Redis queue
     if settings.warmup:

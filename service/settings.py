@@ -47,6 +47,11 @@ class Settings(BaseSettings):
     worker_maintenance_s: int = Field(
         60, gt=0, description="Redis worker: how often a worker looks for abandoned jobs of dead workers"
     )
+    scratch_max_mib: int = Field(
+        768, ge=0,
+        description="Memory kept between requests for the large per-tile arrays (pipeline/scratch.py; "
+                    "0 = none, every request allocates afresh)",
+    )
     log_level: str = Field("INFO", description="Logging level")
     warmup: bool = Field(True, description="Load the compiled kernels at start-up on a background thread")
 

@@ -378,6 +378,10 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=settings.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(name)s %(levelname)s %(message)s")
     from . import work  # noqa: F401  -- imported once here, inherited by every forked horse
+    from pipeline.scratch import set_scratch_limits
+
+    # (each job runs in a fresh fork: its scratch pool starts empty, as its memory does)
+    set_scratch_limits(max_bytes=settings.scratch_max_mib << 20)
 
     if not args.no_warmup:
         warm_up()

@@ -1,0 +1,133 @@
+"""Reused memory for the large per-tile arrays of the pipeline.
+
+A 4096 x 4096 tile needs ~300 MB of full-size arrays per request (the intensity, both
+gradients, the edge state and labels, the survivor and tracking buffers). Allocated afresh,
+each is new memory from the kernel: every page is faulted in and zeroed on first touch, which
+on the dense simulated tile cost 50-120 ms of system time per /features call on this project's
+(virtualised) test machine, more than some whole stages. Here such arrays come from a small
+pool of raw buffers kept between calls, so a warm process writes into pages it already owns.
+
+Safety does not depend on callers giving buffers back: a buffer is handed out only while no
+array but the pool references it. Every array that shares its memory (a view, a reshape, an
+``EdgeMap`` holding one) keeps a reference to the buffer object, so while any result of an
+earlier call is alive its buffer is busy and the request gets fresh memory instead (counted
+in :func:`scratch_stats`). The check and the hand-out happen under one lock, so concurrent
+requests never share a buffer.
+
+Arrays below ``min_bytes`` are ordinary allocations (the allocator's own free lists serve
+those well), and the pool never holds more than ``max_bytes`` in all (default 768 MiB: one
+4096^2 request's arrays twice over; set 0 to turn the pool off, e.g. for memory-tight
+deployments: results are the same either way).
+"""
+from __future__ import annotations
+
+import math
+import sys
+import threading
+
+import numpy as np
+
+__all__ = ["scratch_array", "set_scratch_limits", "scratch_stats", "clear_scratch"]
+
+_LOCK = threading.Lock()
+_POOL: dict[str, np.ndarray] = {}  # key -> flat uint8 buffer
+_LIMITS = {"max_bytes": 768 << 20, "min_bytes": 4 << 20}
+_STATS = {"reused": 0, "fresh": 0, "busy": 0, "unpooled": 0}
+
+# References to a pooled buffer when nobody else holds it: the pool's dict, the local name in
+# scratch_array and getrefcount's own argument.
+_FREE_REFCOUNT = 3
+
+
+def set_scratch_limits(max_bytes: int | None = None, min_bytes: int | None = None) -> None:
+    """Set the pool's total size cap and the smallest array it serves (bytes).
+
+    Lowering ``max_bytes`` drops pooled buffers until the rest fit (arrays still in use keep
+    their memory until released).
+    """
+    with _LOCK:
+        if max_bytes is not None:
+            if max_bytes < 0:
+                raise ValueError("max_bytes must be >= 0")
+            _LIMITS["max_bytes"] = int(max_bytes)
+        if min_bytes is not None:
+            if min_bytes < 0:
+                raise ValueError("min_bytes must be >= 0")
+            _LIMITS["min_bytes"] = int(min_bytes)
+        while _POOL and sum(b.nbytes for b in _POOL.values()) > _LIMITS["max_bytes"]:
+            _POOL.pop(max(_POOL, key=lambda k: _POOL[k].nbytes))
+
+
+def clear_scratch() -> None:
+    """Forget every pooled buffer (their memory is freed once no array uses it) and reset
+    the counters of :func:`scratch_stats`."""
+    with _LOCK:
+        _POOL.clear()
+        for k in _STATS:
+            _STATS[k] = 0
+
+
+def scratch_stats() -> dict[str, int]:
+    """Hand-outs so far: ``reused`` pooled memory, ``fresh`` (a new or grown pooled buffer),
+    ``busy`` (the key's buffer was still in use: a plain allocation), ``unpooled`` (too
+    small, or over the cap); and ``pooled_bytes``."""
+    with _LOCK:
+        return dict(_STATS, pooled_bytes=sum(b.nbytes for b in _POOL.values()))
+
+
+def scratch_array(key: str, shape, dtype, *, zero: bool = False) -> np.ndarray:
+    """A C-contiguous array of ``shape`` and ``dtype`` for the pipeline's temporary ``key``.
+
+    Parameters
+    ----------
+    key : str
+        Which temporary (one buffer per key: two arrays needed at once need two keys).
+    shape : tuple of int
+    dtype : numpy dtype
+    zero : bool
+        Fill with zeros (as ``np.zeros``); else the contents are arbitrary (``np.empty``).
+
+    Returns
+    -------
+    ndarray
+        Memory no other live array uses; it stays the caller's for as long as it (or any
+        view of it) is referenced.
+    """
+    shape = (int(shape),) if isinstance(shape, (int, np.integer)) else tuple(int(s) for s in shape)
+    dtype = np.dtype(dtype)
+    if any(s < 0 for s in shape):
+        raise ValueError(f"negative dimension in {shape}")
+    nbytes = math.prod(shape) * dtype.itemsize
+    with _LOCK:
+        if nbytes < _LIMITS["min_bytes"]:
+            _STATS["unpooled"] += 1
+            buf = None
+        else:
+            buf = _POOL.get(key)
+            if buf is not None and sys.getrefcount(buf) > _FREE_REFCOUNT:
+                _STATS["busy"] += 1
+                buf = None
+                fresh_ok = False
+            else:
+                fresh_ok = True
+            if buf is not None and buf.nbytes >= nbytes:
+                _STATS["reused"] += 1
+            elif fresh_ok:
+                others = sum(b.nbytes for k, b in _POOL.items() if k != key)
+                if others + nbytes <= _LIMITS["max_bytes"]:
+                    # a little headroom, so that slightly larger tiles do not regrow it
+                    buf = np.empty(nbytes + (nbytes >> 4), np.uint8)
+                    _POOL[key] = buf
+                    _STATS["fresh"] += 1
+                else:
+                    _POOL.pop(key, None)
+                    _STATS["unpooled"] += 1
+                    buf = None
+        # (a busy buffer stays pooled: it is free again once its holder lets go)
+        if buf is not None:
+            out = buf[:nbytes].view(dtype).reshape(shape)
+    if buf is None:
+        return np.zeros(shape, dtype) if zero else np.empty(shape, dtype)
+    if zero:
+        out.fill(0)
+    return out
