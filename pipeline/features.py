@@ -132,35 +132,35 @@ def features_to_bytes(result: FeatureResult, tile: Tile, *, geojson: bool = Fals
     return out
 
 
-def _features_to_json(result: FeatureResult, tile: Tile) -> dict[str, Any]:
-    # Columns via tolist() (one C call each) and then zipped: ~10x faster than indexing numpy
-    # scalars per line, which matters for the tens of thousands of lines of a 4096^2 tile.
+def _line_columns(result: FeatureResult) -> tuple[list, ...]:
+    """Per-line columns as Python lists: p1, p2, length, support, contrast.
+
+    Columns via tolist() (one C call each) and then zipped: ~10x faster than indexing numpy
+    scalars per line, which matters for the tens of thousands of lines of a 4096^2 tile.
+    """
     ln = result.lines
-    p1, p2 = np.asarray(ln.p1, float), np.asarray(ln.p2, float)
+    p1, p2 = np.asarray(ln.p1, float).reshape(-1, 2), np.asarray(ln.p2, float).reshape(-1, 2)
     length = np.hypot(*(p2 - p1).T) if len(ln) else np.zeros(0)
-    lines = [
-        {"id": i, "p1": a, "p2": b, "length": n, "support": s, "contrast": c}
-        for i, (a, b, n, s, c) in enumerate(zip(
-            p1.tolist(), p2.tolist(), length.tolist(),
-            np.asarray(ln.support).astype(int).tolist(), np.asarray(ln.contrast, float).tolist(),
-        ))
-    ]
+    return (p1, p2, length.tolist(), np.asarray(ln.support).astype(int).tolist(),
+            np.asarray(ln.contrast, float).tolist())
+
+
+def _corner_columns(result: FeatureResult) -> tuple[Any, list, list]:
+    """Corner vertices (C, 2) float, their two line ids and beliefs as lists."""
     c = result.shapes.corners
-    corners = [
-        {"id": i, "vertex": v, "lines": l, "belief": b}
-        for i, (v, l, b) in enumerate(zip(
-            np.asarray(c.vertex, float).reshape(-1, 2).tolist(),
+    return (np.asarray(c.vertex, float).reshape(-1, 2),
             np.asarray(c.lines).astype(int).reshape(-1, 2).tolist(),
-            np.asarray(c.belief, float).tolist(),
-        ))
-    ]
+            np.asarray(c.belief, float).tolist())
+
+
+def _parallelograms_json(result: FeatureResult) -> list[dict[str, Any]]:
     p = result.shapes.parallelograms
     n_p = len(p.belief)
     absorbed = getattr(p, "absorbed", np.zeros(n_p, bool))
     source = getattr(p, "source", None)
     source = np.zeros(n_p, int) if source is None else np.asarray(source)
     names = np.array(SOURCE_NAMES)[source].tolist() if n_p else []
-    paras = [
+    return [
         {"id": i, "vertices": v, "belief": b, "complemented": cm, "absorbed": ab, "source": sn,
          "lines": [int(j) for j in l]}
         for i, (v, b, cm, ab, sn, l) in enumerate(zip(
@@ -172,15 +172,37 @@ def _features_to_json(result: FeatureResult, tile: Tile) -> dict[str, Any]:
             p.lines,
         ))
     ]
+
+
+def _image_json(tile: Tile) -> dict[str, Any]:
+    return {"width": tile.width, "height": tile.height, "bands": tile.bands, "dtype": tile.dtype}
+
+
+def _timings_json(result: FeatureResult) -> dict[str, float]:
+    return {k: round(v, 3) for k, v in result.timings_ms.items()}
+
+
+def _features_to_json(result: FeatureResult, tile: Tile) -> dict[str, Any]:
+    p1, p2, length, support, contrast = _line_columns(result)
+    lines = [
+        {"id": i, "p1": a, "p2": b, "length": n, "support": s, "contrast": c}
+        for i, (a, b, n, s, c) in enumerate(zip(p1.tolist(), p2.tolist(), length, support,
+                                                 contrast))
+    ]
+    vertex, clines, cbelief = _corner_columns(result)
+    corners = [
+        {"id": i, "vertex": v, "lines": l, "belief": b}
+        for i, (v, l, b) in enumerate(zip(vertex.tolist(), clines, cbelief))
+    ]
     vp = getattr(result.shapes, "vanishing_point", None)
     return {
-        "image": {"width": tile.width, "height": tile.height, "bands": tile.bands, "dtype": tile.dtype},
+        "image": _image_json(tile),
         "lines": lines,
         "corners": corners,
-        "parallelograms": paras,
+        "parallelograms": _parallelograms_json(result),
         "vertical_vanishing_point": None if vp is None else [float(vp[0]), float(vp[1])],
         "params": result.params,
-        "timings_ms": {k: round(v, 3) for k, v in result.timings_ms.items()},
+        "timings_ms": _timings_json(result),
     }
 
 
@@ -188,32 +210,43 @@ def features_to_geojson(result: FeatureResult, tile: Tile) -> dict[str, Any]:
     """The RFC 7946 FeatureCollection variant of ``POST /features``.
 
     Coordinates are in the pixel frame unless the tile is georeferenced (GeoTIFF tie point and
-    pixel scale), in which case they are in the tile's map coordinates.
+    pixel scale), in which case they are in the tile's map coordinates. Built from the same
+    columns as :func:`features_to_json` (not from its body: a dense tile's 46,000 features
+    then cost one dict each fewer, and the coordinates are mapped as arrays).
     """
-    body = features_to_json(result, tile)
+    with _gc_paused():
+        return _features_to_geojson(result, tile)
+
+
+def _map_xy(pts: np.ndarray, gt) -> np.ndarray:
+    """(N, 2) pixel points in the output frame: ``x' = gt0 + x gt1``, ``y' = gt2 + y gt3``
+    (float64, the same operations per value as on Python floats)."""
+    if gt is None:
+        return pts
+    return np.column_stack([gt[0] + pts[:, 0] * gt[1], gt[2] + pts[:, 1] * gt[3]])
+
+
+def _features_to_geojson(result: FeatureResult, tile: Tile) -> dict[str, Any]:
     gt = tile.geotransform
-
-    def xy(p):
-        if gt is None:
-            return [p[0], p[1]]
-        return [gt[0] + p[0] * gt[1], gt[2] + p[1] * gt[3]]
-
-    feats = []
-    for ln in body["lines"]:
-        props = {k: v for k, v in ln.items() if k not in ("p1", "p2")}
-        feats.append(
-            {"type": "Feature", "id": f"line-{ln['id']}",
-             "geometry": {"type": "LineString", "coordinates": [xy(ln["p1"]), xy(ln["p2"])]},
-             "properties": {"kind": "line", **props, "belief": None}}
-        )
-    for c in body["corners"]:
-        feats.append(
-            {"type": "Feature", "id": f"corner-{c['id']}",
-             "geometry": {"type": "Point", "coordinates": xy(c["vertex"])},
-             "properties": {"kind": "corner", "id": c["id"], "belief": c["belief"], "lines": c["lines"]}}
-        )
-    for p in body["parallelograms"]:
-        ring = [xy(v) for v in p["vertices"]]
+    p1, p2, length, support, contrast = _line_columns(result)
+    feats = [
+        {"type": "Feature", "id": f"line-{i}",
+         "geometry": {"type": "LineString", "coordinates": [a, b]},
+         "properties": {"kind": "line", "id": i, "length": n, "support": s, "contrast": c,
+                        "belief": None}}
+        for i, (a, b, n, s, c) in enumerate(zip(_map_xy(p1, gt).tolist(),
+                                                 _map_xy(p2, gt).tolist(), length, support,
+                                                 contrast))
+    ]
+    vertex, clines, cbelief = _corner_columns(result)
+    feats += [
+        {"type": "Feature", "id": f"corner-{i}",
+         "geometry": {"type": "Point", "coordinates": v},
+         "properties": {"kind": "corner", "id": i, "belief": b, "lines": l}}
+        for i, (v, l, b) in enumerate(zip(_map_xy(vertex, gt).tolist(), clines, cbelief))
+    ]
+    for p in _parallelograms_json(result):
+        ring = _map_xy(np.asarray(p["vertices"], float).reshape(4, 2), gt).tolist()
         # RFC 7946 right-hand rule: the exterior ring is counter-clockwise in the numbers as written.
         area2 = sum(
             ring[i][0] * ring[(i + 1) % 4][1] - ring[(i + 1) % 4][0] * ring[i][1] for i in range(4)
@@ -227,7 +260,6 @@ def features_to_geojson(result: FeatureResult, tile: Tile) -> dict[str, Any]:
              "properties": {"kind": "parallelogram", "id": p["id"], "belief": p["belief"],
                             "complemented": p["complemented"], "lines": p["lines"]}}
         )
-    out: dict[str, Any] = {"type": "FeatureCollection", "features": feats,
-                           "properties": {"image": body["image"], "timings_ms": body["timings_ms"],
-                                          "georeferenced": gt is not None}}
-    return out
+    return {"type": "FeatureCollection", "features": feats,
+            "properties": {"image": _image_json(tile), "timings_ms": _timings_json(result),
+                           "georeferenced": gt is not None}}

@@ -185,3 +185,42 @@ def test_ranker_is_a_parameter_of_the_request(client):
     strict = post_features(client, img, params={"ranker_min": 0.6}).json()["parallelograms"]
     assert 0 < len(strict) < len(ranked)
     assert_problem(post_features(client, img, params={"ranker_min": 1.5}), 422, "ranker_min")
+
+
+def test_geojson_carries_the_json_body_feature_for_feature():
+    """The GeoJSON variant is built from the same columns as the JSON body: every line, corner
+    and parallelogram with the same numbers, mapped through the tile's geotransform."""
+    import orjson
+
+    from pipeline.features import extract_features, features_to_bytes, features_to_json
+    from pipeline.imageio import Tile
+
+    img = rectangles_image(size=(240, 260), rects=(((40, 30), (150, 120)), ((160, 140), (230, 220))))
+    for gt in (None, (500000.0, 0.2, 4200000.0, -0.2)):
+        tile = Tile(np.asarray(img).reshape(img.shape[0], img.shape[1], -1), "png", geotransform=gt)
+        res = extract_features(tile)
+        body = features_to_json(res, tile)
+        fc = orjson.loads(features_to_bytes(res, tile, geojson=True))
+        assert fc["properties"]["georeferenced"] is (gt is not None)
+
+        def xy(p):
+            return list(p) if gt is None else [gt[0] + p[0] * gt[1], gt[2] + p[1] * gt[3]]
+
+        feats = {f["id"]: f for f in fc["features"]}
+        assert len(feats) == len(body["lines"]) + len(body["corners"]) + len(body["parallelograms"])
+        assert body["lines"] and body["corners"] and body["parallelograms"]
+        for ln in body["lines"]:
+            f = feats[f"line-{ln['id']}"]
+            assert f["geometry"]["coordinates"] == [xy(ln["p1"]), xy(ln["p2"])]
+            assert f["properties"] == {"kind": "line", "id": ln["id"], "length": ln["length"],
+                                       "support": ln["support"], "contrast": ln["contrast"],
+                                       "belief": None}
+        for c in body["corners"]:
+            f = feats[f"corner-{c['id']}"]
+            assert f["geometry"] == {"type": "Point", "coordinates": xy(c["vertex"])}
+            assert f["properties"] == {"kind": "corner", "id": c["id"], "belief": c["belief"],
+                                       "lines": c["lines"]}
+        for p in body["parallelograms"]:
+            ring = feats[f"parallelogram-{p['id']}"]["geometry"]["coordinates"][0]
+            want = [xy(v) for v in p["vertices"]]
+            assert ring[-1] == ring[0] and sorted(map(tuple, ring[:4])) == sorted(map(tuple, want))
