@@ -1004,9 +1004,9 @@ def _sample_pixel(gx, gy, labels, x, y, subpixel, h, w):  # pragma: no cover - c
     # selected after, in one return: numba counts the references of the arrays an inlined
     # helper receives with atomic operations unless its body has one exit and no branch around
     # the reads, and with the reads under `if`s and two returns (as this was written first)
-    # those took half of the time of both kernels (dense 4096^2
-    # tile, 1.4 M chain pixels: the Hough pass 118 -> ~70 ms). The numbers are the same: the
-    # clamps change no index of a pixel whose values are used.
+    # those took half of the sampling kernel's time (dense 4096^2 tile, 1.4 M chain pixels:
+    # 109 -> 58 ms). The numbers are the same: the clamps change no index of a pixel whose
+    # values are used.
     inside = x >= 0 and y >= 0 and x < w and y < h
     xc = min(max(x, 0), w - 1)
     yc = min(max(y, 0), h - 1)

@@ -34,9 +34,18 @@ _POOL: dict[str, np.ndarray] = {}  # key -> flat uint8 buffer
 _LIMITS = {"max_bytes": 768 << 20, "min_bytes": 4 << 20}
 _STATS = {"reused": 0, "fresh": 0, "busy": 0, "unpooled": 0}
 
-# References to a pooled buffer when nobody else holds it: the pool's dict, the local name in
-# scratch_array and getrefcount's own argument.
-_FREE_REFCOUNT = 3
+
+
+def _refs_when_free() -> int:
+    """sys.getrefcount of a pooled buffer that nobody else holds, as scratch_array reads it
+    (the dict's reference, the local name, the call's argument: 3 on CPython 3.11; measured
+    rather than assumed, as interpreters differ in what the call itself holds)."""
+    pool = {"k": np.empty(1, np.uint8)}
+    buf = pool.get("k")
+    return sys.getrefcount(buf)
+
+
+_FREE_REFCOUNT = _refs_when_free()
 
 
 def set_scratch_limits(max_bytes: int | None = None, min_bytes: int | None = None) -> None:

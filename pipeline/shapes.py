@@ -2769,8 +2769,10 @@ def _segment_hits_nb(gx, gy, A, B, counts, trim, band, tau, cos_min):  # pragma:
 #: probe reads gx and gy at up to 2 band + 1 pixels across the segment, so a segment
 #: touches new cache lines of both 64 MB images every few samples, and the out-of-order
 #: window alone keeps few of those misses in flight. A hint only: no effect on results
-#: (dense 4096^2 tile, the 21 support calls of organise: 74 -> 55 ms; 8 ahead beat 4 and
-#: 16, and the band's two ends and centre beat all of its pixels).
+#: (dense 4096^2 tile, the 21 support calls of organise, CPU: ~74 -> ~57 ms; 8 ahead with the
+#: band's two ends and centre was the best of the variants tried -- 4 or 16 ahead, all of
+#: the band's pixels -- by a few ms; in the bounded support of the bottom search and in the
+#: side sweep it gained nothing measurable and is not used).
 _PROBE_AHEAD = 8
 
 
