@@ -133,7 +133,8 @@ def features_to_bytes(result: FeatureResult, tile: Tile, *, geojson: bool = Fals
 
 
 def _line_columns(result: FeatureResult) -> tuple[list, ...]:
-    """Per-line columns as Python lists: p1, p2, length, support, contrast.
+    """Per-line columns: the end points p1, p2 as (N, 2) float arrays (the GeoJSON maps them
+    before listing them), length, support and contrast as Python lists.
 
     Columns via tolist() (one C call each) and then zipped: ~10x faster than indexing numpy
     scalars per line, which matters for the tens of thousands of lines of a 4096^2 tile.

@@ -35,7 +35,6 @@ _LIMITS = {"max_bytes": 768 << 20, "min_bytes": 4 << 20}
 _STATS = {"reused": 0, "fresh": 0, "busy": 0, "unpooled": 0}
 
 
-
 def _refs_when_free() -> int:
     """sys.getrefcount of a pooled buffer that nobody else holds, as scratch_array reads it
     (the dict's reference, the local name, the call's argument: 3 on CPython 3.11; measured
@@ -108,20 +107,18 @@ def scratch_array(key: str, shape, dtype, *, zero: bool = False) -> np.ndarray:
         raise ValueError(f"negative dimension in {shape}")
     nbytes = math.prod(shape) * dtype.itemsize
     with _LOCK:
+        buf = None
         if nbytes < _LIMITS["min_bytes"]:
             _STATS["unpooled"] += 1
-            buf = None
         else:
             buf = _POOL.get(key)
             if buf is not None and sys.getrefcount(buf) > _FREE_REFCOUNT:
+                # still in use: a plain array; the buffer stays pooled for when it is free
                 _STATS["busy"] += 1
                 buf = None
-                fresh_ok = False
-            else:
-                fresh_ok = True
-            if buf is not None and buf.nbytes >= nbytes:
+            elif buf is not None and buf.nbytes >= nbytes:
                 _STATS["reused"] += 1
-            elif fresh_ok:
+            else:  # none yet, or too small: a new one if the cap allows
                 others = sum(b.nbytes for k, b in _POOL.items() if k != key)
                 if others + nbytes <= _LIMITS["max_bytes"]:
                     # a little headroom, so that slightly larger tiles do not regrow it
@@ -132,7 +129,6 @@ def scratch_array(key: str, shape, dtype, *, zero: bool = False) -> np.ndarray:
                     _POOL.pop(key, None)
                     _STATS["unpooled"] += 1
                     buf = None
-        # (a busy buffer stays pooled: it is free again once its holder lets go)
         if buf is not None:
             out = buf[:nbytes].view(dtype).reshape(shape)
     if buf is None:
