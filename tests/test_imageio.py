@@ -232,6 +232,22 @@ def test_fast_png_path_gives_cv2_pixels_for_every_filter(bands, dtype, top):
         np.testing.assert_array_equal(load_image(data).pixels, arr)  # whichever path runs
 
 
+@pytest.mark.parametrize("bands, dtype, top", [(1, np.uint8, 256), (3, np.uint8, 256),
+                                               (4, np.uint8, 256), (3, np.uint16, 65536)])
+def test_fast_png_sub_and_up_rows_of_a_wide_image(bands, dtype, top):
+    # Sub rows are prefix sums taken in doubling steps (12 of them on a 4096-px RGB row): a
+    # wide odd width gives many steps and a last one of any size; Up has its own 8-bit loop.
+    from pipeline.imageio import _decode_png_fast
+
+    rng = np.random.default_rng(14)
+    arr = rng.integers(0, top, (6, 1031, bands)).astype(dtype)
+    arr[:, 300:700] = arr[:, 300:301]  # a flat run: Sub predicts it exactly
+    for filters in ([1], [4, 1, 2, 1, 2, 0]):
+        got = _decode_png_fast(encode_png(arr, filters, idat_size=4096), zlib)
+        assert got is not None
+        np.testing.assert_array_equal(got, arr)
+
+
 def test_fast_png_path_leaves_anything_unusual_to_cv2():
     from pipeline.imageio import _decode_png_fast
 
