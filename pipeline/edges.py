@@ -658,8 +658,13 @@ def _canny_fused(img, fir, low, high):
     # writes into pages it owns instead of faulting in and zeroing ~200 MB per tile)
     gx = scratch_array("edges.gx", (h, w), np.float32)
     gy = scratch_array("edges.gy", (h, w), np.float32)
-    state = scratch_array("edges.state", (h, w), np.uint8, zero=True)
-    labels = scratch_array("edges.labels", (h, w), np.uint8, zero=True)
+    # The NMS writes every pixel off the 1-px border (rows 1 .. h - 2 whole, columns 1 ..
+    # w - 2): only the border needs zeros, not all 33 MB of a 4096^2 tile.
+    state = scratch_array("edges.state", (h, w), np.uint8)
+    labels = scratch_array("edges.labels", (h, w), np.uint8)
+    for a in (state, labels):
+        a[0] = a[-1] = 0
+        a[:, 0] = a[:, -1] = 0
     surv = scratch_array("edges.survivors", max(4096, (h * w) >> 2), np.int64)
     surv, ok = _canny_fused_kernel(img, fir[0], fir[1], np.float32(low), np.float32(high),
                                    np.float32(TAN_PI_8), gx, gy, state, labels, surv)

@@ -113,3 +113,20 @@ def test_edges_of_a_new_tile_leave_a_held_result_intact(pool):
     set_scratch_limits(max_bytes=0)  # and without the pool
     e4 = detect_edges(img2)
     assert np.array_equal(e4.mask, e2.mask) and np.array_equal(e4.gx, e2.gx)
+
+
+def test_edges_do_not_depend_on_what_a_reused_buffer_held(pool):
+    # The NMS writes every pixel of state and labels off the 1-px border and only the border
+    # is zeroed: a pooled buffer full of garbage gives the same edges as fresh zeros.
+    img = np.random.default_rng(6).normal(128, 30, (2100, 2050)).astype(np.float32)  # > 4 MB
+    set_scratch_limits(max_bytes=0)
+    ref = detect_edges(img)
+    set_scratch_limits(max_bytes=768 * MB)
+    for key in ("edges.state", "edges.labels"):
+        junk = scratch_array(key, (2100, 2050), np.uint8)
+        junk.fill(255)
+        del junk
+    got = detect_edges(img)
+    assert scratch_stats()["reused"] >= 2
+    assert np.array_equal(got.mask, ref.mask) and np.array_equal(got.labels, ref.labels)
+    assert np.array_equal(got.indices, ref.indices)
