@@ -52,6 +52,12 @@ class Settings(BaseSettings):
         description="Memory kept between requests for the large per-tile arrays (pipeline/scratch.py; "
                     "0 = none, every request allocates afresh)",
     )
+    job_huge_pages: bool = Field(
+        False,
+        description="Redis worker: let numpy back a job's large arrays with transparent huge pages. Off: "
+                    "each job runs in a fresh fork, and on VMs that hand free memory back to the host "
+                    "(virtio-balloon free page reporting) every fresh 2 MB page is a host fault",
+    )
     log_level: str = Field("INFO", description="Logging level")
     warmup: bool = Field(True, description="Load the compiled kernels at start-up on a background thread")
 

@@ -179,6 +179,29 @@ def _exit_if_orphaned() -> None:
         os._exit(70)
 
 
+def set_huge_pages(enabled: bool) -> bool:
+    """Whether numpy asks for transparent huge pages (``madvise``) for its large arrays, in this
+    process from now on; False if this numpy has no such switch.
+
+    Why a job turns them off by default: each job runs in a freshly forked horse, so all its
+    large arrays are fresh memory, and where the VM hands free memory back to its host (free
+    page reporting, which Linux does in 2 MB blocks) every fresh huge page is backed by the host
+    on first touch. Measured on such a VM (`python -m bench.bench_jobs`): a /features job on the
+    dense 4096^2 tile spent ~1.2 s of system time faulting in huge pages, ~0.2 s with 4 KB pages
+    (2.4 -> 1.3 s a job). A long-lived API process keeps its pages in the scratch pool and keeps
+    huge pages (its warm requests are ~10 % faster with them).
+    """
+    try:
+        from numpy._core.multiarray import _set_madvise_hugepage
+    except ImportError:  # pragma: no cover - numpy < 2
+        try:
+            from numpy.core.multiarray import _set_madvise_hugepage
+        except ImportError:
+            return False
+    _set_madvise_hugepage(bool(enabled))
+    return True
+
+
 class _ProgressWriter:
     """The progress callback of a job in a work horse: job meta in Redis, and the cancel flag."""
 
@@ -297,6 +320,7 @@ class SideviewWorker(Worker):
     def main_work_horse(self, job: Job, queue: Queue):
         global _horse_parent
         _horse_parent = os.getppid()
+        set_huge_pages(get_settings().job_huge_pages)
         super().main_work_horse(job, queue)
 
     def get_heartbeat_ttl(self, job: Job, working_time: float = 0.0) -> int:

@@ -292,3 +292,41 @@ def test_metrics_count_jobs_from_redis(client):
         time.sleep(0.5)
     assert lines["sideview_queue_depth"] == 0
     assert lines['sideview_jobs{status="cancelled"}'] >= 1
+
+
+def test_a_work_horse_turns_numpy_huge_pages_off_unless_configured(monkeypatch):
+    # Each job runs in a fresh fork: all its large arrays are fresh memory, which on VMs with
+    # free page reporting costs a host fault per 2 MB huge page (see worker.set_huge_pages).
+    from rq import Worker as RQWorker
+
+    from service import worker as wk
+
+    try:
+        from numpy._core.multiarray import _get_madvise_hugepage
+    except ImportError:  # pragma: no cover - numpy < 2
+        from numpy.core.multiarray import _get_madvise_hugepage
+    before = _get_madvise_hugepage()
+    ran = []
+    monkeypatch.setattr(RQWorker, "main_work_horse", lambda self, job, queue: ran.append(_get_madvise_hugepage()))
+    w = wk.SideviewWorker.__new__(wk.SideviewWorker)  # the hook only: no Redis needed
+    try:
+        monkeypatch.delenv("SIDEVIEW_JOB_HUGE_PAGES", raising=False)
+        wk.get_settings.cache_clear()
+        w.main_work_horse(None, None)
+        monkeypatch.setenv("SIDEVIEW_JOB_HUGE_PAGES", "true")
+        wk.get_settings.cache_clear()
+        w.main_work_horse(None, None)
+        assert ran == [False, True]
+        assert wk.set_huge_pages(False) and not _get_madvise_hugepage()
+        # and numpy then maps a large array without huge pages (where the kernel has THP)
+        thp = "/sys/kernel/mm/transparent_hugepage/enabled"
+        if os.path.exists(thp) and "[never]" not in open(thp).read():
+            code = ("import numpy as np; from service.worker import set_huge_pages; set_huge_pages(False); "
+                    "a = np.ones(64 << 20, np.uint8); "
+                    "print([l.split()[1] for l in open('/proc/self/smaps_rollup') if l.startswith('AnonHuge')][0])")
+            out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+            assert out.returncode == 0 and out.stdout.strip() == "0", out
+    finally:
+        wk.set_huge_pages(before)
+        wk.get_settings.cache_clear()
+        wk._horse_parent = None
