@@ -290,6 +290,34 @@ def _hypot32(a, b):
     return np.float32(math.sqrt(fa * fa + fb * fb))
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sq32(a, b):
+    """``float32(a**2 + b**2)`` of float32 ``a, b`` (exact float64 products, the sum rounded
+    once to float64 and then to float32): what the NMS compares instead of the magnitude.
+
+    Why: the correctly rounded magnitude needs a float64 square root per pixel (a quarter-rate
+    instruction; ~14 ms of the fused Canny pass on a 4096^2 tile) and the NMS only compares
+    magnitudes with each other and with the thresholds, which squares do in the same order.
+    float32(m^2) is also the finer key: it resolves m to ~2^-25 relative, float32(m) to
+    2^-24, so ties of the rounded magnitude are ties here only where m agrees more closely.
+    """
+    fa = np.float64(a)
+    fb = np.float64(b)
+    return np.float32(fa * fa + fb * fb)
+
+
+def _threshold2(t: float) -> np.float32:
+    """The squared threshold the NMS compares :func:`_sq32` with (``m >= t`` as ``m^2 >= t^2``)."""
+    return np.float32(float(t) * float(t))
+
+
+def _magnitude2_numpy(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
+    """Reference of :func:`_sq32` over whole arrays (numpy, float64 temporaries)."""
+    a = np.asarray(gx, np.float64)
+    b = np.asarray(gy, np.float64)
+    return (a * a + b * b).astype(np.float32)
+
+
 @numba.njit(cache=True, nogil=True)
 def _magnitude_rows(gx, gy, out):
     for y in range(gx.shape[0]):
@@ -494,7 +522,7 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
         elif edge.edge_nms == "opencv":
             mask, labels, idx = _nms_hysteresis_opencv(gx, gy, low, high)
         else:
-            mask, labels, idx = _nms_hysteresis_numpy(gx, gy, _magnitude_numpy(gx, gy), low,
+            mask, labels, idx = _nms_hysteresis_numpy(gx, gy, _magnitude2_numpy(gx, gy), low,
                                                       high)
     if edge.edge_thin:
         if edge.edge_nms == "numpy":
@@ -513,8 +541,9 @@ def detect_edges(intensity: np.ndarray, edge: EdgeParams = EdgeParams()) -> Edge
 def _nms_row(r0, rm, rp, ga, gb, low, high, tan8, code):
     """NMS of one row, branch-free so that LLVM vectorises it (the ternaries become selects).
 
-    ``r0, rm, rp``: magnitudes of the row, the one above and the one below; ``ga, gb``: the
-    row's gradients. ``code[i]`` (pixel ``i + 1``) receives 0, or ``8 | 16 * strong | label``.
+    ``r0, rm, rp``: squared magnitudes (:func:`_sq32`) of the row, the one above and the one
+    below; ``low, high``: the squared thresholds (:func:`_threshold2`); ``ga, gb``: the row's
+    gradients. ``code[i]`` (pixel ``i + 1``) receives 0, or ``8 | 16 * strong | label``.
     The same float32 operations as the numpy path: the label by label_phase's comparisons
     (tan8 is float32, as numpy makes ``TAN_PI_8 * ax`` for a float32 ax), strict against the
     minus neighbour along the label's sector and non-strict against the plus one.
@@ -603,9 +632,9 @@ def _nms_kernel(gx, gy, low, high, tan8, state, labels):
     surv = np.empty(max(4096, (h * w) >> 2), np.int64)
     n = 0
     for r in range(min(2, h)):
-        _magnitude_row(gx[r], gy[r], rows[r])
+        _magnitude2_row(gx[r], gy[r], rows[r])
     for y in range(1, h - 1):
-        _magnitude_row(gx[y + 1], gy[y + 1], rows[(y + 1) % 3])
+        _magnitude2_row(gx[y + 1], gy[y + 1], rows[(y + 1) % 3])
         _nms_row(rows[y % 3], rows[(y - 1) % 3], rows[(y + 1) % 3], gx[y], gy[y], low, high,
                  tan8, code)
         surv, n = _nms_emit(y, w, code, surv, n, state, labels)
@@ -613,9 +642,9 @@ def _nms_kernel(gx, gy, low, high, tan8, state, labels):
 
 
 @numba.njit(cache=True, nogil=True)
-def _magnitude_row(ga, gb, out):
+def _magnitude2_row(ga, gb, out):
     for x in range(len(out)):
-        out[x] = _hypot32(ga[x], gb[x])
+        out[x] = _sq32(ga[x], gb[x])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -642,7 +671,7 @@ def _canny_fused_kernel(img, s, d, low, high, tan8, gx, gy, state, labels, surv)
         for k in range(9):
             sl[k] = (y + k) % 9
         ok &= _col9(hs, hd, sl, s, d, gx[y], gy[y])
-        _magnitude_row(gx[y], gy[y], rows[y % 3])
+        _magnitude2_row(gx[y], gy[y], rows[y % 3])
         if y >= 2:
             c = y - 1
             _nms_row(rows[c % 3], rows[(c - 1) % 3], rows[y % 3], gx[c], gy[c], low, high,
@@ -666,7 +695,7 @@ def _canny_fused(img, fir, low, high):
         a[0] = a[-1] = 0
         a[:, 0] = a[:, -1] = 0
     surv = scratch_array("edges.survivors", max(4096, (h * w) >> 2), np.int64)
-    surv, ok = _canny_fused_kernel(img, fir[0], fir[1], np.float32(low), np.float32(high),
+    surv, ok = _canny_fused_kernel(img, fir[0], fir[1], _threshold2(low), _threshold2(high),
                                    np.float32(TAN_PI_8), gx, gy, state, labels, surv)
     if not ok:
         raise InputError(_NON_FINITE)
@@ -728,18 +757,23 @@ def _nms_hysteresis_numba(gx, gy, low, high):
     # np.zeros maps zero pages lazily: only the pages holding edges are ever written
     state = np.zeros((h, w), np.uint8)
     labels = np.zeros((h, w), np.uint8)
-    surv = _nms_kernel(np.ascontiguousarray(gx), np.ascontiguousarray(gy), np.float32(low),
-                       np.float32(high), np.float32(TAN_PI_8), state, labels)
+    surv = _nms_kernel(np.ascontiguousarray(gx), np.ascontiguousarray(gy), _threshold2(low),
+                       _threshold2(high), np.float32(TAN_PI_8), state, labels)
     idx = _hysteresis_kernel(state, labels, surv, w, np.empty(len(surv), np.int64))
     return state.view(bool), labels, idx
 
 
-def _nms_hysteresis_numpy(gx, gy, mag, low, high):
-    """Vectorised NMS over the candidates above ``low``, hysteresis by connected components."""
+def _nms_hysteresis_numpy(gx, gy, mag2, low, high):
+    """Vectorised NMS over the candidates above ``low``, hysteresis by connected components.
+
+    ``mag2``: the squared magnitude (:func:`_magnitude2_numpy`), compared as the compiled path
+    compares it (with the squared thresholds)."""
+    mag = mag2
+    low, high = _threshold2(low), _threshold2(high)
     h, w = mag.shape
     # NMS reads neighbours at +-1 px: candidates keep off the 1-px border so every read is in
     # bounds (a boolean mask is edited, not a copy of the float magnitude: 16 Mpx tiles).
-    above = mag >= np.float32(low)
+    above = mag >= low
     above[0, :] = above[-1, :] = False
     above[:, 0] = above[:, -1] = False
     cand = np.flatnonzero(above)
@@ -761,7 +795,7 @@ def _nms_hysteresis_numpy(gx, gy, mag, low, high):
     comp_n = comp.ravel()[nms]
     del comp
     strong = np.zeros(ncomp, bool)
-    strong[comp_n[flat[nms] >= np.float32(high)]] = True
+    strong[comp_n[flat[nms] >= high]] = True
     sel = strong[comp_n]
     final = nms[sel]
 
