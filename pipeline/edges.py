@@ -559,11 +559,16 @@ def _nms_row(r0, rm, rp, ga, gb, low, high, tan8, code):
         sa = a < 0
         sb = b < 0
         same = sa == sb  # diagonal sector 1 (step (1, 1)) if the signs agree, else 3 ((-1, 1))
-        d1 = rm[i] if same else rm[i + 2]
-        d2 = rp[i + 2] if same else rp[i]
-        mm = r0[i] if hz else (rm[i + 1] if vt else d1)
-        mp = r0[i + 2] if hz else (rp[i + 1] if vt else d2)
-        keep = (m0 >= low) & (m0 > mm) & (m0 >= mp)
+        # All eight neighbours are compared and the sector picks among the comparisons: a
+        # select between two loaded values was turned by LLVM into a load from a selected
+        # address, i.e. a vector gather (~1 element a cycle); selects of comparisons are blends.
+        k_h = (m0 > r0[i]) & (m0 >= r0[i + 2])
+        k_v = (m0 > rm[i + 1]) & (m0 >= rp[i + 1])
+        k_1 = (m0 > rm[i]) & (m0 >= rp[i + 2])
+        k_3 = (m0 > rm[i + 2]) & (m0 >= rp[i])
+        k_d = (k_1 & same) | (k_3 & (same ^ True))
+        keep = (m0 >= low) & ((k_h & hz) | (k_v & vt & (hz ^ True))
+                              | (k_d & ((hz | vt) ^ True)))
         lh = np.uint8(4) if sa else np.uint8(0)
         lv = np.uint8(6) if sb else np.uint8(2)
         ld = (np.uint8(5) if sb else np.uint8(3)) if sa else (np.uint8(7) if sb else np.uint8(1))
