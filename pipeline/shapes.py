@@ -5340,7 +5340,7 @@ _RANKER_STEP_PX = 3.0  # side support sampled every 3 px for the ranker (1 px: +
 
 
 def candidate_features(V, bel, pre, alive, source, facade, area, lines4, vp, ev: _Evidence,
-                       prm: ShapeParams) -> np.ndarray:
+                       prm: ShapeParams, memo: dict | None = None) -> np.ndarray:
     """The evidence of every candidate parallelogram, as the ranker's input (beyond the paper).
 
     Parameters
@@ -5348,7 +5348,9 @@ def candidate_features(V, bel, pre, alive, source, facade, area, lines4, vp, ev:
     V : (P, 4, 2) vertices; bel, pre : (P,) the rule belief and the belief before the semantic
         caps; alive : (P,) the rules' verdict; source : (P,) SOURCE_*; facade : (P,) facade
         class; area : (P,) px^2; lines4 : (P, 4) line per side (-1: synthetic); vp : (2,) the
-        vertical vanishing point; ev, prm : the evidence and the parameters.
+        vertical vanishing point; ev, prm : the evidence and the parameters; memo : what
+        :func:`_evidence_beliefs` computed for rows of ``V`` already (its ``memo``): those
+        values are taken, not sampled again (each is a function of its row alone).
 
     Returns
     -------
@@ -5402,16 +5404,41 @@ def candidate_features(V, bel, pre, alive, source, facade, area, lines4, vp, ev:
     F[:, 19] = s[q, (top + 2) % 4]
     F[:, 20] = np.minimum(s[q, (top + 1) % 4], s[q, (top + 3) % 4])
     F[:, 21] = np.maximum(s[q, (top + 1) % 4], s[q, (top + 3) % 4])
-    F[:, 22] = _clutter(V, prm, ev)
+    memo = memo or {}
+    F[:, 22] = _reused(np.arange(n), memo.get("clutter"), None,
+                       lambda r: _clutter(V[r], prm, ev))
     f = np.flatnonzero(fac)
     if len(f):
-        F[f, 23] = _beyond_top_clutter(V[f], top[f], vp, ev, prm)
-        F[f, 24] = _row_texture(V[f], top[f], ev, prm)
+        F[f, 23] = _reused(f, memo.get("beyond"), top,
+                           lambda r: _beyond_top_clutter(V[r], top[r], vp, ev, prm))
+        F[f, 24] = _reused(f, memo.get("texture"), top,
+                           lambda r: _row_texture(V[r], top[r], ev, prm))
     F[:, 26] = np.hypot(*(V.mean(axis=1) - vp).T)
     tm = (V[q, top] + V[q, (top + 1) % 4]) / 2
     bm = (V[q, (top + 2) % 4] + V[q, (top + 3) % 4]) / 2
     F[:, 27] = np.hypot(*(tm - bm).T) / np.maximum(np.hypot(*(tm - vp).T), 1e-9)
     return np.nan_to_num(F, nan=-1.0)
+
+
+def _reused(want: np.ndarray, known, top, compute) -> np.ndarray:
+    """A per-row evidence function at the rows ``want`` (ascending): ``known`` = (rows,
+    [tops,] values) computed before, taken where the row's top side (``top``) is the same;
+    ``compute(rows)`` for the others."""
+    out = np.full(len(want), np.nan)
+    todo = np.ones(len(want), bool)
+    if known is not None:
+        rows, vals = known[0], known[-1]
+        if top is not None:
+            same = top[rows] == known[1]
+            rows, vals = rows[same], vals[same]
+        pos = np.searchsorted(want, rows)
+        hit = (pos < len(want)) & (want[np.minimum(pos, len(want) - 1)] == rows)
+        out[pos[hit]] = vals[hit]
+        todo[pos[hit]] = False
+    r = np.flatnonzero(todo)
+    if len(r):
+        out[r] = compute(want[r])
+    return out
 
 
 def _ranker():
@@ -5622,8 +5649,9 @@ def organise(
         area, _, convex = _orient(V)
         alive &= convex & inside(V, out_m).all(axis=1) & (area > 0)
         area = np.abs(area)
+        memo: dict = {}  # evidence the ranker's features reuse
         bel, facade, pre = _evidence_beliefs(V, bel, lines4, source, alive, ev, vp, params, rc,
-                                             with_edge=True)
+                                             with_edge=True, memo=memo)
         roof_ok = alive & ~facade & (pre > params.evidence_belief_min)
         alive &= bel > params.evidence_belief_min
         if params.roof_wall_roofs == "accepted":
@@ -5682,7 +5710,7 @@ def organise(
             # separate true from false candidates poorly (ROC AUC 0.65 on unseen tiles against
             # 0.94), and the conflict rules below keep whichever is believed more.
             X = candidate_features(V, bel, np.r_[pre, bel[len(pre):]], alive, source, facade,
-                                   area, lines4, vp, ev, params)
+                                   area, lines4, vp, ev, params, memo)
             p = _ranker().predict_proba(X)
             # Complete evidence keeps the rules' verdict: a candidate they accept with all
             # four sides supported (on validation tiles 92 % of those are true) stays at
@@ -5731,11 +5759,14 @@ def organise(
 
 
 def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: ShapeParams,
-                      roof_corner: np.ndarray | None = None, with_edge: bool = False):
+                      roof_corner: np.ndarray | None = None, with_edge: bool = False,
+                      memo: dict | None = None):
     """Combined belief with image evidence: min of the geometric belief, the edge support of
     the sides (all of them, or only the synthetic ones) and, with a vanishing point, the
     facade / roof semantics. With ``with_edge`` also the belief before the semantic caps
-    (geometry and edge support only; for :func:`_roof_walls`)."""
+    (geometry and edge support only; for :func:`_roof_walls`). ``memo``: a dict that receives
+    the interior clutter, the clutter beyond the top and the row texture computed here, by
+    row of ``V`` (:func:`candidate_features` reuses them)."""
     out = bel.astype(np.float64).copy()
     facade_all = np.zeros(len(bel), bool)
     idx = np.flatnonzero(alive)
@@ -5786,6 +5817,8 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
         if smooth_on or ground_on:
             hs = np.flatnonzero(horizontal & good)
             clut[hs] = _clutter(Vi[hs], prm, ev)
+            if memo is not None:
+                memo["clutter"] = (idx[hs], clut[hs])
         cluttered = clut > prm.roof_clutter_ground if ground_on else np.zeros(len(idx), bool)
         att, att_f = _attached(Vi, vp, facade & good, first, horizontal & good & ~cluttered, prm)
         if roof_corner is not None:  # the top side's line forms a roof corner
@@ -5802,6 +5835,8 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
                 alone = prm.textured_facade_belief > prm.unattached_facade_belief
                 c = np.flatnonzero((facade & good & ~att_f) if alone else corner)
                 tex = _row_texture(Vi[c], top_side[c], ev, prm)
+                if memo is not None:
+                    memo["texture"] = (idx[c], top_side[c], tex)
                 rows[c[tex >= prm.facade_texture_min]] = True
                 corner &= rows
                 rows[c[tex < prm.textured_facade_min]] = False
@@ -5812,6 +5847,8 @@ def _evidence_beliefs(V, bel, lines4, source, alive, ev: _Evidence, vp, prm: Sha
             fg = np.flatnonzero(facade & good)
             beyond = np.full(len(idx), np.nan)
             beyond[fg] = _beyond_top_clutter(Vi[fg], top_side[fg], vp, ev, prm)
+            if memo is not None:
+                memo["beyond"] = (idx[fg], top_side[fg], beyond[fg])
             if prm.facade_roof_smooth_max > 0:
                 sm = np.flatnonzero(facade & good & ~att_f
                                     & (beyond <= prm.facade_roof_smooth_max))
