@@ -708,6 +708,36 @@ def _luma_nirgb_kernel(flat, mode, lo, scale, out):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _luma_nirgb_sampled_kernel(flat, step, out, sub):
+    """The unscaled luminance of interleaved NIR, R, G, B into ``out`` (as
+    :func:`_luma_nirgb_kernel` with mode 0), and ``sub[k]`` = the value of flat pixel
+    ``k * step``: the stretch's subsample, taken while its row is in cache instead of by a
+    strided gather through the whole tile beforehand."""
+    h, w = out.shape
+    wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+    for y in range(h):
+        row = out[y]
+        src = flat[4 * w * y:4 * w * (y + 1)]
+        for x in range(w):
+            row[x] = (wr * np.float32(src[4 * x + 1]) + wg * np.float32(src[4 * x + 2])
+                      + wb * np.float32(src[4 * x + 3]))
+        f0 = y * w
+        x = (step - f0 % step) % step  # the row's first flat index divisible by step
+        while x < w:
+            sub[(f0 + x) // step] = row[x]
+            x += step
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _stretch_rows(out, lo, scale):
+    """:func:`_scale_row`'s stretch (mode 1) over every row, in place."""
+    for y in range(out.shape[0]):
+        _scale_row(out[y], 1, lo, scale)
+    return out
+
+
 def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
     """The float32 intensity on a 0..255 grey-level scale that the edge detector sees.
 
@@ -723,7 +753,23 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
     ir, ig, ib = sel if lum else (0, 0, sel)
     is16 = pix.dtype == np.uint16
     lo, scale, mode = 0.0, 1.0, 0
-    if params.stretch == "percentile" or (params.stretch == "auto" and is16):
+    stretch = params.stretch == "percentile" or (params.stretch == "auto" and is16)
+    if (stretch and lum and (ir, ig, ib) == (1, 2, 3) and pix.ndim == 3 and pix.shape[2] == 4
+            and pix.flags.c_contiguous):
+        # The ADS40 delivery (16-bit NIR, R, G, B): the luminance and the stretch's subsample
+        # in one pass, the limits, then the stretch in a second pass over the float rows. The
+        # strided gather of the subsample through the 128 MB of a 4096^2 tile cost more than
+        # that second pass (intensity 72 -> ~55 ms); the same float32 operations, identical.
+        h, w, _ = pix.shape
+        step = max(1, (h * w) // 1_000_000)
+        out = scratch_array("intensity", (h, w), np.float32)  # see pipeline.scratch
+        sub = np.empty(-(-(h * w) // step), np.float32)
+        _luma_nirgb_sampled_kernel(pix.reshape(-1), step, out, sub)
+        lo, hi = np.percentile(sub, [params.stretch_low_pct, params.stretch_high_pct])
+        if hi <= lo:
+            hi = lo + 1.0
+        return _stretch_rows(out, np.float32(lo), np.float32(255.0 / (float(hi) - float(lo))))
+    if stretch:
         # the limits from the subsample of the flat intensity that the reference draws,
         # computed on those pixels only
         h, w, c = pix.shape

@@ -153,7 +153,6 @@ def test_compiled_intensity_is_bit_identical_to_the_reference(dtype, top, bands)
     from pipeline.imageio import Tile, intensity_image_reference
 
     rng = np.random.default_rng(7)
-    # > 1e6 pixels so that the stretch subsamples (step 2), as on a real tile
     pix = rng.integers(0, top, (1100, 1000, bands)).astype(dtype)
     one = "gray" if bands == 1 else "g"
     for p in (ImageParams(), ImageParams(stretch="percentile"), ImageParams(stretch="none"),
@@ -162,6 +161,20 @@ def test_compiled_intensity_is_bit_identical_to_the_reference(dtype, top, bands)
             got, ref = intensity_image(t, p), intensity_image_reference(t, p)
             assert got.dtype == np.float32 and got.flags.c_contiguous
             np.testing.assert_array_equal(got, ref)
+
+
+@pytest.mark.parametrize("shape", [(1103, 1999), (1000, 3000), (701, 4289)])
+def test_stretch_subsample_of_the_nirgb_pass_is_the_reference(shape):
+    # The ADS40 layout (16-bit NIR, R, G, B) takes the stretch's subsample (every
+    # (h * w // 1e6)-th flat pixel: steps 2, 3 and 3 here, odd widths shift it row by row)
+    # during the luminance pass; the limits and every pixel are the reference's.
+    from pipeline.imageio import Tile, intensity_image_reference
+
+    pix = np.random.default_rng(8).integers(0, 4096, (*shape, 4)).astype(np.uint16)
+    pix[:50] = 4095  # a bright band: the upper limit depends on which pixels are sampled
+    for p in (ImageParams(), ImageParams(stretch_low_pct=0.5, stretch_high_pct=99.9)):
+        np.testing.assert_array_equal(intensity_image(Tile(pix, "tiff"), p),
+                                      intensity_image_reference(Tile(pix, "tiff"), p))
 
 
 def test_png_colour_channels_swapped_without_a_view():
