@@ -10,14 +10,17 @@ pool of raw buffers kept between calls, so a warm process writes into pages it a
 Safety does not depend on callers giving buffers back: a buffer is handed out only while no
 array but the pool references it. Every array that shares its memory (a view, a reshape, an
 ``EdgeMap`` holding one) keeps a reference to the buffer object, so while any result of an
-earlier call is alive its buffer is busy and the request gets fresh memory instead (counted
-in :func:`scratch_stats`). The check and the hand-out happen under one lock, so concurrent
-requests never share a buffer.
+earlier call is alive its buffer is busy. The check and the hand-out happen under one lock, so
+concurrent requests never share a buffer. A key holds as many buffers as were busy at once
+(within the cap): two requests computed at the same time each find their own on the next
+pair, instead of the second one faulting in fresh memory every time (on a VM that hands
+free memory back to its host, ~1 s of page faults per 4096^2 request).
 
 Arrays below ``min_bytes`` are ordinary allocations (the allocator's own free lists serve
 those well), and the pool never holds more than ``max_bytes`` in all (default 768 MiB: one
-4096^2 request's arrays twice over; set 0 to turn the pool off, e.g. for memory-tight
-deployments: results are the same either way).
+dense 4096^2 request takes ~430 MB, so a second concurrent one is pooled only in part; raise
+it to ~450 MiB per request computed at once to pool them all; set 0 to turn the pool off,
+e.g. for memory-tight deployments: results are the same either way).
 """
 from __future__ import annotations
 
@@ -30,18 +33,19 @@ import numpy as np
 __all__ = ["scratch_array", "set_scratch_limits", "scratch_stats", "clear_scratch"]
 
 _LOCK = threading.Lock()
-_POOL: dict[str, np.ndarray] = {}  # key -> flat uint8 buffer
+_POOL: dict[str, list[np.ndarray]] = {}  # key -> flat uint8 buffers
 _LIMITS = {"max_bytes": 768 << 20, "min_bytes": 4 << 20}
 _STATS = {"reused": 0, "fresh": 0, "busy": 0, "unpooled": 0}
 
 
 def _refs_when_free() -> int:
     """sys.getrefcount of a pooled buffer that nobody else holds, as scratch_array reads it
-    (the dict's reference, the local name, the call's argument: 3 on CPython 3.11; measured
+    (the list's reference, the loop's name, the call's argument: 3 on CPython 3.11; measured
     rather than assumed, as interpreters differ in what the call itself holds)."""
-    pool = {"k": np.empty(1, np.uint8)}
-    buf = pool.get("k")
-    return sys.getrefcount(buf)
+    bufs = [np.empty(1, np.uint8)]
+    for buf in bufs:
+        return sys.getrefcount(buf)
+    raise AssertionError  # pragma: no cover
 
 
 _FREE_REFCOUNT = _refs_when_free()
@@ -62,8 +66,16 @@ def set_scratch_limits(max_bytes: int | None = None, min_bytes: int | None = Non
             if min_bytes < 0:
                 raise ValueError("min_bytes must be >= 0")
             _LIMITS["min_bytes"] = int(min_bytes)
-        while _POOL and sum(b.nbytes for b in _POOL.values()) > _LIMITS["max_bytes"]:
-            _POOL.pop(max(_POOL, key=lambda k: _POOL[k].nbytes))
+        while _pooled_bytes() > _LIMITS["max_bytes"]:
+            key = max(_POOL, key=lambda k: max(b.nbytes for b in _POOL[k]))
+            bufs = _POOL[key]
+            bufs.remove(max(bufs, key=lambda b: b.nbytes))
+            if not bufs:
+                del _POOL[key]
+
+
+def _pooled_bytes() -> int:
+    return sum(b.nbytes for bufs in _POOL.values() for b in bufs)
 
 
 def clear_scratch() -> None:
@@ -77,10 +89,10 @@ def clear_scratch() -> None:
 
 def scratch_stats() -> dict[str, int]:
     """Hand-outs so far: ``reused`` pooled memory, ``fresh`` (a new or grown pooled buffer),
-    ``busy`` (the key's buffer was still in use: a plain allocation), ``unpooled`` (too
-    small, or over the cap); and ``pooled_bytes``."""
+    ``busy`` (the key's buffers were all in use and the cap left no room for another: a plain
+    allocation), ``unpooled`` (too small, or over the cap); and ``pooled_bytes``."""
     with _LOCK:
-        return dict(_STATS, pooled_bytes=sum(b.nbytes for b in _POOL.values()))
+        return dict(_STATS, pooled_bytes=_pooled_bytes())
 
 
 def scratch_array(key: str, shape, dtype, *, zero: bool = False) -> np.ndarray:
@@ -111,24 +123,36 @@ def scratch_array(key: str, shape, dtype, *, zero: bool = False) -> np.ndarray:
         if nbytes < _LIMITS["min_bytes"]:
             _STATS["unpooled"] += 1
         else:
-            buf = _POOL.get(key)
-            if buf is not None and sys.getrefcount(buf) > _FREE_REFCOUNT:
-                # still in use: a plain array; the buffer stays pooled for when it is free
-                _STATS["busy"] += 1
-                buf = None
-            elif buf is not None and buf.nbytes >= nbytes:
+            bufs = _POOL.setdefault(key, [])
+            fit = small = -1  # a free buffer that is large enough; a free one that is not
+            i = 0
+            for b in bufs:  # (the loop's name is the reference _FREE_REFCOUNT counts)
+                if sys.getrefcount(b) <= _FREE_REFCOUNT:
+                    if b.nbytes >= nbytes:
+                        fit = i
+                        break
+                    small = i
+                i += 1
+            if fit >= 0:
+                buf = bufs[fit]
                 _STATS["reused"] += 1
-            else:  # none yet, or too small: a new one if the cap allows
-                others = sum(b.nbytes for k, b in _POOL.items() if k != key)
-                if others + nbytes <= _LIMITS["max_bytes"]:
-                    # a little headroom, so that slightly larger tiles do not regrow it
-                    buf = np.empty(nbytes + (nbytes >> 4), np.uint8)
-                    _POOL[key] = buf
+            else:
+                # a new buffer, in place of a free one too small, or beside the busy ones
+                grown = bufs[small].nbytes if small >= 0 else 0
+                size = nbytes + (nbytes >> 4)  # headroom: slightly larger tiles do not regrow it
+                if _pooled_bytes() - grown + size <= _LIMITS["max_bytes"]:
+                    buf = np.empty(size, np.uint8)
+                    if small >= 0:
+                        bufs[small] = buf
+                    else:
+                        bufs.append(buf)
                     _STATS["fresh"] += 1
                 else:
-                    _POOL.pop(key, None)
-                    _STATS["unpooled"] += 1
-                    buf = None
+                    if small >= 0:  # too small and no room to grow it: dropped
+                        del bufs[small]
+                    _STATS["busy" if bufs else "unpooled"] += 1
+            if not bufs:
+                del _POOL[key]
         if buf is not None:
             out = buf[:nbytes].view(dtype).reshape(shape)
     if buf is None:

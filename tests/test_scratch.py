@@ -46,14 +46,17 @@ def test_memory_still_referenced_is_never_handed_out(pool, hold):
     a[:] = 1.0
     kept = {"array": a, "view": a[10:20], "reshape": a.reshape(-1, 2), "ravel": a.ravel()}[hold]
     del a
-    b = scratch_array("t.b", (1024, 1024), np.float64)
+    b = scratch_array("t.b", (1024, 1024), np.float64)  # a second buffer of the key
     b[:] = 2.0  # must not write into what `kept` sees
     assert np.all(kept == 1.0)
-    assert scratch_stats()["busy"] == 1
+    assert scratch_stats()["fresh"] == 2 and scratch_stats()["reused"] == 0
     del b, kept
+    set_scratch_limits(max_bytes=9 * MB)  # room for one of the two 8 MiB buffers only
     c = scratch_array("t.b", (1024, 1024), np.float64)  # free again: reused
     assert scratch_stats()["reused"] == 1
-    del c
+    d = scratch_array("t.b", (1024, 1024), np.float64)  # c holds it: a plain array
+    assert scratch_stats()["busy"] == 1 and _addr(d) != _addr(c)
+    del c, d
 
 
 def test_small_arrays_and_a_zero_cap_bypass_the_pool(pool):
@@ -95,6 +98,17 @@ def test_concurrent_requests_never_share_a_buffer(pool):
         t.join()
     assert all(ok for _, ok, _ in got)
     assert len({addr for _, _, addr in got}) == 4
+    # The key now holds four buffers: four requests at once again reuse them all, none of
+    # them faults in fresh memory.
+    before = scratch_stats()
+    got, ts = [], [threading.Thread(target=work, args=(i,)) for i in range(4)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    after = scratch_stats()
+    assert after["reused"] - before["reused"] == 4 and after["fresh"] == before["fresh"]
+    assert all(ok for _, ok, _ in got) and len({addr for _, _, addr in got}) == 4
 
 
 def test_edges_of_a_new_tile_leave_a_held_result_intact(pool):
