@@ -253,12 +253,13 @@ def test_fast_png_sub_and_up_rows_of_a_wide_image(bands, dtype, top):
     from pipeline.imageio import _decode_png_fast
 
     rng = np.random.default_rng(14)
-    arr = rng.integers(0, top, (6, 1031, bands)).astype(dtype)
-    arr[:, 300:700] = arr[:, 300:301]  # a flat run: Sub predicts it exactly
-    for filters in ([1], [4, 1, 2, 1, 2, 0]):
-        got = _decode_png_fast(encode_png(arr, filters, idat_size=4096), zlib)
-        assert got is not None
-        np.testing.assert_array_equal(got, arr)
+    for width in (1031, 1, 2):  # and rows of one pixel or two (one step, or none)
+        arr = rng.integers(0, top, (6, width, bands)).astype(dtype)
+        arr[:, 300:700] = arr[:, 300:301]  # a flat run: Sub predicts it exactly
+        for filters in ([1], [4, 1, 2, 1, 2, 0]):
+            got = _decode_png_fast(encode_png(arr, filters, idat_size=4096), zlib)
+            assert got is not None
+            np.testing.assert_array_equal(got, arr)
 
 
 def test_fast_png_path_leaves_anything_unusual_to_cv2():
