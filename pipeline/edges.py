@@ -255,8 +255,8 @@ def label_phase_reference(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
 def gradient_magnitude(gx: np.ndarray, gy: np.ndarray) -> np.ndarray:
     """Gradient magnitude ``float32(sqrt(float64(gx)**2 + float64(gy)**2))`` (compiled, one pass).
 
-    A correctly rounded hypot: :func:`_magnitude_numpy` gives the same bits, so the NMS of every
-    path compares the same numbers.
+    A correctly rounded hypot: :func:`_magnitude_numpy` gives the same bits (the sub-pixel
+    fits and the contrast use these; the NMS compares the squares, :func:`_sq32`).
 
     Parameters
     ----------
