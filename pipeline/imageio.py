@@ -692,18 +692,23 @@ def _luma_rgb_kernel(flat, mode, lo, scale, out):
 
 
 @numba.njit(cache=True, nogil=True)
+def _luma_nirgb_row(src, row):
+    """The luminance of one row of interleaved NIR, R, G, B (``src``: 4 values a pixel)."""
+    wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
+    for x in range(len(row)):
+        row[x] = (wr * np.float32(src[4 * x + 1]) + wg * np.float32(src[4 * x + 2])
+                  + wb * np.float32(src[4 * x + 3]))
+
+
+@numba.njit(cache=True, nogil=True)
 def _luma_nirgb_kernel(flat, mode, lo, scale, out):
     """:func:`_luma_rgb_kernel` for the ADS40 delivery, interleaved NIR, R, G, B (``flat``:
     (H * W * 4,)): bit-identical to :func:`_intensity_kernel`; the constant stride-4 reads
     vectorise (16-bit 4096^2 tile: ~44 ms instead of ~75 ms for the split loops)."""
     h, w = out.shape
-    wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
     for y in range(h):
         row = out[y]
-        src = flat[4 * w * y:4 * w * (y + 1)]
-        for x in range(w):
-            row[x] = (wr * np.float32(src[4 * x + 1]) + wg * np.float32(src[4 * x + 2])
-                      + wb * np.float32(src[4 * x + 3]))
+        _luma_nirgb_row(flat[4 * w * y:4 * w * (y + 1)], row)
         _scale_row(row, mode, lo, scale)
     return out
 
@@ -715,13 +720,9 @@ def _luma_nirgb_sampled_kernel(flat, step, out, sub):
     ``k * step``: the stretch's subsample, taken while its row is in cache instead of by a
     strided gather through the whole tile beforehand."""
     h, w = out.shape
-    wr, wg, wb = np.float32(0.299), np.float32(0.587), np.float32(0.114)
     for y in range(h):
         row = out[y]
-        src = flat[4 * w * y:4 * w * (y + 1)]
-        for x in range(w):
-            row[x] = (wr * np.float32(src[4 * x + 1]) + wg * np.float32(src[4 * x + 2])
-                      + wb * np.float32(src[4 * x + 3]))
+        _luma_nirgb_row(flat[4 * w * y:4 * w * (y + 1)], row)
         f0 = y * w
         x = (step - f0 % step) % step  # the row's first flat index divisible by step
         while x < w:
