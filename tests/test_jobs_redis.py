@@ -320,7 +320,7 @@ def test_a_work_horse_turns_numpy_huge_pages_off_unless_configured(monkeypatch):
         assert wk.set_huge_pages(False) and not _get_madvise_hugepage()
         # and numpy then maps a large array without huge pages (where the kernel has THP)
         thp = "/sys/kernel/mm/transparent_hugepage/enabled"
-        if os.path.exists(thp) and "[never]" not in open(thp).read():
+        if os.path.exists(thp) and "[madvise]" in open(thp).read():  # ("always": THP regardless)
             code = ("import numpy as np; from service.worker import set_huge_pages; set_huge_pages(False); "
                     "a = np.ones(64 << 20, np.uint8); "
                     "print([l.split()[1] for l in open('/proc/self/smaps_rollup') if l.startswith('AnonHuge')][0])")
