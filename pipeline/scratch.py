@@ -16,8 +16,13 @@ concurrent requests never share a buffer. A key holds as many buffers as were bu
 pair, instead of the second one faulting in fresh memory every time (on a VM that hands
 free memory back to its host, ~1 s of page faults per 4096^2 request).
 
-Arrays below ``min_bytes`` are ordinary allocations (the allocator's own free lists serve
-those well), and the pool never holds more than ``max_bytes`` in all (default 768 MiB: one
+Arrays below ``min_bytes`` (default 64 KiB) are ordinary allocations: the allocator's free
+lists serve those well. Above that, glibc maps an array afresh and returns it to the kernel when
+it is freed (its mmap and trim thresholds), so a medium one is new memory on every call too: a
+640 x 480 image's ~4 MB of such temporaries cost ~1,100 page faults and 1.3-2.5 ms of system
+time per ``detect_lines`` call, of ~7-10 ms (pooled from 64 KiB instead of 4 MiB: 5.5-6.3 ms,
+no faults; YorkUrban's 34 images, alternating processes). The pool never holds more than
+``max_bytes`` in all (default 768 MiB: one
 dense 4096^2 request takes ~430 MB, so a second concurrent one is pooled only in part; raise
 it to ~450 MiB per request computed at once to pool them all; set 0 to turn the pool off,
 e.g. for memory-tight deployments: results are the same either way).
@@ -30,11 +35,15 @@ import threading
 
 import numpy as np
 
-__all__ = ["scratch_array", "set_scratch_limits", "scratch_stats", "clear_scratch"]
+__all__ = ["scratch_array", "set_scratch_limits", "scratch_stats", "clear_scratch",
+           "DEFAULT_MAX_BYTES", "DEFAULT_MIN_BYTES"]
 
 _LOCK = threading.Lock()
 _POOL: dict[str, list[np.ndarray]] = {}  # key -> flat uint8 buffers
-_LIMITS = {"max_bytes": 768 << 20, "min_bytes": 4 << 20}
+#: Defaults of :func:`set_scratch_limits` (bytes; see the module notes).
+DEFAULT_MAX_BYTES = 768 << 20
+DEFAULT_MIN_BYTES = 64 << 10
+_LIMITS = {"max_bytes": DEFAULT_MAX_BYTES, "min_bytes": DEFAULT_MIN_BYTES}
 _STATS = {"reused": 0, "fresh": 0, "busy": 0, "unpooled": 0}
 
 

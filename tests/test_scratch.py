@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from pipeline.edges import detect_edges
-from pipeline.scratch import clear_scratch, scratch_array, scratch_stats, set_scratch_limits
+from pipeline.scratch import (DEFAULT_MAX_BYTES, DEFAULT_MIN_BYTES, clear_scratch, scratch_array,
+                              scratch_stats, set_scratch_limits)
 
 MB = 1 << 20
 
@@ -16,10 +17,10 @@ MB = 1 << 20
 def pool():
     """A clean pool with the default limits, restored after the test."""
     clear_scratch()
-    set_scratch_limits(max_bytes=768 * MB, min_bytes=4 * MB)
+    set_scratch_limits(max_bytes=DEFAULT_MAX_BYTES, min_bytes=DEFAULT_MIN_BYTES)
     yield
     clear_scratch()
-    set_scratch_limits(max_bytes=768 * MB, min_bytes=4 * MB)
+    set_scratch_limits(max_bytes=DEFAULT_MAX_BYTES, min_bytes=DEFAULT_MIN_BYTES)
 
 
 def _addr(a: np.ndarray) -> int:
@@ -67,6 +68,20 @@ def test_small_arrays_and_a_zero_cap_bypass_the_pool(pool):
     assert not a.any()
     st = scratch_stats()
     assert st["unpooled"] == 2 and st["pooled_bytes"] == 0
+
+
+def test_a_small_image_is_served_from_the_pool(pool):
+    # A 640 x 480 image's temporaries are 0.3-2.5 MB: below the old 4 MiB floor each was
+    # fresh memory from the kernel on every call (glibc maps and unmaps arrays that size).
+    img = np.random.default_rng(3).uniform(0, 255, (480, 640)).astype(np.float32)
+    first = detect_edges(img)
+    del first
+    before = scratch_stats()
+    again = detect_edges(img)
+    after = scratch_stats()
+    assert after["fresh"] == before["fresh"] and after["unpooled"] == before["unpooled"]
+    assert after["reused"] > before["reused"]
+    assert again.gx.shape == (480, 640)
 
 
 def test_growing_keys_respect_the_cap(pool):
