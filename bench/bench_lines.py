@@ -5,6 +5,7 @@ Command (from the repository root)::
     .venv/bin/python -m bench.bench_lines                 # YorkUrban table + 4096^2 tiles
     .venv/bin/python -m bench.bench_lines --tile 0 --no-simulated   # YorkUrban only
     .venv/bin/python -m bench.bench_lines --repeat 5 --tile-repeat 3
+    .venv/bin/python -m bench.bench_lines --tile 0 --no-simulated --scratch-min-kib 4096  # old pool floor
 
 1. On ``../shared/data/yorkurban-dev`` (skipped with a message when absent) both detectors run
    through ``../shared/tools/line_eval.py``'s ``evaluate`` (pixel P/R/F at 2 px, pooled over the
@@ -166,8 +167,15 @@ def main(argv=None) -> None:
     ap.add_argument("--tile-repeat", type=int, default=3, help="timing repeats on the tiles")
     ap.add_argument("--no-simulated", action="store_true",
                     help="skip the simulated ADS40-like 4096^2 tile")
+    ap.add_argument("--scratch-min-kib", type=int, default=None,
+                    help="smallest array the scratch pool serves (KiB; default: the pipeline's, "
+                         "64; 4096 was the floor before 2026-12-14: an A/B of that change)")
     a = ap.parse_args(argv)
     cv2.setNumThreads(1)
+    if a.scratch_min_kib is not None:
+        from pipeline.scratch import set_scratch_limits
+
+        set_scratch_limits(min_bytes=a.scratch_min_kib << 10)
     bench_york(a.repeat)
     if a.tile:
         bench_tile(f"aerial-like tile {a.tile}x{a.tile} (seed 0)", aerial_tile(a.tile),
