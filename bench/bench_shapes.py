@@ -11,11 +11,16 @@ Command (from the repository root)::
     .venv/bin/python -m bench.bench_shapes --mode paper rules evidence  # with / without ranking
     .venv/bin/python -m bench.bench_shapes --timing 0         # skip the 20,000-segment timing
     .venv/bin/python -m bench.bench_shapes --why --set unattached_belief=0.55  # why quads are missed
+    .venv/bin/python -m bench.bench_shapes --model ../shared/data/models/rotterdam_subset_lod2.dxf \
+        --seeds 1 2 3 4 --timing 0                            # a real city model, simulated imagery
 
 1. Scenes come from :func:`pipeline.simulate.simulate_scene` (procedural city, ADS40 camera,
    shadows, clutter, sensor noise; 1024 x 1024 px by default, ``--offset`` px from the nadir so
    facades show). Its ``quads`` are the truth: roofs and walls whose outline is a quadrilateral
    with at least 150 visible px and 60 % of the projected face visible (``TruthParams``).
+   With ``--model`` the simulator renders the given DXF city model(s) instead of its procedural
+   city (every seed at every offset, per model; a generalisation check: the real LoD2 models
+   of ``../shared/data/models`` are low-rise, with pitched roofs of many small faces).
    Rendered scenes are cached in ``artifacts/bench_shapes/`` (git-ignored). ``--seeds`` are the
    scenes to tune on; ``--heldout`` scenes are reported beside them and must not be tuned on
    (the README's figures: tuned on seeds 1-12, held out 101-116, 201-216 and 301-316; the
@@ -103,17 +108,29 @@ def _clockwise(v: np.ndarray) -> np.ndarray:
 CACHE_VERSION = 2
 
 
-def load_scene(seed: int, size: int, offset: tuple[float, float]) -> dict:
+def load_scene(seed: int, size: int, offset: tuple[float, float],
+               model: Path | None = None) -> dict:
     """A simulated tile: ``gray`` (H, W) float32 intensity, the truth ``quads`` (T, 4, 2),
     ``kinds`` (T,), ``quad_px`` (T,) visible px, ``quad_face`` (T,) face ids, and the face
     outlines: ``out_poly`` (list of (k, 2)), ``out_kind``, ``out_face``, ``out_px`` (visible px)
-    and ``out_truth`` (the face is a truth quad)."""
+    and ``out_truth`` (the face is a truth quad). ``model``: a DXF rendered in place of the
+    procedural city (the seed then draws the appearance only)."""
     CACHE.mkdir(parents=True, exist_ok=True)
-    f = CACHE / f"scene_v{CACHE_VERSION}_{seed}_{size}_{offset[0]:g}_{offset[1]:g}.npz"
+    tag = ""
+    if model is not None:
+        import hashlib
+
+        tag = "_" + hashlib.sha256(Path(model).read_bytes()).hexdigest()[:12]
+    f = CACHE / f"scene_v{CACHE_VERSION}_{seed}_{size}_{offset[0]:g}_{offset[1]:g}{tag}.npz"
     if not f.exists():
         from pipeline.simulate import simulate_scene
 
-        s = simulate_scene(seed, size=(size, size), offset=offset)
+        city = None
+        if model is not None:
+            from pipeline.dxf import load_dxf
+
+            city = load_dxf(Path(model).read_bytes())
+        s = simulate_scene(seed, size=(size, size), offset=offset, model=city)
         gray = intensity_image(Tile(s.image_rgb, "png"))
         quads = np.array([_clockwise(q.vertices) for q in s.quads]).reshape(-1, 4, 2)
         qface = np.array([q.face for q in s.quads], np.int64)
@@ -531,16 +548,23 @@ def random_segments(n: int, size: int, seed: int = 0):
     return SimpleNamespace(p1=c - d, p2=c + d)
 
 
-def _load(seeds, size, offsets):
+def _load(seeds, size, offsets, models=(None,)):
     scenes = []
-    for offset in offsets:
-        nadir = ((size - 1) / 2.0 - offset[0], (size - 1) / 2.0 - offset[1])
-        for s in seeds:
-            sc = load_scene(s, size, offset)
-            sc["edges"] = detect_edges(sc["gray"])
-            sc["lines"] = detect_lines(sc["gray"], edge_map=sc["edges"])
-            sc["nadir"] = nadir
-            scenes.append(sc)
+    for model in models:
+        for offset in offsets:
+            scenes += _load_one(seeds, size, offset, model)
+    return scenes
+
+
+def _load_one(seeds, size, offset, model):
+    nadir = ((size - 1) / 2.0 - offset[0], (size - 1) / 2.0 - offset[1])
+    scenes = []
+    for s in seeds:
+        sc = load_scene(s, size, offset, model)
+        sc["edges"] = detect_edges(sc["gray"])
+        sc["lines"] = detect_lines(sc["gray"], edge_map=sc["edges"])
+        sc["nadir"] = nadir
+        scenes.append(sc)
     return scenes
 
 
@@ -561,6 +585,11 @@ def main(argv=None) -> int:
     ap.add_argument("--offset", nargs="+", default=["3000,0"],
                     help="tile centre offset(s) from the nadir, px (every seed at every offset)")
     ap.add_argument("--iou", type=float, default=0.5)
+    ap.add_argument("--model", nargs="+", type=Path, default=None,
+                    help="DXF city model(s) rendered by the simulator in place of its procedural "
+                         "city (every seed at every offset per model: the seed draws the "
+                         "appearance and the ground), e.g. the real LoD2 models of "
+                         "../shared/data/models")
     ap.add_argument("--mode", nargs="+", default=["paper", "evidence"],
                     choices=["paper", "rules", "evidence", "evidence-truevp"],
                     help="paper: organise(lines) alone; evidence: with the edge map (vanishing "
@@ -581,13 +610,15 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     offsets = [tuple(float(v) for v in o.split(",")) for o in args.offset]
 
-    sets = [("train", _load(args.seeds, args.size, offsets))]
+    models = args.model or [None]
+    sets = [("train", _load(args.seeds, args.size, offsets, models))]
     if args.heldout:
-        sets.append(("held-out", _load(args.heldout, args.size, offsets)))
+        sets.append(("held-out", _load(args.heldout, args.size, offsets, models)))
     print(f"code: {_git_state()}")
     for name, scenes in sets:
         print(f"{name}: {len(scenes)} scenes {args.size}^2 (seeds "
-              f"{args.seeds if name == 'train' else args.heldout} at offsets {offsets}): "
+              f"{args.seeds if name == 'train' else args.heldout} at offsets {offsets}"
+              f"{'' if args.model is None else ', models ' + ' '.join(m.name for m in models)}): "
               f"{sum(len(sc['lines']) for sc in scenes)} lines, "
               f"{sum(len(sc['quads']) for sc in scenes)} true quads")
     base = ShapeParams()

@@ -1512,6 +1512,27 @@ def test_bench_why_sides_with_lines_and_offsets():
     assert lab == ["top", "vertical", "bottom", "vertical"]
 
 
+def test_bench_scene_of_a_given_model(tmp_path, monkeypatch):
+    """bench_shapes --model: the simulator renders the given DXF (its quads are that model's
+    faces), cached apart from the procedural scene of the same seed."""
+    from pathlib import Path
+
+    import bench.bench_shapes as bs
+    from pipeline.dxf import load_dxf
+    from pipeline.simulate import simulate_scene
+
+    monkeypatch.setattr(bs, "CACHE", tmp_path)
+    dxf = Path(__file__).resolve().parents[1] / "examples" / "model.dxf"
+    sc = bs.load_scene(3, 256, (3000.0, 0.0), dxf)
+    ref = simulate_scene(3, size=(256, 256), offset=(3000.0, 0.0), model=load_dxf(dxf.read_bytes()))
+    np.testing.assert_array_equal(sc["quad_face"], [q.face for q in ref.quads])
+    assert len(list(tmp_path.glob("scene_*.npz"))) == 1
+    bs.load_scene(3, 256, (3000.0, 0.0))  # the procedural city: another file
+    assert len(list(tmp_path.glob("scene_*.npz"))) == 2
+    again = bs.load_scene(3, 256, (3000.0, 0.0), dxf)  # from the cache
+    np.testing.assert_array_equal(again["quads"], sc["quads"])
+
+
 def _bilinear(q, s0, s1, t0, t1) -> np.ndarray:
     """The sub-quad [s0, s1] x [t0, t1] of quad q (s along q[0] -> q[1], t towards q[3])."""
     def at(s, t):
