@@ -36,6 +36,7 @@ def param(
     le: float | None = None,
     lt: float | None = None,
     choices: Sequence[Any] | None = None,
+    kind: type | None = None,
 ) -> Any:
     """Declare a documented parameter field of a frozen dataclass.
 
@@ -50,16 +51,22 @@ def param(
         Inclusive / exclusive bounds.
     choices : sequence, optional
         Allowed values (for strings).
+    kind : type, optional
+        With a ``None`` default: the type a given value must have (``float``: a number within
+        the bounds, or ``null``); without it a ``None`` default accepts any JSON value.
     """
-    meta = {"doc": doc, "ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices}
+    meta = {"doc": doc, "ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices,
+            "kind": kind}
     return dataclasses.field(default=default, metadata=meta)
 
 
 def _coerce(name: str, value: Any, default: Any, meta: Mapping[str, Any]) -> Any:
-    kind = type(default)
     if default is None or meta.get("nullable"):
         if value is None:
             return None
+    if default is None and meta.get("kind") is not None:
+        default = meta["kind"]()  # the type's zero stands in for its checks below
+    kind = type(default)
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ParameterError(f"params.{name} must be a boolean, got {value!r}")
@@ -160,7 +167,7 @@ def describe_params(classes: Iterable[type]) -> dict[str, dict[str, Any]]:
     for cls in classes:
         for f in dataclasses.fields(cls):
             entry = {"default": f.default, "doc": f.metadata.get("doc", "")}
-            for key in ("ge", "gt", "le", "lt", "choices"):
+            for key in ("ge", "gt", "le", "lt", "choices", "kind"):
                 if f.metadata.get(key) is not None:
                     entry[key] = f.metadata[key]
             entry["stage"] = cls.__name__

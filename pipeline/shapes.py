@@ -394,7 +394,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .edges import _prefetch
-from .errors import InputError
+from .errors import InputError, ParameterError
 from .params import param
 
 __all__ = [
@@ -580,6 +580,18 @@ class ShapeParams:
     vp_estimate: bool = param(
         True, "with edges and no vanishing_point given: estimate the vanishing point of vertical "
               "edges from the lines")
+    vanishing_point_x: float | None = param(
+        None, "the vanishing point of vertical edges, x (px, tile frame): the nadir u0 of the "
+              "camera (CONVENTIONS section 2) when the client knows it, e.g. from GPS/IMU; "
+              "with vanishing_point_y it replaces the estimate from the lines, which needs "
+              "vp_min_lines vertical edges of >= vp_min_line_px through one point (a tile "
+              "of low-rise buildings, or with few of them, has none: no facades then; on "
+              "simulated tiles of the real LoD2 models the true nadir given here doubled the "
+              "recall, 0.045 -> 0.087, precision 0.065 -> 0.208); null: estimated",
+        kind=float)
+    vanishing_point_y: float | None = param(
+        None, "the vanishing point of vertical edges, y (px, tile frame): the nadir v0; given "
+              "together with vanishing_point_x; null: estimated", kind=float)
     vp_min_line_px: float = param(
         15.0, "vanishing point: lines shorter than this (px) do not vote", ge=2.0)
     vp_grid_exclusion_deg: float = param(
@@ -928,6 +940,19 @@ class ShapeParams:
               "0.30 gave recall 0.768 / 0.759 at precision 0.540 / 0.570; the rules 0.705 / "
               "0.518)",
         ge=0.0, le=1.0)
+
+    def validate(self) -> None:
+        """Cross-field rules of a request's parameters (:func:`pipeline.params.parse_params`)."""
+        if (self.vanishing_point_x is None) != (self.vanishing_point_y is None):
+            raise ParameterError("params.vanishing_point_x and params.vanishing_point_y go "
+                                 "together: give both (the nadir u0, v0) or neither")
+
+    @property
+    def vanishing_point(self) -> tuple[float, float] | None:
+        """``(vanishing_point_x, vanishing_point_y)``, or None when not given."""
+        if self.vanishing_point_x is None or self.vanishing_point_y is None:
+            return None
+        return (self.vanishing_point_x, self.vanishing_point_y)
 
 
 SHAPE_PARAM_CLASSES = (ShapeParams,)
@@ -5478,8 +5503,9 @@ def organise(
         the facade / roof semantics. Without it the result is the paper's grouping alone.
     vanishing_point : (x, y), optional
         Vanishing point of vertical edges in the image frame (the nadir ``(u0, v0)`` of the
-        camera, when known). Without it, and with ``vp_estimate``, it is estimated from the
-        lines (:func:`vertical_vanishing_point`). Used only with ``edges``.
+        camera, when known); else ``params.vanishing_point_x, _y`` if given. Without either,
+        and with ``vp_estimate``, it is estimated from the lines
+        (:func:`vertical_vanishing_point`). Used only with ``edges``.
 
     Returns
     -------
@@ -5511,6 +5537,8 @@ def organise(
         elif tuple(image_shape) != tuple(ev.shape):
             raise InputError(f"edges have shape {ev.shape}, image_shape is {image_shape}")
     vp = None
+    if vanishing_point is None:
+        vanishing_point = params.vanishing_point  # the request's, if given
     if vanishing_point is not None:
         try:
             vp = np.asarray(vanishing_point, dtype=np.float64).reshape(2)

@@ -136,6 +136,8 @@ def params_schema(param_classes: tuple[type, ...]) -> dict[str, Any]:
             typ = "number"
         elif isinstance(default, str):
             typ = "string"
+        elif d.get("kind") is float:
+            typ = ["number", "null"]
         else:
             typ = ["string", "null"]
         prop: dict[str, Any] = {"type": typ, "default": default, "description": f"{d['doc']} [{d['stage']}]"}

@@ -187,6 +187,36 @@ def test_ranker_is_a_parameter_of_the_request(client):
     assert_problem(post_features(client, img, params={"ranker_min": 1.5}), 422, "ranker_min")
 
 
+def test_a_known_nadir_is_the_vanishing_point(client):
+    # A client that knows the camera gives the nadir (u0, v0) instead of letting /features
+    # estimate it from the lines (examples/camera.json holds the example tile's true one).
+    from pathlib import Path
+
+    ex = Path(__file__).resolve().parents[1] / "examples"
+    img = (ex / "tile.png").read_bytes()
+    cam = json.loads((ex / "camera.json").read_text())
+    given = {"vanishing_point_x": cam["u0"], "vanishing_point_y": cam["v0"]}
+    r = post_features(client, img, params=given)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["vertical_vanishing_point"] == [cam["u0"], cam["v0"]]
+    assert body["params"]["vanishing_point_x"] == cam["u0"]
+    est = post_features(client, img).json()
+    assert est["params"]["vanishing_point_x"] is None
+    assert est["vertical_vanishing_point"] != body["vertical_vanishing_point"]  # estimated
+    assert np.hypot(*np.subtract(est["vertical_vanishing_point"], [cam["u0"], cam["v0"]])) < 100
+    # a tile where no vanishing point is found gets the given one
+    rect = png_bytes(rectangles_image())
+    assert post_features(client, rect).json()["vertical_vanishing_point"] is None
+    got = post_features(client, rect, params={"vanishing_point_x": -3000, "vanishing_point_y": 50})
+    assert got.status_code == 200 and got.json()["vertical_vanishing_point"] == [-3000.0, 50.0]
+    assert_problem(post_features(client, rect, params={"vanishing_point_x": -3000}), 422,
+                   "vanishing_point_y")
+    assert_problem(post_features(client, rect, params={"vanishing_point_x": "far",
+                                                       "vanishing_point_y": 1}), 422,
+                   "vanishing_point_x")
+
+
 def test_geojson_carries_the_json_body_feature_for_feature():
     """The GeoJSON variant is built from the same columns as the JSON body: every line, corner
     and parallelogram with the same numbers, mapped through the tile's geotransform."""

@@ -37,3 +37,21 @@ def test_invalid(data):
 def test_describe():
     d = describe_params([A])
     assert d["sigma"]["default"] == 1.0 and d["sigma"]["gt"] == 0 and d["mode"]["choices"] == ("x", "y")
+
+
+@dataclass(frozen=True)
+class C:
+    where: float | None = param(None, "a position or null", kind=float, ge=-10)
+    anything: str | None = param(None, "untyped")
+
+
+def test_nullable_typed_parameter():
+    (c,) = parse_params([C], {"where": 3})
+    assert c.where == 3.0 and isinstance(c.where, float)
+    assert parse_params([C], {"where": None})[0].where is None
+    assert parse_params([C], {})[0].where is None
+    for bad in ("3", True, -11, float("inf")):
+        with pytest.raises(ParameterError, match="where"):
+            parse_params([C], {"where": bad})
+    assert parse_params([C], {"anything": "x"})[0].anything == "x"
+    assert describe_params([C])["where"]["kind"] is float

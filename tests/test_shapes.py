@@ -695,6 +695,33 @@ def test_vanishing_point_of_converging_verticals():
     assert vertical_vanishing_point(grid_only, (1024, 1024))[0] is None
 
 
+def test_the_vanishing_point_as_parameters():
+    # params.vanishing_point_x/_y (a client's known nadir) act as the vanishing_point argument;
+    # the argument wins when both are given; one without the other is refused.
+    from pipeline.errors import ParameterError
+    from pipeline.params import parse_params
+
+    roof, facades = building()
+    img = render((520, 600), [(facades[0], 125), (facades[1], 95), (roof, 205)])
+    g = gradients(img)
+    lines = polygon_lines(roof, shrink=2.0)
+    (prm,) = parse_params([ShapeParams], {"vanishing_point_x": VP[0],
+                                           "vanishing_point_y": VP[1], "ranker": False})
+    assert prm.vanishing_point == (VP[0], VP[1])
+    a = organise(lines, prm, edges=g)
+    b = organise(lines, edges=g, vanishing_point=VP)
+    np.testing.assert_allclose(a.vanishing_point, VP)
+    np.testing.assert_array_equal(a.parallelograms.vertices, b.parallelograms.vertices)
+    assert len(a.parallelograms) == 3  # the roof and both facades
+    assert len(organise(lines, edges=g).parallelograms) == 1  # too few lines to estimate one
+    far = (VP[0] + 5000.0, VP[1])
+    np.testing.assert_allclose(organise(lines, prm, edges=g, vanishing_point=far).vanishing_point,
+                               far)
+    with pytest.raises(ParameterError, match="vanishing_point_y"):
+        parse_params([ShapeParams], {"vanishing_point_x": 1.0})
+    assert ShapeParams().vanishing_point is None
+
+
 def test_facades_hang_from_the_roof_with_image_evidence():
     roof, facades = building()
     assert len(facades) == 2
