@@ -344,7 +344,15 @@ the commit log):
   completions (``lcomp_side_support`` 0.6, ``lcomp_belief_min`` 0.5, ``lcomp_search_px`` 2:
   roofs 0.853 -> 0.878 but recall at equal precision +0.004 only, for ~40 ms more on the dense
   tile) and more complemented U-shapes (``complement_belief_min`` 0.5-0.6: reach 0.83, the
-  ranker's curve lower): not adopted.
+  ranker's curve lower): not adopted. Ninth session (seeds 29-40): U-shapes also closed at the
+  shorter arm's reach, for the rectangular parts of L-shaped roofs (a wall under an L roof is
+  found at 0.67, under a found quad roof at 0.94; fed the true L parts, the roof-wall stage
+  would make 34 of the 96 missed ones): parts among the candidates 27 -> 44 of 336, the
+  walls' reach unchanged, recall 0.768 -> 0.772 at precision 0.540 -> 0.518 (ranker not
+  retrained); and bottoms for walls seen edge-on (top within 15 degrees of the ray; 116 of
+  645 walls, recall 0.47) from the edge support or the Canny mask at 1-14 px offsets: the
+  smoothed roof edge hides a bottom 3-5 px away, with the true top only 48 % would reach IoU
+  0.5. Not adopted.
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;
