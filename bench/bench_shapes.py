@@ -104,16 +104,17 @@ def _clockwise(v: np.ndarray) -> np.ndarray:
     return v if a >= 0 else v[::-1]
 
 
-#: Cache format version (bump when the stored fields change): v2 adds the face outlines.
-CACHE_VERSION = 2
+#: Cache format version (bump when the stored fields change): v2 adds the face outlines, v3
+#: their buildings.
+CACHE_VERSION = 3
 
 
 def load_scene(seed: int, size: int, offset: tuple[float, float],
                model: Path | None = None) -> dict:
     """A simulated tile: ``gray`` (H, W) float32 intensity, the truth ``quads`` (T, 4, 2),
     ``kinds`` (T,), ``quad_px`` (T,) visible px, ``quad_face`` (T,) face ids, and the face
-    outlines: ``out_poly`` (list of (k, 2)), ``out_kind``, ``out_face``, ``out_px`` (visible px)
-    and ``out_truth`` (the face is a truth quad). ``model``: a DXF rendered in place of the
+    outlines: ``out_poly`` (list of (k, 2)), ``out_kind``, ``out_face``, ``out_building``,
+    ``out_px`` (visible px) and ``out_truth`` (the face is a truth quad). ``model``: a DXF rendered in place of the
     procedural city (the seed then draws the appearance only)."""
     CACHE.mkdir(parents=True, exist_ok=True)
     tag = ""
@@ -140,6 +141,7 @@ def load_scene(seed: int, size: int, offset: tuple[float, float],
             quad_px=np.array([q.visible_px for q in s.quads], np.int64), quad_face=qface,
             out_kind=np.array([o.kind for o in s.outlines], dtype="U8"),
             out_face=np.array([o.face for o in s.outlines], np.int64),
+            out_building=np.array([o.building for o in s.outlines], np.int64),
             out_px=np.array([o.visible_px for o in s.outlines], np.int64),
             out_truth=np.isin([o.face for o in s.outlines], qface),
             out_len=np.array([len(p) for p in polys], np.int64),
@@ -460,7 +462,33 @@ def _fate(made: np.ndarray, alive: np.ndarray, bel: np.ndarray, params: ShapePar
     return "killed: size / contour"
 
 
+def wall_groups(sc: dict) -> np.ndarray:
+    """Per truth quad of a scene, the ``--why`` group of a wall (``""`` for a roof): ``edge-on``
+    (no side labelled top: its top and bottom lie within 15 degrees of the ray to the nadir,
+    a wall seen nearly edge-on), else by its building's roof: ``under L roof`` (a roof outline
+    of more than 4 vertices), ``under found quad roof`` / ``under missed quad roof`` (filled in
+    by the caller from the match) as ``under quad roof``, or ``under other roof`` (a quad roof
+    that is not a truth quad, or none)."""
+    face_b = dict(zip(sc["out_face"].tolist(), sc["out_building"].tolist()))
+    roof_n: dict[int, int] = {}
+    for b, k, poly in zip(sc["out_building"].tolist(), sc["out_kind"], sc["out_poly"]):
+        if k == "roof":
+            roof_n[b] = max(roof_n.get(b, 0), len(poly))
+    out = []
+    for q, kind in enumerate(sc["kinds"]):
+        if kind != "wall":
+            out.append("")
+        elif "top" not in _side_labels(sc["quads"][q], "wall", sc["nadir"]):
+            out.append("edge-on")
+        else:
+            n = roof_n.get(face_b.get(int(sc["quad_face"][q]), -1), 0)
+            out.append("under L roof" if n > 4 else "under quad roof" if n == 4
+                       else "under other roof")
+    return np.array(out, dtype="U20")
+
+
 def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate, seen) -> str:
+    groups: dict[str, list[int]] = {}
     for sc in scenes:
         gray, lines, quads, kinds = sc["gray"], sc["lines"], sc["quads"], sc["kinds"]
         sh = organise(lines, params, image_shape=gray.shape, edges=sc["edges"])
@@ -470,6 +498,19 @@ def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate,
         M = iou_matrix(P.vertices, quads, gray.shape)
         dm, tm = match(P.vertices, quads, thr, gray.shape)
         thick = _thickness(quads, sc["quad_px"])
+        grp = wall_groups(sc)
+        roof_found = {int(sc["quad_face"][q]): bool(tm[q]) for q in np.flatnonzero(kinds == "roof")}
+        face_b = dict(zip(sc["out_face"].tolist(), sc["out_building"].tolist()))
+        b_found = {face_b[f]: ok for f, ok in roof_found.items() if f in face_b}
+        for q in np.flatnonzero(kinds == "wall"):
+            g = str(grp[q])
+            if g == "under quad roof":
+                found = b_found.get(face_b.get(int(sc["quad_face"][q]), -1))
+                g = ("under found quad roof" if found else "under missed quad roof"
+                     if found is not None else "under other roof")
+            c = groups.setdefault(g, [0, 0])
+            c[0] += 1
+            c[1] += int(tm[q])
         for q in np.flatnonzero(~tm):
             kind = str(kinds[q])
             if kind not in cls:
@@ -515,6 +556,8 @@ def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate,
             f"{k} {v}" for k, v in sorted(fate[kind].items())))
     rows.append("  walls < 10 px missed: " + ", ".join(
         f"{n} {v}" for n, v in zip(WHY_CLASSES, thin)))
+    rows.append("  walls by kind (found / all, recall): " + ", ".join(
+        f"{g} {c[1]}/{c[0]} ({c[1] / max(c[0], 1):.2f})" for g, c in sorted(groups.items())))
     return "\n".join(rows)
 
 

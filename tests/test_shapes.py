@@ -1539,6 +1539,30 @@ def test_bench_why_sides_with_lines_and_offsets():
     assert lab == ["top", "vertical", "bottom", "vertical"]
 
 
+def test_bench_why_wall_groups():
+    """--why's wall groups: seen edge-on (no top side), else by the building's roof outline."""
+    from bench.bench_shapes import wall_groups
+
+    nadir = (500.0, 5000.0)  # far below: rays nearly vertical in the image
+    front = np.array([[0.0, 0.0], [100.0, 0.0], [100.0, 30.0], [0.0, 30.0]])  # top faces away
+    # a wall seen edge-on: its top and bottom 8 degrees off the (vertical) rays, its vertical
+    # edges 20 px long on them
+    edge_on = np.array([[300.0, 0.0], [311.0, 79.0], [311.0, 99.0], [300.0, 20.0]])
+    L_roof = np.array([[0, 0], [50, 0], [50, 20], [20, 20], [20, 50], [0, 50]], float)
+    quad_roof = np.array([[0, 0], [50, 0], [50, 50], [0, 50]], float)
+    sc = {
+        "kinds": np.array(["wall", "wall", "wall", "roof"]),
+        "quads": np.stack([front, front + 200.0, edge_on, quad_roof]),
+        "quad_face": np.array([10, 11, 12, 21]),
+        "nadir": nadir,
+        "out_face": np.array([10, 11, 12, 20, 21]),
+        "out_building": np.array([1, 2, 2, 1, 2]),
+        "out_kind": np.array(["wall", "wall", "wall", "roof", "roof"]),
+        "out_poly": [front, front + 200.0, edge_on, L_roof, quad_roof],
+    }
+    assert wall_groups(sc).tolist() == ["under L roof", "under quad roof", "edge-on", ""]
+
+
 def test_bench_scene_of_a_given_model(tmp_path, monkeypatch):
     """bench_shapes --model: the simulator renders the given DXF (its quads are that model's
     faces), cached apart from the procedural scene of the same seed."""
