@@ -68,7 +68,11 @@ Command (from the repository root)::
    >= 3, (c) 2, (d) fewer; and for (b-d) whether a candidate at IoU >= thr was made at all
    (among every parallelogram before the conflict rules, read by wrapping
    ``pipeline.shapes._within_pair_budget`` in the bench) and what killed it. Thin walls satisfy
-   "lines on >= 3 sides" with one line (their sides lie within 3 px of each other).
+   "lines on >= 3 sides" with one line (their sides lie within 3 px of each other). Walls are
+   also grouped (:func:`wall_groups`: seen edge-on, under an L-shaped roof, under a found or
+   missed quad roof, other), and the oracle's reach is printed (:func:`tally_reach`): the true
+   quads that some candidate made matches at IoU >= thr, i.e. what a perfect choice among the
+   candidates (ranking and conflicts) could find -- the bound the candidates set.
    ``--set NAME=V`` overrides the base parameters.
 5. Timing: ``organise`` on 20,000 random segments (10-120 px) in a 4096^2 tile, single thread,
    minimum of ``--repeat`` runs, wall and CPU time (numba kernels warmed up first). No image:
@@ -487,8 +491,22 @@ def wall_groups(sc: dict) -> np.ndarray:
     return np.array(out, dtype="U20")
 
 
+def tally_reach(out: dict, groups: np.ndarray, found: np.ndarray, reached: np.ndarray) -> dict:
+    """Add one scene's truth quads to ``out``: per group name, ``[all, found, reached]``, where
+    reached means some candidate (any parallelogram made, before the conflict rules) matches
+    the quad at IoU >= thr -- what a perfect choice among the candidates could find (the
+    oracle's reach); found is the output's match. ``"all"`` sums every group."""
+    for g in [*np.unique(groups).tolist(), "all"]:
+        m = np.ones(len(groups), bool) if g == "all" else groups == g
+        c = out.setdefault(str(g), [0, 0, 0])
+        c[0] += int(m.sum())
+        c[1] += int((found & m).sum())
+        c[2] += int((reached & m).sum())
+    return out
+
+
 def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate, seen) -> str:
-    groups: dict[str, list[int]] = {}
+    reach: dict[str, list[int]] = {}
     for sc in scenes:
         gray, lines, quads, kinds = sc["gray"], sc["lines"], sc["quads"], sc["kinds"]
         sh = organise(lines, params, image_shape=gray.shape, edges=sc["edges"])
@@ -498,7 +516,7 @@ def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate,
         M = iou_matrix(P.vertices, quads, gray.shape)
         dm, tm = match(P.vertices, quads, thr, gray.shape)
         thick = _thickness(quads, sc["quad_px"])
-        grp = wall_groups(sc)
+        grp = wall_groups(sc).astype("U32")  # (the found / missed names are longer)
         roof_found = {int(sc["quad_face"][q]): bool(tm[q]) for q in np.flatnonzero(kinds == "roof")}
         face_b = dict(zip(sc["out_face"].tolist(), sc["out_building"].tolist()))
         b_found = {face_b[f]: ok for f, ok in roof_found.items() if f in face_b}
@@ -508,9 +526,9 @@ def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate,
                 found = b_found.get(face_b.get(int(sc["quad_face"][q]), -1))
                 g = ("under found quad roof" if found else "under missed quad roof"
                      if found is not None else "under other roof")
-            c = groups.setdefault(g, [0, 0])
-            c[0] += 1
-            c[1] += int(tm[q])
+            grp[q] = g
+        tally_reach(reach, np.where(kinds == "wall", grp, "roof"), tm,
+                    (Mc >= thr).any(axis=0) if Mc.size else np.zeros(len(quads), bool))
         for q in np.flatnonzero(~tm):
             kind = str(kinds[q])
             if kind not in cls:
@@ -556,8 +574,14 @@ def _why_scenes(scenes, params, thr, cls, tot, offs, worst, missing, thin, fate,
             f"{k} {v}" for k, v in sorted(fate[kind].items())))
     rows.append("  walls < 10 px missed: " + ", ".join(
         f"{n} {v}" for n, v in zip(WHY_CLASSES, thin)))
+    walls = {g: c for g, c in reach.items() if g not in ("all", "roof")}
     rows.append("  walls by kind (found / all, recall): " + ", ".join(
-        f"{g} {c[1]}/{c[0]} ({c[1] / max(c[0], 1):.2f})" for g, c in sorted(groups.items())))
+        f"{g} {c[1]}/{c[0]} ({c[1] / max(c[0], 1):.2f})" for g, c in sorted(walls.items())))
+    a = reach.get("all", [0, 0, 0])
+    rows.append(f"  oracle reach (a candidate at IoU >= {thr:g} among all made): {a[2]}/{a[0]} "
+                f"({a[2] / max(a[0], 1):.3f}), found {a[1]} ({a[1] / max(a[2], 1):.1%} of the "
+                "reach); per group (found / reached / all): " + ", ".join(
+                    f"{g} {c[1]}/{c[2]}/{c[0]}" for g, c in sorted(reach.items()) if g != "all"))
     return "\n".join(rows)
 
 

@@ -1563,6 +1563,19 @@ def test_bench_why_wall_groups():
     assert wall_groups(sc).tolist() == ["under L roof", "under quad roof", "edge-on", ""]
 
 
+def test_bench_reach_tally():
+    """--why's oracle reach: per group and in all, the truth quads, those found and those some
+    candidate matches (found ones are reached too), summed over scenes."""
+    from bench.bench_shapes import tally_reach
+
+    out = {}
+    g = np.array(["roof", "edge-on", "edge-on", "under L roof"])
+    tally_reach(out, g, np.array([True, False, False, True]), np.array([True, True, False, True]))
+    tally_reach(out, g[:2], np.array([False, True]), np.array([False, True]))
+    assert out == {"roof": [2, 1, 1], "edge-on": [3, 1, 2], "under L roof": [1, 1, 1],
+                   "all": [6, 3, 4]}
+
+
 def test_bench_scene_of_a_given_model(tmp_path, monkeypatch):
     """bench_shapes --model: the simulator renders the given DXF (its quads are that model's
     faces), cached apart from the procedural scene of the same seed."""
