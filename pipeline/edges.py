@@ -68,6 +68,7 @@ __all__ = [
     "EdgeParams",
     "EdgeMap",
     "detect_edges",
+    "mask_edges",
     "label_phase",
     "label_phase_reference",
     "gradient_magnitude",
@@ -185,6 +186,52 @@ class EdgeMap:
     def magnitude(self) -> np.ndarray:
         return gradient_magnitude(self.gx, self.gy)
 
+
+def mask_edges(edge_map: EdgeMap, valid: np.ndarray, margin_px: int = 3) -> EdgeMap:
+    """Drop edges, phase labels and gradient within ``margin_px`` of a pixel that holds no
+    data (beyond the paper: a strip's collar or a mosaic's gap is no scene), IN PLACE.
+
+    The boundary of the data is a long straight step in the intensity whatever fills the
+    no-data pixels; it would give lines, corners, parallelograms along the collar and edge
+    support to sides lying on it. Distance is the chessboard distance (a square dilation).
+    The arrays of ``edge_map`` are modified in place (a 4096^2 tile's two float gradients
+    are 128 MB: copying them cost ~300 ms, zeroing in place ~30 ms); pass a copy to keep them.
+
+    Parameters
+    ----------
+    edge_map : EdgeMap
+        Typically straight from :func:`detect_edges`.
+    valid : (H, W) bool
+        Pixels holding data (:func:`pipeline.imageio.valid_mask`).
+    margin_px : int
+        Dropped within this distance of no-data pixels (Canny's smoothing spreads the step
+        over ~2 px).
+
+    Returns
+    -------
+    EdgeMap
+        The same arrays, with ``indices`` of the edges kept.
+    """
+    valid = np.asarray(valid, bool)
+    if valid.shape != edge_map.shape:
+        raise ParameterError(f"valid must have the edge map's shape {edge_map.shape}, "
+                             f"got {valid.shape}")
+    if margin_px < 0:
+        raise ParameterError(f"margin_px must be >= 0, got {margin_px}")
+    bad = ~valid
+    if margin_px > 0 and bad.any():
+        k = 2 * int(margin_px) + 1
+        bad = cv2.dilate(bad.view(np.uint8), np.ones((k, k), np.uint8)).view(bool)
+    np.copyto(edge_map.mask, False, where=bad)
+    np.copyto(edge_map.labels, 0, where=bad)
+    np.copyto(edge_map.gx, 0.0, where=bad)
+    np.copyto(edge_map.gy, 0.0, where=bad)
+    idx = edge_map.indices
+    if idx is not None:
+        idx = idx[edge_map.mask.reshape(-1)[idx]]
+    edge_map.__dict__.pop("magnitude", None)  # (a cached magnitude would be stale)
+    return EdgeMap(edge_map.mask, edge_map.gx, edge_map.gy, edge_map.labels, edge_map.low,
+                   edge_map.high, idx)
 
 def validate_intensity(intensity: np.ndarray) -> np.ndarray:
     """Check a single-band intensity image and return it as C-contiguous float32.

@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 import orjson
 
-from .imageio import ImageParams, Tile, intensity_image
-from .edges import detect_edges
+from .imageio import ImageParams, Tile, intensity_image, valid_mask
+from .edges import detect_edges, mask_edges
 from .lines import LINE_PARAM_CLASSES, LineSegments, detect_lines
 from .params import effective_params, parse_params
 from .shapes import SHAPE_PARAM_CLASSES, Shapes, organise
@@ -71,12 +71,15 @@ def extract_features(
     report = progress or (lambda stage, fraction: None)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    gray = intensity_image(tile, image_p)
+    valid = valid_mask(tile, image_p)  # None when every pixel holds data
+    gray = intensity_image(tile, image_p, valid)
     timings["intensity"] = (time.perf_counter() - t0) * 1e3
     report("edges", 0.05)
     # One edge map serves the lines (II.A-B) and the shapes' edge-support evidence (II.C).
     t1 = time.perf_counter()
     edge_map = detect_edges(gray, line_p[0])
+    if valid is not None:
+        edge_map = mask_edges(edge_map, valid, image_p.nodata_margin_px)
     timings["edges"] = (time.perf_counter() - t1) * 1e3
     report("lines", 0.3)
     t2 = time.perf_counter()

@@ -17,6 +17,7 @@ float copies and the arithmetic), bit-identical to :func:`intensity_image_refere
 from __future__ import annotations
 
 import io
+import math
 import struct
 import warnings
 from dataclasses import dataclass
@@ -24,7 +25,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from .errors import ImageDecodeError, LimitExceededError, ParameterError, UnsupportedMediaError
+from .errors import (ImageDecodeError, InputError, LimitExceededError, ParameterError,
+                     UnsupportedMediaError)
 from .params import param
 from .scratch import scratch_array
 
@@ -37,6 +39,8 @@ __all__ = [
     "band_names",
     "intensity_image",
     "intensity_image_reference",
+    "valid_mask",
+    "valid_mask_reference",
     "rgb_image",
     "DEFAULT_MAX_PIXELS",
 ]
@@ -68,6 +72,17 @@ class ImageParams:
     )
     stretch_low_pct: float = param(0.5, "Lower percentile of the stretch (%)", ge=0, lt=50)
     stretch_high_pct: float = param(99.5, "Upper percentile of the stretch (%)", gt=50, le=100)
+    nodata: float | None = param(
+        None,
+        "Pixel value that marks 'no data' (a strip's collar, a mosaic's gaps) where EVERY band "
+        "has it; null: the TIFF's GDAL_NODATA tag when there is one. No-data pixels (and "
+        "pixels whose 'alpha' band is 0) are left out of the stretch, give no edges, and are "
+        "never projected onto the model (as if outside the tile)",
+        ge=-1e12, le=1e12, kind=float)
+    nodata_margin_px: int = param(
+        3, "Edges within this distance (px) of a no-data pixel are dropped: the step at the "
+           "data's boundary is no edge of the scene (Canny's smoothing spreads it ~2 px)",
+        ge=0, le=32)
 
     def validate(self) -> None:
         if self.bands is not None:
@@ -94,11 +109,14 @@ class Tile:
     geotransform : tuple or None
         ``(x0, dx, y0, dy)`` when the TIFF is georeferenced by a tie point and pixel scale:
         pixel ``(col, row)`` is at world ``(x0 + col * dx, y0 + row * dy)`` (pixel-centre frame).
+    nodata : float or None
+        The TIFF's GDAL_NODATA value (tag 42113), when it declares one.
     """
 
     pixels: np.ndarray
     format: str
     geotransform: tuple[float, float, float, float] | None = None
+    nodata: float | None = None
 
     @property
     def width(self) -> int:
@@ -248,9 +266,9 @@ def load_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Tile:
         raise LimitExceededError(
             f"the image declares {w} x {h} = {w * h:,} pixels, over the limit of {max_pixels:,}"
         )
-    geo = None
+    geo = nodata = None
     if fmt == "tiff":
-        pixels, geo = _decode_tiff(data, w, h)
+        pixels, geo, nodata = _decode_tiff(data, w, h)
     else:
         pixels = _decode_png_fast(data) if fmt == "png" and _FAST_INFLATE else None
         if pixels is None:
@@ -268,7 +286,7 @@ def load_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Tile:
         )
     if pixels.shape[:2] != (h, w):
         raise ImageDecodeError("the decoded size differs from the declared size")
-    return Tile(np.ascontiguousarray(pixels), fmt, geo)
+    return Tile(np.ascontiguousarray(pixels), fmt, geo, nodata)
 
 
 def _decode_cv(data: bytes, fmt: str) -> np.ndarray:
@@ -539,10 +557,24 @@ def _png_unfilter_rows(raw, y0, h, stride, bpp, sw, out, tmp):
     return True
 
 
-def _decode_tiff(data: bytes, w: int, h: int) -> tuple[np.ndarray, tuple | None]:
+def _gdal_nodata(tf) -> float | None:
+    """The GDAL_NODATA tag (42113, an ASCII number) of the first page, or None (absent, not a
+    finite number: a hostile or odd tag is ignored, never an error)."""
+    tag = tf.pages.first.tags.get(42113)
+    if tag is None:
+        return None
+    try:
+        v = float(str(tag.value).strip().strip("\x00"))
+    except (TypeError, ValueError):
+        return None
+    return v if math.isfinite(v) else None
+
+
+def _decode_tiff(data: bytes, w: int, h: int) -> tuple[np.ndarray, tuple | None, float | None]:
     with _tiff_pages(data) as tf:
         page = tf.pages.first
         geo = _geotransform(tf)
+        nodata = _gdal_nodata(tf)
         dtype = np.dtype(page.dtype) if page.dtype is not None else None
         if dtype is None or dtype not in (np.uint8, np.uint16):
             raise ImageDecodeError(
@@ -564,7 +596,7 @@ def _decode_tiff(data: bytes, w: int, h: int) -> tuple[np.ndarray, tuple | None]
         arr = arr[:, :, None]
     if arr.ndim != 3:
         raise ImageDecodeError(f"unsupported TIFF layout {arr.shape}")
-    return arr, geo
+    return arr, geo, nodata
 
 
 def band_names(tile: Tile, params: ImageParams = ImageParams()) -> tuple[str, ...]:
@@ -739,7 +771,97 @@ def _stretch_rows(out, lo, scale):
     return out
 
 
-def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _nodata_kernel(pix, value, alpha, out):
+    """``out[y, x]`` = every band but ``alpha`` (-1: none) of pixel (x, y) equals ``value``."""
+    h, w, c = pix.shape
+    for y in range(h):
+        for x in range(w):
+            v = True
+            for k in range(c):
+                if k != alpha and pix[y, x, k] != value:
+                    v = False
+                    break
+            out[y, x] = v
+    return out
+
+
+def _nodata_value(tile: Tile, params: ImageParams) -> int | None:
+    """The no-data value as a sample value of the tile's type, or None (none declared, or one
+    no sample can hold, e.g. -9999 or 0.5 in a uint16 tile)."""
+    v = params.nodata if params.nodata is not None else tile.nodata
+    if v is None or not float(v).is_integer():
+        return None
+    top = 255 if tile.pixels.dtype == np.uint8 else 65535
+    return int(v) if 0 <= v <= top else None
+
+
+def valid_mask(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray | None:
+    """(H, W) bool: the pixels that hold data; None when every pixel does.
+
+    A pixel holds no data where every band (but an 'alpha' one) equals the no-data value
+    (``params.nodata``, else the TIFF's GDAL_NODATA tag), as in a strip's collar or a mosaic's
+    gaps, or where a band named 'alpha' (``params.bands``) is 0. One value for all bands: a
+    pixel with one dark band is data.
+    """
+    names = band_names(tile, params)
+    alpha = names.index("alpha") if "alpha" in names else -1
+    value = _nodata_value(tile, params)
+    bad = None
+    if value is not None and tile.bands > (1 if alpha >= 0 else 0):
+        bad = _nodata_kernel(tile.pixels, value, alpha, np.empty(tile.pixels.shape[:2], bool))
+    if alpha >= 0:
+        a0 = tile.pixels[:, :, alpha] == 0
+        bad = a0 if bad is None else (bad | a0)
+    if bad is None or not bad.any():
+        return None
+    return ~bad
+
+
+def valid_mask_reference(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray | None:
+    """Plain-numpy reference of :func:`valid_mask`."""
+    names = band_names(tile, params)
+    keep = [k for k, n in enumerate(names) if n != "alpha"]
+    value = _nodata_value(tile, params)
+    bad = np.zeros(tile.pixels.shape[:2], bool)
+    if value is not None and keep:
+        bad |= (tile.pixels[:, :, keep] == value).all(axis=2)
+    if "alpha" in names:
+        bad |= tile.pixels[:, :, names.index("alpha")] == 0
+    return ~bad if bad.any() else None
+
+
+def _check_valid(valid, tile: Tile) -> np.ndarray | None:
+    if valid is None:
+        return None
+    valid = np.asarray(valid, bool)
+    if valid.shape != (tile.height, tile.width):
+        raise ParameterError(f"valid must be ({tile.height}, {tile.width}), got {valid.shape}")
+    if not (~valid).any():
+        return None  # every pixel holds data: the unmasked (fast) path
+    if not valid.any():
+        raise InputError("the image holds no data: every pixel is no-data")
+    return valid
+
+
+def _data_sample(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """The data's values of ``x`` on the unmasked stretch's lattice (every ``n // 1e6``-th flat
+    pixel): a subsample as regular as that one, without copying the whole data out."""
+    step = max(1, x.size // 1_000_000)
+    k = np.arange(0, x.size, step)
+    return x.reshape(-1)[k[valid.reshape(-1)[k]]]
+
+
+def _fill_nodata(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """No-data pixels of the (scaled) intensity ``x`` set to the median of the data's sample,
+    in place: a constant, so the only gradient there is the step at the boundary, which the
+    edges drop (:func:`pipeline.edges.mask_edges`)."""
+    np.copyto(x, np.float32(np.median(_data_sample(x, valid))), where=~valid)
+    return x
+
+
+def intensity_image(tile: Tile, params: ImageParams = ImageParams(),
+                    valid: np.ndarray | None = None) -> np.ndarray:
     """The float32 intensity on a 0..255 grey-level scale that the edge detector sees.
 
     Luminance uses the Rec. 601 weights (as ``cv2.cvtColor`` does); a 1-band image is its own
@@ -747,7 +869,13 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
 
     One compiled pass over the interleaved pixels (no per-band float copies); the result is
     bit-identical to :func:`intensity_image_reference`.
+
+    ``valid`` (:func:`valid_mask`): the stretch's percentiles are those of the pixels holding
+    data, and the others get the data's median intensity.
     """
+    valid = _check_valid(valid, tile)
+    if valid is not None:
+        return _intensity_masked(tile, params, valid)
     sel = _intensity_bands(tile, params)
     pix = tile.pixels
     lum = isinstance(sel, tuple)
@@ -803,7 +931,38 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarr
                              is16)
 
 
-def intensity_image_reference(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:
+def _intensity_masked(tile: Tile, params: ImageParams, valid: np.ndarray) -> np.ndarray:
+    """:func:`intensity_image` of a tile with no-data pixels: the unscaled intensity in one
+    compiled pass, the stretch's limits from the data's pixels on the usual lattice
+    (:func:`_data_sample`), the scaling, then the fill (same float32 operations as the
+    reference)."""
+    sel = _intensity_bands(tile, params)
+    lum = isinstance(sel, tuple)
+    ir, ig, ib = sel if lum else (0, 0, sel)
+    pix = tile.pixels
+    is16 = pix.dtype == np.uint16
+    out = scratch_array("intensity", pix.shape[:2], np.float32)  # see pipeline.scratch
+    args = (0, np.float32(0), np.float32(1), out)
+    if lum and pix.flags.c_contiguous and not is16 and (ir, ig, ib) == (0, 1, 2) \
+            and pix.shape[2] == 3:
+        _luma_rgb_kernel(pix.reshape(-1), *args)
+    elif lum and pix.flags.c_contiguous and (ir, ig, ib) == (1, 2, 3) and pix.shape[2] == 4:
+        _luma_nirgb_kernel(pix.reshape(-1), *args)
+    else:
+        _intensity_kernel(pix, ir, ig, ib, lum, 0, np.float32(0), np.float32(1), out, is16)
+    if params.stretch == "percentile" or (params.stretch == "auto" and is16):
+        lo, hi = np.percentile(_data_sample(out, valid),
+                               [params.stretch_low_pct, params.stretch_high_pct])
+        if hi <= lo:
+            hi = lo + 1.0
+        _stretch_rows(out, np.float32(lo), np.float32(255.0 / (float(hi) - float(lo))))
+    elif is16:
+        out /= np.float32(257.0)
+    return _fill_nodata(out, valid)
+
+
+def intensity_image_reference(tile: Tile, params: ImageParams = ImageParams(),
+                              valid: np.ndarray | None = None) -> np.ndarray:
     """Plain-numpy reference of :func:`intensity_image` (three band copies and arithmetic)."""
     names = band_names(tile, params)
     if params.intensity == "luminance":
@@ -815,11 +974,20 @@ def intensity_image_reference(tile: Tile, params: ImageParams = ImageParams()) -
     else:
         x = _band(tile, names, params.intensity).astype(np.float32)
     is16 = tile.pixels.dtype == np.uint16
+    valid = _check_valid(valid, tile)
     if params.stretch == "percentile" or (params.stretch == "auto" and is16):
-        x = _stretch(x, params.stretch_low_pct, params.stretch_high_pct)
+        if valid is None:
+            x = _stretch(x, params.stretch_low_pct, params.stretch_high_pct)
+        else:
+            lo, hi = np.percentile(_data_sample(x, valid),
+                                   [params.stretch_low_pct, params.stretch_high_pct])
+            hi = hi if hi > lo else lo + 1.0
+            x = (x - np.float32(lo)) * np.float32(255.0 / (float(hi) - float(lo)))
+            x = np.clip(x, 0.0, 255.0, out=x)
     elif is16:
         x = x / np.float32(257.0)
-    return np.ascontiguousarray(x, dtype=np.float32)
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    return x if valid is None else _fill_nodata(x, valid)
 
 
 def rgb_image(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray:

@@ -785,6 +785,7 @@ def distance_field(
     planes: int = 1,
     tolerance_deg: float = 11.25,
     gradients: tuple[np.ndarray, np.ndarray] | None = None,
+    valid: np.ndarray | None = None,
 ) -> DistanceField:
     """Exact capped Euclidean DT of an edge mask on the padded tile, per orientation plane.
 
@@ -807,6 +808,9 @@ def distance_field(
         Angular tolerance of the planes (:func:`orientation_planes`).
     gradients : (gx, gy), optional
         Image gradients (e.g. of :class:`pipeline.edges.EdgeMap`).
+    valid : (H, W) bool, optional
+        Pixels holding data: the others are at the cap, as beyond the tile (no evidence there
+        either way, and the rank k counts only samples on data).
     """
     edge_mask = np.asarray(edge_mask, bool)
     use_grad = planes > 1 and directions is None and gradients is not None
@@ -837,6 +841,8 @@ def distance_field(
     d2 = np.empty(src.shape, np.uint8 if cap2 <= 255 else np.uint16)
     for p in range(len(src)):
         capped_squared_edt(src[p], cap2, d2[p])
+        if valid is not None:
+            d2[p, pad:-pad, pad:-pad][~np.asarray(valid, bool)] = cap2
     return DistanceField(d2, pad, cap, cap2, float(tolerance_deg) if planes > 1 else 0.0)
 
 
@@ -914,44 +920,70 @@ def search_window(
     return SearchWindow(u0, v0, u1 - u0 + 1, v1 - v0 + 1, gu, gv, r)
 
 
-def _view_count(samples: np.ndarray, tile_shape, win: SearchWindow) -> int:
-    """Largest number of samples inside the tile over (a lattice of) the window's offsets."""
+#: Samples used to estimate, per lattice offset, how many fall on pixels holding data.
+_VALID_COUNT_SAMPLES = 1024
+
+
+def _view_count(samples: np.ndarray, tile_shape, win: SearchWindow,
+                valid: np.ndarray | None = None) -> int:
+    """Largest number of samples inside the tile over (a lattice of) the window's offsets.
+
+    With ``valid`` ((H, W) bool, pixels holding data) the count is of samples inside the tile
+    on data, and the SMALLEST over the offsets that keep the model as far inside the tile as
+    the best one does (at least 90 % of its count): a no-data collar crossing the model makes
+    the count vary a lot within the window, and a rank k above the count at the true offset
+    would put the partial distance at the cap there (a smaller k only makes the partial
+    Hausdorff more robust).
+    """
     hgt, wid = tile_shape
     if win.radius is not None and win.radius <= 256:
         # A small disc: count exactly at its centre and 8 points on its rim.
         a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
-        us = np.rint(np.concatenate([[win.gu], win.gu + win.radius * np.cos(a)]))
-        vs = np.rint(np.concatenate([[win.gv], win.gv + win.radius * np.sin(a)]))
-        best = 0
-        for u, v in zip(us, vs):
-            x, y = samples[:, 0] + int(u), samples[:, 1] + int(v)
-            best = max(best, int(((x >= 0) & (x < wid) & (y >= 0) & (y < hgt)).sum()))
-        return best
-    lo = samples.min(axis=0)
-    span = samples.max(axis=0) - lo + 1
-    # bins of >= 4 px: a 1-px histogram of a large frame costs more than the search it sizes
-    b = max(4, int(math.ceil(math.sqrt(float(span[0]) * span[1] / 1e6))))
-    hx, hy = int(span[0] // b + 2), int(span[1] // b + 2)
-    cell = (samples - lo) // b
-    hist = np.bincount(cell[:, 1] * hx + cell[:, 0], minlength=hx * hy).reshape(hy, hx)
-    sat = np.zeros((hy + 1, hx + 1), np.int64)
-    sat[1:, 1:] = hist.cumsum(0).cumsum(1)
-    su = max(1, win.nu // 64)
-    sv = max(1, win.nv // 64)
-    us = np.arange(win.umin, win.umin + win.nu, su)
-    vs = np.arange(win.vmin, win.vmin + win.nv, sv)
-    if win.radius is not None:
-        us = np.append(us, round(win.gu))
-        vs = np.append(vs, round(win.gv))
-    U, V = np.meshgrid(us, vs)
-    U, V = U.ravel(), V.ravel()
-    # samples with 0 <= s + o <= W - 1  <=>  -o - lo <= s - lo <= W - 1 - o - lo (in bins)
-    x0 = np.clip((-U - lo[0]) // b, 0, hx)
-    x1 = np.clip((wid - 1 - U - lo[0]) // b + 1, 0, hx)
-    y0 = np.clip((-V - lo[1]) // b, 0, hy)
-    y1 = np.clip((hgt - 1 - V - lo[1]) // b + 1, 0, hy)
-    cnt = sat[y1, x1] - sat[y0, x1] - sat[y1, x0] + sat[y0, x0]
-    return int(cnt.max()) if len(cnt) else 0
+        U = np.rint(np.concatenate([[win.gu], win.gu + win.radius * np.cos(a)])).astype(np.int64)
+        V = np.rint(np.concatenate([[win.gv], win.gv + win.radius * np.sin(a)])).astype(np.int64)
+        cnt = np.array([int(((samples[:, 0] + u >= 0) & (samples[:, 0] + u < wid)
+                             & (samples[:, 1] + v >= 0) & (samples[:, 1] + v < hgt)).sum())
+                        for u, v in zip(U, V)])
+    else:
+        lo = samples.min(axis=0)
+        span = samples.max(axis=0) - lo + 1
+        # bins of >= 4 px: a 1-px histogram of a large frame costs more than the search it sizes
+        b = max(4, int(math.ceil(math.sqrt(float(span[0]) * span[1] / 1e6))))
+        hx, hy = int(span[0] // b + 2), int(span[1] // b + 2)
+        cell = (samples - lo) // b
+        hist = np.bincount(cell[:, 1] * hx + cell[:, 0], minlength=hx * hy).reshape(hy, hx)
+        sat = np.zeros((hy + 1, hx + 1), np.int64)
+        sat[1:, 1:] = hist.cumsum(0).cumsum(1)
+        su = max(1, win.nu // 64)
+        sv = max(1, win.nv // 64)
+        us = np.arange(win.umin, win.umin + win.nu, su)
+        vs = np.arange(win.vmin, win.vmin + win.nv, sv)
+        if win.radius is not None:
+            us = np.append(us, round(win.gu))
+            vs = np.append(vs, round(win.gv))
+        U, V = np.meshgrid(us, vs)
+        U, V = U.ravel(), V.ravel()
+        # samples with 0 <= s + o <= W - 1  <=>  -o - lo <= s - lo <= W - 1 - o - lo (in bins)
+        x0 = np.clip((-U - lo[0]) // b, 0, hx)
+        x1 = np.clip((wid - 1 - U - lo[0]) // b + 1, 0, hx)
+        y0 = np.clip((-V - lo[1]) // b, 0, hy)
+        y1 = np.clip((hgt - 1 - V - lo[1]) // b + 1, 0, hy)
+        cnt = sat[y1, x1] - sat[y0, x1] - sat[y1, x0] + sat[y0, x0]
+    if len(cnt) == 0:
+        return 0
+    if valid is None:
+        return int(cnt.max())
+    keep = cnt >= 0.9 * cnt.max()
+    U, V = U[keep], V[keep]
+    # per kept offset, the share of a regular subsample of the samples that lands on data
+    # (exact counts would be samples x offsets lookups)
+    sub = samples[np.linspace(0, len(samples) - 1,
+                              min(len(samples), _VALID_COUNT_SAMPLES)).astype(np.int64)]
+    x = sub[None, :, 0] + U.reshape(-1, 1)
+    y = sub[None, :, 1] + V.reshape(-1, 1)
+    ok = (x >= 0) & (x < wid) & (y >= 0) & (y < hgt)
+    ok[ok] = valid[y[ok], x[ok]]
+    return int(ok.sum(axis=1).min() * len(samples) // len(sub))
 
 
 # =============================================================================================
@@ -2923,8 +2955,10 @@ class _Prepared:
     edges_used: int
 
 
-def _prepare(tile_shape, model, camera, has_guess, radius, params, with_quads) -> _Prepared:
-    """Model-edge samples that can come into view, the search window and the rank k."""
+def _prepare(tile_shape, model, camera, has_guess, radius, params, with_quads,
+             valid=None) -> _Prepared:
+    """Model-edge samples that can come into view, the search window and the rank k (of the
+    samples that can fall on the tile, on pixels holding data when ``valid`` is given)."""
     hgt, wid = tile_shape
     pad = int(math.ceil(params.match_max_distance_px)) + 1
     region = None
@@ -2963,7 +2997,7 @@ def _prepare(tile_shape, model, camera, has_guess, radius, params, with_quads) -
     samples = samples[np.lexsort((samples[:, 0], samples[:, 1]))]
     if len(samples) > params.match_max_samples:
         samples = samples[np.linspace(0, len(samples) - 1, params.match_max_samples).astype(np.int64)]
-    n_view = _view_count(samples, (hgt, wid), win)
+    n_view = _view_count(samples, (hgt, wid), win, valid)
     if n_view < params.match_min_samples:
         raise NoMatchError(
             f"at most {n_view} visible model-edge samples fall inside the tile over the search "
@@ -3009,6 +3043,7 @@ def match_edges(
     parallelograms: np.ndarray | None = None,
     timings: dict | None = None,
     gradients: tuple[np.ndarray, np.ndarray] | None = None,
+    valid: np.ndarray | None = None,
 ) -> MatchResult:
     """Find ``(u0, v0)`` matching the projected model edges to an image edge map.
 
@@ -3034,6 +3069,10 @@ def match_edges(
         Image gradients along x and y (e.g. :attr:`pipeline.edges.EdgeMap.gx`, ``gy``) giving
         the edge directions for the orientation planes; without them the directions are
         estimated from the edge map itself (:func:`edge_directions_from_mask`).
+    valid : (H, W) bool, optional
+        Pixels of the tile holding data (:func:`pipeline.imageio.valid_mask`): model edges
+        over the others count as over the tile's outside (at the cap, and out of the rank k's
+        count), since the image says nothing there.
 
     Returns
     -------
@@ -3075,7 +3114,12 @@ def match_edges(
     t0 = time.perf_counter()
     use_para = bool(params.match_use_parallelograms and parallelograms is not None
                     and len(np.asarray(parallelograms)) > 0)
-    pr = _prepare(mask.shape, model, camera, has_guess, radius, params, use_para)
+    if valid is not None:
+        valid = np.asarray(valid, bool)
+        if valid.shape != mask.shape:
+            raise ParameterError(f"valid must have the edge map's shape {mask.shape}, "
+                                 f"got {valid.shape}")
+    pr = _prepare(mask.shape, model, camera, has_guess, radius, params, use_para, valid)
     me, uv, win, samples, k = pr.me, pr.uv, pr.win, pr.samples, pr.k
     edges_used = pr.edges_used
     planes = int(params.match_orientation_planes)
@@ -3084,7 +3128,7 @@ def match_edges(
     # 3a. distance transform (one per orientation plane)
     t0 = time.perf_counter()
     df = distance_field(mask, cap, planes=planes, gradients=gradients,
-                        tolerance_deg=params.match_orientation_tolerance_deg)
+                        tolerance_deg=params.match_orientation_tolerance_deg, valid=valid)
     tm["distance"] = _ms(t0)
 
     # 2. cursory seeds
@@ -3128,7 +3172,11 @@ def match_edges(
     ou, ov = float(cands[0, 0]), float(cands[0, 1])
     x, y = uv[:, 0] + ou, uv[:, 1] + ov
     near = (x >= -pad) & (x <= wid - 1 + pad) & (y >= -pad) & (y <= hgt - 1 + pad)
-    inside = int(((x >= -0.5) & (x < wid - 0.5) & (y >= -0.5) & (y < hgt - 0.5)).sum())
+    inside = (x >= -0.5) & (x < wid - 0.5) & (y >= -0.5) & (y < hgt - 0.5)
+    if valid is not None:  # inside the tile on data (no evidence elsewhere)
+        inside[inside] = valid[np.floor(y[inside] + 0.5).astype(np.int64),
+                               np.floor(x[inside] + 0.5).astype(np.int64)]
+    inside = int(inside.sum())
     uv = uv[near]
     kk = max(1, min(len(uv), int(math.ceil(params.match_rank_fraction * inside))))
     # Only the optimum is refined: refining a runner-up can slide it down into the optimum's
@@ -3157,6 +3205,8 @@ def match_image(
     timings: dict | None = None,
     progress: Callable[[str, float], None] | None = None,
     feature_params: Sequence | None = None,
+    valid: np.ndarray | None = None,
+    nodata_margin_px: int = 3,
 ) -> MatchResult:
     """Detect edges (and, for the cursory step, parallelograms) in an image, then match.
 
@@ -3175,8 +3225,13 @@ def match_image(
     feature_params : sequence, optional
         Instances of ``TrackingParams``, ``LineParams``, ``ShapeParams`` (any order) for the
         cursory step's line and parallelogram extraction; defaults otherwise.
+    valid : (H, W) bool, optional
+        Pixels holding data (:func:`pipeline.imageio.valid_mask`): edges within
+        ``nodata_margin_px`` of the others are dropped (:func:`pipeline.edges.mask_edges`),
+        so that the boundary of a no-data collar attracts no model edge, and the model's
+        edges over no-data score as over the tile's outside (:func:`match_edges`).
     """
-    from .edges import EdgeParams, detect_edges  # local: keeps the matcher importable alone
+    from .edges import EdgeParams, detect_edges, mask_edges  # local: the matcher stands alone
 
     report = progress or (lambda stage, fraction: None)
     tm = timings if timings is not None else {}
@@ -3185,6 +3240,8 @@ def match_image(
     report("edges", 0.0)
     t0 = time.perf_counter()
     em = detect_edges(intensity, ep)
+    if valid is not None:
+        em = mask_edges(em, valid, nodata_margin_px)
     tm["edges"] = _ms(t0)
     radius = search_radius_px if search_radius_px is not None else DEFAULT_SEARCH_RADIUS_PX
     para = None
@@ -3194,7 +3251,7 @@ def match_image(
     report("match", 0.6)
     res = match_edges(em.mask, model, camera, has_guess=has_guess,
                       search_radius_px=search_radius_px, params=params, parallelograms=para,
-                      timings=tm, gradients=(em.gx, em.gy))
+                      timings=tm, gradients=(em.gx, em.gy), valid=valid)
     tm["total"] = _ms(t_all)
     report("done", 1.0)
     return res

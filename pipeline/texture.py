@@ -102,6 +102,9 @@ Progress = Callable[[str, float], None]
 
 #: Texel states returned by :func:`texel_states` (uint8 codes).
 SEEN, OCCLUDED_OTHER, OCCLUDED_SELF, OUTSIDE = 1, 2, 3, 4
+#: z-buffer face id of a pixel that holds no data (``map_textures(valid=...)``): a texel
+#: that projects there is OUTSIDE, as if beyond the tile (never filled from the image).
+NO_DATA_ID = -3
 _NOT_FACE = 0
 
 # Face-id value the z-buffer warp returns outside the tile (the z-buffer itself uses -1 for
@@ -299,14 +302,21 @@ def _default_bands(n: int) -> tuple[int, int, int]:
 _STRETCH_SAMPLES = 1 << 20
 
 
-def band_lut_u16(band: np.ndarray, params: TextureParams = TextureParams()) -> np.ndarray:
+def band_lut_u16(band: np.ndarray, params: TextureParams = TextureParams(),
+                 valid: np.ndarray | None = None) -> np.ndarray:
     """The 65,536-entry uint8 lookup table that turns one 16-bit band into sRGB texture colour.
 
     Percentiles are inverted-CDF ones (the smallest value with at least that share of pixels
-    at or below it) of the band, or of a regular subsample of it on large tiles.
+    at or below it) of the band, or of a regular subsample of it on large tiles; with
+    ``valid`` ((H, W) bool), of the pixels holding data only.
     """
     step = max(1, math.ceil(math.sqrt(band.size / _STRETCH_SAMPLES)))
-    counts = np.bincount(np.ascontiguousarray(band[::step, ::step]).reshape(-1), minlength=65536)
+    sub = band[::step, ::step]
+    if valid is not None:
+        sub = sub[np.asarray(valid, bool)[::step, ::step]]
+        if sub.size == 0:  # (no data on the subsample grid: the whole band, not an error)
+            sub = band[::step, ::step]
+    counts = np.bincount(np.ascontiguousarray(sub).reshape(-1), minlength=65536)
     cdf = np.cumsum(counts)
     n = cdf[-1]
     lo = int(np.searchsorted(cdf, params.texture_stretch_low_pct / 100.0 * n, side="left"))
@@ -323,6 +333,7 @@ def texture_colour(
     image: np.ndarray,
     rgb_bands: tuple[int, int, int] | None = None,
     params: TextureParams = TextureParams(),
+    valid: np.ndarray | None = None,
 ) -> np.ndarray:
     """The (H, W, 3) uint8 sRGB colour that textures are made of (see the module docstring).
 
@@ -333,6 +344,9 @@ def texture_colour(
     rgb_bands : (int, int, int), optional
         Band indices of R, G, B. Default: grey replicated for 1 band, ``(0, 1, 2)`` for 3,
         ``(1, 2, 3)`` for 4 (NIR, R, G, B).
+    valid : (H, W) bool, optional
+        Pixels holding data: a 16-bit band's stretch is taken on those only (a no-data collar
+        of zeros would otherwise be the low percentile and darken every texture).
     """
     img = np.asarray(image)
     if img.ndim == 2:
@@ -353,7 +367,7 @@ def texture_colour(
     luts: dict[int, np.ndarray] = {}
     for b in bands:
         if b not in luts:
-            luts[b] = band_lut_u16(img[:, :, b], params)
+            luts[b] = band_lut_u16(img[:, :, b], params, valid)
     out = np.empty(img.shape[:2] + (3,), np.uint8)
     _apply_luts(img, np.array(bands, np.int64), np.stack([luts[b] for b in bands]), out)
     return out
@@ -576,9 +590,9 @@ def _texel_kernel(warp, w, h, face_id, building_of, zb_id, zb_depth, tol, owns, 
                 x = np.floor(uh / d + 0.5)
                 y = np.floor(vh / d + 0.5)
                 if x >= 0.0 and x < W and y >= 0.0 and y < H:
-                    inside = True
                     zid = zb_id[int(y), int(x)]
                     zd = zb_depth[int(y), int(x)]
+                    inside = zid != -3  # NO_DATA_ID: the tile holds no data there
             if not inside:
                 state = 4  # OUTSIDE
             elif owns and (zid == face_id or zd >= d - tol):
@@ -617,7 +631,8 @@ def texel_states(
     building_of : (F,) int
         Building of each face id.
     zb_face_id : (H, W) int32, zb_depth : (H, W) float32
-        The z-buffer (-1 / inf for background).
+        The z-buffer (-1 / inf for background; ``NO_DATA_ID`` where the tile holds no data:
+        OUTSIDE there).
     tolerance : float
         Depth tolerance in metres for this face.
     owns_pixels : bool
@@ -663,6 +678,9 @@ def texel_states_reference(
                 continue
             zid = zb_face_id[int(y[j, i]), int(x[j, i])]
             zd = zb_depth[int(y[j, i]), int(x[j, i])]
+            if zid == NO_DATA_ID:
+                states[j, i] = OUTSIDE
+                continue
             if owns_pixels and (zid == face_id or zd >= d[j, i] - tolerance):
                 states[j, i] = SEEN
             elif zid >= 0 and building_of[zid] != building_of[face_id]:
@@ -854,6 +872,7 @@ def map_textures(
     timings: dict | None = None,
     progress: Progress | None = None,
     zbuffer=None,
+    valid: np.ndarray | None = None,
 ) -> TexturedModel:
     """Project the tile onto every face of the model and pack the textures into atlases.
 
@@ -875,6 +894,10 @@ def map_textures(
     zbuffer : object with ``face_id`` (H, W) int32 and ``depth`` (H, W) float32, optional
         The model's z-buffer in this tile with this camera; rendered with
         :func:`pipeline.zbuffer.render_zbuffer` when not given.
+    valid : (H, W) bool, optional
+        Pixels holding data (:func:`pipeline.imageio.valid_mask`): a texel that projects onto
+        a no-data pixel is treated as outside the tile (neutral fill, ``outside_fraction``),
+        never coloured from the collar; the colour stretch ignores those pixels.
 
     Returns
     -------
@@ -902,8 +925,12 @@ def map_textures(
         raise ModelError("model faces must be numbered 0..n-1 in order (Face.id == index)")
 
     t0 = time.perf_counter()
-    colour = texture_colour(image, rgb_bands, p)
+    colour = texture_colour(image, rgb_bands, p, valid)
     H, W = colour.shape[:2]
+    if valid is not None:
+        valid = np.asarray(valid, bool)
+        if valid.shape != (H, W):
+            raise InputError(f"valid must be ({H}, {W}), got {valid.shape}")
     tm["colour"] = (time.perf_counter() - t0) * 1e3
     report("texture", 0.05)
 
@@ -913,6 +940,9 @@ def map_textures(
 
         zbuffer = render_zbuffer(model, camera, (H, W))
     zb_id, zb_depth = _zbuffer_arrays(zbuffer, (H, W))
+    if valid is not None and not valid.all():
+        # No data there: the faces own no pixel there and their texels are outside.
+        zb_id = np.where(valid, zb_id, np.int32(NO_DATA_ID))
     n_faces = len(model.faces)
     owned = _count_ids(zb_id, n_faces)
     building_of = np.array([f.building for f in model.faces], np.int64)

@@ -50,6 +50,12 @@ def warm_up() -> None:
                     work.run(kind, image, dxf, camera, {})
                 except Exception as exc:  # a tiny scene may not match; the kernels are loaded
                     log.debug("warm-up %s: %s", kind, exc)
+        # The no-data kernels (mask, masked intensity): the background as the no-data value.
+        for image, nodata in ((png, 60), (tif, 60 * 257)):
+            try:
+                work.run("features", image, None, None, {"nodata": nodata})
+            except Exception as exc:
+                log.debug("warm-up no-data: %s", exc)
         # The tiny tile shows no vertical vanishing point, so the parallelogram ranker (its
         # model file and tree-walk kernel) is loaded here.
         from pipeline.ranker import default_ensemble

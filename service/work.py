@@ -24,13 +24,14 @@ import orjson
 
 from pipeline.camera import SimpleCamera, parse_camera
 from pipeline.dxf import DxfLoadParams, load_dxf
-from pipeline.errors import CameraError, ParameterError
+from pipeline.errors import CameraError, InputError, ParameterError
 from pipeline.features import (
     FEATURE_PARAM_CLASSES,
     extract_features,
     features_to_bytes,
 )
-from pipeline.imageio import ImageParams, Tile, band_names, intensity_image, load_image
+from pipeline.imageio import (ImageParams, Tile, band_names, intensity_image, load_image,
+                              valid_mask)
 from pipeline.matching import MATCH_PARAM_CLASSES, MatchResult, match_image
 from pipeline.model import CityModel
 from pipeline.model_build import GeometryParams
@@ -100,6 +101,10 @@ def prepare(
         cam, has_offset, radius = parse_camera(camera)
     tile = load_image(image, max_pixels=settings.max_pixels)
     band_names(tile, inst[ImageParams])  # params.bands must fit the image
+    v = valid_mask(tile, inst[ImageParams])  # (None, at no cost, unless no-data is declared)
+    if v is not None and not v.any():
+        raise InputError("the image holds no data: every pixel is no-data (params.nodata, the "
+                         "TIFF's GDAL_NODATA tag or an alpha band of 0)")
     prep = Prepared(kind, tile, inst, GEOJSON if GEOJSON in (accept or "") else JSON)
     prep.timings_ms["decode"] = (time.perf_counter() - t0) * 1e3
     if kind != "features":
@@ -168,7 +173,8 @@ def execute(prep: Prepared, progress: Progress | None = None) -> tuple[bytes, st
     names = band_names(prep.tile, prep.params[ImageParams])
     rgb = tuple(names.index(n) for n in ("r", "g", "b")) if all(n in names for n in "rgb") else None
     textured = map_textures(prep.tile.pixels, prep.model, camera, tp, rgb_bands=rgb,
-                            timings=timings, progress=lambda s, f: progress(s, 0.5 + 0.5 * f))
+                            timings=timings, progress=lambda s, f: progress(s, 0.5 + 0.5 * f),
+                            valid=valid_mask(prep.tile, prep.params[ImageParams]))
     progress("glb", 0.95)
     return export_glb(textured), GLB
 
@@ -176,14 +182,16 @@ def execute(prep: Prepared, progress: Progress | None = None) -> tuple[bytes, st
 def _match(prep: Prepared, timings: dict, progress: Progress) -> MatchResult:
     from pipeline.edges import EdgeParams
 
-    gray = intensity_image(prep.tile, prep.params[ImageParams])
+    ip = prep.params[ImageParams]
+    valid = valid_mask(prep.tile, ip)
+    gray = intensity_image(prep.tile, ip, valid)
     feature_params = [p for c, p in prep.params.items()
                       if c in FEATURE_PARAM_CLASSES and c not in (ImageParams, EdgeParams)]
     return match_image(
         gray, prep.model, prep.camera, has_guess=prep.has_offset,
         search_radius_px=prep.search_radius_px, params=prep.params[MATCH_PARAM_CLASSES[0]],
         edge_params=prep.params[EdgeParams], timings=timings, progress=progress,
-        feature_params=feature_params,
+        feature_params=feature_params, valid=valid, nodata_margin_px=ip.nodata_margin_px,
     )
 
 

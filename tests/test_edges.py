@@ -256,3 +256,34 @@ def test_sample_edges_equals_reference():
     assert np.array_equal(p, np.column_stack([bx, by]).astype(float))
     assert np.array_equal(p[:3], _subpixel_positions_numpy(em, bx[:3], by[:3]))
     assert not g1[3:].any() and not g2[3:].any() and not m[3:].any()
+
+
+def test_mask_edges_drops_the_no_data_boundary_and_keeps_the_scene():
+    """A bright rectangle beside a no-data collar (filled with a constant, which leaves a step
+    at the boundary): mask_edges drops every edge within the margin of the collar, zeroes the
+    gradient there, keeps the rectangle's edges and keeps indices in step with the mask."""
+    from pipeline.edges import mask_edges
+
+    img = np.full((120, 160), 60.0, np.float32)
+    img[40:80, 90:140] = 180.0
+    yy, xx = np.mgrid[:120, :160]
+    valid = xx >= 30 + 0.2 * yy  # the collar left of a slanted boundary
+    img[~valid] = 120.0
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    em = detect_edges(img)
+    ref = detect_edges(img)  # mask_edges works in place: a second map to compare with
+    m = mask_edges(em, valid, margin_px=3)
+    assert m.mask is em.mask and m.gx is em.gx  # in place
+    dist = cv2.distanceTransform(valid.astype(np.uint8), cv2.DIST_C, 3)  # chessboard, to no data
+    assert not m.mask[dist <= 3].any()
+    assert (m.gx[dist <= 3] == 0).all() and (m.gy[dist <= 3] == 0).all()
+    assert (m.labels[~m.mask] == 0).all()
+    far = dist > 3
+    np.testing.assert_array_equal(m.mask[far], ref.mask[far])  # the rectangle untouched
+    np.testing.assert_array_equal(m.gx[far], ref.gx[far])
+    assert m.mask[40:80, 90:140].any()
+    np.testing.assert_array_equal(m.indices, np.flatnonzero(m.mask))
+    # the boundary itself did give edges: it is the margin that removed them
+    assert ref.mask[(dist > 0) & (dist <= 3)].any()
+    with pytest.raises(ParameterError):
+        mask_edges(em, valid[:-1])

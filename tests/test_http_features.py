@@ -254,3 +254,76 @@ def test_geojson_carries_the_json_body_feature_for_feature():
             ring = feats[f"parallelogram-{p['id']}"]["geometry"]["coordinates"][0]
             want = [xy(v) for v in p["vertices"]]
             assert ring[-1] == ring[0] and sorted(map(tuple, ring[:4])) == sorted(map(tuple, want))
+
+
+def _collared_tile(dtype=np.uint16):
+    """Two rectangles (one cut by the collar), and a no-data collar of zeros left of a slanted
+    line: (pixels (H, W, 4) NIR, R, G, B, collar mask, the boundary's x at each row)."""
+    g = rectangles_image(size=(240, 320), rects=(((150, 60), (280, 180)), ((20, 70), (110, 170))),
+                         dtype=dtype, seed=9)
+    arr = np.stack([g // 2, g, g, g], axis=-1)
+    yy, xx = np.mgrid[:240, :320]
+    collar = xx < 60 + 0.25 * yy
+    arr[collar] = 0
+    return arr, collar, lambda y: 60 + 0.25 * y
+
+
+def _lines_near_boundary(body, xb, tol=3.0):
+    n = 0
+    for ln in body["lines"]:
+        for p in (ln["p1"], ln["p2"], (np.add(ln["p1"], ln["p2"]) / 2).tolist()):
+            if abs(p[0] - xb(p[1])) / np.hypot(1, 0.25) < tol:
+                n += 1
+                break
+    return n
+
+
+def test_features_no_data_collar_from_geotiff_tag(client):
+    """A GeoTIFF whose collar is declared by GDAL_NODATA: no line along the collar's boundary
+    and none inside it, the rectangle in the data found; the same pixels without the tag give
+    lines along the boundary."""
+    arr, collar, xb = _collared_tile()
+    tagged = io.BytesIO()
+    tifffile.imwrite(tagged, arr, photometric="minisblack", planarconfig="contig",
+                     extratags=[(42113, "s", 0, "0", True)])
+    plain = io.BytesIO()
+    tifffile.imwrite(plain, arr, photometric="minisblack", planarconfig="contig")
+    r = post_features(client, tagged.getvalue(), filename="t.tif")
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["params"]["nodata"] is None and body["params"]["nodata_margin_px"] == 3
+    assert _lines_near_boundary(body, xb) == 0
+    for ln in body["lines"]:
+        for p in (ln["p1"], ln["p2"]):
+            x, y = int(round(p[0])), int(round(p[1]))
+            assert not collar[min(max(y, 0), 239), min(max(x, 0), 319)]
+    v = np.array(max(body["parallelograms"], key=lambda p: p["belief"])["vertices"])
+    assert v[:, 0].min() == pytest.approx(149.5, abs=2) and v[:, 0].max() == pytest.approx(279.5, abs=2)
+    r0 = post_features(client, plain.getvalue(), filename="t.tif")
+    assert r0.status_code == 200 and _lines_near_boundary(r0.json(), xb) >= 1
+
+
+def test_features_no_data_by_params_and_alpha(client):
+    """params.nodata marks the collar of a PNG (no tag there); an RGBA PNG's alpha band named
+    in params.bands does the same; a non-number is a 422; an image that is all no-data a 400."""
+    arr, collar, xb = _collared_tile(np.uint8)
+    rgb = arr[:, :, 1:]
+    r = post_features(client, png_bytes(rgb), {"nodata": 0})
+    assert r.status_code == 200, r.text
+    assert r.json()["params"]["nodata"] == 0 and _lines_near_boundary(r.json(), xb) == 0
+    r0 = post_features(client, png_bytes(rgb))
+    assert _lines_near_boundary(r0.json(), xb) >= 1
+    rgba = np.concatenate([rgb, np.where(collar, 0, 255).astype(np.uint8)[..., None]], axis=2)
+    rgba[collar, :3] = 77  # whatever the colour, alpha 0 is no data
+    ra = post_features(client, png_bytes(rgba), {"bands": "r,g,b,alpha"})
+    assert ra.status_code == 200, ra.text
+    assert _lines_near_boundary(ra.json(), xb) == 0
+    assert_problem(post_features(client, png_bytes(rgb), {"nodata": "zero"}), 422, "nodata")
+    assert_problem(post_features(client, png_bytes(np.zeros((64, 64), np.uint8)), {"nodata": 0}),
+                   400, "no data")
+
+
+def test_all_no_data_job_is_refused_before_the_202(client):
+    r = client.post("/jobs/features", files={"image": ("t.png", png_bytes(np.zeros((32, 32), np.uint8)))},
+                    data={"params": json.dumps({"nodata": 0})})
+    assert_problem(r, 400, "no data")

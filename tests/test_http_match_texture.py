@@ -133,3 +133,31 @@ def test_missing_model_and_camera_parts(client, scene, dxf):
 def test_unknown_match_param_422(client, scene, dxf):
     r = post(client, "/match", png_bytes(scene.image_rgb), dxf, camera_json(scene), params={"bogus": 1})
     assert_problem(r, 422, "bogus")
+
+
+def test_match_and_texture_with_a_no_data_collar(client, scene, dxf):
+    """The scene's 16-bit tile with its west third a GDAL_NODATA collar: /match still finds
+    the offset; /texture gives the faces over the collar less seen share (they are outside)
+    than with the tag ignored (params.nodata = a value no pixel has), so no texture is
+    coloured from the collar."""
+    arr = scene.image_4band.copy()
+    h, w = arr.shape[:2]
+    yy, xx = np.mgrid[:h, :w]
+    arr[xx < w / 3 + 0.1 * yy] = 0
+    buf = io.BytesIO()
+    tifffile.imwrite(buf, arr, photometric="minisblack", planarconfig="contig",
+                     extratags=[(42113, "s", 0, "0", True)])
+    tif = buf.getvalue()
+    r = post(client, "/match", tif, dxf, camera_json(scene, 14.0, -9.0))
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert abs(body["u0"] - scene.camera.u0) < 1.0 and abs(body["v0"] - scene.camera.v0) < 1.0
+    seen = {}
+    for name, params in (("tag", None), ("ignored", {"nodata": 1})):
+        r = post(client, "/texture", tif, dxf, camera_json(scene), params=params)
+        assert r.status_code == 200, r.text[:300]
+        doc = _glb_json(r.content)
+        seen[name] = np.array([f for m in doc["meshes"] for p in m["primitives"]
+                               for f in p["extras"]["visible_fraction"]])
+    assert (seen["tag"] <= seen["ignored"] + 1e-9).all()
+    assert (seen["tag"] < seen["ignored"] - 0.2).sum() >= 5

@@ -336,3 +336,105 @@ def test_compressed_16bit_4band_tiff_decodes_exactly(compression):
     tile = load_image(buf.getvalue())
     assert tile.pixels.dtype == np.uint16 and tile.pixels.shape == (40, 56, 4)
     np.testing.assert_array_equal(tile.pixels, arr)
+
+
+# --------------------------------------------------------------------------------------------
+# No data: GDAL_NODATA, params.nodata, an alpha band
+# --------------------------------------------------------------------------------------------
+
+def _collared(rng, shape=(64, 80), bands=4, dtype=np.uint16, top=4000):
+    """Random bands with a no-data collar of zeros in every band left of a slanted line, and a
+    few pixels with ONE band at zero (data: a dark band is no gap)."""
+    h, w = shape
+    pix = rng.integers(100, top, size=(h, w, bands), dtype=dtype)
+    yy, xx = np.mgrid[:h, :w]
+    collar = xx + 0.3 * yy < 20
+    pix[collar] = 0
+    if bands > 1:
+        pix[40, 60, 0] = 0
+        pix[10, 70, bands - 1] = 0
+    return pix, collar
+
+
+def nodata_tiff(pix, nodata) -> bytes:
+    return tiff_bytes(pix, photometric="minisblack", planarconfig="contig",
+                      extratags=[(42113, "s", 0, str(nodata), True)])
+
+
+def test_gdal_nodata_tag_is_read_and_odd_tags_ignored():
+    pix = np.zeros((8, 8), np.uint16)
+    assert load_image(nodata_tiff(pix, 0)).nodata == 0.0
+    assert load_image(nodata_tiff(pix, "65535 ")).nodata == 65535.0
+    assert load_image(nodata_tiff(pix, "-9999.5")).nodata == -9999.5
+    for odd in ("none", "nan", "inf", ""):
+        assert load_image(nodata_tiff(pix, odd)).nodata is None
+    assert load_image(tiff_bytes(pix)).nodata is None
+    assert load_image(png_bytes(pix.astype(np.uint8))).nodata is None
+
+
+def test_valid_mask_is_every_band_at_the_value_or_alpha_zero():
+    from pipeline.imageio import Tile, valid_mask, valid_mask_reference
+
+    rng = np.random.default_rng(7)
+    pix, collar = _collared(rng)
+    t = load_image(nodata_tiff(pix, 0))
+    v = valid_mask(t)
+    np.testing.assert_array_equal(v, ~collar)  # the two one-band zeros are data
+    np.testing.assert_array_equal(valid_mask_reference(t), v)
+    assert valid_mask(load_image(tiff_bytes(pix))) is None  # no value declared: all data
+    # params.nodata overrides the tag; a value no uint16 sample can hold marks nothing
+    assert valid_mask(t, ImageParams(nodata=1.0)) is None
+    assert valid_mask(t, ImageParams(nodata=-9999.0)) is None
+    assert valid_mask(t, ImageParams(nodata=0.5)) is None
+    # an alpha band: 0 is no data, whatever the other bands hold; it takes no part in the value
+    a = pix.copy()
+    a[:, :, 3] = 255
+    a[collar, 3] = 0
+    a[collar, :3] = rng.integers(1, 50, size=(int(collar.sum()), 3))
+    ta = Tile(a, "tiff")
+    pa = ImageParams(bands="r,g,b,alpha")
+    np.testing.assert_array_equal(valid_mask(ta, pa), ~collar)
+    np.testing.assert_array_equal(valid_mask_reference(ta, pa), ~collar)
+    a[5, 50, :3] = 7  # every colour band at the no-data value, alpha 255: no data
+    np.testing.assert_array_equal(valid_mask(ta, ImageParams(bands="r,g,b,alpha", nodata=7))[5, 50],
+                                  False)
+    with pytest.raises(ParameterError):
+        parse_params_nodata({"nodata": "zero"})
+
+
+def parse_params_nodata(d):
+    from pipeline.params import parse_params
+
+    return parse_params([ImageParams], d)
+
+
+@pytest.mark.parametrize("bands,dtype,top", [(4, np.uint16, 4000), (3, np.uint8, 255),
+                                             (1, np.uint16, 60000)])
+def test_intensity_stretch_ignores_no_data(bands, dtype, top):
+    """The stretch's percentiles are those of the pixels holding data (numpy on them gives the
+    same intensity there); no-data pixels get the data's median; compiled == reference."""
+    from pipeline.errors import InputError
+    from pipeline.imageio import Tile, intensity_image_reference, valid_mask
+
+    rng = np.random.default_rng(3)
+    pix, collar = _collared(rng, bands=bands, dtype=dtype, top=top)
+    t = Tile(pix, "tiff", nodata=0.0)
+    v = valid_mask(t)
+    np.testing.assert_array_equal(v, ~collar)
+    p = ImageParams(stretch="percentile")
+    x = intensity_image(t, p, v)
+    np.testing.assert_array_equal(x, intensity_image_reference(t, p, v))
+    f = pix.astype(np.float32)
+    raw = f[..., 0] if bands == 1 else (np.float32(0.299) * f[..., -3] + np.float32(0.587) * f[..., -2]
+                                         + np.float32(0.114) * f[..., -1])
+    lo, hi = np.percentile(raw[v], [p.stretch_low_pct, p.stretch_high_pct])
+    want = np.clip((raw - lo) * (255.0 / (hi - lo)), 0, 255)
+    np.testing.assert_allclose(x[v], want[v], atol=1e-3)
+    assert np.all(x[~v] == np.float32(np.median(x[v])))
+    # the data's low percentile is black; without the mask the collar's zeros are, and no
+    # data pixel reaches black
+    unmasked = intensity_image(t, p)
+    assert (x[v] == 0).any() and (unmasked[v] > 0).all()
+    np.testing.assert_array_equal(intensity_image(t, valid=np.ones_like(v)), intensity_image(t))
+    with pytest.raises(InputError, match="no data"):
+        intensity_image(t, valid=np.zeros_like(v))

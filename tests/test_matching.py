@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import math
 
+import cv2
+
 import numpy as np
 import pytest
 from scipy import ndimage
@@ -718,3 +720,35 @@ def test_match_image_detects_the_edges_once_with_the_cursory_step(monkeypatch):
     assert "lines" in tm and "shapes" in tm  # the cursory step ran ...
     assert len(calls) == 1  # ... on the same edge map
     assert abs(r.u0 - cam.u0) < 1.0 and abs(r.v0 - cam.v0) < 1.0
+
+
+def test_match_image_with_a_no_data_collar():
+    """A rendered tile whose west 40 % is a no-data collar (zeros, cutting buildings): given
+    the mask, the collar's straight boundary gives no image edge, the model's edges over the
+    collar are out of the rank's count, and the match is within 1 px and confident."""
+    from pipeline.edges import detect_edges, mask_edges
+    from pipeline.zbuffer import render_zbuffer
+
+    rng = np.random.default_rng(11)
+    shape = (400, 400)
+    model = random_boxes(rng, 16, 400)
+    cam = placed_camera(model, shape)
+    fid = render_zbuffer(model, cam, shape).face_id
+    palette = rng.uniform(40, 220, len(model.faces) + 1).astype(np.float32)
+    img = np.where(fid >= 0, palette[np.maximum(fid, 0)], np.float32(110.0)).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), 0.8)
+    yy, xx = np.mgrid[: shape[0], : shape[1]]
+    valid = xx > 130 + 0.15 * yy
+    img[~valid] = 0.0
+    guess = cam.with_offset(cam.u0 + 9.0, cam.v0 - 7.0)
+    r = M.match_image(img, model, guess, has_guess=True, search_radius_px=24, valid=valid)
+    assert abs(r.u0 - cam.u0) < 1.0 and abs(r.v0 - cam.v0) < 1.0
+    assert r.distance_px < 2.0 and r.confidence > 0.5
+    # Unmasked, the 58 % of the model's edges that lie over the collar at the true offset
+    # are counted into the rank: the partial distance is at the cap, the match unconfident.
+    r0 = M.match_image(img, model, guess, has_guess=True, search_radius_px=24)
+    assert r0.distance_px == M.MatchParams().match_max_distance_px and r0.confidence < 0.1
+    em = detect_edges(img)
+    near = (np.abs(xx - 130 - 0.15 * yy) < 2) & (yy > 5) & (yy < shape[0] - 5)
+    assert em.mask[near].sum() > 200  # the boundary is a strong edge of the image ...
+    assert not mask_edges(em, valid).mask[near].any()  # ... that the matcher is not shown

@@ -516,3 +516,52 @@ def test_sloped_roofs_and_gables_match_the_image():
         assert np.mean(err.max(axis=1) <= 20) >= 0.95, face.kind
         kinds.add((face.kind, len(face.vertices)))
     assert ("roof", 4) in kinds and ("wall", 5) in kinds  # a roof plane and a gable end
+
+
+def test_no_data_pixels_are_outside_the_tile():
+    """A tile whose west part holds no data (a strip's collar): texels that project there are
+    outside (as beyond the tile's border, test_outside_the_tile), get the fill, never the
+    collar's colour; the rest of the face is textured as before; the z-buffer tie-breaks and
+    ownership still work (the seen share is the data's)."""
+    model, rc, img = scene(occluder=False)
+    roof = [f for f in model.faces if f.kind == "roof"][0]
+    uv, _ = CAM.project(roof.vertices)
+    cut = float(uv[:, 0].min() + 0.4 * np.ptp(uv[:, 0]))  # 40 % of the roof over no data
+    valid = np.ones(SHAPE, bool)
+    valid[:, : int(np.floor(cut + 0.5))] = False
+    collar = img.copy()
+    collar[~valid] = (255, 0, 255)  # a colour no face has
+    zb = ray_cast(model, CAM, SHAPE)
+    ref = map_textures(img, model, CAM, zbuffer=zb)
+    tm = map_textures(collar, model, CAM, zbuffer=zb, valid=valid)
+    ft, f0 = tm.faces[roof.id], ref.faces[roof.id]
+    assert ft.outside_fraction == pytest.approx(0.4, abs=0.03)
+    assert ft.visible_fraction == pytest.approx(f0.visible_fraction - 0.4, abs=0.03)
+    for a in tm.atlases:  # the collar's magenta is nowhere
+        assert not ((a[..., 0] > 200) & (a[..., 1] < 60) & (a[..., 2] > 200)).any()
+    # points of the roof over data keep the image's colour
+    rng = np.random.default_rng(5)
+    pts = sample_face(roof, 400, rng)
+    ok, puv = visible_points(roof, rc, pts)
+    ok &= puv[:, 0] > cut + 3
+    got = texture_lookup(tm, roof.id, pts[ok])
+    want = bilinear(img.astype(float), puv[ok, 0], puv[ok, 1])
+    assert np.abs(got - want).mean() < 3.0
+    # every face over no data only is not seen at all
+    gone = map_textures(collar, model, CAM, zbuffer=zb, valid=np.zeros(SHAPE, bool))
+    assert all(f.visible_fraction == 0 for f in gone.faces)
+
+
+def test_16bit_stretch_of_the_data_only():
+    from pipeline.texture import band_lut_u16
+
+    rng = np.random.default_rng(2)
+    band = rng.integers(2000, 3000, size=(64, 64)).astype(np.uint16)
+    valid = np.ones(band.shape, bool)
+    valid[:, :16] = False
+    collared = band.copy()
+    collared[~valid] = 0
+    np.testing.assert_array_equal(band_lut_u16(collared, valid=valid),
+                                  band_lut_u16(band[:, 16:]))
+    # with the collar's zeros as its low percentile the data would come out brighter
+    assert band_lut_u16(collared)[2000] > band_lut_u16(collared, valid=valid)[2000]
