@@ -352,7 +352,25 @@ the commit log):
   retrained); and bottoms for walls seen edge-on (top within 15 degrees of the ray; 116 of
   645 walls, recall 0.47) from the edge support or the Canny mask at 1-14 px offsets: the
   smoothed roof edge hides a bottom 3-5 px away, with the true top only 48 % would reach IoU
-  0.5. Not adopted.
+  0.5. Not adopted. Tenth session: the candidates' reach bounds recall below the target:
+  the true quads some candidate matches at IoU 0.5 (``bench_shapes --why``) are 0.799 of
+  seeds 29-40 (recall 0.768: the ranking and conflicts keep 96 % of the reach) and 0.766 of
+  the 96 held-out tiles (recall 0.732, 96 %). Tried for the reach, ranker not retrained unless
+  said: one lean per group of tops joined at roof corners, transitively, convex or concave
+  (an L-shaped roof's outline; the lean chosen by the joint bottom support of all the group's
+  tops among its accepted facades' leans): reach 673 -> 676 of 842, recall 0.768 -> 0.767 at
+  precision 0.541 -> 0.526 (of 45 missed walls that a line on the top and a found sibling's
+  true lean would reach, 14 had a top in no roof corner and 10 got a wrong group lean); the
+  shared lean also for tops that carry an accepted facade, and again after the later facade
+  stages: reach of those 45 14 -> 17, recall 0.772 at 0.522 for ~1.8x organise; walls seen
+  edge-on from two lines on rays a few px apart (their vertical edges; the strip between
+  them): reach +1 (the pairs that would do reach 15 of 61 missed edge-on walls, mostly with
+  short lines that do not overlap or lean alike); the ranker trained on 148 instead of 68
+  seeds: 0.761 / 0.534 against 0.762 / 0.537 with the same recipe on 68 (the shipped model
+  0.768 / 0.541); relaxed generation (``complement_belief_min`` 0.5, ``evidence_belief_min``
+  0.3, ``facade_min_top_px`` 15) with the ranker retrained on it: the same curve (0.764 /
+  0.524 at ``ranker_min`` 0.35, 0.789 / 0.447 at 0.25). 14 of the 842 true quads are walls
+  under 3 px thick. Not adopted.
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;

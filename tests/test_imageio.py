@@ -438,3 +438,15 @@ def test_intensity_stretch_ignores_no_data(bands, dtype, top):
     np.testing.assert_array_equal(intensity_image(t, valid=np.ones_like(v)), intensity_image(t))
     with pytest.raises(InputError, match="no data"):
         intensity_image(t, valid=np.zeros_like(v))
+
+
+def test_bench_nodata_collar_geometry():
+    """bench_nodata's collar: the asked share of the tile, and the signed distance it reports
+    is negative exactly on the collar (up to the pixel on the line)."""
+    from bench.bench_nodata import collar_mask
+
+    bad, n, c = collar_mask((120, 200), 0.35)
+    assert bad.mean() == pytest.approx(0.35, abs=0.01)
+    yy, xx = np.mgrid[:120, :200]
+    d = np.stack([xx, yy], axis=-1) @ n - c
+    assert (d[bad] < 0).all() and (d[~bad] >= -1e-9).all()
