@@ -214,7 +214,8 @@ def features_to_geojson(result: FeatureResult, tile: Tile) -> dict[str, Any]:
     """The RFC 7946 FeatureCollection variant of ``POST /features``.
 
     Coordinates are in the pixel frame unless the tile is georeferenced (GeoTIFF tie point and
-    pixel scale), in which case they are in the tile's map coordinates. Built from the same
+    pixel scale, or a ModelTransformation without rotation), in which case they are in the
+    tile's map coordinates. Built from the same
     columns as :func:`features_to_json` (not from its body: a dense tile's 46,000 features
     then cost one dict each fewer, and the coordinates are mapped as arrays).
     """

@@ -107,8 +107,10 @@ class Tile:
     format : str
         ``"png"``, ``"jpeg"`` or ``"tiff"``.
     geotransform : tuple or None
-        ``(x0, dx, y0, dy)`` when the TIFF is georeferenced by a tie point and pixel scale:
-        pixel ``(col, row)`` is at world ``(x0 + col * dx, y0 + row * dy)`` (pixel-centre frame).
+        ``(x0, dx, y0, dy)`` when the TIFF is georeferenced by a tie point and pixel scale, or
+        by a ModelTransformation without rotation: pixel ``(col, row)`` is at world
+        ``(x0 + col * dx, y0 + row * dy)`` (pixel-centre frame; GTRasterTypeGeoKey
+        PixelIsPoint honoured). None otherwise (a rotated raster stays in the pixel frame).
     nodata : float or None
         The TIFF's GDAL_NODATA value (tag 42113), when it declares one.
     """
@@ -218,22 +220,46 @@ def read_header(data: bytes) -> tuple[str, int, int]:
     return fmt, w, h
 
 
+def _pixel_is_point(tf) -> bool:
+    """GTRasterTypeGeoKey = RasterPixelIsPoint (2): the georeference refers to pixel centres,
+    not corners. A GeoKey directory that cannot be read counts as the default (PixelIsArea)."""
+    try:
+        meta = tf.geotiff_metadata or {}
+        return int(meta.get("GTRasterTypeGeoKey", 1)) == 2
+    except Exception:  # a hostile or odd key directory: the GeoTIFF default
+        return False
+
+
 def _geotransform(tf) -> tuple[float, float, float, float] | None:
+    """``(x0, dx, y0, dy)`` of the pixel centres from ModelPixelScale + ModelTiepoint, or from a
+    ModelTransformation without rotation; None when absent, malformed or rotated (the output
+    then stays in the pixel frame, ``georeferenced: false``)."""
     page = tf.pages.first
     tags = page.tags
     scale = tags.get(33550)  # ModelPixelScaleTag
     tie = tags.get(33922)  # ModelTiepointTag
-    if scale is None or tie is None:
-        return None
+    matrix = tags.get(34264)  # ModelTransformationTag (4 x 4, row-major)
     try:
-        sx, sy = float(scale.value[0]), float(scale.value[1])
-        i, j, _, x, y, _ = (float(v) for v in tie.value[:6])
+        if scale is not None and tie is not None:
+            sx, sy = float(scale.value[0]), float(scale.value[1])
+            i, j, _, x, y, _ = (float(v) for v in tie.value[:6])
+            # raster (i, j) -> model (x, y), y growing upwards (the tie point's convention)
+            ax, ay, dx, dy = x - i * sx, y + j * sy, sx, -sy
+        elif matrix is not None:
+            m = [float(v) for v in matrix.value[:16]]
+            if len(m) < 16 or m[1] != 0.0 or m[4] != 0.0:
+                return None  # rotated or sheared: (x0, dx, y0, dy) cannot hold it
+            ax, dx, ay, dy = m[3], m[0], m[7], m[5]
+        else:
+            return None
     except Exception:
         return None
-    # GeoTIFF tie points refer to the pixel *corner* (PixelIsArea); shift to pixel centres.
-    x0 = x - i * sx + 0.5 * sx
-    y0 = y + j * sy - 0.5 * sy
-    return (x0, sx, y0, -sy)
+    if not all(math.isfinite(v) for v in (ax, ay, dx, dy)) or dx == 0.0 or dy == 0.0:
+        return None
+    if _pixel_is_point(tf):
+        return (ax, dx, ay, dy)  # already the pixel centres
+    # PixelIsArea (the default): the georeference is the pixel's corner; shift to its centre.
+    return (ax + 0.5 * dx, dx, ay + 0.5 * dy, dy)
 
 
 def load_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Tile:

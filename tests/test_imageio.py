@@ -450,3 +450,39 @@ def test_bench_nodata_collar_geometry():
     yy, xx = np.mgrid[:120, :200]
     d = np.stack([xx, yy], axis=-1) @ n - c
     assert (d[bad] < 0).all() and (d[~bad] >= -1e-9).all()
+
+
+def _geotiff(tags) -> bytes:
+    return tiff_bytes(np.zeros((6, 8), np.uint8), extratags=tags)
+
+
+def test_geotiff_georeference_forms():
+    """Tie point + pixel scale (the corner of pixel (0, 0), PixelIsArea: centres half a pixel
+    in), the same under RasterPixelIsPoint (no shift), a ModelTransformation without rotation
+    (the same numbers), a rotated one and a malformed tie point (pixel frame: None)."""
+    scale = (33550, "d", 3, (0.2, 0.25, 0.0), True)
+    tie = (33922, "d", 6, (0.0, 0.0, 0.0, 1000.0, 2000.0, 0.0), True)
+    area = (1000.1, 0.2, 1999.875, -0.25)
+    assert load_image(_geotiff([scale, tie])).geotransform == pytest.approx(area)
+    # tie point at raster (2, 3): the same raster's origin
+    tie23 = (33922, "d", 6, (2.0, 3.0, 0.0, 1000.4, 1999.25, 0.0), True)
+    assert load_image(_geotiff([scale, tie23])).geotransform == pytest.approx(area)
+    point = (34735, "H", 8, (1, 1, 0, 1, 1025, 0, 1, 2), True)  # GTRasterTypeGeoKey = PixelIsPoint
+    assert load_image(_geotiff([scale, tie, point])).geotransform == pytest.approx(
+        (1000.0, 0.2, 2000.0, -0.25))
+    m = [0.2, 0.0, 0.0, 1000.0, 0.0, -0.25, 0.0, 2000.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    assert load_image(_geotiff([(34264, "d", 16, m, True)])).geotransform == pytest.approx(area)
+    rot = list(m)
+    rot[1] = 0.01
+    assert load_image(_geotiff([(34264, "d", 16, rot, True)])).geotransform is None
+    bad = (33922, "d", 6, (0.0, 0.0, 0.0, float("nan"), 2000.0, 0.0), True)
+    assert load_image(_geotiff([scale, bad])).geotransform is None
+    assert load_image(_geotiff([])).geotransform is None
+
+
+def test_real_chip_declares_gdal_nodata_without_using_it():
+    from pipeline.imageio import valid_mask
+
+    path = shared_path("data", "images", "spacenet_atlanta_uint16.tif")
+    tile = load_image(path.read_bytes())
+    assert tile.nodata == 0.0 and valid_mask(tile) is None  # no pixel is 0
