@@ -76,9 +76,13 @@ class ImageParams:
         None,
         "Pixel value that marks 'no data' (a strip's collar, a mosaic's gaps) where EVERY band "
         "has it; null: the TIFF's GDAL_NODATA tag when there is one. No-data pixels (and "
-        "pixels whose 'alpha' band is 0) are left out of the stretch, give no edges, and are "
-        "never projected onto the model (as if outside the tile)",
+        "pixels whose 'alpha' band is 0 or that the TIFF's internal mask marks) are left out "
+        "of the stretch, give no edges, and are never projected onto the model (as if outside "
+        "the tile)",
         ge=-1e12, le=1e12, kind=float)
+    nodata_mask: bool = param(
+        True, "Read a TIFF's internal mask (a mask page, as GDAL writes with "
+              "GDAL_TIFF_INTERNAL_MASK): its 0 pixels hold no data")
     nodata_margin_px: int = param(
         3, "Edges within this distance (px) of a no-data pixel are dropped: the step at the "
            "data's boundary is no edge of the scene (Canny's smoothing spreads it ~2 px)",
@@ -113,12 +117,16 @@ class Tile:
         PixelIsPoint honoured). None otherwise (a rotated raster stays in the pixel frame).
     nodata : float or None
         The TIFF's GDAL_NODATA value (tag 42113), when it declares one.
+    mask : (H, W) bool ndarray or None
+        The TIFF's internal transparency mask (a mask page of the image's size, as GDAL writes
+        with GDAL_TIFF_INTERNAL_MASK): True where the pixel holds data.
     """
 
     pixels: np.ndarray
     format: str
     geotransform: tuple[float, float, float, float] | None = None
     nodata: float | None = None
+    mask: np.ndarray | None = None
 
     @property
     def width(self) -> int:
@@ -292,9 +300,9 @@ def load_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Tile:
         raise LimitExceededError(
             f"the image declares {w} x {h} = {w * h:,} pixels, over the limit of {max_pixels:,}"
         )
-    geo = nodata = None
+    geo = nodata = mask = None
     if fmt == "tiff":
-        pixels, geo, nodata = _decode_tiff(data, w, h)
+        pixels, geo, nodata, mask = _decode_tiff(data, w, h)
     else:
         pixels = _decode_png_fast(data) if fmt == "png" and _FAST_INFLATE else None
         if pixels is None:
@@ -312,7 +320,7 @@ def load_image(data: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Tile:
         )
     if pixels.shape[:2] != (h, w):
         raise ImageDecodeError("the decoded size differs from the declared size")
-    return Tile(np.ascontiguousarray(pixels), fmt, geo, nodata)
+    return Tile(np.ascontiguousarray(pixels), fmt, geo, nodata, mask)
 
 
 def _decode_cv(data: bytes, fmt: str) -> np.ndarray:
@@ -596,11 +604,37 @@ def _gdal_nodata(tf) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _decode_tiff(data: bytes, w: int, h: int) -> tuple[np.ndarray, tuple | None, float | None]:
+#: Pages looked at for an internal mask (GDAL writes it right after the image's page).
+_MASK_PAGES = 8
+
+
+def _internal_mask(tf, w: int, h: int) -> np.ndarray | None:
+    """The first mask page (NewSubfileType bit 2) of the image's size, True where data; None
+    when there is none or it cannot be read (a broken mask is no reason to refuse the tile)."""
+    for i in range(1, _MASK_PAGES + 1):
+        try:
+            pg = tf.pages[i]
+        except (IndexError, Exception):
+            return None
+        try:
+            if not (int(pg.subfiletype) & 4) or (int(pg.imagewidth), int(pg.imagelength)) != (w, h):
+                continue
+            m = np.asarray(pg.asarray())
+        except Exception:
+            return None
+        if m.ndim == 3:
+            m = m[..., 0]
+        return (m != 0) if m.shape == (h, w) else None
+    return None
+
+
+def _decode_tiff(data: bytes, w: int, h: int
+                 ) -> tuple[np.ndarray, tuple | None, float | None, np.ndarray | None]:
     with _tiff_pages(data) as tf:
         page = tf.pages.first
         geo = _geotransform(tf)
         nodata = _gdal_nodata(tf)
+        mask = _internal_mask(tf, w, h)
         dtype = np.dtype(page.dtype) if page.dtype is not None else None
         if dtype is None or dtype not in (np.uint8, np.uint16):
             raise ImageDecodeError(
@@ -622,7 +656,7 @@ def _decode_tiff(data: bytes, w: int, h: int) -> tuple[np.ndarray, tuple | None,
         arr = arr[:, :, None]
     if arr.ndim != 3:
         raise ImageDecodeError(f"unsupported TIFF layout {arr.shape}")
-    return arr, geo, nodata
+    return arr, geo, nodata, mask
 
 
 def band_names(tile: Tile, params: ImageParams = ImageParams()) -> tuple[str, ...]:
@@ -827,8 +861,9 @@ def valid_mask(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray | 
 
     A pixel holds no data where every band (but an 'alpha' one) equals the no-data value
     (``params.nodata``, else the TIFF's GDAL_NODATA tag), as in a strip's collar or a mosaic's
-    gaps, or where a band named 'alpha' (``params.bands``) is 0. One value for all bands: a
-    pixel with one dark band is data.
+    gaps, where a band named 'alpha' (``params.bands``) is 0, or where the TIFF's internal
+    mask (``Tile.mask``, with ``params.nodata_mask``) is 0. One value for all bands: a pixel
+    with one dark band is data.
     """
     names = band_names(tile, params)
     alpha = names.index("alpha") if "alpha" in names else -1
@@ -839,6 +874,9 @@ def valid_mask(tile: Tile, params: ImageParams = ImageParams()) -> np.ndarray | 
     if alpha >= 0:
         a0 = tile.pixels[:, :, alpha] == 0
         bad = a0 if bad is None else (bad | a0)
+    if tile.mask is not None and params.nodata_mask:
+        m0 = ~np.asarray(tile.mask, bool)
+        bad = m0 if bad is None else (bad | m0)
     if bad is None or not bad.any():
         return None
     return ~bad
@@ -854,6 +892,8 @@ def valid_mask_reference(tile: Tile, params: ImageParams = ImageParams()) -> np.
         bad |= (tile.pixels[:, :, keep] == value).all(axis=2)
     if "alpha" in names:
         bad |= tile.pixels[:, :, names.index("alpha")] == 0
+    if tile.mask is not None and params.nodata_mask:
+        bad |= ~np.asarray(tile.mask, bool)
     return ~bad if bad.any() else None
 
 

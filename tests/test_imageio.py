@@ -486,3 +486,32 @@ def test_real_chip_declares_gdal_nodata_without_using_it():
     path = shared_path("data", "images", "spacenet_atlanta_uint16.tif")
     tile = load_image(path.read_bytes())
     assert tile.nodata == 0.0 and valid_mask(tile) is None  # no pixel is 0
+
+
+def test_tiff_internal_mask_marks_no_data():
+    """A GDAL-style internal mask (a 1-bit mask page of the image's size): its zeros are no
+    data, combined with the GDAL_NODATA value; nodata_mask=false ignores it; a mask page of
+    another size (an overview's) is not the image's."""
+    from pipeline.imageio import valid_mask, valid_mask_reference
+
+    rng = np.random.default_rng(4)
+    pix = rng.integers(100, 4000, size=(20, 30, 4), dtype=np.uint16)
+    m = np.ones((20, 30), bool)
+    m[:, :7] = False
+    pix[15:, 20:] = 0  # and a GDAL_NODATA gap
+    buf = io.BytesIO()
+    with tifffile.TiffWriter(buf) as tw:
+        tw.write(pix, photometric="minisblack", planarconfig="contig",
+                 extratags=[(42113, "s", 0, "0", True)])
+        tw.write(np.ones((10, 15), bool), subfiletype=4)  # an overview-sized mask first
+        tw.write(m, subfiletype=4)
+    t = load_image(buf.getvalue())
+    np.testing.assert_array_equal(t.mask, m)
+    want = m.copy()
+    want[15:, 20:] = False
+    np.testing.assert_array_equal(valid_mask(t), want)
+    np.testing.assert_array_equal(valid_mask_reference(t), want)
+    only_value = np.ones_like(m)
+    only_value[15:, 20:] = False
+    np.testing.assert_array_equal(valid_mask(t, ImageParams(nodata_mask=False)), only_value)
+    assert load_image(tiff_bytes(pix)).mask is None
