@@ -614,7 +614,7 @@ def _internal_mask(tf, w: int, h: int) -> np.ndarray | None:
     for i in range(1, _MASK_PAGES + 1):
         try:
             pg = tf.pages[i]
-        except (IndexError, Exception):
+        except Exception:  # no such page (IndexError), or one that does not parse
             return None
         try:
             if not (int(pg.subfiletype) & 4) or (int(pg.imagewidth), int(pg.imagelength)) != (w, h):

@@ -925,12 +925,13 @@ def map_textures(
         raise ModelError("model faces must be numbered 0..n-1 in order (Face.id == index)")
 
     t0 = time.perf_counter()
-    colour = texture_colour(image, rgb_bands, p, valid)
-    H, W = colour.shape[:2]
     if valid is not None:
         valid = np.asarray(valid, bool)
-        if valid.shape != (H, W):
-            raise InputError(f"valid must be ({H}, {W}), got {valid.shape}")
+        if valid.shape != np.shape(image)[:2]:
+            raise InputError(f"valid must have the image's shape {np.shape(image)[:2]}, "
+                             f"got {valid.shape}")
+    colour = texture_colour(image, rgb_bands, p, valid)
+    H, W = colour.shape[:2]
     tm["colour"] = (time.perf_counter() - t0) * 1e3
     report("texture", 0.05)
 

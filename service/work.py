@@ -104,7 +104,7 @@ def prepare(
     v = valid_mask(tile, inst[ImageParams])  # (None, at no cost, unless no-data is declared)
     if v is not None and not v.any():
         raise InputError("the image holds no data: every pixel is no-data (params.nodata, the "
-                         "TIFF's GDAL_NODATA tag or an alpha band of 0)")
+                         "TIFF's GDAL_NODATA tag or internal mask, or an alpha band of 0)")
     prep = Prepared(kind, tile, inst, GEOJSON if GEOJSON in (accept or "") else JSON)
     prep.timings_ms["decode"] = (time.perf_counter() - t0) * 1e3
     if kind != "features":

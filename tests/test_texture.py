@@ -565,3 +565,11 @@ def test_16bit_stretch_of_the_data_only():
                                   band_lut_u16(band[:, 16:]))
     # with the collar's zeros as its low percentile the data would come out brighter
     assert band_lut_u16(collared)[2000] > band_lut_u16(collared, valid=valid)[2000]
+
+
+def test_valid_mask_of_another_shape_is_refused():
+    from pipeline.errors import InputError
+
+    model, rc, img = scene(occluder=False)
+    with pytest.raises(InputError, match="shape"):
+        map_textures(img, model, CAM, valid=np.ones((3, 3), bool))
