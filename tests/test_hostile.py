@@ -100,6 +100,40 @@ def test_bad_images(client, name):
     check(r, status, word, seconds=s)
 
 
+def _odd_nodata_tiffs() -> dict[str, bytes]:
+    """TIFFs whose no-data declarations are broken: a corrupt or truncated mask page, a
+    5,000-digit or overflowing GDAL_NODATA, a mask page of the wrong size."""
+    pix = np.random.default_rng(0).integers(100, 4000, (64, 64, 4), dtype=np.uint16)
+    buf = io.BytesIO()
+    with tifffile.TiffWriter(buf) as tw:
+        tw.write(pix, photometric="minisblack", planarconfig="contig",
+                 extratags=[(42113, "s", 0, "0", True)])
+        tw.write(np.ones((64, 64), bool), subfiletype=4, compression="zlib")
+    good = buf.getvalue()
+    corrupt = bytearray(good)
+    for i in range(len(corrupt) - 60, len(corrupt) - 30):
+        corrupt[i] ^= 0xFF
+    wrong = io.BytesIO()
+    with tifffile.TiffWriter(wrong) as tw:
+        tw.write(pix, photometric="minisblack", planarconfig="contig")
+        tw.write(np.zeros((9, 9), bool), subfiletype=4)
+    tag = lambda v: tiff_bytes(pix, photometric="minisblack", planarconfig="contig",  # noqa: E731
+                               extratags=[(42113, "s", 0, v, True)])
+    return {"mask-truncated": good[:-20], "mask-corrupt": bytes(corrupt),
+            "mask-wrong-size": wrong.getvalue(), "nodata-5000-digits": tag("9" * 5000),
+            "nodata-overflow": tag("1e400"), "nodata-text": tag("n/a")}
+
+
+@pytest.mark.parametrize("name", list(_odd_nodata_tiffs()))
+def test_odd_no_data_declarations_are_ignored(client, name):
+    """A broken no-data declaration is no reason to refuse a decodable tile: 200 with its
+    lines, within 2 s (a mask that cannot be read, or of another size, and a tag that is no
+    finite number are ignored)."""
+    r, s = post(client, "/features", _odd_nodata_tiffs()[name])
+    assert s < 2.0 and r.status_code == 200, r.text[:300]
+    assert r.json()["lines"]
+
+
 def test_tile_over_pixel_limit(small_server):
     with small_server.client() as c:
         r, s = post(c, "/features", png_bytes(np.zeros((501, 501), np.uint8)))
