@@ -9,7 +9,10 @@ Tiles: the synthetic aerial-like tile of ``bench/bench_lines.py`` (roofs, shadow
 noise) and a simulated ADS40-like 4096 x 4096 city tile (``pipeline/simulate.py``, seed 4096,
 3,000 px east of the nadir, 200 buildings; cached as PNG under ``.cache/bench_features``), the
 latter also as ADS40 deliveries come: a 16-bit 4-band (NIR, R, G, B) TIFF, uncompressed
-(its RGB bands are the 8-bit ones x 16 + 8, i.e. 12-bit data; NIR is a copy of G).
+(its RGB bands are the 8-bit ones x 16 + 8, i.e. 12-bit data; NIR is a copy of G), and that
+TIFF with ~1/3 of it a no-data collar declared by the GDAL_NODATA tag (the no-data mask, the
+stretch of the data only and the dropped edges: fewer pixels hold scene, so the other stages
+take less).
 For each: decode, the intensity, edges, tracking + Hough + fusing, perceptual organisation,
 and the JSON body -- everything ``POST /features`` does but the HTTP transport -- with the
 stage split, and OpenCV's LSD timed on the same grey image for reference (LSD gives lines
@@ -58,7 +61,15 @@ def tiles(simulated: bool) -> dict[str, bytes]:
             sc = simulate_scene(4096, size=(4096, 4096), offset=(3000.0, 0.0), n_buildings=200)
             path.write_bytes(_png(sc.image_rgb))
         out["simulated 4096^2 (200 bldg)"] = path.read_bytes()
-        out["simulated 16-bit NIRGB TIFF"] = _tiff(ads40_bands(load_image(out["simulated 4096^2 (200 bldg)"]).pixels))
+        nirgb = ads40_bands(load_image(out["simulated 4096^2 (200 bldg)"]).pixels)
+        out["simulated 16-bit NIRGB TIFF"] = _tiff(nirgb)
+        # A strip's collar: the west third beyond a slanted line is no-data (0, GDAL_NODATA),
+        # what the mask, the masked stretch and the dropped edges cost on the dense tile.
+        yy, xx = np.mgrid[:4096, :4096]
+        collared = nirgb.copy()
+        collared[xx + 0.3 * yy < 1365 + 0.15 * 4096] = 0
+        out["16-bit TIFF, no-data collar"] = _tiff(collared,
+                                                  extratags=[(42113, "s", 0, "0", True)])
     return out
 
 
