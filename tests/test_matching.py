@@ -748,6 +748,10 @@ def test_match_image_with_a_no_data_collar():
     # are counted into the rank: the partial distance is at the cap, the match unconfident.
     r0 = M.match_image(img, model, guess, has_guess=True, search_radius_px=24)
     assert r0.distance_px == M.MatchParams().match_max_distance_px and r0.confidence < 0.1
+    # the whole-tile search too (the rank sized over its lattice of offsets)
+    rn = M.match_image(img, model, cam.with_offset(0.0, 0.0), has_guess=False,
+                       search_radius_px=None, valid=valid)
+    assert abs(rn.u0 - cam.u0) < 1.0 and abs(rn.v0 - cam.v0) < 1.0 and rn.distance_px < 2.0
     em = detect_edges(img)
     near = (np.abs(xx - 130 - 0.15 * yy) < 2) & (yy > 5) & (yy < shape[0] - 5)
     assert em.mask[near].sum() > 200  # the boundary is a strong edge of the image ...
