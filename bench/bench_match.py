@@ -48,7 +48,7 @@ sys.path.insert(0, str(ROOT))
 
 from pipeline import matching as M  # noqa: E402
 from pipeline.dxf import EXPORT_STYLES, export_dxf, load_dxf  # noqa: E402
-from pipeline.edges import detect_edges  # noqa: E402
+from pipeline.edges import EdgeParams, detect_edges  # noqa: E402
 from pipeline.imageio import intensity_image, load_image  # noqa: E402
 from pipeline.simulate import simulate_scene  # noqa: E402
 
@@ -207,7 +207,9 @@ def main(argv=None) -> int:
               f"{cpu:7.0f} {tm['search']:7.1f} {str(r.exact):>5} {r.confidence:5.2f} "
               f"{r.offsets_evaluated:6d} | {tail}", flush=True)
         if args.exhaustive_every and i % args.exhaustive_every == 0:
-            em = detect_edges(gray)
+            # the edge map match_image searches (the matcher's own thresholds)
+            em = detect_edges(gray, EdgeParams(edge_low=params.match_edge_low,
+                                               edge_high=params.match_edge_high))
             comp.append(dict(exhaustive_check(em, model, guess, params, seed), seed=seed,
                              tris=model.triangle_count))
     summary(rows, ng_rows, comp, params)

@@ -40,12 +40,18 @@ sigma ``s`` peaks at ``h / 2 * erf(1 / (s sqrt 2))`` (about ``h / (sqrt(2 pi) s)
 Departures from the paper (which gives no thresholds): the thresholds are either absolute
 (grey levels per pixel, the default) or, with ``edge_threshold_mode="relative"``, multiples of a
 robust noise estimate of the image itself (the median gradient magnitude), which makes the detector
-invariant to an affine intensity change (useful for tiles whose radiometry varies). Both default
-pairs were tuned on YorkUrban-dev by small grid searches scored with
+invariant to an affine intensity change (useful for tiles whose radiometry varies). The relative
+pair and the smoothing were tuned on YorkUrban-dev by small grid searches scored with
 ``../shared/tools/line_eval.py`` (pixel F at 2 px through ``detect_lines`` with all other
-defaults): 0.827 absolute (3, 6) and 0.819 relative (1.2, 2.2); a small smoothing sigma (0.65)
-scored best there (0.8: -0.006, 1.0: -0.02), and thresholds within +-1 grey level of these
-changed F by < 0.005.
+defaults): relative (1.2, 2.2) F 0.819; a small smoothing sigma (0.65) scored best there (0.8:
+-0.006, 1.0: -0.02). The absolute pair scored best there at (3, 6), F 0.827, but the product's
+images are aerial tiles, whose roof edges are often dark on dark (a shadowed wall under a dark
+roof): (2, 4) gives the parallelogram stage (simulated tiles, validation seeds 29-40) candidates
+for 0.818 of the true roofs and walls instead of 0.799 and, with the ranker retrained on it,
+recall 0.781 at strict precision 0.537 instead of 0.768 at 0.541 (held-out tiles: 0.750 at
+0.537 instead of 0.732 at 0.527), for F 0.816 on YorkUrban (OpenCV's LSD: 0.797) and ~10 % more
+time in /features; (1.5, 3) and (2, 5) scored alike there. The matcher keeps (3, 6) for its own
+edge map (``MatchParams.match_edge_low`` / ``match_edge_high``).
 """
 from __future__ import annotations
 
@@ -114,9 +120,9 @@ class EdgeParams:
         "estimate (invariant to an affine intensity change)",
         choices=("absolute", "relative"),
     )
-    edge_low: float = param(3.0, "absolute mode: hysteresis low threshold on the gradient "
+    edge_low: float = param(2.0, "absolute mode: hysteresis low threshold on the gradient "
                                  "magnitude, grey levels per px", gt=0.0)
-    edge_high: float = param(6.0, "absolute mode: hysteresis high threshold on the gradient "
+    edge_high: float = param(4.0, "absolute mode: hysteresis high threshold on the gradient "
                                   "magnitude, grey levels per px", gt=0.0)
     edge_low_rel: float = param(1.2, "relative mode: low threshold as a multiple of the median "
                                      "gradient magnitude", gt=0.0)

@@ -92,6 +92,7 @@ the Hausdorff matching and its exactness are unchanged.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -145,6 +146,14 @@ class NoMatchError(InputError):
 class MatchParams:
     """Parameters of image-to-model matching (paper II.D)."""
 
+    match_edge_low: float = param(
+        3.0, "the matcher's edge map: hysteresis low threshold (absolute mode, grey levels per "
+             "px) in place of edge_low; the partial Hausdorff distance wants the strong, "
+             "repeatable edges: with the feature extractor's (2, 4) the distance field fills "
+             "with texture edges, the search's pruning weakens (the bench's search 1.9x slower, "
+             "median confidence 0.93 -> 0.85, the same optima)", gt=0.0)
+    match_edge_high: float = param(
+        6.0, "the matcher's edge map: hysteresis high threshold in place of edge_high", gt=0.0)
     match_rank_fraction: float = param(
         0.7, "rank of the partial Hausdorff distance as a fraction of the model-edge samples in "
         "view (1 = the plain maximum); below 1 it tolerates occluded model edges and clutter",
@@ -224,6 +233,12 @@ class MatchParams:
         "proportionally lower resolution", ge=10_000)
     match_subpixel: bool = param(
         True, "refine the grid optimum to sub-pixel precision")
+
+    def validate(self) -> None:
+        """Cross-field rule: the low edge threshold may not exceed the high one."""
+        if self.match_edge_low > self.match_edge_high:
+            raise ParameterError(f"params.match_edge_low ({self.match_edge_low}) must be <= "
+                                 f"params.match_edge_high ({self.match_edge_high})")
 
 
 MATCH_PARAM_CLASSES = (MatchParams,)
@@ -3237,6 +3252,9 @@ def match_image(
     tm = timings if timings is not None else {}
     t_all = time.perf_counter()
     ep = edge_params if edge_params is not None else EdgeParams()
+    # The matcher's own absolute thresholds (MatchParams.match_edge_*: stronger edges than
+    # the feature extractor's), also for its cursory parallelograms.
+    ep = dataclasses.replace(ep, edge_low=params.match_edge_low, edge_high=params.match_edge_high)
     report("edges", 0.0)
     t0 = time.perf_counter()
     em = detect_edges(intensity, ep)

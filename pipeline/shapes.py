@@ -325,7 +325,10 @@ the commit log):
   plain wall with four clean edges). Trained by ``bench/train_ranker.py`` on seeds 1-28 and
   41-80 (45,337 candidates; 100 trees of depth 5); on seeds 29-40: recall 0.705 -> 0.768,
   strict precision 0.518 -> 0.540 at ``ranker_min`` 0.25 (0.759 / 0.570 at 0.30); on the
-  bench's 96 held-out tiles 0.680 -> 0.732, 0.505 -> 0.527. Tried without gain there: features of
+  bench's 96 held-out tiles 0.680 -> 0.732, 0.505 -> 0.527. Retrained in the tenth session on
+  the lines of the lower edge thresholds (``pipeline.edges``: (2, 4) instead of (3, 6); 48,075
+  candidates): on seeds 29-40 0.726 -> 0.781, 0.511 -> 0.537 at ``ranker_min`` 0.27 (the
+  lowest with strict precision >= 0.53); held-out 0.699 -> 0.750, 0.501 -> 0.537. Tried without gain there: features of
   a candidate's duplicates (AUC 0.944, no recall gain at any precision), deeper / more trees,
   more candidates (relaxed ``evidence_belief_min`` / ``corner_belief_min`` /
   ``facade_min_top_px`` raise the oracle's reach to 0.84 but the ranker's recall at equal
@@ -370,20 +373,26 @@ the commit log):
   0.768 / 0.541); relaxed generation (``complement_belief_min`` 0.5, ``evidence_belief_min``
   0.3, ``facade_min_top_px`` 15) with the ranker retrained on it: the same curve (0.764 /
   0.524 at ``ranker_min`` 0.35, 0.789 / 0.447 at 0.25). 14 of the 842 true quads are walls
-  under 3 px thick. Not adopted.
+  under 3 px thick. Not adopted. Adopted instead: lower edge thresholds for the lines (2, 4):
+  more roof edges that are dark on dark become lines, reach 0.799 -> 0.818 (held-out 0.766 ->
+  0.790), recall with the retrained ranker 0.768 -> 0.781 at precision 0.541 -> 0.537 (held-out
+  0.732 -> 0.750, 0.527 -> 0.537); see ``pipeline.edges``.
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;
   also the shared-lean bottoms and, by :func:`_group_max_support_nb`, the swept side's final
   positions); a ray's start window only while it can still pass.
 
-With the defaults now, the learned ranking included (bench seeds 1-12 at offsets 3000,0 and
-4500,1500: 24 tiles, 879 true quads, training tiles of the ranker): recall 0.802 (roofs 0.90,
-walls 0.78), precision 0.594 strict / 0.669 don't-care; held-out (seeds 101-116, 201-216,
-301-316: 96 tiles, 3,425 true quads): recall 0.732 (roofs 0.83, walls 0.70), precision 0.527 /
-0.605. With ``ranker`` off (the rules): recall 0.765 (roofs 0.89, walls 0.73), precision 0.585
-strict / 0.715 don't-care; held-out recall 0.680 (roofs 0.81, walls 0.65), precision 0.505 /
-0.625. Before the corner completion, the parallel-sides
+With the defaults now (tenth session: edge thresholds (2, 4), the ranker retrained on them,
+``ranker_min`` 0.27), the learned ranking included (bench seeds 1-12 at offsets 3000,0 and
+4500,1500: 24 tiles, 879 true quads, training tiles of the ranker): recall 0.799 (roofs 0.91,
+walls 0.77), precision 0.630 strict / 0.706 don't-care; held-out (seeds 101-116, 201-216,
+301-316: 96 tiles, 3,425 true quads): recall 0.750 (roofs 0.86, walls 0.72), precision 0.537 /
+0.613; the candidates' reach there 0.790 (0.766 with the (3, 6) edges). With ``ranker`` off (the
+rules): recall 0.761, precision 0.577 / 0.703; held-out 0.699, 0.501 / 0.618. With the (3, 6)
+edges and the previous model (ninth session): train 0.802, 0.594 / 0.669; held-out 0.732
+(roofs 0.83, walls 0.70), 0.527 / 0.605; rules 0.765, 0.585 / 0.715 and 0.680, 0.505 / 0.625.
+Before the corner completion, the parallel-sides
 semantics, the roof beyond a facade's top, the farthest bottoms and the size-rule changes:
 0.728, 0.583 / 0.710 (train) and 0.667, 0.508 / 0.625 (held-out; seeds 101-116 alone 0.620,
 0.490 / 0.598). Before the interior evidence, the believed facade contour, twin sides, gap evidence, roof walls and
@@ -961,10 +970,10 @@ class ShapeParams:
              "this keeps its rule belief if the ranker believes it less (1.01: the ranker "
              "alone)", ge=0.0, le=1.01)
     ranker_min: float = param(
-        0.25, "ranker: candidates with a probability at most this are dropped (chosen on "
+        0.27, "ranker: candidates with a probability at most this are dropped (chosen on "
               "validation seeds 29-40, the lowest with strict precision >= 0.53 there: 0.25 / "
-              "0.30 gave recall 0.768 / 0.759 at precision 0.540 / 0.570; the rules 0.705 / "
-              "0.518)",
+              "0.27 / 0.30 gave recall 0.780 / 0.781 / 0.777 at precision 0.521 / 0.537 / "
+              "0.553; the rules 0.726 / 0.511)",
         ge=0.0, le=1.0)
 
     def validate(self) -> None:

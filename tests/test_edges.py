@@ -110,7 +110,7 @@ def test_params_validation():
     with pytest.raises(ParameterError):
         parse_params([EdgeParams], {"edge_threshold_mode": "quantile"})
     (p,) = parse_params([EdgeParams], {"edge_sigma": 1})
-    assert p.edge_sigma == 1.0 and math.isclose(p.edge_low, 3.0)
+    assert p.edge_sigma == 1.0 and math.isclose(p.edge_low, 2.0)
 
 
 def test_gradients_equal_blur_then_sobel():

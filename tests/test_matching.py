@@ -722,21 +722,30 @@ def test_match_image_detects_the_edges_once_with_the_cursory_step(monkeypatch):
     assert abs(r.u0 - cam.u0) < 1.0 and abs(r.v0 - cam.v0) < 1.0
 
 
-def test_match_image_with_a_no_data_collar():
-    """A rendered tile whose west 40 % is a no-data collar (zeros, cutting buildings): given
-    the mask, the collar's straight boundary gives no image edge, the model's edges over the
-    collar are out of the rank's count, and the match is within 1 px and confident."""
-    from pipeline.edges import detect_edges, mask_edges
+def rendered_tile(rng, n: int, shape, noise: float = 0.0):
+    """``n`` random boxes, their placed camera and an intensity tile: one random grey per face
+    (z-buffer), 110 for the ground, a slight blur and optional Gaussian noise."""
     from pipeline.zbuffer import render_zbuffer
 
-    rng = np.random.default_rng(11)
-    shape = (400, 400)
-    model = random_boxes(rng, 16, 400)
+    model = random_boxes(rng, n, shape[0])
     cam = placed_camera(model, shape)
     fid = render_zbuffer(model, cam, shape).face_id
     palette = rng.uniform(40, 220, len(model.faces) + 1).astype(np.float32)
     img = np.where(fid >= 0, palette[np.maximum(fid, 0)], np.float32(110.0)).astype(np.float32)
     img = cv2.GaussianBlur(img, (0, 0), 0.8)
+    if noise:
+        img = img + rng.normal(0, noise, shape).astype(np.float32)
+    return model, cam, img
+
+
+def test_match_image_with_a_no_data_collar():
+    """A rendered tile whose west 40 % is a no-data collar (zeros, cutting buildings): given
+    the mask, the collar's straight boundary gives no image edge, the model's edges over the
+    collar are out of the rank's count, and the match is within 1 px and confident."""
+    from pipeline.edges import detect_edges, mask_edges
+
+    shape = (400, 400)
+    model, cam, img = rendered_tile(np.random.default_rng(11), 16, shape)
     yy, xx = np.mgrid[: shape[0], : shape[1]]
     valid = xx > 130 + 0.15 * yy
     img[~valid] = 0.0
@@ -756,3 +765,24 @@ def test_match_image_with_a_no_data_collar():
     near = (np.abs(xx - 130 - 0.15 * yy) < 2) & (yy > 5) & (yy < shape[0] - 5)
     assert em.mask[near].sum() > 200  # the boundary is a strong edge of the image ...
     assert not mask_edges(em, valid).mask[near].any()  # ... that the matcher is not shown
+
+
+def test_the_matcher_keeps_its_own_edge_thresholds():
+    """match_image detects its edges with MatchParams.match_edge_low / match_edge_high (3, 6),
+    not the feature extractor's (2, 4): the same result whatever edge_low / edge_high say,
+    another with other match_edge_*; low above high is a ParameterError."""
+    from pipeline.edges import EdgeParams
+    from pipeline.params import parse_params
+
+    model, cam, img = rendered_tile(np.random.default_rng(5), 10, (300, 300), noise=1.5)
+    guess = cam.with_offset(cam.u0 + 6.0, cam.v0 - 5.0)
+    run = lambda ep, mp=M.MatchParams(): M.match_image(  # noqa: E731
+        img, model, guess, has_guess=True, search_radius_px=16, edge_params=ep, params=mp)
+    a = run(EdgeParams())
+    b = run(EdgeParams(edge_low=1.0, edge_high=9.0))
+    assert (a.u0, a.v0, a.distance_px) == (b.u0, b.v0, b.distance_px)
+    assert abs(a.u0 - cam.u0) < 1.0 and abs(a.v0 - cam.v0) < 1.0
+    c = run(EdgeParams(), M.MatchParams(match_edge_low=1.0, match_edge_high=2.0))
+    assert (c.u0, c.v0, c.distance_px) != (a.u0, a.v0, a.distance_px)
+    with pytest.raises(ParameterError):
+        parse_params([M.MatchParams], {"match_edge_low": 7.0})
