@@ -376,7 +376,9 @@ the commit log):
   under 3 px thick. Not adopted. Adopted instead: lower edge thresholds for the lines (2, 4):
   more roof edges that are dark on dark become lines, reach 0.799 -> 0.818 (held-out 0.766 ->
   0.790), recall with the retrained ranker 0.768 -> 0.781 at precision 0.541 -> 0.537 (held-out
-  0.732 -> 0.750, 0.527 -> 0.537); see ``pipeline.edges``.
+  0.732 -> 0.750, 0.527 -> 0.537); see ``pipeline.edges``. On those lines, not adopted: the
+  line fusing's offset 3 px instead of 2 (reach 0.818 -> 0.829, but with the ranker retrained
+  0.780 / 0.538 against 0.781 / 0.537), a fusing angle of 6 degrees, smoothing sigma 0.5.
 * **Work.** Edge support is sampled only for sides that can still change the outcome and only
   until a side cannot pass ``evidence_belief_min`` (:func:`_segment_support_nb`, same results);
   a line's facade bottoms only while they can beat its best so far (:func:`_best_bottoms_nb`;
