@@ -239,6 +239,7 @@ def mask_edges(edge_map: EdgeMap, valid: np.ndarray, margin_px: int = 3) -> Edge
     return EdgeMap(edge_map.mask, edge_map.gx, edge_map.gy, edge_map.labels, edge_map.low,
                    edge_map.high, idx)
 
+
 def validate_intensity(intensity: np.ndarray) -> np.ndarray:
     """Check a single-band intensity image and return it as C-contiguous float32.
 

@@ -985,6 +985,16 @@ def intensity_image(tile: Tile, params: ImageParams = ImageParams(),
         lo, scale, mode = float(lo), 255.0 / (float(hi) - float(lo)), 1
     elif is16:
         mode = 2
+    return _intensity_pass(pix, sel, mode, lo, scale)
+
+
+def _intensity_pass(pix: np.ndarray, sel, mode: int, lo: float, scale: float) -> np.ndarray:
+    """The intensity of ``pix`` (bands ``sel`` as :func:`_intensity_bands` gives them) scaled
+    by ``mode`` (0 none, 1 stretch, 2 /257), in one compiled pass: the constant-stride kernel
+    where the band layout has one, else the general one (all bit-identical)."""
+    lum = isinstance(sel, tuple)
+    ir, ig, ib = sel if lum else (0, 0, sel)
+    is16 = pix.dtype == np.uint16
     out = scratch_array("intensity", pix.shape[:2], np.float32)  # see pipeline.scratch
     args = (mode, np.float32(lo), np.float32(scale), out)
     if lum and pix.flags.c_contiguous:
@@ -1002,20 +1012,8 @@ def _intensity_masked(tile: Tile, params: ImageParams, valid: np.ndarray) -> np.
     compiled pass, the stretch's limits from the data's pixels on the usual lattice
     (:func:`_data_sample`), the scaling, then the fill (same float32 operations as the
     reference)."""
-    sel = _intensity_bands(tile, params)
-    lum = isinstance(sel, tuple)
-    ir, ig, ib = sel if lum else (0, 0, sel)
-    pix = tile.pixels
-    is16 = pix.dtype == np.uint16
-    out = scratch_array("intensity", pix.shape[:2], np.float32)  # see pipeline.scratch
-    args = (0, np.float32(0), np.float32(1), out)
-    if lum and pix.flags.c_contiguous and not is16 and (ir, ig, ib) == (0, 1, 2) \
-            and pix.shape[2] == 3:
-        _luma_rgb_kernel(pix.reshape(-1), *args)
-    elif lum and pix.flags.c_contiguous and (ir, ig, ib) == (1, 2, 3) and pix.shape[2] == 4:
-        _luma_nirgb_kernel(pix.reshape(-1), *args)
-    else:
-        _intensity_kernel(pix, ir, ig, ib, lum, 0, np.float32(0), np.float32(1), out, is16)
+    is16 = tile.pixels.dtype == np.uint16
+    out = _intensity_pass(tile.pixels, _intensity_bands(tile, params), 0, 0.0, 1.0)
     if params.stretch == "percentile" or (params.stretch == "auto" and is16):
         lo, hi = np.percentile(_data_sample(out, valid),
                                [params.stretch_low_pct, params.stretch_high_pct])
