@@ -52,6 +52,7 @@ def extract_features(
     params: Mapping[str, Any] | list[Any] | None = None,
     *,
     progress: Progress | None = None,
+    valid: Any = "auto",
 ) -> FeatureResult:
     """Run the paper's line and parallelogram extractor on a tile.
 
@@ -63,6 +64,9 @@ def extract_features(
         The flat ``params`` object, or the already parsed stage instances.
     progress : callable, optional
         ``progress(stage, fraction)``, called as stages complete.
+    valid : (H, W) bool ndarray, None or "auto"
+        The pixels holding data, if the caller already has :func:`pipeline.imageio.valid_mask`
+        of this tile and params (None: every pixel); "auto" computes it.
     """
     inst = params if isinstance(params, list) else parse_feature_params(params)
     image_p, *rest = inst
@@ -71,7 +75,8 @@ def extract_features(
     report = progress or (lambda stage, fraction: None)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    valid = valid_mask(tile, image_p)  # None when every pixel holds data
+    if isinstance(valid, str) and valid == "auto":
+        valid = valid_mask(tile, image_p)  # None when every pixel holds data
     gray = intensity_image(tile, image_p, valid)
     timings["intensity"] = (time.perf_counter() - t0) * 1e3
     report("edges", 0.05)

@@ -69,6 +69,8 @@ class Prepared:
     has_offset: bool = False
     search_radius_px: float | None = None
     timings_ms: dict[str, float] = field(default_factory=dict)
+    #: pipeline.imageio.valid_mask of the tile (None: every pixel holds data), computed once
+    valid: Any = None
 
     def stage(self, cls: type) -> Any:
         return self.params[cls]
@@ -105,7 +107,7 @@ def prepare(
     if v is not None and not v.any():
         raise InputError("the image holds no data: every pixel is no-data (params.nodata, the "
                          "TIFF's GDAL_NODATA tag or internal mask, or an alpha band of 0)")
-    prep = Prepared(kind, tile, inst, GEOJSON if GEOJSON in (accept or "") else JSON)
+    prep = Prepared(kind, tile, inst, GEOJSON if GEOJSON in (accept or "") else JSON, valid=v)
     prep.timings_ms["decode"] = (time.perf_counter() - t0) * 1e3
     if kind != "features":
         if model is None:
@@ -155,7 +157,7 @@ def execute(prep: Prepared, progress: Progress | None = None) -> tuple[bytes, st
     progress = progress or _no_progress
     if prep.kind == "features":
         params = [prep.params[c] for c in FEATURE_PARAM_CLASSES]
-        result = extract_features(prep.tile, params, progress=progress)
+        result = extract_features(prep.tile, params, progress=progress, valid=prep.valid)
         result.timings_ms["decode"] = prep.timings_ms["decode"]
         geojson = prep.accept == GEOJSON
         return features_to_bytes(result, prep.tile, geojson=geojson), GEOJSON if geojson else JSON
@@ -174,7 +176,7 @@ def execute(prep: Prepared, progress: Progress | None = None) -> tuple[bytes, st
     rgb = tuple(names.index(n) for n in ("r", "g", "b")) if all(n in names for n in "rgb") else None
     textured = map_textures(prep.tile.pixels, prep.model, camera, tp, rgb_bands=rgb,
                             timings=timings, progress=lambda s, f: progress(s, 0.5 + 0.5 * f),
-                            valid=valid_mask(prep.tile, prep.params[ImageParams]))
+                            valid=prep.valid)
     progress("glb", 0.95)
     return export_glb(textured), GLB
 
@@ -183,15 +185,14 @@ def _match(prep: Prepared, timings: dict, progress: Progress) -> MatchResult:
     from pipeline.edges import EdgeParams
 
     ip = prep.params[ImageParams]
-    valid = valid_mask(prep.tile, ip)
-    gray = intensity_image(prep.tile, ip, valid)
+    gray = intensity_image(prep.tile, ip, prep.valid)
     feature_params = [p for c, p in prep.params.items()
                       if c in FEATURE_PARAM_CLASSES and c not in (ImageParams, EdgeParams)]
     return match_image(
         gray, prep.model, prep.camera, has_guess=prep.has_offset,
         search_radius_px=prep.search_radius_px, params=prep.params[MATCH_PARAM_CLASSES[0]],
         edge_params=prep.params[EdgeParams], timings=timings, progress=progress,
-        feature_params=feature_params, valid=valid, nodata_margin_px=ip.nodata_margin_px,
+        feature_params=feature_params, valid=prep.valid, nodata_margin_px=ip.nodata_margin_px,
     )
 
 
