@@ -421,7 +421,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numba
@@ -486,6 +486,10 @@ class ShapeParams:
     corner_gap_evidence: bool = param(
         True, "with edges: the part of a corner's gap covered by edge evidence along the line "
               "does not lower the corner's belief")
+    corner_gap_corners: bool = param(
+        False, "with edges: line pairs whose gaps are too long for a corner (belief at most "
+               "corner_belief_min, both nearer ends within corner_gap_px of the vertex) become "
+               "corners when the edge evidence covers the gaps (see _gap_corners)")
     corner_gap_support_min: float = param(
         0.9, "with edges: ... a gap's edge support below this counts as none (on tuning 0.5-0.7 "
              "kept ~0.003 more recall for ~0.01-0.015 less precision)", ge=0.0, le=1.0)
@@ -574,6 +578,9 @@ class ShapeParams:
     lcomp_side_support: float = param(
         0.75, "corner completion: the synthetic sides' edge support must exceed this",
         ge=0.0, lt=1.0)
+    lcomp_sweep: bool = param(
+        False, "corner completion: each arm's far side is also swept outwards from the arm's "
+               "line end to the first position an edge supports (see _corner_completions)")
     lcomp_search_px: int = param(
         0, "corner completion: each synthetic side is placed at its best support within "
            "+-this (px, band steps)", ge=0)
@@ -1921,6 +1928,54 @@ def _corners(L: _Lines, a: np.ndarray, b: np.ndarray, prm: ShapeParams) -> _Corn
     return _CornerSet(a[k], b[k], P, bel, sa, sb, ea, eb, ga, gb)
 
 
+def _gap_corners(L: _Lines, ev: "_Evidence", prm: ShapeParams) -> _CornerSet:
+    """Corners whose gaps the edges bridge (beyond the paper).
+
+    A roof side's line stops where its chain breaks (a roof fixture's shadow, a parapet's
+    twin edge taking over), often 16-32 px short of the corner: the paper's gap belief
+    ``1 - gap / min(reach, corner_gap_px)`` is then at most 0.5 and no corner forms, so no
+    U-shape and no parallelogram either. :func:`_gap_evidence` raises the corners of
+    U-shapes that exist; here the pairs of lines of at least ``corner_gap_min_line_px`` whose
+    nearer ends both lie within ``corner_gap_px`` of their intersection, beyond the ends (a
+    gap, not an overshoot), get the same gap belief with the part of the gap that an edge
+    parallel to the line crosses counted as line (support below ``corner_gap_support_min``
+    counts as none). Those above ``corner_belief_min`` that the paper's belief leaves out are
+    returned."""
+    gcap = float(prm.corner_gap_px)
+    sin_min = math.sin(math.radians(prm.corner_min_angle_deg))
+    # Only the long lines' end points are paired (the short ones are mostly cars, stalls and
+    # markings, and they are most of the end points).
+    long = L.valid & (L.length >= prm.corner_gap_min_line_px)
+    a, b = _endpoint_line_pairs(replace(L, valid=long), 2.0 * gcap, prm.corner_neighbours,
+                                sin_min, gcap)
+    a, b = a.astype(np.int64), b.astype(np.int64)
+    k, P, bel, sa, sb, ea, eb, ga, gb = _corners_nb(
+        a, b, L.p1, L.p2, L.u, L.n, L.length, sin_min, gcap, gcap,
+        float(prm.corner_min_side_px), 0.0)
+    # Not corners already, and no overshoot (an arm running on past the vertex is no gap).
+    m = (bel <= prm.corner_belief_min) & (ga > -1.0) & (gb > -1.0)
+    C = _CornerSet(a[k], b[k], P, bel, sa, sb, ea, eb, ga, gb).take(m)
+    if len(C.belief) == 0:
+        return C
+    out = []
+    floor = np.nextafter(prm.corner_gap_support_min, -np.inf)
+    for ln, end, g in ((C.a, C.end_a, C.gap_a), (C.b, C.end_b, C.gap_b)):
+        E = np.where((end == 0)[:, None], L.p1[ln], L.p2[ln])
+        n = np.maximum(g, 0.0)
+        far = L.length[ln] + g
+        sup = np.zeros(len(ln))
+        s = np.flatnonzero(g > 3.0)
+        if len(s):
+            sup[s] = ev.support_above(E[s], C.vertex[s], floor, trim=1.0)
+        sup = np.where(np.nan_to_num(sup) >= prm.corner_gap_support_min, sup, 0.0)
+        out.append(1.0 - n * (1.0 - sup) / np.minimum(far, gcap))
+    new = np.clip(np.nan_to_num(np.minimum(*out)), 0.0, 1.0).astype(np.float32)
+    keep = new > prm.corner_belief_min
+    C = C.take(keep)
+    return _CornerSet(*(new[keep] if f == "belief" else getattr(C, f)
+                        for f in C.__dataclass_fields__))
+
+
 def _corners_py(L: _Lines, a: np.ndarray, b: np.ndarray, prm: ShapeParams) -> _CornerSet:
     """The paper's corner beliefs for candidate line pairs, angle-gated and thresholded."""
     sin_min = math.sin(math.radians(prm.corner_min_angle_deg))
@@ -2548,17 +2603,43 @@ def _corner_completions(L: _Lines, C: _CornerSet, ev: "_Evidence", prm: ShapePar
                              float(ev.cos_min), 1, 0.0, int(prm.facade_gap_px))
     ext = l0 + np.maximum(end, 0)
     la1, lb1 = ext[:n], ext[n:]
-    # Four arm-length combinations per corner (line reach / edge run, per arm).
-    LA = np.stack([la0, la1, la0, la1], axis=1).ravel()
-    LB = np.stack([lb0, lb0, lb1, lb1], axis=1).ravel()
-    own = np.repeat(np.arange(n), 4)
-    q = np.arange(len(LA)) % 4
+    if prm.lcomp_sweep:
+        # The run often goes on past the far corner (a neighbour's collinear edge, a shadow)
+        # and the line stops short of it: the far side itself, swept outwards from the line's
+        # end (the other arm's line as its length), is a third choice per arm.
+        st = max(int(ev.band), 1)
+        o0 = np.maximum(l0 - st, prm.complement_min_side_px - st)
+        Pf = np.concatenate([P, P]) + o0[:, None] * R
+        Rb = np.concatenate([ub, ua])
+        Qf = Pf + np.concatenate([lb0, la0])[:, None] * Rb
+        nst = np.maximum(np.ceil(ext - o0), 0).astype(np.int64) + st
+        sw = _sweep_side_nb(ev.gx, ev.gy, np.ascontiguousarray(Pf), np.ascontiguousarray(Qf),
+                            np.ascontiguousarray(R), np.ascontiguousarray(R), nst, 2.0,
+                            int(ev.band), float(ev.tau), float(ev.cos_min), 8,
+                            prm.lcomp_side_support, st)
+        ls = np.where(sw > 0, o0 + sw, -1.0)
+        la2, lb2 = ls[:n], ls[n:]
+        LA = np.stack([la0, la1, la0, la1, la2, la2, la2, la0, la1], axis=1).ravel()
+        LB = np.stack([lb0, lb0, lb1, lb1, lb0, lb1, lb2, lb2, lb2], axis=1).ravel()
+        nc = 9
+    else:
+        # Four arm-length combinations per corner (line reach / edge run, per arm).
+        LA = np.stack([la0, la1, la0, la1], axis=1).ravel()
+        LB = np.stack([lb0, lb0, lb1, lb1], axis=1).ravel()
+        nc = 4
+    own = np.repeat(np.arange(n), nc)
+    q = np.arange(len(LA)) % nc
     good = (LA >= prm.complement_min_side_px) & (LB >= prm.complement_min_side_px)
     slack = 2.0 * prm.lcomp_search_px  # the sides may still move by that much
     good &= np.maximum(LA, LB) - slack <= prm.lcomp_max_aspect * (np.minimum(LA, LB) + slack)
     # the run ended where the line does: the same combination
-    good &= ~((q % 2 == 1) & np.repeat(la1 - la0 < 1.0, 4))
-    good &= ~((q >= 2) & np.repeat(lb1 - lb0 < 1.0, 4))
+    good &= ~(np.isin(q, (1, 3)) & np.repeat(la1 - la0 < 1.0, nc))
+    good &= ~(np.isin(q, (2, 3)) & np.repeat(lb1 - lb0 < 1.0, nc))
+    if nc == 9:  # the sweep found what the line or the run already gave
+        good &= ~(np.isin(q, (4, 5, 6)) & np.repeat((np.abs(la2 - la0) < 1.0)
+                                                    | (np.abs(la2 - la1) < 1.0), nc))
+        good &= ~(np.isin(q, (6, 7, 8)) & np.repeat((np.abs(lb2 - lb0) < 1.0)
+                                                    | (np.abs(lb2 - lb1) < 1.0), nc))
     sel = np.flatnonzero(good)
     if len(sel) == 0:
         return e3
@@ -5604,6 +5685,10 @@ def organise(
         key = _unique_int(np.r_[a * len(L) + b, ta * len(L) + tb])
         a, b = key // len(L), key % len(L)
     C = _corners(L, a, b, params)
+    if ev is not None and params.corner_gap_corners:
+        G = _gap_corners(L, ev, params)
+        C = _CornerSet(*(np.concatenate([getattr(C, f), getattr(G, f)])
+                         for f in C.__dataclass_fields__))
     # Twin lines (a parapet's two edges) count as one side for block-off, U-shapes, closure.
     groups = _end_groups(C)
     twins = _twin_sides(L, C, params, groups)
