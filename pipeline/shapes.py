@@ -216,6 +216,27 @@ the commit log):
   (``lcomp_smooth``). Seeds 1-12: recall 0.728 -> 0.744 (roofs 0.824 -> 0.866), precision
   0.583 / 0.710 -> 0.582 / 0.715; held-out 0.667 -> 0.675 (roofs 0.752 -> 0.779), 0.508 /
   0.625 -> 0.501 / 0.621.
+* **Corners across bridged gaps** (:func:`_gap_corners`, ``corner_gap_corners``; eleventh
+  session). On validation seeds 29-40 most missed roofs had lines on all four sides: a side's
+  line stops 16-32 px short of the corner (a parapet's twin edge takes over, a fixture's
+  shadow breaks the chain), so the paper's gap belief is at most 0.5 and no corner, U-shape
+  or parallelogram forms. Pairs of lines of at least ``corner_gap_min_line_px`` whose nearer
+  ends lie within ``corner_gap_px`` of the vertex (gaps, not overshoots) get the gap belief
+  with the edge-covered part of each gap counted as line (``corner_gap_support_min``), and
+  those above ``corner_belief_min`` join the corners before block-off. And the corner
+  completion sweeps each arm's far side (``lcomp_sweep``): the arm's edge run often goes on
+  past the far corner (a neighbour's collinear edge) while its line stops short of it, so
+  neither the line's reach nor the run's end is the far side; the far side swept outwards
+  from ``lcomp_sweep_back_px`` before the line's end to the first supported position is a
+  third choice per arm; an arm whose run ends at the tile border is swept on beyond it (a
+  roof cut by the tile, ``lcomp_border_px``; the sweep's coarse screen now counts only the
+  samples inside the tile, as its full test does). With the ranker retrained (same recipe,
+  50,623 candidates) and ``ranker_min`` 0.29: seeds 29-40 0.781 / 0.537 -> 0.802 / 0.538
+  (roofs 0.853 -> 0.914); held-out 0.750 / 0.537 / 0.613 -> 0.760 / 0.544 / 0.621 (roofs
+  0.857 -> 0.892); ~+40 ms on the dense 4096^2 tile (the gap corners pair only lines of at
+  least ``corner_gap_min_line_px``: pairing all end points at 64 px took 130 ms). T-junction
+  arms (``corner_t_belief`` 0.85) with the ranker retrained were worse at equal precision
+  (0.770 at 0.537) and doubled ``organise``.
 * **Swept synthetic sides** (:func:`_place_complements`). A complemented side without edge
   support (the arms were truncated, on tuning by 13-77 px) is swept outwards along the arms to
   the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
@@ -487,7 +508,7 @@ class ShapeParams:
         True, "with edges: the part of a corner's gap covered by edge evidence along the line "
               "does not lower the corner's belief")
     corner_gap_corners: bool = param(
-        False, "with edges: line pairs whose gaps are too long for a corner (belief at most "
+        True, "with edges: line pairs whose gaps are too long for a corner (belief at most "
                "corner_belief_min, both nearer ends within corner_gap_px of the vertex) become "
                "corners when the edge evidence covers the gaps (see _gap_corners)")
     corner_gap_support_min: float = param(
@@ -579,8 +600,14 @@ class ShapeParams:
         0.75, "corner completion: the synthetic sides' edge support must exceed this",
         ge=0.0, lt=1.0)
     lcomp_sweep: bool = param(
-        False, "corner completion: each arm's far side is also swept outwards from the arm's "
+        True, "corner completion: each arm's far side is also swept outwards from the arm's "
                "line end to the first position an edge supports (see _corner_completions)")
+    lcomp_sweep_back_px: float = param(
+        16.0, "corner completion (lcomp_sweep): the sweep starts this far before the arm's line "
+             "end (a parapet's outer edge runs on past the far corner)", ge=0.0)
+    lcomp_border_px: float = param(
+        3.0, "corner completion (lcomp_sweep): an arm whose edge run ends within this of the "
+             "tile border is swept on beyond it, up to parallelogram_outside_px", ge=0.0)
     lcomp_search_px: int = param(
         0, "corner completion: each synthetic side is placed at its best support within "
            "+-this (px, band steps)", ge=0)
@@ -979,10 +1006,10 @@ class ShapeParams:
              "this keeps its rule belief if the ranker believes it less (1.01: the ranker "
              "alone)", ge=0.0, le=1.01)
     ranker_min: float = param(
-        0.27, "ranker: candidates with a probability at most this are dropped (chosen on "
-              "validation seeds 29-40, the lowest with strict precision >= 0.53 there: 0.25 / "
-              "0.27 / 0.30 gave recall 0.780 / 0.781 / 0.777 at precision 0.521 / 0.537 / "
-              "0.553; the rules 0.726 / 0.511)",
+        0.29, "ranker: candidates with a probability at most this are dropped (chosen on "
+              "validation seeds 29-40: 0.25 / 0.27 / 0.28 / 0.29 / 0.31 gave recall 0.804 / "
+              "0.802 / 0.802 / 0.802 / 0.799 at strict precision 0.507 / 0.522 / 0.530 / 0.538 "
+              "/ 0.551, the rules 0.749 / 0.507; 0.29 has the recall of 0.28, more precision)",
         ge=0.0, le=1.0)
 
     def validate(self) -> None:
@@ -2606,13 +2633,22 @@ def _corner_completions(L: _Lines, C: _CornerSet, ev: "_Evidence", prm: ShapePar
     if prm.lcomp_sweep:
         # The run often goes on past the far corner (a neighbour's collinear edge, a shadow)
         # and the line stops short of it: the far side itself, swept outwards from the line's
-        # end (the other arm's line as its length), is a third choice per arm.
+        # end (as long as the other arm's line), is a third choice per arm.
         st = max(int(ev.band), 1)
-        o0 = np.maximum(l0 - st, prm.complement_min_side_px - st)
+        o0 = np.maximum(l0 - prm.lcomp_sweep_back_px, prm.complement_min_side_px) - st
+        nst = np.maximum(np.ceil(ext - o0), 0).astype(np.int64) + st
+        # An arm whose edge runs into the tile border goes on beyond it (a roof cut by the
+        # tile): its far side may lie outside, seen over its far part inside (or not at all),
+        # so it is swept as long as the other arm's run instead of its line.
+        h, w = ev.shape
+        X = np.concatenate([P, P]) + ext[:, None] * R
+        edge = np.minimum(np.minimum(X[:, 0], w - 1 - X[:, 0]),
+                          np.minimum(X[:, 1], h - 1 - X[:, 1]))
+        out = edge < prm.lcomp_border_px
+        nst[out] += int(prm.parallelogram_outside_px)
         Pf = np.concatenate([P, P]) + o0[:, None] * R
         Rb = np.concatenate([ub, ua])
-        Qf = Pf + np.concatenate([lb0, la0])[:, None] * Rb
-        nst = np.maximum(np.ceil(ext - o0), 0).astype(np.int64) + st
+        Qf = Pf + np.where(out, np.r_[lb1, la1], np.r_[lb0, la0])[:, None] * Rb
         sw = _sweep_side_nb(ev.gx, ev.gy, np.ascontiguousarray(Pf), np.ascontiguousarray(Qf),
                             np.ascontiguousarray(R), np.ascontiguousarray(R), nst, 2.0,
                             int(ev.band), float(ev.tau), float(ev.cos_min), 8,
@@ -3097,14 +3133,17 @@ def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coars
             uy = dy / ln
             span = max(ln - 2.0 * trim, 0.0)
             m = max(int(math.ceil(ln - 2.0 * trim)), 1)
-            # coarse screen
+            # coarse screen (over its samples inside the image: a side cut by the border
+            # is judged on its part inside, as the full support is)
             k = min(coarse, m)
             nh = 0
+            kin = 0
             for j in range(k):
                 t = trim + (j + 0.5) * span / k
                 px = ax + t * ux
                 py = ay + t * uy
                 if px >= -0.5 and px < w - 0.5 and py >= -0.5 and py < h - 0.5:
+                    kin += 1
                     if _hit_at(gx, gy, px, py, -uy, ux, band, tau, c2):
                         nh += 1
             # Is any sample inside the image? (a coarse hit is one; else look, stopping at the
@@ -3123,7 +3162,7 @@ def _sweep_side_nb(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coars
                     break
                 continue
             was_in = True
-            if nh <= floor * k:
+            if kin > 0 and nh <= floor * kin:
                 continue
             # full support (inside the image only), early exit once it cannot pass
             ni = 0
@@ -3174,8 +3213,8 @@ def _sweep_side_py(gx, gy, P, Q, dP, dQ, nsteps, trim, band, tau, cos_min, coars
                     break
                 continue
             was_in = True
-            hit, _ = _segment_hits_py(gx, gy, A, B, np.array([k]), trim, band, tau, cos_min)
-            if hit.sum() <= floor * k:
+            hit, ins = _segment_hits_py(gx, gy, A, B, np.array([k]), trim, band, tau, cos_min)
+            if ins.any() and hit.sum() <= floor * ins.sum():
                 continue
             if sup > floor:
                 out[i] = s

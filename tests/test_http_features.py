@@ -172,10 +172,13 @@ def test_ranker_is_a_parameter_of_the_request(client):
     on = post_features(client, img)
     assert on.status_code == 200, on.text
     body = on.json()
-    assert body["params"]["ranker"] is True and body["params"]["ranker_min"] == 0.27
+    from pipeline.shapes import ShapeParams
+
+    floor = ShapeParams().ranker_min  # the default, echoed
+    assert body["params"]["ranker"] is True and body["params"]["ranker_min"] == floor
     assert body["vertical_vanishing_point"] is not None
     ranked = body["parallelograms"]
-    assert len(ranked) > 10 and all(0.27 < p["belief"] <= 1 for p in ranked)
+    assert len(ranked) > 10 and all(floor < p["belief"] <= 1 for p in ranked)
     off = post_features(client, img, params={"ranker": False})
     assert off.status_code == 200, off.text
     assert off.json()["params"]["ranker"] is False

@@ -605,6 +605,21 @@ def best_iou(P, q) -> float:
     return max((iou(v, q) for v in P.vertices), default=0.0)
 
 
+def best_clipped_iou(P, q, shape) -> float:
+    """best_iou of the parts inside an (H, W) tile (a face cut by the tile counts with the
+    part the tile shows, as in bench/bench_shapes.py)."""
+    h, w = shape
+    tile = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]],
+                    np.float32)
+    _, pb = cv2.intersectConvexConvex(np.float32(q), tile)
+    best = 0.0
+    for v in P.vertices:
+        _, pa = cv2.intersectConvexConvex(np.float32(v), tile)
+        if pa is not None and pb is not None:
+            best = max(best, iou(pa.reshape(-1, 2), pb.reshape(-1, 2)))
+    return best
+
+
 def test_segment_hits_kernel_matches_reference():
     rng = np.random.default_rng(3)
     gx = rng.normal(0, 4, (120, 150)).astype(np.float32)
@@ -1918,19 +1933,12 @@ def test_roof_cut_by_the_border_with_its_far_vertex_well_outside():
     roof = np.array([[-35.0, 85.0], [66.0, 53.0], [101.0, 163.0], [1.0, 195.0]])
     lines = segs((66, 53, 0, 73.9), (66, 53, 101, 163), (101, 163, 1, 195))
     g = gradients(render((260, 200), [(roof, 180)]))
-    tile = np.array([[-0.5, -0.5], [199.5, -0.5], [199.5, 259.5], [-0.5, 259.5]], np.float32)
-
-    def clipped_iou(a):
-        _, pa = cv2.intersectConvexConvex(np.float32(a), tile)
-        _, pb = cv2.intersectConvexConvex(np.float32(roof), tile)
-        return iou(pa.reshape(-1, 2), pb.reshape(-1, 2)) if pa is not None else 0.0
-
     P = organise(lines, edges=g).parallelograms
-    assert max((clipped_iou(v) for v in P.vertices), default=0.0) > 0.95
+    assert best_clipped_iou(P, roof, (260, 200)) > 0.95
     assert P.vertices[:, :, 0].min() < -32.0
     # at the previous bound (the corners' corner_gap_px) it was dropped
     P = organise(lines, replace(P0, parallelogram_outside_px=32.0), edges=g).parallelograms
-    assert max((clipped_iou(v) for v in P.vertices), default=0.0) < 0.5
+    assert best_clipped_iou(P, roof, (260, 200)) < 0.5
 
 
 def test_corner_completed_along_the_edges_into_a_roof():
@@ -2039,3 +2047,68 @@ def test_parallel_sides_along_the_rays_are_a_roof_not_a_facade():
     wall = np.roll(wall, 1, axis=1)
     assert _quad_classes(wall, VP, P0.facade_ray_tolerance_deg, rule)[0][0]
     assert _quad_classes(wall, VP, P0.facade_ray_tolerance_deg)[0][0]
+
+
+def test_corner_whose_gaps_the_edges_bridge():
+    from pipeline.shapes import _gap_corners, _make_evidence, _prepare
+    # A bright roof x 40..160, y 30..130; its top and left lines stop 24 px short of the
+    # top-left corner (belief 1 - 24/32 = 0.25: no corner in the paper's reading); the edges
+    # run on to the corner, so the gap corner forms there with full belief.
+    rect = np.array([[40, 30], [160, 30], [160, 130], [40, 130]], float)
+    lines = segs((64, 30, 150, 30), (40, 54, 40, 120))
+    g = gradients(render((170, 200), [(rect, 180)]))
+    ev = _make_evidence(g, P0)
+    C = _gap_corners(_prepare(lines), ev, P0)
+    assert len(C.belief) == 1 and C.belief[0] > 0.95
+    assert np.allclose(C.vertex[0], [40, 30], atol=0.5)
+    assert sorted([int(C.gap_a[0]), int(C.gap_b[0])]) == [24, 24]
+    # the paper's corners leave the pair out; with the gap corners the corner completion
+    # closes the roof on the other two edges
+    P = organise(lines, replace(P0, corner_gap_corners=False), edges=g).parallelograms
+    assert best_iou(P, rect) < 0.5
+    P = organise(lines, edges=g).parallelograms
+    assert best_iou(P, rect) > 0.95
+    # a notch at the corner: the edges stop where the lines do, no corner
+    notch = np.array([[38, 28], [65, 28], [65, 55], [38, 55]], float)
+    ev = _make_evidence(gradients(render((170, 200), [(rect, 180), (notch, 60)])), P0)
+    assert len(_gap_corners(_prepare(lines), ev, P0).belief) == 0
+    # an overshoot is no gap: the top line runs 24 px on past the left edge's extension
+    over = segs((16, 30, 150, 30), (40, 54, 40, 120))
+    assert len(_gap_corners(_prepare(over), _make_evidence(g, P0), P0).belief) == 0
+    # short lines (cars, stalls) are not paired
+    short = segs((64, 30, 90, 30), (40, 54, 40, 80))
+    assert len(_gap_corners(_prepare(short), _make_evidence(g, P0), P0).belief) == 0
+
+
+def test_corner_completion_sweeps_the_far_sides():
+    # A bright roof x 40..180, y 30..130 and, in line with its top and left sides, grey
+    # neighbours' edges: the edge run from the corner's arms goes on past the roof's far
+    # corners (to x 230, y 160), the corner's lines stop short of them (60 and 40 px). The
+    # line reach and the run's end both miss the far sides; the sweep finds them.
+    rect = np.array([[40, 30], [180, 30], [180, 130], [40, 130]], float)
+    top_run = np.array([[180, 30], [230, 30], [230, 60], [180, 60]], float)
+    left_run = np.array([[40, 130], [70, 130], [70, 160], [40, 160]], float)
+    img = render((190, 260), [(rect, 180), (top_run, 125), (left_run, 125)], bg=70)
+    g = gradients(img)
+    lines = segs((40, 30, 100, 30), (40, 30, 40, 70))
+    P = organise(lines, replace(P0, lcomp_sweep=False), edges=g).parallelograms
+    assert best_iou(P, rect) < 0.5
+    P = organise(lines, edges=g).parallelograms
+    assert best_iou(P, rect) > 0.95
+    # A roof turned by 20 degrees and cut by the tile: its corner nearest the border x = 0
+    # lies 30 px beyond it. The line of its top side runs into the border, so does the edge;
+    # the far side (the roof's left side) is seen only over its part inside the tile.
+    cut = rotated_rect(np.array([52.0, 95.0]), 140, 100, 20.0)
+    k = int(np.argmax(cut[:, 0] + cut[:, 1]))   # the corner with the lines: bottom right
+    C, A, B = cut[k], cut[(k + 1) % 4], cut[(k - 1) % 4]
+    Aa = A if A[0] < B[0] else B                # the side running to the border
+    Bb = B if A[0] < B[0] else A
+    img = render((190, 260), [(cut, 180)], bg=70)
+    g = gradients(img)
+    ua, ub = (Aa - C) / np.linalg.norm(Aa - C), (Bb - C) / np.linalg.norm(Bb - C)
+    lines = segs((*C, *(C + 60 * ua)), (*C, *(C + 40 * ub)))
+    assert cut[:, 0].min() < -25
+    P = organise(lines, edges=g).parallelograms
+    assert best_clipped_iou(P, cut, (190, 260)) > 0.9
+    P = organise(lines, replace(P0, lcomp_border_px=0.0), edges=g).parallelograms
+    assert best_clipped_iou(P, cut, (190, 260)) < 0.5
