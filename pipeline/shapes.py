@@ -236,7 +236,25 @@ the commit log):
   0.857 -> 0.892); ~+40 ms on the dense 4096^2 tile (the gap corners pair only lines of at
   least ``corner_gap_min_line_px``: pairing all end points at 64 px took 130 ms). T-junction
   arms (``corner_t_belief`` 0.85) with the ranker retrained were worse at equal precision
-  (0.770 at 0.537) and doubled ``organise``.
+  (0.770 at 0.537) and doubled ``organise``. Also tried then, not adopted: walls hung after
+  the ranking with the lean of any facade it believes whose top ends within 80 px of theirs
+  (on validation, most walls under L-shaped roofs that no step makes have a top line and a
+  believed sibling wall a median 49 px away, across the L's other wing, that the rules had
+  not accepted): the oracle's reach 707 -> 726 of 842 and, ranked by the shipped model,
+  recall 0.802 -> 0.822 at strict precision 0.538 -> 0.353 (0.806 / 0.523 for the lent walls
+  above 0.7); a second ensemble trained on the lent walls alone (111,975 candidates, 3 %
+  true) separated them no better (0.804 / 0.531 at 0.4), nor did retraining the one ensemble
+  on them (0.783 / 0.521 at 0.30). And a fallback for tiles whose lines give no vanishing
+  point (the street grid within ~6 degrees of the rays: 2 of 200 training tiles, 1 of 120 of
+  seeds 401-460 and 5 of the 96 held-out ones lose their walls; the true nadir given there
+  lifts the held-out recall 0.760 -> 0.784): the three best hypotheses, each tried by
+  organising the tile with it, the one whose facades the ranking believes most taken when
+  clearly ahead (8+ facades above 0.7, 3x the next). It recovered all three such training and
+  validation tiles (0.32-0.46 -> 0.65-0.76 recall there) but accepted chance points on 3 of
+  ~130 tiles at or near the nadir (the band beside a building's shadow hangs like a wall under
+  a far point in the sun's direction); neither the inliers' spread of directions nor their
+  number separated those from the true points. Not shipped: a wrong point adds false facades
+  where there are no walls to find.
 * **Swept synthetic sides** (:func:`_place_complements`). A complemented side without edge
   support (the arms were truncated, on tuning by 13-77 px) is swept outwards along the arms to
   the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
@@ -406,13 +424,17 @@ the commit log):
   also the shared-lean bottoms and, by :func:`_group_max_support_nb`, the swept side's final
   positions); a ray's start window only while it can still pass.
 
-With the defaults now (tenth session: edge thresholds (2, 4), the ranker retrained on them,
-``ranker_min`` 0.27), the learned ranking included (bench seeds 1-12 at offsets 3000,0 and
-4500,1500: 24 tiles, 879 true quads, training tiles of the ranker): recall 0.799 (roofs 0.91,
-walls 0.77), precision 0.630 strict / 0.706 don't-care; held-out (seeds 101-116, 201-216,
-301-316: 96 tiles, 3,425 true quads): recall 0.750 (roofs 0.86, walls 0.72), precision 0.537 /
-0.613; the candidates' reach there 0.790 (0.766 with the (3, 6) edges). With ``ranker`` off (the
-rules): recall 0.761, precision 0.577 / 0.703; held-out 0.699, 0.501 / 0.618. With the (3, 6)
+With the defaults now (eleventh session: the gap corners and swept completions, the ranker
+retrained on them, ``ranker_min`` 0.29), the learned ranking included (bench seeds 1-12 at
+offsets 3000,0 and 4500,1500: 24 tiles, 879 true quads, training tiles of the ranker): recall
+0.808 (roofs 0.95, walls 0.77), precision 0.623 strict / 0.700 don't-care; held-out (seeds
+101-116, 201-216, 301-316: 96 tiles, 3,425 true quads): recall 0.760 (roofs 0.89, walls 0.72),
+precision 0.544 / 0.621; the candidates' reach there 0.802; seeds 401-460 (120 tiles, never
+chosen on) 0.766, 0.585 / 0.662. With ``ranker`` off (the rules): recall 0.767, precision 0.568
+/ 0.696; held-out 0.712, 0.496 / 0.613. Tenth session (edge thresholds (2, 4), ``ranker_min``
+0.27): train 0.799, 0.630 / 0.706; held-out 0.750 (roofs 0.86, walls 0.72), 0.537 / 0.613, the
+reach 0.790 (0.766 with the (3, 6) edges); rules 0.761, 0.577 / 0.703 and 0.699, 0.501 /
+0.618. With the (3, 6)
 edges and the previous model (ninth session): train 0.802, 0.594 / 0.669; held-out 0.732
 (roofs 0.83, walls 0.70), 0.527 / 0.605; rules 0.765, 0.585 / 0.715 and 0.680, 0.505 / 0.625.
 Before the corner completion, the parallel-sides
