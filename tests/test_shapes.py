@@ -2112,3 +2112,16 @@ def test_corner_completion_sweeps_the_far_sides():
     assert best_clipped_iou(P, cut, (190, 260)) > 0.9
     P = organise(lines, replace(P0, lcomp_border_px=0.0), edges=g).parallelograms
     assert best_clipped_iou(P, cut, (190, 260)) < 0.5
+
+
+def test_corner_completion_sweep_starts_before_an_overshooting_line():
+    # The corner's top line runs 10 px on past the roof's far corner (a parapet's outer edge):
+    # neither its reach nor its edge run is the far side; the sweep, starting
+    # lcomp_sweep_back_px before the line's end, finds it at x = 180.
+    rect = np.array([[40, 30], [180, 30], [180, 130], [40, 130]], float)
+    g = gradients(render((170, 230), [(rect, 180)]))
+    lines = segs((40, 30, 190, 30), (40, 30, 40, 70))
+    P = organise(lines, replace(P0, lcomp_sweep_back_px=0.0), edges=g).parallelograms
+    assert best_iou(P, rect) < 0.9
+    P = organise(lines, edges=g).parallelograms
+    assert best_iou(P, rect) > 0.95
