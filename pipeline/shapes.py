@@ -2002,6 +2002,7 @@ def _gap_corners(L: _Lines, ev: "_Evidence", prm: ShapeParams) -> _CornerSet:
         a, b, L.p1, L.p2, L.u, L.n, L.length, sin_min, gcap, gcap,
         float(prm.corner_min_side_px), 0.0)
     # Not corners already, and no overshoot (an arm running on past the vertex is no gap).
+    # (The kernel keeps only beliefs above 0: both arms reach lenTh from the vertex.)
     m = (bel <= prm.corner_belief_min) & (ga > -1.0) & (gb > -1.0)
     C = _CornerSet(a[k], b[k], P, bel, sa, sb, ea, eb, ga, gb).take(m)
     if len(C.belief) == 0:
@@ -2666,11 +2667,11 @@ def _corner_completions(L: _Lines, C: _CornerSet, ev: "_Evidence", prm: ShapePar
         X = np.concatenate([P, P]) + ext[:, None] * R
         edge = np.minimum(np.minimum(X[:, 0], w - 1 - X[:, 0]),
                           np.minimum(X[:, 1], h - 1 - X[:, 1]))
-        out = edge < prm.lcomp_border_px
-        nst[out] += int(prm.parallelogram_outside_px)
+        at_border = edge < prm.lcomp_border_px
+        nst[at_border] += int(prm.parallelogram_outside_px)
         Pf = np.concatenate([P, P]) + o0[:, None] * R
         Rb = np.concatenate([ub, ua])
-        Qf = Pf + np.where(out, np.r_[lb1, la1], np.r_[lb0, la0])[:, None] * Rb
+        Qf = Pf + np.where(at_border, np.r_[lb1, la1], np.r_[lb0, la0])[:, None] * Rb
         sw = _sweep_side_nb(ev.gx, ev.gy, np.ascontiguousarray(Pf), np.ascontiguousarray(Qf),
                             np.ascontiguousarray(R), np.ascontiguousarray(R), nst, 2.0,
                             int(ev.band), float(ev.tau), float(ev.cos_min), 8,

@@ -2078,6 +2078,13 @@ def test_corner_whose_gaps_the_edges_bridge():
     # short lines (cars, stalls) are not paired
     short = segs((64, 30, 90, 30), (40, 54, 40, 80))
     assert len(_gap_corners(_prepare(short), _make_evidence(g, P0), P0).belief) == 0
+    # and with short lines allowed, an arm must still reach lenTh (corner_min_side_px, 20)
+    # from the vertex: 6 px lines 12 px from it reach 18
+    tiny = segs((52, 30, 58, 30), (40, 42, 40, 48))
+    loose = replace(P0, corner_gap_min_line_px=5.0)
+    assert len(_gap_corners(_prepare(tiny), _make_evidence(g, loose), loose).belief) == 0
+    near = segs((52, 30, 62, 30), (40, 42, 40, 52))  # 10 px lines: they reach 22
+    assert len(_gap_corners(_prepare(near), _make_evidence(g, loose), loose).belief) == 1
 
 
 def test_corner_completion_sweeps_the_far_sides():
