@@ -244,17 +244,23 @@ the commit log):
   recall 0.802 -> 0.822 at strict precision 0.538 -> 0.353 (0.806 / 0.523 for the lent walls
   above 0.7); a second ensemble trained on the lent walls alone (111,975 candidates, 3 %
   true) separated them no better (0.804 / 0.531 at 0.4), nor did retraining the one ensemble
-  on them (0.783 / 0.521 at 0.30). And a fallback for tiles whose lines give no vanishing
-  point (the street grid within ~6 degrees of the rays: 2 of 200 training tiles, 1 of 120 of
-  seeds 401-460 and 5 of the 96 held-out ones lose their walls; the true nadir given there
-  lifts the held-out recall 0.760 -> 0.784): the three best hypotheses, each tried by
-  organising the tile with it, the one whose facades the ranking believes most taken when
-  clearly ahead (8+ facades above 0.7, 3x the next). It recovered all three such training and
-  validation tiles (0.32-0.46 -> 0.65-0.76 recall there) but accepted chance points on 3 of
-  ~130 tiles at or near the nadir (the band beside a building's shadow hangs like a wall under
-  a far point in the sun's direction); neither the inliers' spread of directions nor their
-  number separated those from the true points. Not shipped: a wrong point adds false facades
-  where there are no walls to find.
+  on them (0.783 / 0.521 at 0.30).
+* **A verified vanishing point** (:func:`_verified_vanishing_point`, ``vp_verify_*``). Where
+  the street grid runs within ~6 degrees of the rays to the nadir the lines give no
+  vanishing point (2 of 200 training tiles, 1 of 120 of seeds 401-460, 5 of the 96 held-out
+  ones) and those tiles lose their walls (with the true nadir given the held-out recall was
+  0.784 against 0.760). The three best hypotheses of the vote, at least 20 degrees apart, that
+  lie along the grid are each tried by organising the tile with them; the one whose facades
+  the ranking believes (above ``vp_verify_belief``) at least ``vp_verify_min_facades`` times,
+  ``vp_verify_ratio`` times as often as under any other, is taken. It recovered all three
+  such training and validation tiles (recall there 0.32-0.46 -> 0.65-0.76); held-out 0.760 /
+  0.544 -> 0.772 / 0.546, seeds 401-460 0.766 -> 0.768. The price: on 176 simulated tiles at
+  or 300 px from the nadir where the vote finds nothing it took a wrong point on 3 (false
+  facades there: 24-32 more detections on two of them). Trying every hypothesis, not only
+  those along the grid, took wrong points far more often (the band beside a building's
+  shadow hangs like a wall under a far point in the sun's direction); neither the inliers'
+  spread of directions nor their number separated those. A tile the vote rejects costs up to
+  three more ``organise`` runs on the hypotheses along the grid.
 * **Swept synthetic sides** (:func:`_place_complements`). A complemented side without edge
   support (the arms were truncated, on tuning by 13-77 px) is swept outwards along the arms to
   the first position with support above ``complement_reach_support``; roofs 0.65 -> 0.77.
@@ -706,6 +712,23 @@ class ShapeParams:
     vp_min_lines: int = param(
         20, "vanishing point: ... and at least this many lines pass through it (on tuning, a "
             "tile at the nadir found a chance point of 15 lines with 11 % support)", ge=2)
+    vp_verify_candidates: int = param(
+        3, "vanishing point: when the lines do not support one (vp_min_support / "
+           "vp_min_lines), this many hypotheses are considered and those along the street "
+           "grid tried by organising the tile with each, with the ranker (see "
+           "_verified_vanishing_point; 0: off)", ge=0, le=8)
+    vp_verify_grid_deg: float = param(
+        8.0, "vanishing point verification: only hypotheses within this of a street-grid "
+             "direction (from the tile centre) are tried, degrees", ge=0.0, le=45.0)
+    vp_verify_belief: float = param(
+        0.7, "vanishing point verification: a facade counts when believed above this",
+        ge=0.0, lt=1.0)
+    vp_verify_min_facades: int = param(
+        8, "vanishing point verification: the hypothesis must have at least this many "
+           "facades believed above vp_verify_belief ...", ge=1)
+    vp_verify_ratio: float = param(
+        3.0, "vanishing point verification: ... and this many times as many as any other "
+             "hypothesis", ge=1.0)
     facades: bool = param(
         True, "with a vanishing point: add facades hanging from horizontal lines")
     facade_min_top_px: float = param(
@@ -3549,17 +3572,30 @@ def vertical_vanishing_point(
 
 def _vanishing_point(L: _Lines, image_shape, prm: ShapeParams):
     """:func:`vertical_vanishing_point` on prepared lines (organise has them already)."""
+    cands = _vp_candidates(L, image_shape, prm, 1)
+    if not cands:
+        return None, 0.0
+    best, support, n_in = cands[0]
+    if support < prm.vp_min_support or n_in < prm.vp_min_lines:
+        return None, support
+    return best, support
+
+
+def _vp_candidates(L: _Lines, image_shape, prm: ShapeParams, k: int,
+                   min_sep_deg: float = 5.0) -> list:
+    """The ``k`` best-scored vanishing point hypotheses (refined), at least ``min_sep_deg``
+    apart in direction from the tile centre: a list of ``(vp, support, inlier count)``."""
     h, w = (int(v) for v in tuple(image_shape)[:2])
     keep = L.valid & (L.length >= prm.vp_min_line_px)
     if keep.sum() < 8:
-        return None, 0.0
+        return []
     idx = np.flatnonzero(keep)
     g = _grid_angle(L.u[idx], L.length[idx])
     a = np.degrees(np.arctan2(L.u[idx, 1], L.u[idx, 0])) % 90.0
     dev = np.abs((a - g + 45.0) % 90.0 - 45.0)
     idx = idx[dev > prm.vp_grid_exclusion_deg]
     if len(idx) < 8:
-        return None, 0.0
+        return []
     # Score against the longest lines only (bounded work on 16-Mpixel tiles).
     idx = idx[np.argsort(-L.length[idx], kind="stable")[:_VP_MAX_LINES]]
     p1, p2, u, ln, mid = L.p1[idx], L.p2[idx], L.u[idx], L.length[idx], L.mid[idx]
@@ -3574,28 +3610,93 @@ def _vanishing_point(L: _Lines, image_shape, prm: ShapeParams):
     centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     v = v[np.hypot(*(v - centre).T) <= prm.vp_max_distance_px]
     if len(v) == 0:
-        return None, 0.0
+        return []
     cos_tol = math.cos(math.radians(prm.vp_tolerance_deg))
     score = _vp_scores_nb(np.ascontiguousarray(v), np.ascontiguousarray(mid),
                           np.ascontiguousarray(u), np.ascontiguousarray(ln), cos_tol)
-    best = v[int(np.argmax(score))]
-    # Least-squares refinement on the inliers: minimise sum w (n . x - c)^2 over the lines.
-    for _ in range(2):
+    out: list = []
+    dirs: list = []
+    for o in np.argsort(-score, kind="stable"):
+        d = math.atan2(v[o, 1] - centre[1], v[o, 0] - centre[0])
+        if any(abs((math.degrees(d - e) + 180.0) % 360.0 - 180.0) < min_sep_deg for e in dirs):
+            continue
+        dirs.append(d)
+        best = v[o]
+        # Least-squares refinement on the inliers: minimise sum w (n . x - c)^2 over the lines.
+        for _ in range(2):
+            inl = _ray_deviation_deg(mid, u, best) <= prm.vp_tolerance_deg
+            if inl.sum() < 2:
+                break
+            n = np.column_stack([-u[inl, 1], u[inl, 0]])
+            c = _dot(n, mid[inl])
+            wt = ln[inl]
+            M = (n * wt[:, None]).T @ n
+            if abs(np.linalg.det(M)) < 1e-9 * max(float(np.trace(M)) ** 2, 1e-300):
+                break
+            best = np.linalg.solve(M, (n * (wt * c)[:, None]).sum(axis=0))
         inl = _ray_deviation_deg(mid, u, best) <= prm.vp_tolerance_deg
-        if inl.sum() < 2:
+        out.append((np.asarray(best, np.float64), float(ln[inl].sum() / ln.sum()),
+                    int(inl.sum())))
+        if len(out) == k:
             break
-        n = np.column_stack([-u[inl, 1], u[inl, 0]])
-        c = _dot(n, mid[inl])
-        wt = ln[inl]
-        M = (n * wt[:, None]).T @ n
-        if abs(np.linalg.det(M)) < 1e-9 * max(float(np.trace(M)) ** 2, 1e-300):
-            break
-        best = np.linalg.solve(M, (n * (wt * c)[:, None]).sum(axis=0))
-    inl = _ray_deviation_deg(mid, u, best) <= prm.vp_tolerance_deg
-    support = float(ln[inl].sum() / ln.sum())
-    if support < prm.vp_min_support or inl.sum() < prm.vp_min_lines:
-        return None, support
-    return np.asarray(best, np.float64), support
+    return out
+
+
+def _verified_vanishing_point(lines: Any, L: _Lines, image_shape, edges: Any,
+                              prm: ShapeParams) -> "Shapes | None":
+    """When the lines do not support a vanishing point clearly (beyond the paper).
+
+    With the street grid within a few degrees of the rays to the nadir, a building's vertical
+    edges run nearly along one family of roof edges: most of them are fused into those lines
+    or left out of the vote as grid lines, and the true point gets too few votes to pass
+    ``vp_min_support`` / ``vp_min_lines`` (on the simulated bench 2 of 200 training tiles, 5
+    of the 96 held-out ones; with the true nadir given their walls are found as on any other
+    tile). Then those of the ``vp_verify_candidates`` best hypotheses (20 degrees apart) that
+    lie within ``vp_verify_grid_deg`` of a street-grid direction are each tried by organising
+    the tile with it: under the true point the facades hanging from the roof edges are walls
+    and the learned ranking believes them; under a chance point (a tile at the nadir) or the
+    other grid direction few are believed. The hypothesis under which at least
+    ``vp_verify_min_facades`` facades are believed above ``vp_verify_belief``,
+    ``vp_verify_ratio`` times as many as under any other, is taken and its result returned;
+    else None (module docstring, "A verified vanishing point", for the figures)."""
+    # Hypotheses in clearly different directions (a near one is partly right: it is no rival);
+    # only those along the street grid are tried: that is where the lines fail (elsewhere a
+    # hypothesis the vote rejected is a chance point, often the far point where the parallel
+    # edges of buildings' shadows seem to meet).
+    cands = _vp_candidates(L, image_shape, prm, prm.vp_verify_candidates, min_sep_deg=20.0)
+    if len(cands) < 1:
+        return None
+    h, w = (int(v) for v in tuple(image_shape)[:2])
+    keep = L.valid & (L.length >= prm.vp_min_line_px)
+    g = _grid_angle(L.u[keep], L.length[keep]) if keep.any() else 0.0
+    centre = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+
+    def along_grid(vp):
+        d = math.degrees(math.atan2(vp[1] - centre[1], vp[0] - centre[0])) % 90.0
+        return abs((d - g + 45.0) % 90.0 - 45.0) <= prm.vp_verify_grid_deg
+    sub = replace(prm, vp_verify_candidates=0)
+    runs, counts = [], []
+    for vp, _, n_in in cands:
+        if n_in < 2:
+            continue
+        if not along_grid(vp):
+            counts.append(0)  # not tried; a rival of no facades
+            runs.append(None)
+            continue
+        res = organise(lines, sub, image_shape, edges=edges, vanishing_point=vp)
+        P = res.parallelograms
+        counts.append(int(((P.source == SOURCE_FACADE)
+                           & (P.belief > prm.vp_verify_belief)).sum()))
+        runs.append(res)
+    if not counts:
+        return None
+    o = np.argsort(counts)[::-1]
+    best = counts[o[0]]
+    second = counts[o[1]] if len(o) > 1 else 0
+    if (runs[o[0]] is not None and best >= prm.vp_verify_min_facades
+            and best >= prm.vp_verify_ratio * max(second, 1)):
+        return runs[o[0]]
+    return None
 
 
 # --------------------------------------------------------------------------------------------
@@ -5787,6 +5888,10 @@ def organise(
     # Evidence stage: facades hanging from lines when the vertical vanishing point is known.
     if ev is not None and vp is None and params.vp_estimate:
         vp, _ = _vanishing_point(L, image_shape, params)
+        if vp is None and params.vp_verify_candidates > 0 and params.ranker:
+            verified = _verified_vanishing_point(lines, L, image_shape, edges, params)
+            if verified is not None:
+                return verified
     rc = None
     if ev is not None and vp is not None:
         dev = _ray_deviation_deg(L.mid, L.u, vp)  # per line, used twice below

@@ -2132,3 +2132,66 @@ def test_corner_completion_sweep_starts_before_an_overshooting_line():
     assert best_iou(P, rect) < 0.9
     P = organise(lines, edges=g).parallelograms
     assert best_iou(P, rect) > 0.95
+
+
+def test_vanishing_point_hypotheses_are_ranked_and_apart():
+    from pipeline.shapes import _prepare, _vanishing_point, _vp_candidates
+
+    # 40 lines on rays to a point 3,000 px left of a 1024^2 tile, 10 on rays to a second
+    # point, below it, and clutter in the street grid's direction (set aside by the vote)
+    rng = np.random.default_rng(5)
+    vp1, vp2 = np.array([-2488.0, 512.0]), np.array([512.0, 4000.0])
+    rows = []
+    for vp, n in ((vp1, 40), (vp2, 12)):
+        for _ in range(n):
+            p = rng.uniform(100, 900, 2)
+            u = (vp - p) / np.linalg.norm(vp - p)
+            rows.append((*p, *(p + rng.uniform(30, 80) * u)))
+    for _ in range(60):
+        p = rng.uniform(0, 1000, 2)
+        rows.append((*p, *(p + rng.uniform(20, 60) * np.array([1.0, 0.0]))))
+    L = _prepare(segs(*rows))
+    cands = _vp_candidates(L, (1024, 1024), P0, 3, min_sep_deg=20.0)
+    assert len(cands) >= 2
+    (best, support, n_in), (second, _, n2) = cands[0], cands[1]
+    # (the rays within vp_grid_exclusion_deg of the grid's direction do not vote)
+    assert np.linalg.norm(best - vp1) < 15 and n_in >= 25
+    assert np.linalg.norm(second - vp2) < 60 and n2 >= 10
+    c = np.array([511.5, 511.5])
+    dirs = [math.degrees(math.atan2(*(v - c)[::-1])) for v, _, _ in cands]
+    assert all(abs((a - b + 180) % 360 - 180) >= 20 for i, a in enumerate(dirs) for b in dirs[:i])
+    got, sup = _vanishing_point(L, (1024, 1024), P0)
+    assert np.allclose(got, best) and sup == support
+
+
+def _simulated_lines(seed, offset):
+    from pipeline.edges import detect_edges
+    from pipeline.imageio import Tile, intensity_image
+    from pipeline.lines import detect_lines
+    from pipeline.simulate import simulate_scene
+
+    s = simulate_scene(seed, size=(1024, 1024), offset=offset)
+    g = intensity_image(Tile(s.image_rgb, "png"))
+    em = detect_edges(g)
+    return detect_lines(g, edge_map=em), em, s
+
+
+def test_vanishing_point_verified_where_the_street_grid_runs_along_the_rays():
+    # A simulated tile 3,000 px off the nadir whose street grid runs within ~5 degrees of the
+    # rays (seed 72): the vertical edges lie along one family of roof edges and the vote
+    # finds no point; the fallback tries the hypotheses along the grid by the facades each
+    # yields and takes the true nadir (-2488, 512). A tile at the nadir (seed 17): no point.
+    lines, em, s = _simulated_lines(72, (3000.0, 0.0))
+    assert vertical_vanishing_point(lines, (1024, 1024))[0] is None
+    params = ShapeParams()  # the ranker on: the fallback counts the facades it believes
+    sh = _organise(lines, params, edges=em)
+    nadir = np.array([511.5 - 3000.0, 511.5])
+    assert sh.vanishing_point is not None
+    c = np.array([511.5, 511.5])
+    a = math.degrees(math.atan2(*(sh.vanishing_point - c)[::-1]) - math.atan2(*(nadir - c)[::-1]))
+    assert abs((a + 180.0) % 360.0 - 180.0) < 0.5
+    assert (sh.parallelograms.source == SOURCE_FACADE).sum() >= 20
+    off = _organise(lines, replace(params, vp_verify_candidates=0), edges=em)
+    assert off.vanishing_point is None and (off.parallelograms.source == SOURCE_FACADE).sum() == 0
+    lines, em, _ = _simulated_lines(17, (0.0, 0.0))
+    assert _organise(lines, params, edges=em).vanishing_point is None
