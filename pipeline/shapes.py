@@ -431,13 +431,14 @@ the commit log):
   positions); a ray's start window only while it can still pass.
 
 With the defaults now (eleventh session: the gap corners and swept completions, the ranker
-retrained on them, ``ranker_min`` 0.29), the learned ranking included (bench seeds 1-12 at
-offsets 3000,0 and 4500,1500: 24 tiles, 879 true quads, training tiles of the ranker): recall
-0.808 (roofs 0.95, walls 0.77), precision 0.623 strict / 0.700 don't-care; held-out (seeds
-101-116, 201-216, 301-316: 96 tiles, 3,425 true quads): recall 0.760 (roofs 0.89, walls 0.72),
-precision 0.544 / 0.621; the candidates' reach there 0.802; seeds 401-460 (120 tiles, never
-chosen on) 0.766, 0.585 / 0.662. With ``ranker`` off (the rules): recall 0.767, precision 0.568
-/ 0.696; held-out 0.712, 0.496 / 0.613. Tenth session (edge thresholds (2, 4), ``ranker_min``
+retrained on them, ``ranker_min`` 0.29, the verified vanishing point), the learned ranking
+included (bench seeds 1-12 at offsets 3000,0 and 4500,1500: 24 tiles, 879 true quads, training
+tiles of the ranker): recall 0.808 (roofs 0.95, walls 0.77), precision 0.623 strict / 0.700
+don't-care; held-out (seeds 101-116, 201-216, 301-316: 96 tiles, 3,425 true quads): recall
+0.772 (roofs 0.90, walls 0.74), precision 0.546 / 0.623 (0.760, 0.544 / 0.621 before the
+vanishing point fallback, the candidates' reach then 0.802); seeds 401-460 (120 tiles, never
+chosen on) 0.768, 0.586 / 0.663. With ``ranker`` off (the rules): recall 0.767, precision
+0.568 / 0.696; held-out 0.719, 0.497 / 0.615. Tenth session (edge thresholds (2, 4), ``ranker_min``
 0.27): train 0.799, 0.630 / 0.706; held-out 0.750 (roofs 0.86, walls 0.72), 0.537 / 0.613, the
 reach 0.790 (0.766 with the (3, 6) edges); rules 0.761, 0.577 / 0.703 and 0.699, 0.501 /
 0.618. With the (3, 6)
