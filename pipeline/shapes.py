@@ -254,9 +254,12 @@ the commit log):
   the ranking believes (above ``vp_verify_belief``) at least ``vp_verify_min_facades`` times,
   ``vp_verify_ratio`` times as often as under any other, is taken. It recovered all three
   such training and validation tiles (recall there 0.32-0.46 -> 0.65-0.76); held-out 0.760 /
-  0.544 -> 0.772 / 0.546, seeds 401-460 0.766 -> 0.768. The price: on 176 simulated tiles at
-  or 300 px from the nadir where the vote finds nothing it took a wrong point on 3 (false
-  facades there: 24-32 more detections on two of them). Trying every hypothesis, not only
+  0.544 -> 0.772 / 0.546, seeds 401-460 0.766 -> 0.768; hypotheses off the grid are tried too
+  when 30+ lines pass through them (``vp_verify_min_lines_off_grid``: the vote's support was
+  low, not its count): held-out 0.772 / 0.546 -> 0.777 / 0.550 (one more tile). The price: on
+  176 simulated tiles at or 300 px from the nadir where the vote finds nothing it took a wrong
+  point on 3 (false facades there: 24-32 more detections on two of them); on tiles 1,000 px
+  off it found the nadir on 2 of the 7 the vote missed (recall there 0.40 -> 0.74). Trying every hypothesis, not only
   those along the grid, took wrong points far more often (the band beside a building's
   shadow hangs like a wall under a far point in the sun's direction); neither the inliers'
   spread of directions nor their number separated those. A tile the vote rejects costs up to
@@ -435,10 +438,10 @@ retrained on them, ``ranker_min`` 0.29, the verified vanishing point), the learn
 included (bench seeds 1-12 at offsets 3000,0 and 4500,1500: 24 tiles, 879 true quads, training
 tiles of the ranker): recall 0.808 (roofs 0.95, walls 0.77), precision 0.623 strict / 0.700
 don't-care; held-out (seeds 101-116, 201-216, 301-316: 96 tiles, 3,425 true quads): recall
-0.772 (roofs 0.90, walls 0.74), precision 0.546 / 0.623 (0.760, 0.544 / 0.621 before the
+0.777 (roofs 0.90, walls 0.74), precision 0.550 / 0.626 (0.760, 0.544 / 0.621 before the
 vanishing point fallback, the candidates' reach then 0.802); seeds 401-460 (120 tiles, never
-chosen on) 0.768, 0.586 / 0.663. With ``ranker`` off (the rules): recall 0.767, precision
-0.568 / 0.696; held-out 0.719, 0.497 / 0.615. Tenth session (edge thresholds (2, 4), ``ranker_min``
+chosen on) 0.768, 0.586 / 0.663. With ``ranker`` off (the rules, and no fallback): recall
+0.767, precision 0.568 / 0.696; held-out 0.712, 0.496 / 0.613. Tenth session (edge thresholds (2, 4), ``ranker_min``
 0.27): train 0.799, 0.630 / 0.706; held-out 0.750 (roofs 0.86, walls 0.72), 0.537 / 0.613, the
 reach 0.790 (0.766 with the (3, 6) edges); rules 0.761, 0.577 / 0.703 and 0.699, 0.501 /
 0.618. With the (3, 6)
@@ -721,6 +724,11 @@ class ShapeParams:
     vp_verify_grid_deg: float = param(
         8.0, "vanishing point verification: only hypotheses within this of a street-grid "
              "direction (from the tile centre) are tried, degrees", ge=0.0, le=45.0)
+    vp_verify_min_lines_off_grid: int = param(
+        30, "vanishing point verification: a hypothesis off the street grid is tried too "
+            "when at least this many lines pass through it (the vote's support was low: on "
+            "176 tiles at or near the nadir it took no further wrong point, on tiles 1,000 px "
+            "off it found the nadir of 2 of 7 the vote had missed)", ge=2)
     vp_verify_belief: float = param(
         0.7, "vanishing point verification: a facade counts when believed above this",
         ge=0.0, lt=1.0)
@@ -3680,7 +3688,7 @@ def _verified_vanishing_point(lines: Any, L: _Lines, image_shape, edges: Any,
     for vp, _, n_in in cands:
         if n_in < 2:
             continue
-        if not along_grid(vp):
+        if not along_grid(vp) and n_in < prm.vp_verify_min_lines_off_grid:
             counts.append(0)  # not tried; a rival of no facades
             runs.append(None)
             continue

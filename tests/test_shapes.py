@@ -2195,3 +2195,14 @@ def test_vanishing_point_verified_where_the_street_grid_runs_along_the_rays():
     assert off.vanishing_point is None and (off.parallelograms.source == SOURCE_FACADE).sum() == 0
     lines, em, _ = _simulated_lines(17, (0.0, 0.0))
     assert _organise(lines, params, edges=em).vanishing_point is None
+    # A tile whose point the vote rejects for low support though 30+ lines pass through it,
+    # off the grid's directions (seed 108, 4,500 / 1,500 px off): tried, found.
+    lines, em, _ = _simulated_lines(108, (4500.0, 1500.0))
+    assert vertical_vanishing_point(lines, (1024, 1024))[0] is None
+    nadir = np.array([511.5 - 4500.0, 511.5 - 1500.0])
+    got = _organise(lines, params, edges=em).vanishing_point
+    assert got is not None
+    a = math.degrees(math.atan2(*(got - c)[::-1]) - math.atan2(*(nadir - c)[::-1]))
+    assert abs((a + 180.0) % 360.0 - 180.0) < 0.5
+    off = replace(params, vp_verify_min_lines_off_grid=1000)
+    assert _organise(lines, off, edges=em).vanishing_point is None
