@@ -86,7 +86,9 @@ tuning; they move with the line extractor. The paper's grouping alone (no ``edge
 * **Outer contour** (Figure 7b): a parallelogram sharing a line with a larger one and lying inside
   it (at least ``contain_min_fraction`` of its area) is deleted -- unless the larger one is
   complemented and the inner one closed: a guessed fourth side is no evidence against four real
-  ones (during tuning: 27 instead of 13 correct closed ones, same recall).
+  ones (during tuning: 27 instead of 13 correct closed ones, same recall) -- or the inner one
+  is believed more by ``outer_belief_margin`` (eleventh session: with the learned ranking a
+  roof believed 0.99 was deleted inside a larger candidate sharing its edge, itself lost).
 * **Higher belief** (Figure 7d): the conflict test is polygon IoU above ``overlap_iou_max``
   (a roof and its facade share a line but do not overlap, so shared lines alone would be a wrong
   conflict test); conflicts are resolved greedily in order of belief (on ties closed before
@@ -438,9 +440,9 @@ retrained on them, ``ranker_min`` 0.29, the verified vanishing point), the learn
 included (bench seeds 1-12 at offsets 3000,0 and 4500,1500: 24 tiles, 879 true quads, training
 tiles of the ranker): recall 0.808 (roofs 0.95, walls 0.77), precision 0.623 strict / 0.700
 don't-care; held-out (seeds 101-116, 201-216, 301-316: 96 tiles, 3,425 true quads): recall
-0.777 (roofs 0.90, walls 0.74), precision 0.550 / 0.626 (0.760, 0.544 / 0.621 before the
-vanishing point fallback, the candidates' reach then 0.802); seeds 401-460 (120 tiles, never
-chosen on) 0.768, 0.586 / 0.663. With ``ranker`` off (the rules, and no fallback): recall
+0.780 (roofs 0.90, walls 0.75), precision 0.550 / 0.627 (0.760, 0.544 / 0.621 before the
+vanishing point fallback and ``outer_belief_margin``, the candidates' reach then 0.802); seeds
+401-460 (120 tiles, used for the last two choices) 0.771, 0.586 / 0.664. With ``ranker`` off (the rules, and no fallback): recall
 0.767, precision 0.568 / 0.696; held-out 0.712, 0.496 / 0.613. Tenth session (edge thresholds (2, 4), ``ranker_min``
 0.27): train 0.799, 0.630 / 0.706; held-out 0.750 (roofs 0.86, walls 0.72), 0.537 / 0.613, the
 reach 0.790 (0.766 with the (3, 6) edges); rules 0.761, 0.577 / 0.703 and 0.699, 0.501 /
@@ -805,6 +807,13 @@ class ShapeParams:
     shared_corner_px: float = param(
         16.0, "shared lean: the two tops' ends lie within this (px) of their lines' "
               "intersection", ge=0.0, le=64.0)
+    outer_belief_margin: float = param(
+        0.1, "outer contour rule, with the ranker: the inner parallelogram stays when believed "
+             "more than the larger one by more than this (the higher-belief rule then judges "
+             "the pair); "
+             "negative: off, the paper's rule (on validation seeds 29-40 / 401-460: recall "
+             "0.802 / 0.768 -> 0.803 / 0.771, strict precision 0.538 / 0.586 -> 0.540 / "
+             "0.586; without the rule 0.772 at 0.553 on 401-460)", ge=-1.0, le=1.0)
     shared_search_px: int = param(
         2, "shared lean: the lean at the corner is refined within +-this (px) on the bottom's "
            "edge support", ge=0, le=16)
@@ -5576,14 +5585,17 @@ def _within_pair_budget(V: np.ndarray, bel: np.ndarray, alive: np.ndarray) -> np
 
 
 def _outer_contour(V, area, bel, lines, complemented, prm: ShapeParams,
-                   facade: np.ndarray | None = None) -> np.ndarray:
+                   facade: np.ndarray | None = None, ranked: bool = True) -> np.ndarray:
     """Outer contour rule: True for parallelograms inside a larger one they share a line with.
 
     With ``facade`` flags and ``facade_outer_margin`` >= 0, a facade inside a larger facade
     (both hang from the line they share: the top, so it is another lean of the same top, not
     an outer contour) stays when believed more than it by that margin: the higher-belief rule
     then judges the pair. On train (seeds 1-12) this kept 1 more true wall (a 7 px thick one,
-    believed 0.88, inside a 0.56 one reaching into the ground), the same precision."""
+    believed 0.88, inside a 0.56 one reaching into the ground), the same precision. With
+    ``ranked`` (the beliefs are the learned ranking's probabilities) and
+    ``outer_belief_margin`` >= 0 any inner one believed more than the larger by that margin
+    stays."""
     P = len(area)
     inner = np.zeros(P, bool)
     real = lines >= 0
@@ -5603,6 +5615,10 @@ def _outer_contour(V, area, bel, lines, complemented, prm: ShapeParams,
     ok = ~complemented[big] | complemented[s]
     if facade is not None and prm.facade_outer_margin >= 0:
         ok &= ~(facade[s] & facade[big] & (bel[s] > bel[big] + prm.facade_outer_margin))
+    if ranked and prm.outer_belief_margin >= 0:
+        # With the learned ranking the beliefs are probabilities: a well-believed roof inside
+        # a doubtful street block that shares its edge is no outer contour's inner part.
+        ok &= ~(bel[s] > bel[big] + prm.outer_belief_margin)
     s, big = s[ok], big[ok]
     inter = quad_intersection_areas(V[s], V[big])
     inner[s[inter >= prm.contain_min_fraction * area[s]]] = True
@@ -6050,8 +6066,9 @@ def organise(
             alive = cvx & (area > 0) & inside(V, out_m).all(axis=1) & (bel > params.ranker_min)
     # Conflict rules on parallelograms: outer contour, then higher belief.
     alive = _within_pair_budget(V, bel, alive)
+    ranked = ev is not None and vp is not None and params.ranker
     alive &= ~_outer_contour(V, area, bel, np.where(alive[:, None], lines4, -1), comp, params,
-                             source == SOURCE_FACADE)
+                             source == SOURCE_FACADE, ranked=ranked)
     keep = _higher_belief(V, area, bel, comp, alive, params) if alive.any() else alive
     k = np.flatnonzero(keep)
     k = k[np.lexsort((k, -bel[k]))]

@@ -1187,11 +1187,16 @@ def test_outer_contour_keeps_a_better_believed_facade_of_the_same_top():
             ([0.88, 0.56], -1.0, [True, True], [True, False]),   # the paper's rule (off)
             ([0.50, 0.56], 0.0, [True, True], [True, False]),    # less believed: deleted
             ([0.88, 0.56], 0.0, [False, False], [True, False])):  # not facades: the rule
-        prm = replace(P0, facade_outer_margin=margin)
+        # (outer_belief_margin off: the facades' own margin alone)
+        prm = replace(P0, facade_outer_margin=margin, outer_belief_margin=-1.0)
         got = _outer_contour(V, area, np.array(bel), lines, comp, prm, np.array(facade))
         np.testing.assert_array_equal(got, want)
-    # without facade flags: the paper's rule
-    got = _outer_contour(V, area, np.array([0.88, 0.56]), lines, comp, P0)
+    # without facade flags: the paper's rule (and without the ranking's beliefs, whatever
+    # outer_belief_margin says)
+    got = _outer_contour(V, area, np.array([0.88, 0.56]), lines, comp,
+                         replace(P0, outer_belief_margin=-1.0))
+    np.testing.assert_array_equal(got, [True, False])
+    got = _outer_contour(V, area, np.array([0.88, 0.56]), lines, comp, P0, ranked=False)
     np.testing.assert_array_equal(got, [True, False])
 
 
@@ -2206,3 +2211,20 @@ def test_vanishing_point_verified_where_the_street_grid_runs_along_the_rays():
     assert abs((a + 180.0) % 360.0 - 180.0) < 0.5
     off = replace(params, vp_verify_min_lines_off_grid=1000)
     assert _organise(lines, off, edges=em).vanishing_point is None
+
+
+def test_outer_contour_spares_an_inner_parallelogram_believed_more():
+    # A roof (closed, 100 x 80) inside a larger closed quad (a block, 200 x 80) sharing its top
+    # line 0: the paper's rule deletes the inner one; believed more than the outer one by
+    # more than outer_belief_margin it stays (the higher-belief rule judges the pair).
+    inner = np.array([[100.0, 100.0], [200.0, 100.0], [200.0, 180.0], [100.0, 180.0]])
+    outer = np.array([[100.0, 100.0], [300.0, 100.0], [300.0, 180.0], [100.0, 180.0]])
+    V = np.stack([inner, outer])
+    area = np.abs(np.array([shoelace(inner), shoelace(outer)]))
+    lines = np.array([[0, 1, 2, 3], [0, 4, 5, 6]])
+    comp = np.array([False, False])
+    for b_in, b_out, margin, deleted in ((0.9, 0.5, 0.1, False), (0.55, 0.5, 0.1, True),
+                                         (0.9, 0.5, -1.0, True)):
+        prm = replace(P0, outer_belief_margin=margin)
+        got = _outer_contour(V, area, np.array([b_in, b_out]), lines, comp, prm)
+        assert got.tolist() == [deleted, False]
