@@ -260,8 +260,10 @@ the commit log):
   when 30+ lines pass through them (``vp_verify_min_lines_off_grid``: the vote's support was
   low, not its count): held-out 0.772 / 0.546 -> 0.777 / 0.550 (one more tile). The price: on
   176 simulated tiles at or 300 px from the nadir where the vote finds nothing it took a wrong
-  point on 3 (false facades there: 24-32 more detections on two of them); on tiles 1,000 px
-  off it found the nadir on 2 of the 7 the vote missed (recall there 0.40 -> 0.74). Trying every hypothesis, not only
+  point on 3 (false facades there: 12-32 more detections); on tiles 1,000 px off it found the
+  nadir on 2 of the 7 the vote missed (recall there 0.40 -> 0.74). Only hypotheses with a
+  support of at least ``vp_verify_min_support`` are tried: on a synthetic 4096^2 tile of boxes
+  (no walls) trying its three (50-60 lines each, support 0.03-0.04) had cost 440 ms. Trying every hypothesis, not only
   those along the grid, took wrong points far more often (the band beside a building's
   shadow hangs like a wall under a far point in the sun's direction); neither the inliers'
   spread of directions nor their number separated those. A tile the vote rejects costs up to
@@ -726,6 +728,11 @@ class ShapeParams:
     vp_verify_grid_deg: float = param(
         8.0, "vanishing point verification: only hypotheses within this of a street-grid "
              "direction (from the tile centre) are tried, degrees", ge=0.0, le=45.0)
+    vp_verify_min_support: float = param(
+        0.05, "vanishing point verification: only hypotheses with at least this support "
+              "(vp_min_support's fraction) are tried (the recovered tiles' points had 0.06-0.11; "
+              "a synthetic 4096^2 tile of boxes offers 50-60 lines at 0.03-0.04, and trying them "
+              "cost 440 ms)", ge=0.0, le=1.0)
     vp_verify_min_lines_off_grid: int = param(
         30, "vanishing point verification: a hypothesis off the street grid is tried too "
             "when at least this many lines pass through it (the vote's support was low: on "
@@ -3694,10 +3701,11 @@ def _verified_vanishing_point(lines: Any, L: _Lines, image_shape, edges: Any,
         return abs((d - g + 45.0) % 90.0 - 45.0) <= prm.vp_verify_grid_deg
     sub = replace(prm, vp_verify_candidates=0)
     runs, counts = [], []
-    for vp, _, n_in in cands:
+    for vp, support, n_in in cands:
         if n_in < 2:
             continue
-        if not along_grid(vp) and n_in < prm.vp_verify_min_lines_off_grid:
+        if support < prm.vp_verify_min_support or (
+                not along_grid(vp) and n_in < prm.vp_verify_min_lines_off_grid):
             counts.append(0)  # not tried; a rival of no facades
             runs.append(None)
             continue
