@@ -3676,9 +3676,11 @@ def _verified_vanishing_point(lines: Any, L: _Lines, image_shape, edges: Any,
     or left out of the vote as grid lines, and the true point gets too few votes to pass
     ``vp_min_support`` / ``vp_min_lines`` (on the simulated bench 2 of 200 training tiles, 5
     of the 96 held-out ones; with the true nadir given their walls are found as on any other
-    tile). Then those of the ``vp_verify_candidates`` best hypotheses (20 degrees apart) that
-    lie within ``vp_verify_grid_deg`` of a street-grid direction are each tried by organising
-    the tile with it: under the true point the facades hanging from the roof edges are walls
+    tile). Then those of the ``vp_verify_candidates`` best hypotheses (20 degrees apart) with a
+    support of at least ``vp_verify_min_support`` that lie within ``vp_verify_grid_deg`` of a
+    street-grid direction, or off it with ``vp_verify_min_lines_off_grid`` lines through them,
+    are each tried by organising the tile with it: under the true point the facades hanging
+    from the roof edges are walls
     and the learned ranking believes them; under a chance point (a tile at the nadir) or the
     other grid direction few are believed. The hypothesis under which at least
     ``vp_verify_min_facades`` facades are believed above ``vp_verify_belief``,
