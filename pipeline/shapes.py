@@ -261,7 +261,9 @@ the commit log):
   low, not its count): held-out 0.772 / 0.546 -> 0.777 / 0.550 (one more tile). The price: on
   176 simulated tiles at or 300 px from the nadir where the vote finds nothing it took a wrong
   point on 3 (false facades there: 12-32 more detections); on tiles 1,000 px off it found the
-  nadir on 2 of the 7 the vote missed (recall there 0.40 -> 0.74). Only hypotheses with a
+  nadir on 3 of the 7 the vote missed (recall there 0.39 -> 0.75). Trying only hypotheses with
+  15+ lines through them took 1 wrong point instead of 3 there, the same on the validation
+  tiles, but lost a held-out tile whose true point has fewer (0.780 -> 0.772): not kept. Only hypotheses with a
   support of at least ``vp_verify_min_support`` are tried: on a synthetic 4096^2 tile of boxes
   (no walls) trying its three (50-60 lines each, support 0.03-0.04) had cost 440 ms. Trying every hypothesis, not only
   those along the grid, took wrong points far more often (the band beside a building's
