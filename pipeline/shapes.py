@@ -738,8 +738,9 @@ class ShapeParams:
     vp_verify_min_lines_off_grid: int = param(
         30, "vanishing point verification: a hypothesis off the street grid is tried too "
             "when at least this many lines pass through it (the vote's support was low: on "
-            "176 tiles at or near the nadir it took no further wrong point, on tiles 1,000 px "
-            "off it found the nadir of 2 of 7 the vote had missed)", ge=2)
+            "176 tiles at or near the nadir it took no further wrong point; with it the "
+            "fallback found the nadir of 3 of 7 tiles 1,000 px off that the vote had missed)",
+        ge=2)
     vp_verify_belief: float = param(
         0.7, "vanishing point verification: a facade counts when believed above this",
         ge=0.0, lt=1.0)
