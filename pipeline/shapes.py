@@ -2058,18 +2058,8 @@ def _gap_corners(L: _Lines, ev: "_Evidence", prm: ShapeParams) -> _CornerSet:
     C = _CornerSet(a[k], b[k], P, bel, sa, sb, ea, eb, ga, gb).take(m)
     if len(C.belief) == 0:
         return C
-    out = []
-    floor = np.nextafter(prm.corner_gap_support_min, -np.inf)
-    for ln, end, g in ((C.a, C.end_a, C.gap_a), (C.b, C.end_b, C.gap_b)):
-        E = np.where((end == 0)[:, None], L.p1[ln], L.p2[ln])
-        n = np.maximum(g, 0.0)
-        far = L.length[ln] + g
-        sup = np.zeros(len(ln))
-        s = np.flatnonzero(g > 3.0)
-        if len(s):
-            sup[s] = ev.support_above(E[s], C.vertex[s], floor, trim=1.0)
-        sup = np.where(np.nan_to_num(sup) >= prm.corner_gap_support_min, sup, 0.0)
-        out.append(1.0 - n * (1.0 - sup) / np.minimum(far, gcap))
+    out = [_bridged_gap_belief(L, ln, end, g, np.maximum(g, 0.0), C.vertex, g > 3.0, ev, prm)
+           for ln, end, g in ((C.a, C.end_a, C.gap_a), (C.b, C.end_b, C.gap_b))]
     new = np.clip(np.nan_to_num(np.minimum(*out)), 0.0, 1.0).astype(np.float32)
     keep = new > prm.corner_belief_min
     C = C.take(keep)
@@ -2415,6 +2405,24 @@ def _twin_sides(L: _Lines, C: _CornerSet, prm: ShapeParams,
     return rep
 
 
+def _bridged_gap_belief(L: _Lines, ln, end, g, n, vertex, sample, ev: "_Evidence",
+                        prm: ShapeParams) -> np.ndarray:
+    """One arm's gap belief with the edge evidence of its gap: ``1 - n (1 - support) /
+    min(reach, corner_gap_px)``, ``n`` the gap counted, the support of the segment from the
+    line's end ``end`` to ``vertex`` sampled where ``sample`` (below ``corner_gap_support_min``
+    it counts as none). Shared by :func:`_gap_evidence` and :func:`_gap_corners`."""
+    E = np.where((end == 0)[:, None], L.p1[ln], L.p2[ln])
+    far = L.length[ln] + g  # vertex beyond the end (g > 0) or before it (g < 0)
+    sup = np.zeros(len(ln))
+    m = np.flatnonzero(sample)
+    if len(m):
+        floor = np.nextafter(prm.corner_gap_support_min, -np.inf)
+        sup[m] = ev.support_above(E[m], vertex[m], floor, trim=1.0)
+    sup = np.where(np.nan_to_num(sup) >= prm.corner_gap_support_min, sup, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return 1.0 - n * (1.0 - np.nan_to_num(sup)) / np.minimum(far, prm.corner_gap_px)
+
+
 def _gap_evidence(L: _Lines, C: _CornerSet, U: "_USet", ev: "_Evidence", prm: ShapeParams):
     """Corner beliefs with the edge evidence of their gaps: the part of a line's gap (its end
     to the vertex) crossed by an edge parallel to the line counts as line, so the gap belief
@@ -2434,20 +2442,13 @@ def _gap_evidence(L: _Lines, C: _CornerSet, U: "_USet", ev: "_Evidence", prm: Sh
     gcap = prm.corner_gap_px
     bel = []
     for ln, end, g in ((C.a[k], C.end_a[k], C.gap_a[k]), (C.b[k], C.end_b[k], C.gap_b[k])):
-        E = np.where((end == 0)[:, None], L.p1[ln], L.p2[ln])
         n = np.abs(g)
         far = L.length[ln] + g  # vertex beyond the end (g > 0) or before it (g < 0)
-        sup = np.zeros(len(k))
         with np.errstate(divide="ignore", invalid="ignore"):
             term = 1.0 - n / np.minimum(far, gcap)
         # Only a gap whose own belief keeps the corner from complementation is sampled.
-        m = np.flatnonzero((g > 3.0) & ~(term > prm.complement_belief_min))
-        if len(m):
-            floor = np.nextafter(prm.corner_gap_support_min, -np.inf)
-            sup[m] = ev.support_above(E[m], C.vertex[k[m]], floor, trim=1.0)
-        sup = np.where(np.nan_to_num(sup) >= prm.corner_gap_support_min, sup, 0.0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            bel.append(1.0 - n * (1.0 - np.nan_to_num(sup)) / np.minimum(far, gcap))
+        sample = (g > 3.0) & ~(term > prm.complement_belief_min)
+        bel.append(_bridged_gap_belief(L, ln, end, g, n, C.vertex[k], sample, ev, prm))
     new = np.clip(np.nan_to_num(np.minimum(*bel)), 0.0, 1.0)
     b = C.belief.copy()
     b[k] = np.maximum(b[k], new.astype(np.float32))
@@ -3683,9 +3684,8 @@ def _verified_vanishing_point(lines: Any, L: _Lines, image_shape, edges: Any,
     support of at least ``vp_verify_min_support`` that lie within ``vp_verify_grid_deg`` of a
     street-grid direction, or off it with ``vp_verify_min_lines_off_grid`` lines through them,
     are each tried by organising the tile with it: under the true point the facades hanging
-    from the roof edges are walls
-    and the learned ranking believes them; under a chance point (a tile at the nadir) or the
-    other grid direction few are believed. The hypothesis under which at least
+    from the roof edges are walls and the learned ranking believes them; under a chance point
+    (a tile at the nadir) or the other grid direction few are believed. The hypothesis under which at least
     ``vp_verify_min_facades`` facades are believed above ``vp_verify_belief``,
     ``vp_verify_ratio`` times as many as under any other, is taken and its result returned;
     else None (module docstring, "A verified vanishing point", for the figures)."""
